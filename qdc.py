@@ -76,6 +76,7 @@ class Config:
     lr: float = opt(3e-4, "actor learning rate (QT: 3e-4)")
     critic_lr: float = opt(3e-4, "critic learning rate (QT: 3e-4)")
     weight_decay: float = opt(1e-4, "actor AdamW weight decay (DC, QT: 1e-4)")
+    lr_period: int = opt(0, "steps of the cosine LR period T; 0 = per-dataset table (QT: 500k, 100k on some)")
     eta: float = opt(-1.0, "η of Eq. (10); < 0 = per-dataset table; 0 = pure behaviour cloning")
     grad_clip: float = opt(-1.0, "gradient-norm clip for actor and critic; < 0 = per-dataset table")
     gamma: float = opt(0.99, "discount γ of Eq. (8)")
@@ -98,10 +99,14 @@ class Config:
     run_name: str = opt("", "name of the run folder (default: <env>-s<seed>-<time>)")
 
 
-# Per-dataset settings of QT's code: (η, grad clip, K). Kept as data.
+# Per-dataset settings of QT's code (run.sh): (η, grad clip, K, cosine period T in steps).
+# QT steps CosineAnnealingLR(T_max = max_iters) once per iteration of 1000 steps and
+# early-stops near 100k steps (51k on Maze2D), so on most datasets its LR ends near
+# 0.9x the start, 0.5x on maze2d-umaze/-medium, and 0 on halfcheetah-medium-expert.
+T_QT = 500_000
 DATASET_SETTINGS = {
     "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5),
-    "halfcheetah-medium-expert": (0.4, 15, 20),
+    "halfcheetah-medium-expert": (0.4, 15, 20, 100_000),
     "hopper-medium": (1.0, 9, 20), "hopper-medium-expert": (1.0, 9, 20),
     "hopper-medium-replay": (3.0, 9, 20),
     "walker2d-medium": (2.0, 5, 20), "walker2d-medium-replay": (2.0, 5, 20),
@@ -110,8 +115,8 @@ DATASET_SETTINGS = {
     "hammer-human": (0.1, 5, 20), "hammer-cloned": (0.01, 9, 20),
     "door-human": (0.005, 9, 20), "door-cloned": (0.001, 9, 20),
     "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20),
-    "maze2d-umaze": (5.0, 20, 20), "maze2d-umaze-dense": (3.0, 5, 20),
-    "maze2d-medium": (5.0, 9, 20), "maze2d-medium-dense": (5.0, 9, 20),
+    "maze2d-umaze": (5.0, 20, 20, 100_000), "maze2d-umaze-dense": (3.0, 5, 20),
+    "maze2d-medium": (5.0, 9, 20, 100_000), "maze2d-medium-dense": (5.0, 9, 20, 100_000),
     "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20),
 }
 # Per-env R̂ scale and inference target returns of QT's code, by name prefix.
@@ -126,14 +131,15 @@ DEFAULT_SETTINGS = (1.0, 9, 20)  # datasets outside QT's table (e.g. *-expert, f
 
 def dataset_settings(cfg: Config, name: str, max_return: float) -> dict:
     """Fill the per-dataset fields left at their 'from the table' value."""
-    eta, clip, K = DATASET_SETTINGS.get(name, DEFAULT_SETTINGS)
+    eta, clip, K, period = (DATASET_SETTINGS.get(name, DEFAULT_SETTINGS) + (T_QT,))[:4]
     prefix = name.split("-")[0]
     # A file outside the table: target the best return in the data, scaled to about 1.
     scale, targets = ENV_SETTINGS.get(prefix, (max(1.0, abs(max_return)), (max_return,)))
     if cfg.targets:
         targets = tuple(float(t) for t in cfg.targets.split(","))
     return dict(eta=cfg.eta if cfg.eta >= 0 else eta, grad_clip=cfg.grad_clip if cfg.grad_clip >= 0 else clip,
-                K=cfg.K or K, rtg_scale=cfg.rtg_scale or scale, targets=tuple(float(t) for t in targets))
+                K=cfg.K or K, lr_period=cfg.lr_period or period, rtg_scale=cfg.rtg_scale or scale,
+                targets=tuple(float(t) for t in targets))
 
 
 # ============================================================================
@@ -190,8 +196,11 @@ class Dataset:
 
     A window is drawn by picking one transition uniformly at random: that picks
     trajectory j with probability len_j / N and a start uniform in [0, len_j-1],
-    exactly QT's rule. The window covers start … min(start+K, end)-1 and is
-    left-padded to K steps, so its last real step t is always position K-1.
+    QT's rule (QT's last commit draws hopper-medium* starts from [0, len-K-1] only,
+    so those windows are always full and never reach an episode's last row; not
+    followed here). The window covers start … min(start+K, end)-1 and is left-padded
+    to K steps, so its last real step t is always position K-1. `terminal` says
+    whether s_t is a terminal row (the episode ended there, not by a timeout).
     """
 
     def __init__(self, arrays: dict, device="cpu"):
@@ -214,6 +223,7 @@ class Dataset:
         self.states = t((obs - self.state_mean) / self.state_std)
         self.actions, self.rewards = t(act), t(rew)
         self.rtg = t(rtg)                                        # unscaled; build() divides by the scale
+        self.terminal = t(arrays["terminals"], torch.bool)       # [N] a terminal row ends its trajectory
         self.timesteps = t(np.arange(n) - starts[traj_of], torch.long)
         self.start_of, self.end_of = t(starts[traj_of], torch.long), t(ends[traj_of], torch.long)
 
@@ -228,7 +238,7 @@ class Dataset:
         m = mask.float()
         return dict(states=self.states[idx] * m[..., None], actions=self.actions[idx] * m[..., None],
                     rewards=self.rewards[idx] * m, rtg=self.rtg[idx] * m,
-                    timesteps=self.timesteps[idx] * mask, mask=m)
+                    timesteps=self.timesteps[idx] * mask, mask=m, terminal=self.terminal[last])
 
 
 # ============================================================================
@@ -367,6 +377,7 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
 
     The paper's 1/K becomes 1 / (number of real steps) on padded windows; the mean
     over action dimensions follows DC and QT, whose η values this file uses.
+    QT code adds a next-state prediction loss (weight 1) to this; Eq. (2) has none.
     """
     se = ((pred - target) ** 2).mean(-1)                                   # [B, K]
     return (se * mask).sum() / mask.sum().clamp(min=1)
@@ -418,26 +429,30 @@ def ema_update(target: nn.Module, online: nn.Module, decay: float):
 # ============================================================================
 # §3.3 Eq. (7)-(8): n-step targets and the critic loss
 # ============================================================================
-def nstep_targets(rewards, bootstrap, gamma: float) -> torch.Tensor:
+def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
     """Eq. (8) for every position m of a window whose last step is t = K-1:
-        Q̂_m = Σ_{j=m}^{t-1} γ^{j-m} r_j + γ^{t-m} · bootstrap,   m = 0 … K-2
-    rewards [B, K], bootstrap [B] (= min_i Q'_i(s_t, â_t)) → [B, K-1].
-    Computed as one matmul with the upper-triangular matrix G[m, j] = γ^{j-m}.
-    QT code multiplies the bootstrap by (1 - done_t); Eq. (8) has no done term
-    and a window never crosses an episode end.
+        Q̂_m = Σ_{j=m}^{t-1} γ^{j-m} r_j + γ^{t-m} · V_t,   m = 0 … t   (Q̂_t = V_t)
+    rewards [B, K], v_t [B] → [B, K]. V_t is Eq. (8)'s bootstrap min_i Q'_i(s_t, â_t)
+    while the episode goes on. At a terminal s_t the episode ends after a_t, so
+    Q(s_t, a_t) is exactly r_t: the caller passes V_t = r_t, which makes
+    Q̂_m = Σ_{j=m}^{t} γ^{j-m} r_j, Eq. (8) with its bootstrap replaced by the known
+    value (nothing comes after a terminal). QT code instead multiplies the bootstrap
+    by (1 - done_t) and zeroes r_t, so a terminal step's reward is never learned.
+    One matmul with the upper-triangular matrix G[m, j] = γ^{j-m}, j ≤ t-1.
     """
     K = rewards.shape[1]
-    m = torch.arange(K - 1, device=rewards.device, dtype=rewards.dtype)
-    power = m[None, :] - m[:, None]                                       # [m, j] = j - m
-    G = torch.where(power >= 0, gamma ** power.clamp(min=0), torch.zeros_like(power))
-    return rewards[:, :K - 1] @ G.T + bootstrap[:, None] * gamma ** (K - 1 - m)
+    m = torch.arange(K, device=rewards.device, dtype=torch.float32)
+    power = m[None, :-1] - m[:, None]                                     # [m, j] = j - m, j < t
+    G = torch.where(power >= 0, gamma ** power.clamp(min=0), torch.zeros_like(power))   # [K, K-1]
+    return rewards[:, :K - 1].float() @ G.T + v_t.float()[:, None] * gamma ** (K - 1 - m)
 
 
-def critic_loss(q, q_hat, mask) -> torch.Tensor:
+def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     """Eq. (7): Σ_i mean over real positions m ≤ t-1 of (Q̂_m - Q_φi(s_m, a_m))².
-    q [2, B, K] (all positions), q_hat [B, K-1], mask [B, K]. The last step t is excluded."""
-    m = mask[:, :-1]
-    se = (q[:, :, :-1] - q_hat[None]) ** 2
+    q [2, B, K], q_hat [B, K], mask [B, K], terminal [B]. Position t is trained only
+    where s_t is terminal (toward r_t); elsewhere Q̂_t would be its own bootstrap."""
+    m = torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)
+    se = (q - q_hat[None]) ** 2
     return (se * m).sum() / m.sum().clamp(min=1)
 
 
@@ -472,11 +487,13 @@ class QDC:
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
-        # DC code: AdamW; QT code: Adam with L2 weight decay. Cosine decay to 0 over the run
-        # (QT code steps its cosine schedule once every 1000 steps; this steps it every step).
+        # DC code: AdamW; QT code: Adam with L2 weight decay. QT's cosine schedule over
+        # T = lr_period steps, which does not depend on --steps (so a resumed run can be
+        # extended without changing the LR it already used); QT steps it every 1000 steps.
         self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr)
-        cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / max(1, cfg.steps)))
+        T = s.get("lr_period", T_QT)
+        cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
         self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, cosine)
         self.critic_sched = torch.optim.lr_scheduler.LambdaLR(self.critic_opt, cosine)
         self.step_count = 0
@@ -485,51 +502,65 @@ class QDC:
         if cfg.compile:
             self.actor_fwd, self.critic_fwd = torch.compile(self.actor), torch.compile(self.critic)
 
-    def train_step(self, b: dict) -> dict:
-        """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
-        Returns detached loss tensors; nothing here waits for the device."""
-        cfg, clip = self.cfg, self.s["grad_clip"]
-        # --- critics: Eq. (7)-(8) ---
-        with torch.no_grad(), self.autocast:
-            # Only â_t at the last state is needed: feed π_θ' just its receptive field.
-            k = -self.actor.context_needed
+    @torch.no_grad()
+    def critic_targets(self, b: dict) -> torch.Tensor:
+        """Eq. (8): Q̂ [B, K] for every window position, in fp32 (also under --bf16)."""
+        k = -self.actor.context_needed   # â_t at the last state needs only the receptive field
+        with self.autocast:
             a_hat = self.actor_target(b["rtg"][:, k:], b["states"][:, k:], b["actions"][:, k:],
                                       b["timesteps"][:, k:], b["mask"][:, k:], last_only=True)
-            q_next = self.critic_target(b["states"][:, -1], a_hat).min(0).values.float()        # [B]
-            q_hat = nstep_targets(b["rewards"], q_next, cfg.gamma)                            # [B, K-1]
+        q_next = self.critic_target(b["states"][:, -1], a_hat.float()).min(0).values             # [B]
+        v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)    # terminal: Q(s_t, a_t) = r_t
+        return nstep_targets(b["rewards"], v_t, self.cfg.gamma)
+
+    def descend(self, opt, loss, module):
+        """One clipped gradient step of `module` on `loss` (gradients into module only)."""
+        opt.zero_grad(set_to_none=True)
+        loss.backward(inputs=list(module.parameters()))
+        if self.s["grad_clip"] > 0:
+            nn.utils.clip_grad_norm_(module.parameters(), self.s["grad_clip"])
+        opt.step()
+
+    def critic_update(self, b: dict):
+        """Eq. (7): regress Q_φ1, Q_φ2 at the data's (s_m, a_m) on Q̂_m. Returns (loss, Q [2, B, K])."""
+        q_hat = self.critic_targets(b)
         with self.autocast:
             q = self.critic_fwd(b["states"], b["actions"]).float()                            # [2, B, K]
-        l_critic = critic_loss(q, q_hat, b["mask"])
-        self.critic_opt.zero_grad(set_to_none=True)
-        l_critic.backward()
-        if clip > 0:
-            nn.utils.clip_grad_norm_(self.critic.parameters(), clip)
-        self.critic_opt.step()
-        # --- actor: Eq. (9)-(10) ---
+        loss = critic_loss(q, q_hat, b["mask"], b["terminal"])
+        self.descend(self.critic_opt, loss, self.critic)
+        return loss, q.detach()
+
+    def actor_update(self, b: dict, q):
+        """Eq. (9)-(10) with the online critic. q [2, B, K]: the critics at the data's actions."""
         # Eq. (10) averages |Q_φ(s, a)| over the window's (s, a) pairs: the data's actions,
-        # already evaluated above. QT and TD3+BC code use |Q| at the policy's actions.
+        # already evaluated in critic_update. QT and TD3+BC code use |Q| at the policy's actions.
         alpha = q_alpha(self.s["eta"], q[0], b["mask"])          # masked mean: no host sync
         with self.autocast:
             pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
             q_pi = self.critic_fwd(b["states"], pred)[0].float()                              # [B, K]
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
-        self.actor_opt.zero_grad(set_to_none=True)
-        loss.backward(inputs=list(self.actor.parameters()))    # no gradient into the critic
-        if clip > 0:
-            nn.utils.clip_grad_norm_(self.actor.parameters(), clip)
-        self.actor_opt.step()
-        self.actor_sched.step()
-        self.critic_sched.step()
-        # --- targets ---
-        self.step_count += 1
-        polyak_update(self.critic_target, self.critic, cfg.tau)
-        if self.step_count < cfg.ema_start:
+        self.descend(self.actor_opt, loss, self.actor)
+        return l_dc, l_q, alpha
+
+    def update_targets(self):
+        """Q_φ' by Polyak every step; π_θ' a copy before ema_start, then an EMA every ema_every steps."""
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        if self.step_count < self.cfg.ema_start:
             # QT code never syncs π_θ' before step 1000 (it stays at the initial weights).
             polyak_update(self.actor_target, self.actor, 1.0)
-        elif self.step_count % cfg.ema_every == 0:
-            ema_update(self.actor_target, self.actor, cfg.ema_decay)
-        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(),
-                    alpha=alpha, q_mean=q.detach().mean())
+        elif self.step_count % self.cfg.ema_every == 0:
+            ema_update(self.actor_target, self.actor, self.cfg.ema_decay)
+
+    def train_step(self, b: dict) -> dict:
+        """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
+        Returns detached loss tensors; nothing here waits for the device."""
+        l_critic, q = self.critic_update(b)
+        l_dc, l_q, alpha = self.actor_update(b, q)
+        self.actor_sched.step()
+        self.critic_sched.step()
+        self.step_count += 1
+        self.update_targets()
+        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha, q_mean=q.mean())
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k).state_dict() for k in
@@ -566,7 +597,8 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True)
     args = (cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), rep(a), rep(ctx["timesteps"][:, -k:]),
             rep(ctx["mask"][:, -k:]))
     pred = actor(*args, last_only=True) if crop else actor(*args)[:, -1]              # [E·C, act]
-    q = critic_target(rep(s[:, -1]), pred).min(0).values.reshape(E, C)
+    with torch.autocast(pred.device.type, enabled=False):   # fp32 scores: bf16 would tie close Q's
+        q = critic_target(rep(s[:, -1]).float(), pred.float()).min(0).values.reshape(E, C)
     best = q.argmax(1)
     return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
 
@@ -595,7 +627,8 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
 
     Each base target R̂ starts at target / scale and is decremented by r / scale
     after every step (Eq. 1 run forwards). Returns raw and normalized scores,
-    mean ± standard error over episodes.
+    mean ± standard error over episodes. Acts with π_θ' (the EMA actor the critic's
+    targets use); QT code acts with the online actor in eval mode.
     """
     actor, critic_t, dev = agent.actor_target, agent.critic_target, agent.device   # π_θ' and Q_φ'
     envs = [source.make_env() for _ in range(episodes)]
@@ -652,20 +685,52 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
 # ============================================================================
 # §4-5: training, checkpoints, the run
 # ============================================================================
-# Fields that may differ when a run is resumed (they do not change the training).
-RESUMABLE_FIELDS = {"eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name", "download"}
+# Fields that may differ when a run is resumed (they do not change the training done so far;
+# a larger --steps extends the run, and the LR schedule does not depend on it).
+RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
+                    "download"}
+LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "steps_per_s", "eval_score", "eval_return"]
+
+
+def check_config(cfg: Config):
+    """Every option is checked before anything is built: one line per problem, naming the fix."""
+    bad = []
+    for k in ("steps", "batch_size", "log_every", "embed_dim", "n_layers", "conv_window", "n_candidates",
+              "ema_every"):
+        if getattr(cfg, k) < 1:
+            bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer")
+    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start"):
+        if getattr(cfg, k) < 0:
+            bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more")
+    if cfg.K < 0 or cfg.K == 1:
+        bad.append(f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2, or 0 for the table")
+    for k, lo, hi in (("gamma", 0, 1), ("tau", 0, 1)):
+        if not lo < getattr(cfg, k) <= hi:
+            bad.append(f"--{k} {getattr(cfg, k)}: must lie in ({lo}, {hi}]")
+    if not 0 <= cfg.ema_decay < 1 or not 0 <= cfg.dropout < 1:
+        bad.append(f"--ema-decay {cfg.ema_decay} / --dropout {cfg.dropout}: each must lie in [0, 1)")
+    if cfg.lr <= 0 or cfg.critic_lr <= 0 or cfg.weight_decay < 0 or cfg.rtg_noise < 0:
+        bad.append("--lr and --critic-lr must be > 0; --weight-decay and --rtg-noise >= 0")
+    if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
+        bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
+    if cfg.eval_env and not cfg.dataset:
+        bad.append("--eval-env is for --dataset FILE; a named --env brings its own eval env")
+    if bad:
+        raise ValueError("invalid options:\n  " + "\n  ".join(bad))
 
 
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name} was asked for but torch sees no CUDA device; use --device cpu")
     return torch.device(name)
 
 
 def save_checkpoint(path: str, payload: dict):
-    """Atomic: written beside its destination, then moved over it."""
+    """Atomic: written beside its destination, then moved over it; a killed writer's leftovers go."""
+    from data._io import remove_stale_tmp
+    remove_stale_tmp(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -684,16 +749,27 @@ def load_checkpoint(path: str) -> dict:
 
 
 def open_source(cfg: Config):
-    """The dataset and its eval env: a named dataset through data/, or any file by path."""
+    """The dataset and its eval env: a named dataset through data/, or any file by path.
+    A file with an official D4RL (or rebuilt) name keeps that dataset's reference scores and
+    per-dataset settings; --eval-env then only replaces the eval env."""
     import data  # the recipes and readers in ./data (kept out of this file)
-    if cfg.dataset:   # a file by path: its name says whether it is an official D4RL or a rebuilt file
-        return data.from_path(cfg.dataset, cfg.eval_env) if cfg.eval_env else data.resolve(cfg.dataset)
-    return data.resolve(cfg.env, download=cfg.download)
+    if not cfg.dataset:
+        return data.resolve(cfg.env, download=cfg.download)
+    source = data.resolve(cfg.dataset)
+    if cfg.eval_env:
+        env_id = None if cfg.eval_env.lower() == "none" else cfg.eval_env
+        source = dataclasses.replace(source, env_id=env_id) if source.origin != "file" \
+            else data.from_path(cfg.dataset, cfg.eval_env)
+    return source
 
 
 def build(cfg: Config, source, device):
     """Dataset, per-dataset settings and agent for a config."""
     arrays = load_hdf5(source.path)
+    reach = float(np.abs(arrays["actions"]).max())
+    if reach > 1 + 1e-4:
+        raise ValueError(f"{source.path}: actions reach {reach:.4g} but the actor's tanh head outputs [-1, 1]; "
+                         "rescale the file's actions (and the env's) into [-1, 1]")
     ds = Dataset(arrays, device=device)
     s = dataset_settings(cfg, source.name, float(ds.traj_returns.max()))
     ds.rtg = ds.rtg / s["rtg_scale"]
@@ -701,86 +777,159 @@ def build(cfg: Config, source, device):
     return ds, s, agent
 
 
+def check_eval_env(source, ds):
+    """Build the eval env once before training: a wrong id or size fails now, not after the run."""
+    try:
+        env = source.make_env()
+    except Exception as e:
+        raise ValueError(f"cannot build the eval env {source.env_id!r} ({type(e).__name__}: {e}); give a "
+                         "gymnasium id with --eval-env, or --eval-env none to train without evaluation") from None
+    if env is None:
+        return
+    sizes = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    env.close()
+    if sizes != (ds.state_dim, ds.act_dim):
+        raise ValueError(f"the eval env {source.env_id} has observations of size {sizes[0]} and actions of size "
+                         f"{sizes[1]}, the data {ds.state_dim} and {ds.act_dim}; pass the env the data came "
+                         "from with --eval-env (or --eval-env none)")
+
+
+def new_run_dir(cfg: Config) -> str:
+    """A fresh run folder. A --run-name that holds a run is refused; default names never collide."""
+    if cfg.run_name:
+        path = os.path.join(cfg.out_dir, cfg.run_name)
+        if os.path.isdir(path) and os.listdir(path):
+            raise ValueError(f"{path} already holds a run; choose another --run-name, or continue that run "
+                             f"with --resume {path}")
+        os.makedirs(path, exist_ok=True)
+        return path
+    stem = f"{cfg.env if not cfg.dataset else os.path.basename(cfg.dataset)}-s{cfg.seed}-" \
+           f"{time.strftime('%Y%m%d-%H%M%S')}"
+    for i in range(1, 10_000):
+        path = os.path.join(cfg.out_dir, stem if i == 1 else f"{stem}-{i}")
+        try:
+            os.makedirs(path)         # fails if it exists: two runs started in the same second differ
+            return path
+        except FileExistsError:
+            continue
+    raise ValueError(f"no free run folder named {stem}-N in {cfg.out_dir}; pass --run-name")
+
+
+def write_csv(path: str, rows: list):
+    """Atomic rewrite of a log file."""
+    with open(path + ".tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, LOG_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
 def progress_line(step, total, losses, sps, last_eval) -> str:
     eta = (total - step) / max(sps, 1e-9)
-    ev = "" if last_eval is None else " | eval " + (
+    ev = "" if last_eval is None else f" | eval@{last_eval['step']} " + (
         f"{last_eval['score']:.1f}±{last_eval['score_se']:.1f}" if "score" in last_eval
         else f"R {last_eval['return_mean']:.1f}")
-    return (f"step {step:>7}/{total} | bc {losses['bc']:.4f} q {losses['q']:+.3f} critic {losses['critic']:.3g}"
-            f" | {sps:6.1f} steps/s | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}{ev}")
+    ls = " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic") if k in losses)
+    return f"step {step:>7}/{total} | {ls} | {sps:6.1f} steps/s | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}{ev}"
 
 
-def main(cfg: Config, resume: str = "") -> dict:
-    """Train QDC on cfg.env (or cfg.dataset), evaluating as it goes; returns the final metrics.
+@dataclass
+class Run:
+    """What one training run carries: its data, agent and folder, and its evaluations so far."""
+    cfg: Config
+    source: object
+    ds: Dataset
+    s: dict
+    agent: QDC
+    gen: torch.Generator
+    run_dir: str
+    start: int = 0
+    best: dict | None = None
+    last_eval: dict | None = None
+    eval_seconds: float = 0.0
 
-    Writes RUN_DIR/log.csv, summary.json and checkpoint.pt. resume=RUN_DIR continues a
-    run from its checkpoint (same config but for RESUMABLE_FIELDS) with identical losses.
-    """
+    @property
+    def can_eval(self) -> bool:
+        return self.source.env_id is not None and self.cfg.eval_episodes > 0
+
+    def checkpoint(self, step: int):
+        ds, agent = self.ds, self.agent
+        save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), dict(
+            format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step, agent=agent.state_dict(),
+            state_mean=torch.as_tensor(ds.state_mean), state_std=torch.as_tensor(ds.state_std),
+            max_ep_len=agent.actor.max_ep_len, settings=dict(self.s, targets=list(self.s["targets"])),
+            source=source_record(self.source), best=self.best or {}, last_eval=self.last_eval or {},
+            rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())))
+
+    def evaluate(self, step: int) -> dict:
+        t0, cfg = time.time(), self.cfg
+        ev = evaluate(self.agent, self.source, self.s, (self.ds.state_mean, self.ds.state_std),
+                      cfg.eval_episodes, cfg.seed + 10_000 + step, cfg)
+        self.last_eval, self.eval_seconds = dict(ev, step=step), self.eval_seconds + time.time() - t0
+        key = "score" if "score" in ev else "return_mean"
+        if self.best is None or ev[key] > self.best[key]:
+            self.best = dict(self.last_eval)
+        return self.last_eval
+
+    def log(self, step: int, losses: dict, sps: float, ev: dict | None):
+        """A progress line and a log.csv row (with the evaluation made at this step, if any)."""
+        print(progress_line(step, self.cfg.steps, losses, sps, self.last_eval), flush=True)
+        with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
+            csv.DictWriter(f, LOG_FIELDS).writerow(dict(
+                losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
+                eval_return=(ev or {}).get("return_mean", "")))
+
+
+def setup_run(cfg: Config, resume: str = "") -> Run:
+    """Check everything, then load the data, build the agent and open the run folder (or resume one)."""
+    check_config(cfg)
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
-    ckpt = None
-    if resume:
-        ckpt = load_checkpoint(ckpt_path_of(resume))
+    ckpt = load_checkpoint(ckpt_path_of(resume)) if resume else None
+    if ckpt is not None:
         diff = sorted(k for k, v in ckpt["config"].items()
                       if k not in RESUMABLE_FIELDS and getattr(cfg, k, None) != v)
         if diff:
             raise ValueError(f"the checkpoint in {resume} was trained with another config: "
                              + ", ".join(f"{k}={ckpt['config'][k]!r} (given {getattr(cfg, k)!r})" for k in diff)
                              + "; resume with the checkpoint's settings or start a new run")
+        if cfg.steps < ckpt["step"]:
+            raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten "
+                             "it (give a larger --steps to extend it)")
     source = open_source(cfg)
     if ckpt is not None and (ckpt["source"]["name"], ckpt["source"]["origin"]) != (source.name, source.origin):
         raise ValueError(f"the checkpoint in {resume} was trained on {ckpt['source']['name']} "
                          f"({ckpt['source']['origin']} data) but {source.name} now resolves to {source.origin} "
                          "data; restore that data or start a new run")
     ds, s, agent = build(cfg, source, device)
+    if cfg.eval_episodes > 0:
+        check_eval_env(source, ds)
     print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories")
-    print(f"settings: eta={s['eta']} clip={s['grad_clip']} K={s['K']} rtg_scale={s['rtg_scale']} "
-          f"targets={s['targets']} | device {device}")
+    print(f"settings: eta={s['eta']} clip={s['grad_clip']} K={s['K']} lr_period={s['lr_period']} "
+          f"rtg_scale={s['rtg_scale']} targets={s['targets']} | device {device}")
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    start, best, last_eval = 0, None, None
-    if ckpt is not None:
-        agent.load_state_dict(ckpt["agent"])
-        gen.set_state(ckpt["rng"]["sample"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        start, best, last_eval = ckpt["step"], ckpt["best"] or None, ckpt["last_eval"] or None
-        run_dir = os.path.dirname(os.path.abspath(ckpt_path_of(resume)))
-    else:
-        name = cfg.run_name or f"{(cfg.env if not cfg.dataset else os.path.basename(cfg.dataset))}-s{cfg.seed}-" \
-                               f"{time.strftime('%Y%m%d-%H%M%S')}"
-        run_dir = os.path.join(cfg.out_dir, name)
-        os.makedirs(run_dir, exist_ok=True)
-    stats = (ds.state_mean, ds.state_std)
-    log_path = os.path.join(run_dir, "log.csv")
-    fields = ["step", "critic", "bc", "q", "alpha", "q_mean", "steps_per_s", "eval_score", "eval_return"]
+    if ckpt is None:
+        run = Run(cfg, source, ds, s, agent, gen, new_run_dir(cfg))
+        write_csv(os.path.join(run.run_dir, "log.csv"), [])
+        return run
+    agent.load_state_dict(ckpt["agent"])
+    gen.set_state(ckpt["rng"]["sample"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    run = Run(cfg, source, ds, s, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))),
+              ckpt["step"], ckpt["best"] or None, ckpt["last_eval"] or None)
+    log_path = os.path.join(run.run_dir, "log.csv")
     rows = []
-    if ckpt is not None and os.path.exists(log_path):   # drop rows written after the checkpoint
+    if os.path.exists(log_path):   # drop rows written after the checkpoint
         with open(log_path) as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
-    with open(log_path + ".tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(log_path + ".tmp", log_path)
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= run.start]
+    write_csv(log_path, rows)
+    return run
 
-    def checkpoint(step):
-        save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), dict(
-            format=CKPT_FORMAT, config=dataclasses.asdict(cfg), step=step, agent=agent.state_dict(),
-            state_mean=torch.as_tensor(ds.state_mean), state_std=torch.as_tensor(ds.state_std),
-            max_ep_len=agent.actor.max_ep_len, settings=dict(s, targets=list(s["targets"])),
-            source=source_record(source), best=best or {}, last_eval=last_eval or {},
-            rng=dict(sample=gen.get_state(), torch=torch.get_rng_state())))
 
-    def run_eval(step):
-        nonlocal best, last_eval
-        last_eval = dict(evaluate(agent, source, s, stats, cfg.eval_episodes, cfg.seed + 10_000 + step, cfg),
-                         step=step)
-        key = "score" if "score" in last_eval else "return_mean"
-        if best is None or last_eval[key] > best[key]:
-            best = dict(last_eval)
-        return last_eval
-
-    # Ctrl-C / SIGTERM: finish the current step, save a checkpoint, exit cleanly. A second one aborts.
-    stop = []
+def train(run: Run):
+    """The training loop. A checkpoint is saved before every evaluation (so a failing one loses
+    nothing) and after it; Ctrl-C / SIGTERM finish the step, save and return its number."""
+    cfg, stop = run.cfg, []
 
     def request_stop(signum, frame):
         if stop:
@@ -793,52 +942,73 @@ def main(cfg: Config, resume: str = "") -> dict:
         handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     except ValueError:   # not the main thread: no signal handling
         pass
-    sums, n_sum, t0, t_log = {}, 0, time.time(), time.time()
-    can_eval = source.env_id is not None and cfg.eval_episodes > 0
+    sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
     try:
-        for step in range(start + 1, cfg.steps + 1):
-            out = agent.train_step(ds.sample(cfg.batch_size, s["K"], gen))
+        for step in range(run.start + 1, cfg.steps + 1):
+            out = run.agent.train_step(run.ds.sample(cfg.batch_size, run.s["K"], run.gen))
             for k, v in out.items():
                 sums[k] = sums.get(k, 0.0) + v
             n_sum += 1
-            evaluated = can_eval and cfg.eval_every > 0 and step % cfg.eval_every == 0 and step < cfg.steps
-            if evaluated:
-                run_eval(step)
-            if step % cfg.log_every == 0 or step == cfg.steps or evaluated or stop:
+            last = step == cfg.steps
+            ev = None
+            if run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0)):
+                run.checkpoint(step)
+                ev = run.evaluate(step)
+            elif last:
+                run.checkpoint(step)
+            if step % cfg.log_every == 0 or last or ev or stop:
                 losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
-                sps = n_sum / max(time.time() - t_log, 1e-9)
-                print(progress_line(step, cfg.steps, losses, sps, last_eval), flush=True)
-                with open(log_path, "a", newline="") as f:
-                    csv.DictWriter(f, fields).writerow(dict(
-                        losses, step=step, steps_per_s=round(sps, 2),
-                        eval_score=last_eval.get("score", "") if evaluated else "",
-                        eval_return=last_eval["return_mean"] if evaluated else ""))
-                sums, n_sum, t_log = {}, 0, time.time()
-            if evaluated or stop:
-                checkpoint(step)
+                sps = n_sum / max(time.time() - t_log - (run.eval_seconds - ev_s), 1e-9)
+                run.log(step, losses, sps, ev)
+                sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
+            if ev or stop:
+                run.checkpoint(step)
             if stop:
-                print(f"stopped at step {step}; continue with:  python qdc.py --resume {run_dir}")
-                return dict(interrupted=True, step=step, run_dir=run_dir)
+                return step
     finally:
         for sig, h in handlers.items():
             signal.signal(sig, h)
-    train_time = time.time() - t0
-    final = run_eval(cfg.steps) if can_eval else {}
-    checkpoint(cfg.steps)
-    summary = dict(env=source.name, source=source.describe(), origin=source.origin, seed=cfg.seed,
-                   steps=cfg.steps, train_seconds=round(train_time, 1),
-                   steps_per_s=round((cfg.steps - start) / max(train_time, 1e-9), 2), final=final, best=best,
-                   settings=dict(s, targets=list(s["targets"])), config=dataclasses.asdict(cfg), run_dir=run_dir)
-    tmp = os.path.join(run_dir, "summary.json.tmp")
+    return None
+
+
+def finish(run: Run, train_seconds: float) -> dict:
+    """The final evaluation (if a resumed run still lacks it), summary.json and the closing line."""
+    cfg = run.cfg
+    if run.can_eval and (run.last_eval or {}).get("step") != cfg.steps:
+        run.log(cfg.steps, {}, 0.0, run.evaluate(cfg.steps))
+        run.checkpoint(cfg.steps)
+    final = run.last_eval if run.can_eval else {}
+    summary = dict(env=run.source.name, source=run.source.describe(), origin=run.source.origin, seed=cfg.seed,
+                   steps=cfg.steps, train_seconds=round(train_seconds, 1),
+                   steps_per_s=round((cfg.steps - run.start) / max(train_seconds, 1e-9), 2), final=final,
+                   best=run.best, settings=dict(run.s, targets=list(run.s["targets"])),
+                   config=dataclasses.asdict(cfg), run_dir=run.run_dir)
+    tmp = os.path.join(run.run_dir, "summary.json.tmp")
     with open(tmp, "w") as f:
         json.dump(summary, f, indent=2)
-    os.replace(tmp, os.path.join(run_dir, "summary.json"))
+    os.replace(tmp, os.path.join(run.run_dir, "summary.json"))
     if final:
-        msg = (f"normalized score {final['score']:.1f} ± {final['score_se']:.1f}" if "score" in final
-               else f"return {final['return_mean']:.1f}")
-        print(f"final ({final['episodes']} episodes): {msg} | return {final['return_mean']:.1f} "
-              f"| data: {source.origin} | run: {run_dir}")
+        msg = (f"normalized score {final['score']:.1f} ± {final['score_se']:.1f} | return {final['return_mean']:.1f}"
+               if "score" in final else f"return {final['return_mean']:.1f}")
+        print(f"final ({final['episodes']} episodes): {msg} | data: {run.source.origin} | run: {run.run_dir}")
+    else:
+        print(f"finished {cfg.steps} steps without evaluation | data: {run.source.origin} | run: {run.run_dir}")
     return summary
+
+
+def main(cfg: Config, resume: str = "") -> dict:
+    """Train QDC on cfg.env (or cfg.dataset), evaluating as it goes; returns the summary.
+
+    Writes RUN_DIR/log.csv, summary.json and checkpoint.pt. resume=RUN_DIR continues a
+    run from its checkpoint (same config but for RESUMABLE_FIELDS) with identical losses.
+    """
+    run = setup_run(cfg, resume)
+    t0 = time.time()
+    stopped = train(run)
+    if stopped is not None:
+        print(f"stopped at step {stopped}; continue with:  python qdc.py --resume {run.run_dir}")
+        return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
+    return finish(run, time.time() - t0 - run.eval_seconds)
 
 
 def ckpt_path_of(path: str) -> str:
@@ -919,6 +1089,8 @@ def cli(argv=None):
 
 if __name__ == "__main__":
     try:
-        cli()
+        result = cli()
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         sys.exit(f"error: {e}")
+    if isinstance(result, dict) and result.get("interrupted"):
+        sys.exit(130)   # the shell's code for a run stopped by a signal; it resumes with --resume

@@ -18,7 +18,8 @@ import torch.nn as nn
 import data
 import qdc
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+if "OMP_NUM_THREADS" not in os.environ:   # OMP_NUM_THREADS=1 when other work shares the cores
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -71,8 +72,21 @@ def test_eq3_windows_left_padded_with_mask():
         rtg = b["rtg"][i].tolist()
         assert rtg == ([0, 0, 3, 2] if len(real) == 2 else [0, 0, 0, 2])
         assert b["timesteps"][i].tolist() == ([0, 0, 0, 1] if len(real) == 2 else [0, 0, 0, 1])
-        assert b["actions"][i, :4 - len(real)].abs().sum() == 0
+        for key in ("actions", "states", "rewards"):
+            assert b[key][i, :4 - len(real)].abs().sum() == 0, key
     assert seen == {(0, 0, 1, 1), (0, 0, 0, 1)}
+
+
+def test_eq3_terminal_flag_marks_windows_ending_at_a_terminal():
+    """Stream of 6 rows: terminal at row 2, timeout at row 4, the stream stops after row 5.
+    One-step windows end at every row; only those ending at row 2 end at a terminal (a timeout
+    or the stream's end does not end the MDP, so those still bootstrap)."""
+    ds = qdc.Dataset(tiny_arrays([1, 2, 3, 4, 5, 6], ends=[2], timeouts=[4]))
+    b = ds.sample(200, 1, torch.Generator().manual_seed(0))
+    last = (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long()   # row of s_t
+    for row in range(6):
+        flags = set(b["terminal"][last == row].tolist())
+        assert flags == {row == 2}, row
 
 
 def test_eq3_window_stops_at_trajectory_end():
@@ -118,6 +132,14 @@ def test_eq4_token_order_rtg_state_action():
         expected = [-big / 2] * 3
         expected[p % 3] = big
         assert torch.allclose(x[0, p], torch.tensor(expected), atol=1e-4), p
+
+
+def test_eq4_timestep_above_max_ep_len_is_clamped():
+    """max_ep_len = 10: timesteps 9, 10 and 500 all use the last embedding row (9); 3 uses row 3."""
+    m = small_actor(max_ep_len=10)
+    one = lambda t: m.embed(torch.zeros(1, 1), torch.zeros(1, 1, 3), torch.zeros(1, 1, 2), torch.tensor([[t]]))
+    assert torch.equal(one(10), one(9)) and torch.equal(one(500), one(9))
+    assert not torch.equal(one(3), one(9))
 
 
 def test_eq5_conv_mixer_hand_set_weights():
@@ -174,7 +196,25 @@ def test_eq6_block_residual_structure():
     assert blk(x, torch.ones(1, 3, 1)).flatten().tolist() == [16, 18, 20]
 
 
-def small_actor(seed=0, **kw):
+def test_eq6_each_layernorm_makes_its_branch_scale_invariant():
+    """LN(c·x) = LN(x) for c > 0, so each sub-block's branch ignores the input's scale:
+    with the FFN silenced, block(x) - x = Conv(LN1(x)) is the same for x and 10·x; with the
+    mixer silenced, block(x) - x = FFN(LN2(x)) is too. Without either LN they would differ."""
+    torch.manual_seed(0)
+    x, mask = torch.randn(2, 6, 8), torch.ones(2, 6, 1)
+    for silence in ("ffn", "mixer"):
+        blk = qdc.Block(d=8, window=3, dropout=0.0)
+        with torch.no_grad():
+            if silence == "ffn":
+                blk.mlp[2].weight.zero_(), blk.mlp[2].bias.zero_()
+            else:
+                blk.mixer.weight.zero_(), blk.mixer.bias.zero_()
+        branch = lambda v: blk(v, mask) - v
+        assert branch(x).abs().max() > 0.1
+        assert torch.allclose(branch(10 * x), branch(x), atol=1e-4), silence
+
+
+def small_actor(seed=0, **kw):  # noqa: E302 (used by the Eq. 4 test above)
     torch.manual_seed(seed)
     args = dict(state_dim=3, act_dim=2, max_ep_len=50, d=16, n_layers=2, window=3, dropout=0.0) | kw
     return qdc.ConvFormer(**args).eval()
@@ -230,19 +270,73 @@ def test_eq2_masked_action_mse():
 # §3.3 Eq. (7)-(8): n-step targets, critic loss
 # --------------------------------------------------------------------------
 def test_eq8_nstep_targets_gamma_half():
-    """K = 4, r = (1, 2, 4, 8), bootstrap 16, γ = 1/2. The last step's reward r_3 is not summed:
-      Q̂_0 = 1 + ½·2 + ¼·4 + ⅛·16 = 5,   Q̂_1 = 2 + ½·4 + ¼·16 = 8,   Q̂_2 = 4 + ½·16 = 12.
-    Second row r = (0, 0, 3, 1), bootstrap 2: Q̂_2 = 3 + ½·2 = 4, Q̂_1 = ½·3 + ¼·2 = 2, Q̂_0 = 1."""
+    """K = 4, r = (1, 2, 4, 8), V_t = 16, γ = 1/2. The last step's reward r_3 is not summed:
+      Q̂_0 = 1 + ½·2 + ¼·4 + ⅛·16 = 5,   Q̂_1 = 2 + ½·4 + ¼·16 = 8,   Q̂_2 = 4 + ½·16 = 12,  Q̂_3 = V_t = 16.
+    Second row r = (0, 0, 3, 1), V_t = 2: Q̂_2 = 3 + ½·2 = 4, Q̂_1 = ½·3 + ¼·2 = 2, Q̂_0 = 1."""
     out = qdc.nstep_targets(torch.tensor([[1.0, 2, 4, 8], [0, 0, 3, 1]]), torch.tensor([16.0, 2.0]), 0.5)
-    assert out.tolist() == [[5, 8, 12], [1, 2, 4]]
+    assert out.tolist() == [[5, 8, 12, 16], [1, 2, 4, 2]]
+
+
+def constant_critic(critic, q1, q2):
+    """Make a TwinQ output Q1 ≡ q1 and Q2 ≡ q2 whatever (s, a): zero last layer, biases set."""
+    with torch.no_grad():
+        critic.weights[-1].zero_()
+        critic.biases[-1][0].fill_(q1), critic.biases[-1][1].fill_(q2)
+    return critic
+
+
+def window_batch(rewards, terminal, S=2, A=1):
+    """One batch of full windows with the given rewards [B, K] and terminal flags [B]."""
+    r = torch.tensor(rewards)
+    B, K = r.shape
+    g = torch.Generator().manual_seed(0)
+    return dict(states=torch.randn(B, K, S, generator=g), actions=torch.rand(B, K, A, generator=g) * 2 - 1,
+                rewards=r, rtg=torch.randn(B, K, generator=g), timesteps=torch.arange(K).repeat(B, 1),
+                mask=torch.ones(B, K), terminal=torch.tensor(terminal))
+
+
+def test_eq8_bootstrap_is_the_min_of_the_target_critics_or_r_at_a_terminal():
+    """γ = ½, r = (1, 2, 4, 8). Target critics Q1' ≡ 3, Q2' ≡ 7 (the online ones ≡ 50, 60, unused):
+    going on, V_t = min(3, 7) = 3:   Q̂ = (1 + 1 + 1 + ⅛·3, 2 + 2 + ¼·3, 4 + ½·3, 3) = (3.375, 4.75, 5.5, 3).
+    At a terminal there is no bootstrap, r_t counts: Q̂_m = Σ_{j=m}^{3} γ^{j-m} r_j
+      = (1 + 1 + 1 + 1, 2 + 2 + 2, 4 + 4, 8) = (4, 6, 8, 8).
+    Swapping the target heads (7, 3) changes nothing: it is a min, not Q1' alone."""
+    b = window_batch([[1.0, 2, 4, 8], [1.0, 2, 4, 8]], [False, True])
+    for q1, q2 in ((3.0, 7.0), (7.0, 3.0)):
+        agent = make_agent(1.0, gamma=0.5)
+        constant_critic(agent.critic_target, q1, q2), constant_critic(agent.critic, 50.0, 60.0)
+        assert agent.critic_targets(b).tolist() == [[3.375, 4.75, 5.5, 3.0], [4, 6, 8, 8]]
 
 
 def test_eq7_critic_loss_skips_last_step_and_padding():
     """K = 3, mask (0, 1, 1): only m = 1 is trained (m = 0 is padding, m = 2 = t is excluded).
-    Q1 = (9, 2, 9), Q2 = (9, 5, 9), Q̂ = (0, 3): (2-3)² + (5-3)² = 1 + 4 = 5."""
+    Q1 = (9, 2, 9), Q2 = (9, 5, 9), Q̂ = (0, 3, 6): (2-3)² + (5-3)² = 1 + 4 = 5, over 1 position.
+    When s_t is terminal, position t is trained too: + (9-6)² + (9-6)² = 18 → (5 + 18) / 2 = 11.5."""
     q = torch.tensor([[[9.0, 2, 9]], [[9.0, 5, 9]]])
-    loss = qdc.critic_loss(q, torch.tensor([[0.0, 3.0]]), torch.tensor([[0.0, 1, 1]]))
-    assert loss.item() == 5.0
+    q_hat, mask = torch.tensor([[0.0, 3.0, 6.0]]), torch.tensor([[0.0, 1, 1]])
+    assert qdc.critic_loss(q, q_hat, mask, torch.tensor([False])).item() == 5.0
+    assert qdc.critic_loss(q, q_hat, mask, torch.tensor([True])).item() == 11.5
+
+
+def test_critic_learns_that_a_terminal_ends_the_episode():
+    """A 30-step chain (one-hot states, reward 1 per step, terminal at the end), γ = 0.99.
+    The true Q at the terminal row is its reward, 1.0; one step before it, 1 + 0.99·1 = 1.99.
+    Bootstrapping through the terminal would never train Q(s_29) at all. After 400 critic
+    steps both are within 0.1 of their true values."""
+    n = 30
+    ds = qdc.Dataset(dict(observations=np.eye(n, dtype=np.float32), actions=np.zeros((n, 1), np.float32),
+                          rewards=np.ones(n, np.float32), terminals=np.arange(n) == n - 1,
+                          timeouts=np.zeros(n, bool)))
+    torch.manual_seed(0)
+    cfg = qdc.Config(dropout=0.0, embed_dim=16, n_layers=1, conv_window=2, critic_lr=1e-3)
+    agent = qdc.QDC(cfg, dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,)), n, 1, 50,
+                    torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(400):
+        agent.critic_update(ds.sample(32, 4, g))
+        agent.update_targets()
+    q = agent.critic(ds.states, ds.actions).min(0).values
+    assert abs(q[29].item() - 1.0) < 0.1 and abs(q[28].item() - 1.99) < 0.1, q[-2:]
 
 
 # --------------------------------------------------------------------------

@@ -13,7 +13,8 @@ no environment. Everything heavy is imported inside the function that needs it.
      same file in $D4RL_DATASET_DIR, D4RL's own download folder, default ~/.d4rl/datasets);
   2. with download=True, that file fetched from D4RL's site (data/sources.py);
   3. a local Minari dataset under $MINARI_DATASETS_PATH (default ~/.minari/datasets),
-     converted once to a D4RL-layout cache file data_dir/cache/<minari id>.hdf5;
+     converted once to a D4RL-layout cache file data_dir/cache/<minari id>.hdf5
+     (again whenever main_data.hdf5 / metadata.json differ in path, size or mtime);
   4. data_dir/<name>-rebuilt.hdf5, built by the project's recipe when missing
      (data/locomotion.py, data/maze2d.py);
   5. Adroit (human demonstrations, not rebuildable): FileNotFoundError saying how to get it.
@@ -387,16 +388,36 @@ def _find_minari(i: DatasetInfo) -> str | None:
     return os.path.join(folder, best)
 
 
+def _cached_key(cache: str) -> str | None:
+    """The source_key attr of a Minari cache file; None when missing, absent or unreadable."""
+    if not os.path.isfile(cache):
+        return None
+    try:
+        key = _read_attrs(cache).get("source_key")
+    except OSError:  # not HDF5 (a half-copied or damaged cache): convert again
+        return None
+    return key if isinstance(key, str) else None
+
+
 def _source_from_minari(i: DatasetInfo, dataset_dir: str, data_dir: str, progress: bool) -> Source:
     from data import sources
     ns = os.path.relpath(os.path.dirname(dataset_dir), minari_root()).replace(os.sep, "/")
     minari_id = f"{ns}/{os.path.basename(dataset_dir)}"
     cache = os.path.join(data_dir, "cache", minari_id.replace("/", "_") + ".hdf5")
-    main = os.path.join(dataset_dir, "data", "main_data.hdf5")
-    if not os.path.exists(cache) or os.path.getmtime(cache) < os.path.getmtime(main):
+    # The cache serves only the source it was made from: the same id under another
+    # Minari root, or a copy that kept its timestamps, has another key (see
+    # sources.minari_source_key: path, size and mtime_ns, not a content hash).
+    key = sources.minari_source_key(dataset_dir)
+    if _cached_key(cache) != key:
         if progress:
-            print(f"converting Minari dataset {minari_id} to D4RL layout: {cache}", flush=True)
-        sources.minari_to_d4rl(dataset_dir, cache)
+            why = "the cache is not from this source" if os.path.exists(cache) else "no cache yet"
+            print(f"converting Minari dataset {minari_id} to D4RL layout ({why}): {cache}", flush=True)
+        try:
+            sources.minari_to_d4rl(dataset_dir, cache)
+        except Exception:
+            if os.path.exists(cache) and _cached_key(cache) != key:
+                os.remove(cache)  # made from another source: never to be served for this one
+            raise
     n = validate_h5(cache)["n"]
     attrs = _read_attrs(cache)
     refs = _refs_from_attrs(attrs)

@@ -2,16 +2,64 @@
 
 A dataset is written to a temporary file beside its destination and moved into
 place with os.replace, so a kill during a write never leaves a half-written
-file under the final name.
+file under the final name. A writer killed with kill -9 does leave its
+temporary file, <path>.tmp-<PID>; remove_stale_tmp(path), called at the start
+of every such write, deletes those whose process is gone.
+
+This module imports no torch (qdc.py's save_checkpoint uses remove_stale_tmp too).
 """
 from __future__ import annotations
 
 import os
+import re
 
 import h5py
 import numpy as np
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
+
+
+def _pid_dead(pid: int) -> bool:
+    """True only when no process `pid` exists (a process of another user counts as alive)."""
+    if pid <= 0:  # 0 / negative address process groups, not a writer
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OverflowError):  # another user's process; a number too big to be a PID
+        return False
+    return False
+
+
+def remove_stale_tmp(path: str) -> list[str]:
+    """Delete `<path>.tmp-<PID>` files whose PID is not a live process; return the paths removed.
+
+    Only that exact pattern in path's folder is touched: a suffix that is not
+    a decimal integer, a live PID (ours included) or a non-file is left alone.
+    Best effort: a file that cannot be removed is skipped, not an error. PIDs
+    are this machine's: do not share the folder with writers on other hosts.
+    """
+    folder = os.path.dirname(path)
+    prefix = os.path.basename(path) + ".tmp-"
+    try:
+        names = os.listdir(folder or ".")
+    except OSError:  # no folder yet: nothing to clean
+        return []
+    removed = []
+    for name in sorted(names):
+        suffix = name[len(prefix):]
+        if not name.startswith(prefix) or not re.fullmatch(r"[0-9]+", suffix):
+            continue
+        tmp = os.path.join(folder, name)
+        if not _pid_dead(int(suffix)) or not os.path.isfile(tmp):
+            continue
+        try:
+            os.remove(tmp)
+        except OSError:  # gone already (another cleaner) or not ours to remove
+            continue
+        removed.append(tmp)
+    return removed
 
 
 def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
@@ -28,6 +76,7 @@ def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
         if len(arrays[k]) != n:
             raise ValueError(f"write_d4rl: '{k}' has {len(arrays[k])} rows, observations has {n}")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    remove_stale_tmp(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     try:
         with h5py.File(tmp, "w") as f:

@@ -43,7 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data._io import write_d4rl  # noqa: E402
+from data._io import remove_stale_tmp, write_d4rl  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 POLICY_DIR = os.path.join(HERE, "policies")
@@ -198,6 +198,7 @@ def append_curve(row: dict):
         if os.path.exists(CURVES):
             with open(CURVES) as f:
                 rows = [r for r in csv.DictReader(f) if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])]
+        remove_stale_tmp(CURVES)
         tmp = CURVES + f".tmp-{os.getpid()}"
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(row))
@@ -523,6 +524,7 @@ def plot_svg(path: str = os.path.join(HERE, "behaviour_curves.svg")) -> str:
         out.append(f'<text x="{x0 + w / 2}" y="{y0 - 6}" text-anchor="middle">{ENV_IDS[env]}: sampled-action '
                    'return (grey: medium band)</text>')
     out.append("</svg>")
+    remove_stale_tmp(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
         f.write("\n".join(out) + "\n")

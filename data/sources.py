@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 import urllib.error
@@ -19,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 import data as _registry
-from data._io import write_d4rl
+from data._io import remove_stale_tmp, write_d4rl
 
 
 # ---------------------------------------------------------------------------
@@ -52,6 +53,7 @@ def download(name: str, data_dir: str, url: str | None = None, timeout: float = 
     url = url or i.d4rl_url
     os.makedirs(data_dir, exist_ok=True)
     dest = os.path.join(data_dir, i.d4rl_file)
+    remove_stale_tmp(dest)  # left by a download killed with kill -9
     tmp = f"{dest}.tmp-{os.getpid()}"
     advice = _offline_advice(i, url, dest)
     try:
@@ -100,13 +102,72 @@ def download(name: str, data_dir: str, url: str | None = None, timeout: float = 
 # ---------------------------------------------------------------------------
 # Minari -> D4RL layout
 # ---------------------------------------------------------------------------
-def read_minari_metadata(dataset_dir: str) -> dict:
-    """metadata.json of a local Minari dataset (data/metadata.json, or beside data/), or {}."""
+# What a Minari episode group must hold (minari/dataset/_storages/hdf5_storage.py).
+MINARI_EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
+def _minari_main(dataset_dir: str) -> str:
+    """The main_data.hdf5 of a local Minari dataset (data/main_data.hdf5, or beside data/)."""
+    for p in (os.path.join(dataset_dir, "data", "main_data.hdf5"), os.path.join(dataset_dir, "main_data.hdf5")):
+        if os.path.isfile(p):
+            return p
+    raise FileNotFoundError(f"{dataset_dir}: no data/main_data.hdf5; not a Minari dataset folder")
+
+
+def _minari_meta_path(dataset_dir: str) -> str | None:
     for p in (os.path.join(dataset_dir, "data", "metadata.json"), os.path.join(dataset_dir, "metadata.json")):
         if os.path.isfile(p):
-            with open(p) as fh:
-                return json.load(fh)
-    return {}
+            return p
+    return None
+
+
+def _minari_id(dataset_dir: str, meta: dict | None = None) -> str:
+    """The dataset's Minari id: metadata's dataset_id, else its path under minari_root(), else its folder name."""
+    if meta and meta.get("dataset_id"):
+        return str(meta["dataset_id"])
+    rel = os.path.relpath(os.path.abspath(dataset_dir), os.path.abspath(_registry.minari_root()))
+    if not rel.startswith(".."):
+        return rel.replace(os.sep, "/")
+    return os.path.basename(os.path.normpath(dataset_dir))
+
+
+def _minari_fix(dataset_dir: str, dataset_id: str) -> str:
+    return (f"fix: re-download it with `minari download {dataset_id}` on a networked machine and copy it "
+            f"over, or delete the folder {dataset_dir} (resolve() then uses the next source)")
+
+
+def minari_source_key(dataset_dir: str) -> str:
+    """What a converted cache of `dataset_dir` is keyed by; stored in its root attr `source_key`.
+
+    The absolute path, size and mtime (ns) of main_data.hdf5 and of metadata.json
+    (refs and env id come from it). A content hash was judged too dear: it would
+    read the whole file (hundreds of MB to GB) on every resolve(). The stat key
+    catches another Minari root, a replaced file, and a copy that keeps
+    timestamps (cp -p, rsync -a) but not the size; a same-size rewrite that
+    also restores the mtime to the nanosecond is not caught (delete the cache).
+    """
+    key = {}
+    for name, p in (("main_data.hdf5", _minari_main(dataset_dir)), ("metadata.json", _minari_meta_path(dataset_dir))):
+        if p is not None:
+            st = os.stat(p)
+            p = [os.path.abspath(p), st.st_size, st.st_mtime_ns]
+        key[name] = p
+    return json.dumps(key, sort_keys=True)
+
+
+def read_minari_metadata(dataset_dir: str) -> dict:
+    """metadata.json of a local Minari dataset (data/metadata.json, or beside data/), or {}."""
+    p = _minari_meta_path(dataset_dir)
+    if p is None:
+        return {}
+    try:
+        with open(p) as fh:
+            meta = json.load(fh)
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{p}: not valid JSON ({e}); {_minari_fix(dataset_dir, _minari_id(dataset_dir))}") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{p}: not a JSON object; {_minari_fix(dataset_dir, _minari_id(dataset_dir))}")
+    return meta
 
 
 def _spec_id(spec) -> str | None:
@@ -149,71 +210,112 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
       - otherwise: every leaf concatenated, keys sorted at every level.
     The keys used are stored in the root attr `obs_keys` (comma separated).
     Root attrs also carry: source="minari", minari_id, env_id (eval_env_spec's,
-    else env_spec's), total_episodes, and ref_min_score / ref_max_score when
-    metadata.json has them. Written atomically (data/_io.write_d4rl).
+    else env_spec's), total_episodes, source_key (minari_source_key), and
+    ref_min_score / ref_max_score when metadata.json has them. Written
+    atomically (data/_io.write_d4rl).
+
+    A malformed dataset (main_data.hdf5 not HDF5 or unreadable, an episode
+    lacking one of MINARI_EPISODE_KEYS or of the wrong length, NaN / inf in
+    observations, actions or rewards) raises a one-line ValueError naming the
+    file, the episode, the problem and the fix; nothing is written then.
     """
     import h5py
-    main = os.path.join(dataset_dir, "data", "main_data.hdf5")
-    if not os.path.isfile(main):
-        main = os.path.join(dataset_dir, "main_data.hdf5")
-    if not os.path.isfile(main):
-        raise FileNotFoundError(f"{dataset_dir}: no data/main_data.hdf5; not a Minari dataset folder")
+    main = _minari_main(dataset_dir)
+    source_key = minari_source_key(dataset_dir)  # before reading: a change meanwhile shows next time
     meta = read_minari_metadata(dataset_dir)
-    with h5py.File(main, "r") as f:
-        if not meta:  # older Minari versions kept the metadata as root attrs
-            meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-        dataset_id = str(meta.get("dataset_id") or os.path.basename(dataset_dir))
-        env_id = _spec_id(meta.get("eval_env_spec")) or _spec_id(meta.get("env_spec"))
-        pointmaze = "pointmaze" in dataset_id.lower() or (env_id or "").startswith("PointMaze")
-        episodes = sorted((k for k in f.keys() if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
-        if not episodes:
-            raise ValueError(f"{main}: no episode_N groups; not a Minari main_data.hdf5")
-        cols = {k: [] for k in ("observations", "next_observations", "actions", "rewards",
-                                "terminals", "timeouts")}
-        goals, obs_keys = [], None
-        for ep in episodes:
-            g = f[ep]
-            acts = np.asarray(g["actions"])
-            T = len(acts)
-            node = g["observations"]
-            if isinstance(node, h5py.Dataset):
-                keys, obs = ["observations"], np.asarray(node).reshape(len(node), -1)
-            else:
-                leaves = _leaves(node)
-                if pointmaze and "observation" in node:
-                    leaves = [(p, d) for p, d in leaves if p == "observation"]
-                    if "desired_goal" in node:
-                        goals.append(np.asarray(node["desired_goal"])[:T])
-                keys = [p for p, _ in leaves]
-                obs = np.concatenate([np.asarray(d).reshape(len(d), -1) for _, d in leaves], axis=1)
-            if obs_keys is None:
-                obs_keys = keys
-            elif keys != obs_keys:
-                raise ValueError(f"{main}: {ep} has observation keys {keys}, episode_0 has {obs_keys}")
-            if len(obs) != T + 1:
-                raise ValueError(f"{main}: {ep} has {len(obs)} observation rows for {T} actions "
-                                 "(Minari stores T+1)")
-            term = np.asarray(g["terminations"], dtype=bool).reshape(T)
-            trunc = np.asarray(g["truncations"], dtype=bool).reshape(T).copy()
-            if T and not (term[-1] or trunc[-1]):
-                trunc[-1] = True
-            cols["observations"].append(obs[:-1])
-            cols["next_observations"].append(obs[1:])
-            cols["actions"].append(acts.reshape(T, -1))
-            cols["rewards"].append(np.asarray(g["rewards"]).reshape(T))
-            cols["terminals"].append(term)
-            cols["timeouts"].append(trunc)
+    fix = _minari_fix(dataset_dir, _minari_id(dataset_dir, meta))
+
+    def bad(problem: str, ep: str | None = None) -> ValueError:
+        return ValueError(f"{main}: {ep + ' ' if ep else ''}{problem}; {fix}")
+
+    if not h5py.is_hdf5(main):
+        raise bad("not an HDF5 file (a partial download or copy, or an error page saved as the file?)")
+    try:
+        f = h5py.File(main, "r")
+    except OSError as e:
+        raise bad(f"not a readable HDF5 file ({' '.join(str(e).split())})") from None
+    try:
+        with f:
+            cols, goals, obs_keys, episodes, dataset_id, env_id = _read_minari(f, meta, dataset_dir, bad)
+    except OSError as e:  # h5py read errors: truncated file, corrupt chunk
+        raise bad(f"cannot be read ({' '.join(str(e).split())}; a truncated copy?)") from None
     arrays = {k: np.concatenate(v) for k, v in cols.items()}
     if goals and len(goals) == len(episodes):
         arrays["infos/goal"] = np.concatenate(goals)
     attrs = {"source": "minari", "minari_id": dataset_id, "minari_dir": os.path.abspath(dataset_dir),
-             "total_episodes": len(episodes), "obs_keys": ",".join(obs_keys)}
+             "source_key": source_key, "total_episodes": len(episodes), "obs_keys": ",".join(obs_keys)}
     if env_id:
         attrs["env_id"] = env_id
     for k in ("ref_min_score", "ref_max_score"):
         if meta.get(k) is not None:
             attrs[k] = float(meta[k])
     return write_d4rl(out_path, arrays, attrs)
+
+
+def _read_minari(f, meta: dict, dataset_dir: str, bad):
+    """minari_to_d4rl's reading of an open main_data.hdf5: (cols, goals, obs_keys, episodes, id, env id)."""
+    import h5py
+    if not meta:  # older Minari versions kept the metadata as root attrs
+        meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    dataset_id = str(meta.get("dataset_id") or os.path.basename(dataset_dir))
+    env_id = _spec_id(meta.get("eval_env_spec")) or _spec_id(meta.get("env_spec"))
+    pointmaze = "pointmaze" in dataset_id.lower() or (env_id or "").startswith("PointMaze")
+    episodes = sorted((k for k in f.keys() if re.fullmatch(r"episode_\d+", k)), key=lambda k: int(k[8:]))
+    if not episodes:
+        raise bad("has no episode_N groups; not a Minari main_data.hdf5")
+    cols = {k: [] for k in ("observations", "next_observations", "actions", "rewards", "terminals", "timeouts")}
+    goals, obs_keys = [], None
+    for ep in episodes:
+        g = f[ep]
+        if not isinstance(g, h5py.Group):
+            raise bad("is an array, not a group", ep)
+        missing = [k for k in MINARI_EPISODE_KEYS if k not in g]
+        if missing:
+            raise bad(f"lacks {', '.join(repr(k) for k in missing)} (a Minari episode has "
+                      f"{', '.join(MINARI_EPISODE_KEYS)})", ep)
+        acts = np.asarray(g["actions"])
+        T = len(acts) if acts.ndim else 0
+        node = g["observations"]
+        if isinstance(node, h5py.Dataset):
+            keys, obs = ["observations"], np.asarray(node).reshape(len(node), -1)
+        else:
+            leaves = _leaves(node)
+            if pointmaze and "observation" in node:
+                leaves = [(p, d) for p, d in leaves if p == "observation"]
+                if "desired_goal" in node:
+                    goals.append(np.asarray(node["desired_goal"])[:T])
+            keys = [p for p, _ in leaves]
+            if not leaves:
+                raise bad("has an empty observations group", ep)
+            obs = np.concatenate([np.asarray(d).reshape(len(d), -1) for _, d in leaves], axis=1)
+        if obs_keys is None:
+            obs_keys = keys
+        elif keys != obs_keys:
+            raise bad(f"has observation keys {keys}, {episodes[0]} has {obs_keys}", ep)
+        if len(obs) != T + 1:
+            raise bad(f"has {len(obs)} observation rows for {T} actions (Minari stores T+1)", ep)
+        flags = {k: np.asarray(g[k]) for k in ("rewards", "terminations", "truncations")}
+        for k, v in flags.items():
+            if v.size != T:
+                raise bad(f"has {v.size} {k} for {T} actions", ep)
+        rew = flags["rewards"].reshape(T)
+        for k, v in (("observations", obs), ("actions", acts), ("rewards", rew)):
+            if v.dtype.kind not in "biuf":
+                raise bad(f"has {k} of dtype {v.dtype}, not numbers", ep)
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                rows = np.flatnonzero(~np.isfinite(v.reshape(len(v), -1)).all(axis=1))
+                raise bad(f"has NaN/inf in {k} ({len(rows)} of {len(v)} rows, first at step {rows[0]})", ep)
+        term = flags["terminations"].astype(bool).reshape(T)
+        trunc = flags["truncations"].astype(bool).reshape(T).copy()
+        if T and not (term[-1] or trunc[-1]):
+            trunc[-1] = True
+        cols["observations"].append(obs[:-1])
+        cols["next_observations"].append(obs[1:])
+        cols["actions"].append(acts.reshape(T, -1))
+        cols["rewards"].append(rew)
+        cols["terminals"].append(term)
+        cols["timeouts"].append(trunc)
+    return cols, goals, obs_keys, episodes, dataset_id, env_id
 
 
 # ---------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import http.server
 import inspect
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -22,7 +23,7 @@ import pytest
 
 import data
 from data import sources
-from data._io import write_d4rl
+from data._io import remove_stale_tmp, write_d4rl
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -352,6 +353,224 @@ def test_from_path(tmp_path):
 
 
 # ---------------------------------------------------------------------------
+# Minari cache: keyed by its source file
+# ---------------------------------------------------------------------------
+UMAZE = "D4RL/pointmaze/umaze-v2"
+UMAZE_CACHE = "D4RL_pointmaze_umaze-v2.hdf5"
+
+
+def count_conversions(monkeypatch):
+    """Wrap sources.minari_to_d4rl; returns the list of its calls."""
+    calls, real = [], sources.minari_to_d4rl
+    monkeypatch.setattr(sources, "minari_to_d4rl", lambda *a: calls.append(a) or real(*a))
+    return calls
+
+
+def cache_rewards(path):
+    with h5py.File(path, "r") as f:
+        return f["rewards"][:].tolist()
+
+
+def test_minari_cache_not_served_for_the_same_id_under_another_root(env_dirs, tmp_path, monkeypatch):
+    d = str(env_dirs)
+    root_a, root_b = str(tmp_path / "minari_a"), str(tmp_path / "minari_b")
+    write_minari(root_a, UMAZE, pointmaze_episodes())        # 5 steps, rewards 0 1 2 100 101
+    ds_b = write_minari(root_b, UMAZE, pointmaze_episodes()[1:])  # 2 steps, rewards 100 101; older than A's cache
+    monkeypatch.setenv("MINARI_DATASETS_PATH", root_a)
+    src = data.resolve("maze2d-umaze", data_dir=d, progress=False)
+    assert src.n_transitions == 5 and cache_rewards(src.path) == [0, 1, 2, 100, 101]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", root_b)
+    src_b = data.resolve("maze2d-umaze", data_dir=d, progress=False)
+    assert src_b.path == src.path == os.path.join(d, "cache", UMAZE_CACHE)
+    assert src_b.n_transitions == 2 and cache_rewards(src_b.path) == [100, 101]
+    assert data._read_attrs(src_b.path)["minari_dir"] == os.path.abspath(ds_b)
+
+
+def test_minari_cache_reconverted_when_a_copy_keeps_the_mtime(env_dirs, tmp_path):
+    ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    main = os.path.join(ds, "data", "main_data.hdf5")
+    src = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    assert src.n_transitions == 5
+    other = write_minari(str(tmp_path / "elsewhere"), UMAZE, pointmaze_episodes()[:1])  # 3 steps
+    before = os.stat(main)
+    shutil.copyfile(os.path.join(other, "data", "main_data.hdf5"), main)
+    os.utime(main, ns=(before.st_atime_ns, before.st_mtime_ns))  # as cp -p / rsync -a leave it
+    after = os.stat(main)
+    assert after.st_mtime_ns == before.st_mtime_ns < os.stat(src.path).st_mtime_ns
+    assert after.st_size != before.st_size
+    src = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    assert src.n_transitions == 3 and cache_rewards(src.path) == [0, 1, 2]
+
+
+def test_minari_cache_reused_while_the_source_is_unchanged(env_dirs, monkeypatch):
+    ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    calls = count_conversions(monkeypatch)
+    paths = {data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path for _ in range(3)}
+    assert len(calls) == 1 and paths == {os.path.join(str(env_dirs), "cache", UMAZE_CACHE)}
+    main, meta = (os.path.join(ds, "data", f) for f in ("main_data.hdf5", "metadata.json"))
+    key = json.loads(data._read_attrs(paths.pop())["source_key"])
+    assert key == {f: [os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns]
+                   for f, p in (("main_data.hdf5", main), ("metadata.json", meta))}
+
+
+@pytest.mark.parametrize("damage", ["no key", "key of another file", "not HDF5"])
+def test_minari_cache_without_its_key_is_converted_again(env_dirs, monkeypatch, damage):
+    write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    cache = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path
+    if damage == "not HDF5":
+        with open(cache, "w") as fh:
+            fh.write("half a copy")
+    else:
+        with h5py.File(cache, "a") as f:
+            if damage == "no key":  # a cache made before caches were keyed
+                del f.attrs["source_key"]
+            else:
+                f.attrs["source_key"] = '{"main_data.hdf5": ["/elsewhere/main_data.hdf5", 1, 2]}'
+    calls = count_conversions(monkeypatch)
+    src = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    assert len(calls) == 1 and src.n_transitions == 5 and "source_key" in data._read_attrs(cache)
+
+
+def _write_text(main):
+    with open(main, "w") as fh:
+        fh.write("<html>503 Service Unavailable</html>\n")
+
+
+def _truncate(main):
+    with open(main, "r+b") as fh:
+        fh.truncate(os.path.getsize(main) // 2)
+
+
+def _edit(path_in_file, value=None):
+    def edit(main):
+        with h5py.File(main, "a") as f:
+            if value is None:
+                del f[path_in_file]
+            else:
+                ds, idx = path_in_file
+                f[ds][idx] = value
+    return edit
+
+
+# (how the dataset is broken, what the message must say); episode_1 has T = 2 steps.
+MALFORMED = {
+    "text file": (_write_text, "main_data.hdf5: not an HDF5 file"),
+    "truncated": (_truncate, "main_data.hdf5: not a readable HDF5 file"),
+    **{f"no {k}": (_edit(f"episode_1/{k}"), f"episode_1 lacks '{k}'") for k in sources.MINARI_EPISODE_KEYS},
+    "NaN observation": (_edit(("episode_1/observations/observation", (1, 2)), np.nan),
+                        "episode_1 has NaN/inf in observations (1 of 3 rows, first at step 1)"),
+    "inf action": (_edit(("episode_1/actions", (0, 0)), np.inf),
+                   "episode_1 has NaN/inf in actions (1 of 2 rows, first at step 0)"),
+    "NaN reward": (_edit(("episode_1/rewards", 1), np.nan),
+                   "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 1)"),
+    "-inf reward": (_edit(("episode_1/rewards", 0), -np.inf),
+                    "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 0)"),
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+def test_malformed_minari_dataset_one_clear_line_and_no_cache(env_dirs, case):
+    breaker, problem = MALFORMED[case]
+    ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    main = os.path.join(ds, "data", "main_data.hdf5")
+    breaker(main)
+    with pytest.raises(ValueError) as e:
+        data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(main + ": ")
+    assert problem in msg
+    assert f"re-download it with `minari download {UMAZE}`" in msg and f"delete the folder {ds}" in msg
+    assert [f for _, _, files in os.walk(str(env_dirs)) for f in files] == []  # no cache, no temporary file
+
+
+def test_malformed_minari_dataset_removes_the_old_cache(env_dirs):
+    ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    main = os.path.join(ds, "data", "main_data.hdf5")
+    cache = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path
+    _edit("episode_0/terminations")(main)
+    st = os.stat(main)
+    os.utime(main, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the edit's mtime, whatever the clock's grain
+    with pytest.raises(ValueError, match="episode_0 lacks 'terminations'"):
+        data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    assert not os.path.exists(cache) and os.listdir(os.path.dirname(cache)) == []
+
+
+def test_minari_metadata_not_json_is_one_clear_line(env_dirs):
+    ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
+    meta = os.path.join(ds, "data", "metadata.json")
+    with open(meta, "w") as fh:
+        fh.write('{"dataset_id": ')
+    with pytest.raises(ValueError) as e:
+        data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(meta + ": not valid JSON")
+    assert f"minari download {UMAZE}" in msg
+    assert [f for _, _, files in os.walk(str(env_dirs)) for f in files] == []
+
+
+# ---------------------------------------------------------------------------
+# stale temporary files (<path>.tmp-<PID> of writers killed with kill -9)
+# ---------------------------------------------------------------------------
+def dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    with pytest.raises(ProcessLookupError):
+        os.kill(p.pid, 0)
+    return p.pid
+
+
+def touch(*paths):
+    for p in paths:
+        with open(p, "w") as fh:
+            fh.write("partial")
+
+
+def test_write_d4rl_removes_tmp_of_a_dead_writer_only(tmp_path):
+    p = str(tmp_path / "x.hdf5")
+    dead = dead_pid()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        keep = [f"{p}.tmp-{live.pid}", f"{p}.tmp-abc", f"{p}.tmp-{dead}.part", f"{p}.tmp-",
+                f"{p}.tmp--{dead}", str(tmp_path / f"y.hdf5.tmp-{dead}"), str(tmp_path / "x.hdf5.bak")]
+        touch(f"{p}.tmp-{dead}", *keep)
+        write_d4rl(p, tiny_arrays(n=4))
+    finally:
+        live.kill()
+        live.wait()
+    assert sorted(os.listdir(tmp_path)) == sorted(os.path.basename(f) for f in keep + [p])
+    assert data.validate_h5(p)["n"] == 4
+
+
+def test_remove_stale_tmp_keeps_a_live_process_and_unrelated_files(tmp_path):
+    p = str(tmp_path / "ckpt.pt")
+    dead = dead_pid()
+    keep = [p, f"{p}.tmp-{os.getpid()}", f"{p}.tmp-0", f"{p}.tmp-{dead}x", f"{p}.tmp-{10**30}",
+            str(tmp_path / f"ckpt.pt.tmp-{dead}.tmp"), str(tmp_path / f"other.pt.tmp-{dead}")]
+    touch(f"{p}.tmp-{dead}", *keep)
+    os.mkdir(f"{p}.tmp-{dead_pid()}")  # a folder of that name is not a writer's file
+    assert remove_stale_tmp(p) == [f"{p}.tmp-{dead}"]
+    assert all(os.path.exists(f) for f in keep) and len(os.listdir(tmp_path)) == len(keep) + 1
+    assert remove_stale_tmp(p) == []
+    assert remove_stale_tmp(str(tmp_path / "no_such_folder" / "ckpt.pt")) == []
+
+
+def test_remove_stale_tmp_takes_permission_error_as_alive(tmp_path, monkeypatch):
+    p = str(tmp_path / "ckpt.pt")
+    touch(f"{p}.tmp-4242")
+
+    def kill(pid, sig):
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(os, "kill", kill)
+    assert remove_stale_tmp(p) == [] and os.path.exists(f"{p}.tmp-4242")
+
+
+def test_io_module_imports_no_torch():
+    code = ("import sys, data._io; assert callable(data._io.remove_stale_tmp); "
+            "assert 'torch' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
+
+
+# ---------------------------------------------------------------------------
 # download, against a local HTTP server
 # ---------------------------------------------------------------------------
 @pytest.fixture
@@ -390,6 +609,16 @@ def test_resolve_download_true_uses_the_file(env_dirs, http_root, monkeypatch, f
     src = data.resolve("hopper-medium", data_dir=str(env_dirs), download=True, progress=False)
     assert src.origin == "d4rl" and src.path == str(env_dirs / "hopper_medium-v2.hdf5")
     assert not [c for c in fake_recipes if c[0] == "build"]
+
+
+def test_download_removes_tmp_of_a_dead_download(tmp_path, http_root):
+    root, base = http_root
+    write_d4rl(str(root / "served.hdf5"), tiny_arrays(n=9))
+    dest_dir = tmp_path / "dl"
+    dest_dir.mkdir()
+    touch(str(dest_dir / f"hopper_medium-v2.hdf5.tmp-{dead_pid()}"))
+    sources.download("hopper-medium", str(dest_dir), url=base + "served.hdf5", progress=False)
+    assert leftovers(str(dest_dir)) == ["hopper_medium-v2.hdf5"]
 
 
 def test_download_404_leaves_nothing(tmp_path, http_root):
