@@ -756,10 +756,14 @@ def open_source(cfg: Config):
     if not cfg.dataset:
         return data.resolve(cfg.env, download=cfg.download)
     source = data.resolve(cfg.dataset)
-    if cfg.eval_env:
-        env_id = None if cfg.eval_env.lower() == "none" else cfg.eval_env
-        source = dataclasses.replace(source, env_id=env_id) if source.origin != "file" \
-            else data.from_path(cfg.dataset, cfg.eval_env)
+    if source.origin == "file":
+        return data.from_path(cfg.dataset, cfg.eval_env or None)
+    if cfg.eval_env.lower() == "none":
+        return dataclasses.replace(source, env_id=None)
+    if cfg.eval_env and cfg.eval_env != source.env_id:
+        raise ValueError(f"{cfg.dataset} is the {source.origin} file of {source.name}, evaluated in "
+                         f"{source.env_id} against its reference scores; drop --eval-env {cfg.eval_env} "
+                         "(or rename the file to train on it as a plain file)")
     return source
 
 

@@ -396,7 +396,7 @@ def test_twin_critics_are_two_independent_mlps():
 # --------------------------------------------------------------------------
 def make_agent(eta, seed=0, critic_seed=None, **kw):
     cfg = qdc.Config(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, **kw)
-    s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,))
+    s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=cfg.lr_period or qdc.T_QT)
     torch.manual_seed(seed)
     agent = qdc.QDC(cfg, s, 2, 1, 50, torch.device("cpu"))
     if critic_seed is not None:
@@ -433,6 +433,119 @@ def test_target_policy_is_a_copy_then_an_ema():
     assert all(torch.equal(p, q) for p, q in zip(before, agent.actor_target.parameters()))
     agent.train_step(ds.sample(8, 4, g))                  # step 4: EMA
     assert not same() and not all(torch.equal(p, q) for p, q in zip(before, agent.actor_target.parameters()))
+
+
+def params(module):
+    return torch.cat([p.detach().flatten() for p in module.parameters()])
+
+
+def zero_(module):
+    with torch.no_grad():
+        for p in module.parameters():
+            p.zero_()
+    return module
+
+
+def test_train_step_moves_the_targets_by_polyak_and_ema():
+    """τ = 0.25, EMA decay 0.5 from step 1 on. From all-zero targets, one train_step leaves
+    φ' = (1-τ)·0 + τ·φ = 0.25·φ and θ' = 0.5·0 + (1-0.5)·θ = 0.5·θ, with φ, θ after the step."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    agent = make_agent(1.0, tau=0.25, ema_decay=0.5, ema_start=1, ema_every=1)
+    zero_(agent.critic_target), zero_(agent.actor_target)
+    agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
+    assert torch.allclose(params(agent.critic_target), 0.25 * params(agent.critic), atol=1e-7)
+    assert torch.allclose(params(agent.actor_target), 0.5 * params(agent.actor), atol=1e-7)
+
+
+def test_critic_update_bootstraps_from_the_target_policy_and_the_data_actions():
+    """The critic's step depends on π_θ' (through â_t) and on the data's actions, never on the
+    online actor: perturbing the online actor leaves the updated critic bit-identical;
+    perturbing π_θ' changes it; the critics are evaluated at the batch's own actions."""
+    b = window_batch([[1.0, 2, 4, 8], [0.0, 1, 0, 1]], [False, False])
+
+    def critic_after(perturb=None):
+        agent = make_agent(1.0, gamma=0.5)
+        if perturb:
+            with torch.no_grad():
+                for p in getattr(agent, perturb).parameters():
+                    p.add_(0.5)
+        calls = []
+        real = agent.critic_fwd
+        agent.critic_fwd = lambda s, a: calls.append(a) or real(s, a)
+        agent.critic_update(b)
+        assert len(calls) == 1 and torch.equal(calls[0], b["actions"])
+        return params(agent.critic)
+
+    base = critic_after()
+    assert torch.equal(critic_after("actor"), base)
+    assert not torch.equal(critic_after("actor_target"), base)
+
+
+def test_actor_q_term_uses_the_online_q1_and_alpha_over_the_data():
+    """Online critics Q1 ≡ 2, Q2 ≡ 4; targets Q1' ≡ 3, Q2' ≡ 7; η = 3. Eq. (10):
+    α = η / mean|Q1(s, a)| = 3 / 2 = 1.5; Eq. (9): L_Q = -α · mean Q1(s, π(τ)) = -1.5 · 2 = -3.
+    (Q2 would give -6, the target critic -4.5.)"""
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    agent = make_agent(3.0)
+    constant_critic(agent.critic, 2.0, 4.0), constant_critic(agent.critic_target, 3.0, 7.0)
+    with torch.no_grad():
+        q = agent.critic(b["states"], b["actions"])
+    l_dc, l_q, alpha = agent.actor_update(b, q)
+    assert (alpha.item(), l_q.item()) == (1.5, -3.0)
+    assert l_dc.item() > 0
+
+
+def test_actor_update_changes_only_the_actor():
+    """The actor's step leaves both critics and both targets untouched (no gradient reaches
+    the critic through Q(s, π(τ)))."""
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    agent = make_agent(1.0)
+    before = {k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor_target", "actor")}
+    with torch.no_grad():
+        q = agent.critic(b["states"], b["actions"])
+    agent.actor_update(b, q)
+    for k in ("critic", "critic_target", "actor_target"):
+        assert torch.equal(params(getattr(agent, k)), before[k]), k
+    assert not torch.equal(params(agent.actor), before["actor"])
+
+
+def test_training_lr_follows_qts_cosine_period():
+    """lr_period T = 8: after n steps the LR is lr · ½(1 + cos(π·n/T)): n = 4 → ½·lr, n = 8 → 0,
+    n = 12 → still 0 (min(n, T)). It does not depend on --steps."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    agent = make_agent(1.0, lr=1e-3, critic_lr=2e-3, lr_period=8)
+    g = torch.Generator().manual_seed(0)
+    for n in range(1, 13):
+        agent.train_step(ds.sample(8, 4, g))
+        if n in (4, 8, 12):
+            want = 0.5 * (1 + math.cos(math.pi * min(n, 8) / 8))
+            assert math.isclose(agent.actor_opt.param_groups[0]["lr"], 1e-3 * want, abs_tol=1e-12), n
+            assert math.isclose(agent.critic_opt.param_groups[0]["lr"], 2e-3 * want, abs_tol=1e-12), n
+
+
+def test_build_divides_training_rtg_by_the_scale(tmp_path):
+    """Rewards (1, 2, 3), one episode: R̂ = (6, 5, 3); with --rtg-scale 4 the actor is trained on
+    (1.5, 1.25, 0.75)."""
+    import types
+    p = tmp_path / "d.hdf5"
+    with h5py.File(p, "w") as f:
+        for k, v in tiny_arrays([1.0, 2.0, 3.0], ends=[2]).items():
+            f[k] = v
+    cfg = qdc.Config(rtg_scale=4.0, embed_dim=16, n_layers=1)
+    ds, s, agent = qdc.build(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+    assert s["rtg_scale"] == 4.0 and ds.rtg.tolist() == [1.5, 1.25, 0.75]
+
+
+def test_actions_outside_the_tanh_range_are_refused(tmp_path):
+    import types
+    p = tmp_path / "d.hdf5"
+    arrays = tiny_arrays([1.0, 2.0, 3.0], ends=[2])
+    arrays["actions"] = arrays["actions"] * 10                      # 0, 1, 2
+    with h5py.File(p, "w") as f:
+        for k, v in arrays.items():
+            f[k] = v
+    with pytest.raises(ValueError, match=r"actions reach 2 .*into \[-1, 1\]"):
+        qdc.build(qdc.Config(), types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
 
 
 # --------------------------------------------------------------------------
@@ -478,7 +591,7 @@ def test_candidate_rtgs_targets_noise_and_critic_row():
     assert c[0, 4].tolist() == [5, 7]
 
 
-@pytest.mark.parametrize("n_layers, window, K", [(2, 3, 8), (3, 6, 20), (1, 2, 3), (4, 6, 10)])
+@pytest.mark.parametrize("n_layers, window, K", [(2, 3, 8), (3, 6, 20), (1, 2, 3), (4, 6, 10), (1, 6, 8), (2, 2, 5)])
 def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
     """last_only=True computes each block only where the final action depends on it; the
     action equals the full forward's action at the last state, padding included."""
@@ -489,11 +602,14 @@ def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
     assert torch.allclose(m(**w, last_only=True), full, atol=1e-5)
 
 
-def test_receptive_field_crop_gives_the_full_window_action():
-    """N = 2 blocks of window L = 3 see N·(L-1)+1 = 5 tokens, i.e. the last ⌈6/3⌉ = 2 steps.
+@pytest.mark.parametrize("n_layers, window, steps", [(2, 3, 2), (1, 6, 3), (2, 2, 2), (4, 3, 4), (1, 2, 1)])
+def test_receptive_field_crop_gives_the_full_window_action(n_layers, window, steps):
+    """N blocks of window L see N·(L-1)+1 tokens; the 3k-1 tokens up to s_t must cover them, so
+    k = ⌈(N·(L-1)+2)/3⌉ steps: N=2, L=3 → 5 tokens, 2 steps; N=1, L=6 → 6 tokens, 3 steps (a
+    multiple of 3 needs the extra step); N=2, L=2 → 3 tokens, 2 steps; N=4, L=3 → 9, 4; N=1, L=2 → 2, 1.
     Feeding only those steps gives the same action as the whole 8-step history."""
-    m = small_actor()
-    assert m.receptive_field == 5 and m.context_needed == 2
+    m = small_actor(n_layers=n_layers, window=window)
+    assert m.receptive_field == n_layers * (window - 1) + 1 and m.context_needed == steps
     torch.manual_seed(3)
     w = random_window(B=2, K=8)
     ctx = {k: w[k] for k in ("states", "actions", "timesteps", "mask")}
@@ -520,6 +636,57 @@ class SeedRewardEnv:
 
     def close(self):
         pass
+
+
+class CountingEnv:
+    """obs_t = (3 + t,), reward r_t = 2t + 1 (1, 3, 5, ...), episodes of 3 steps."""
+    import gymnasium as _gym
+    observation_space = _gym.spaces.Box(-10, 10, (1,))
+    action_space = _gym.spaces.Box(-1, 1, (1,))
+
+    def reset(self, seed=None):
+        self.t = 0
+        return np.array([3.0], np.float32), {}
+
+    def step(self, action):
+        r, self.t = 2 * self.t + 1, self.t + 1
+        return np.array([3.0 + self.t], np.float32), float(r), False, self.t == 3, {}
+
+    def close(self):
+        pass
+
+
+class RecordingActor(nn.Module):
+    """Stub π_θ' that records what it is fed and proposes action 0."""
+    state_dim, act_dim, context_needed = 1, 1, 2
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
+        self.seen.append((rtg.clone(), states.clone(), timesteps.clone()))
+        return torch.zeros(rtg.shape[0], 1)
+
+
+def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
+    """Target 10, scale 5, state mean 1, std 2. Rewards 1, 3 come after steps 0, 1, so the base
+    candidate's current R̂ is 10/5 = 2, then (10-1)/5 = 1.8, then (10-1-3)/5 = 1.2; the current
+    state is (obs - 1)/2 = (3-1)/2 = 1, then 1.5, then 2; the timestep 0, 1, 2. The actor sees the
+    last context_needed = 2 steps, so step 2 shows the history (1.8, 1.2) and (1.5, 2)."""
+    import types
+    source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
+    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False)
+    s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
+    agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+    agent.actor_target = RecordingActor()
+    out = qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+    assert out["return_mean"] == 1 + 3 + 5
+    seen = agent.actor_target.seen
+    assert [round(r[0, -1].item(), 5) for r, _, _ in seen] == [2.0, 1.8, 1.2]     # row 0 = the target
+    assert [st[0, -1, 0].item() for _, st, _ in seen] == [1.0, 1.5, 2.0]
+    assert [t[0, -1].item() for _, _, t in seen] == [0, 1, 2]
+    assert seen[2][0][0].tolist() == pytest.approx([1.8, 1.2]) and seen[2][1][0, :, 0].tolist() == [1.5, 2.0]
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():
@@ -619,6 +786,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze):
     assert ckpt["step"] == 30 and ckpt["config"]["steps"] == 30
     rows = (run / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
+    assert float(rows[-1].split(",")[7]) == pytest.approx(out["final"]["score"])   # eval_score of step 30
     # --eval-only on the checkpoint, with the final evaluation's seed (seed + 10000 + step), replays it
     again = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
@@ -626,8 +794,9 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze):
 
 def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
     """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
-    (the step finishes, a checkpoint is saved), then resumed to 30. Same seed, CPU: every
-    logged loss of B equals A's. Resuming with another config is refused."""
+    (the step finishes, a checkpoint is saved), then resumed to 30. Run C: 20 steps, finished,
+    then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
+    logged loss of B and C equals A's. Resuming with another config is refused."""
     import signal
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
     real_step = qdc.QDC.train_step
@@ -645,10 +814,120 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     with pytest.raises(ValueError, match="another config"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
-    a = (tmp_path / "a" / "log.csv").read_text().splitlines()
-    b = (tmp_path / "b" / "log.csv").read_text().splitlines()
+    # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
+    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
+    with pytest.raises(ValueError, match="cannot shorten"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10), resume=str(tmp_path / "c"))
+    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c"))
+    a, b, c = ((tmp_path / r / "log.csv").read_text().splitlines() for r in "abc")
     losses = lambda rows: [r.split(",")[:6] for r in rows]       # step, critic, bc, q, alpha, q_mean
-    assert len(a) == 4 and losses(a) == losses(b)
+    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
+
+
+def qdc_cli(*args, timeout=120):
+    """Run `python qdc.py ARGS` as a user would; returns (exit code, stdout, stderr)."""
+    import subprocess
+    import sys
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, os.path.join(HERE, "qdc.py"), *args], capture_output=True, text=True,
+                       timeout=timeout, env=env, cwd=HERE)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
+    """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
+    code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
+                             "--log-every", "0", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
+    assert code == 1 and "Traceback" not in err
+    for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
+                 "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
+                 "--device 'foo': use auto, cpu, cuda or cuda:N"):
+        assert line in err, line
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_eval_env_that_does_not_fit_the_data_is_refused_before_training(tmp_path, tiny_maze):
+    """A plain file (4-d maze observations, 2-d actions) with --eval-env Hopper-v5 (11, 3), or with
+    a misspelt id, fails before the first step and writes no run folder."""
+    import shutil
+    plain = str(tmp_path / "my-maze.hdf5")
+    shutil.copy(tiny_maze, plain)
+    with pytest.raises(ValueError, match="observations of size 11 and actions of size 3, the data 4 and 2"):
+        qdc.main(tiny_config(tmp_path / "runs", plain, eval_env="Hopper-v5"))
+    with pytest.raises(ValueError, match="cannot build the eval env 'Hoper-v5'"):
+        qdc.main(tiny_config(tmp_path / "runs", plain, eval_env="Hoper-v5"))
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_official_d4rl_file_keeps_its_reference_scores_and_settings(tmp_path, tiny_maze):
+    """A file named as D4RL names maze2d-umaze-dense is that dataset, with or without --eval-env:
+    D4RL's REF_MIN 68.537689, QT's η = 3 and clip 5 for it. Another env for it is refused."""
+    import shutil
+    official = str(tmp_path / "maze2d-umaze-dense-v1.hdf5")
+    shutil.copy(tiny_maze, official)
+    for eval_env in ("", "PointMaze_UMazeDense-v3", "none"):
+        src = qdc.open_source(qdc.Config(dataset=official, eval_env=eval_env))
+        s = qdc.dataset_settings(qdc.Config(), src.name, 0.0)
+        assert (src.name, src.origin, src.ref_min, s["eta"], s["grad_clip"]) == \
+            ("maze2d-umaze-dense", "d4rl", 68.537689, 3.0, 5), eval_env
+        assert src.env_id == (None if eval_env == "none" else "PointMaze_UMazeDense-v3")
+    with pytest.raises(ValueError, match="drop --eval-env Hopper-v5"):
+        qdc.open_source(qdc.Config(dataset=official, eval_env="Hopper-v5"))
+
+
+def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, monkeypatch, capsys):
+    """A run without evaluation still prints its folder. A second run named like an existing one
+    is refused with the fix; two runs with default names started in the same second get two folders."""
+    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
+    assert f"without evaluation | data: rebuilt | run: {tmp_path / 'x'}" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"already holds a run; choose another --run-name, or continue"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
+    monkeypatch.setattr(qdc.time, "strftime", lambda *a: "20260101-000000")
+    one = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
+    two = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
+    assert one != two and os.path.basename(two) == os.path.basename(one) + "-2"
+
+
+def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
+    """The checkpoint is written before the final evaluation: when that evaluation fails, the
+    run resumes at its last step, evaluates, and logs the final score in log.csv and in the
+    last progress line."""
+    real = qdc.evaluate
+
+    def broken(*a, **k):
+        raise RuntimeError("the eval env crashed")
+
+    monkeypatch.setattr(qdc, "evaluate", broken)
+    with pytest.raises(RuntimeError, match="crashed"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=20))
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] == 20
+    monkeypatch.setattr(qdc, "evaluate", real)
+    capsys.readouterr()
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=20), resume=str(tmp_path / "r"))
+    printed = capsys.readouterr().out
+    last = [r for r in printed.splitlines() if r.startswith("step")][-1]
+    assert f"eval@20 {out['final']['score']:.1f}" in last
+    rows = list(__import__("csv").DictReader(open(tmp_path / "r" / "log.csv")))
+    assert rows[-1]["step"] == "20" and float(rows[-1]["eval_score"]) == pytest.approx(out["final"]["score"])
+
+
+def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):
+    """SIGINT during training: the step finishes, a checkpoint is saved, the exit status is 130."""
+    import signal
+    import subprocess
+    import sys
+    args = [sys.executable, os.path.join(HERE, "qdc.py"), "--dataset", tiny_maze, "--steps", "100000",
+            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--eval-episodes", "0",
+            "--log-every", "1", "--out-dir", str(tmp_path), "--run-name", "r"]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    for line in p.stdout:
+        if line.startswith("step"):
+            p.send_signal(signal.SIGINT)
+            break
+    rest, _ = p.communicate(timeout=120)
+    assert p.returncode == 130 and f"--resume {tmp_path / 'r'}" in rest
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
 
 
 def test_bf16_losses_match_fp32_within_two_percent():
@@ -661,6 +940,35 @@ def test_bf16_losses_match_fp32_within_two_percent():
         out[bf16] = agent.train_step(ds.sample(16, 4, torch.Generator().manual_seed(0)))
     for key in ("bc", "critic"):
         assert math.isclose(out[True][key].item(), out[False][key].item(), rel_tol=0.02), key
+
+
+def test_bf16_candidate_scores_and_targets_are_fp32():
+    """Under bf16 autocast, Q values near 300 are spaced 2.0 apart. Candidates R̂ = (0.2, 0.55)
+    propose tanh(R̂) = (0.197, 0.501); Q(s, a) = 300 + a: in bf16 both round to 300 and tie, in
+    fp32 the second wins (300.501). The Eq. (8) target of a bf16 agent keeps V_t = min(300.3, 301)
+    = 300.3 exactly (bf16 would give 300)."""
+    class LinearCritic(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(1, 2)
+            with torch.no_grad():
+                self.lin.weight.fill_(1.0), self.lin.bias.copy_(torch.tensor([300.0, 301.0]))
+
+        def forward(self, s, a):
+            return self.lin(a).movedim(-1, 0)
+
+    ctx = dict(states=torch.zeros(1, 1, 1), actions=torch.zeros(1, 1, 1),
+               timesteps=torch.zeros(1, 1, dtype=torch.long), mask=torch.ones(1, 1))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a = torch.tanh(torch.tensor([[0.2], [0.55]]))
+        assert LinearCritic()(None, a)[0].tolist() == [300.0, 300.0]          # bf16 ties them
+        _, best, q = qdc.select_actions(RtgActor(), LinearCritic(), ctx, torch.tensor([[[0.2], [0.55]]]))
+    assert best.tolist() == [1] and q.dtype == torch.float32
+    agent = make_agent(1.0, bf16=True, gamma=0.5)
+    constant_critic(agent.critic_target, 300.3, 301.0)
+    q_hat = agent.critic_targets(window_batch([[0.0, 0, 0, 0]], [False]))
+    assert q_hat.dtype == torch.float32 and math.isclose(q_hat[0, -1].item(), 300.3, rel_tol=1e-6)
+    assert math.isclose(q_hat[0, 0].item(), 300.3 / 8, rel_tol=1e-6)
 
 
 def test_checkpoint_from_another_program_is_refused(tmp_path):
