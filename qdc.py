@@ -72,6 +72,8 @@ class Config:
     embed_dim: int = opt(128, "hidden size d (DC gym default 128; QT 256)")
     n_layers: int = opt(3, "ConvFormer blocks N (DC default 3; QT uses 4 attention layers)")
     conv_window: int = opt(6, "token-mixer window L (DC default 6)")
+    mixer: str = opt("conv", "token mixer: conv (DC's, so QDC) or attention (QT's causal self-attention, so QT)")
+    n_heads: int = opt(4, "attention heads with --mixer attention (QT: 4)")
     dropout: float = opt(0.1, "dropout on embeddings and MLP outputs (DC, QT: 0.1)")
     lr: float = opt(3e-4, "actor learning rate (QT: 3e-4)")
     critic_lr: float = opt(3e-4, "critic learning rate (QT: 3e-4)")
@@ -242,7 +244,7 @@ class Dataset:
 
 
 # ============================================================================
-# §3.2 Eq. (4)-(6): the Decision ConvFormer
+# §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away)
 # ============================================================================
 class CausalConvMixer(nn.Module):
     """Eq. (5) token mixer: a causal depthwise convolution of window L over the
@@ -261,80 +263,78 @@ class CausalConvMixer(nn.Module):
         self.weight = nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
         self.bias = nn.Parameter(torch.zeros(3, d))
 
-    def forward(self, x, first_type: int = 0):             # x [B, T, d]; T = 3K in training
-        types = (torch.arange(x.shape[1], device=x.device) + first_type) % 3   # 0 R̂, 1 s, 2 a
-        return _TypedCausalConv.apply(x, self.weight, self.bias, types)
-
-
-class _TypedCausalConv(torch.autograd.Function):
-    """y[p] = b[k_p] + Σ_l w[k_p, :, l] ⊙ x[p-L+1+l], as L in-place multiply-adds of shifted
-    views (memory-bound work, so no temporaries), with the matching hand-written backward:
-    ∂x[q] = Σ_l w[k_{q+L-1-l}, :, l] ⊙ ∂y[q+L-1-l],  ∂w[k, :, l] = Σ_{b, p: k_p = k} ∂y[p] ⊙ x[p-L+1+l]."""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, types):
-        B, T, d = x.shape
-        L = weight.shape[-1]
-        x = x.contiguous()
-        xp = F.pad(x, (0, 0, L - 1, 0))                     # [B, T+L-1, d], zeros before the start
-        w = weight[types].permute(2, 0, 1).to(x.dtype)      # [L, T, d]: tap l of each position's filter
-        y = bias[types].to(x.dtype).expand(B, T, d).clone()
-        for l in range(L):                                  # L taps, not a loop over samples
-            y.addcmul_(xp[:, l:l + T], w[l])
-        ctx.save_for_backward(xp, w, types)
-        ctx.dtypes = (weight.dtype, bias.dtype)
+    def forward(self, x, token_mask=None, first_type: int = 0):   # x [B, T, d]; T = 3K in training
+        # Padded tokens are zeroed before mixing, so a window padded on the left gives its
+        # real tokens the outputs they would have with nothing before them. DC code: no mask.
+        if token_mask is not None:
+            x = x * token_mask
+        T, L = x.shape[1], self.window
+        types = (torch.arange(T, device=x.device) + first_type) % 3      # 0 R̂, 1 s, 2 a
+        w, xp = self.weight[types], F.pad(x, (0, 0, L - 1, 0))           # [T, d, L]; zeros before the start
+        y = self.bias[types] + xp[:, :T] * w[..., 0]
+        for l in range(1, L):                                           # L taps, not a loop over samples
+            y = y + xp[:, l:l + T] * w[..., l]
         return y
 
-    @staticmethod
-    def backward(ctx, gy):
-        xp, w, types = ctx.saved_tensors
-        L, T = w.shape[0], gy.shape[1]
-        gy = gy.contiguous()
-        gxp = torch.zeros_like(xp)
-        gw_pos = torch.empty(L, T, gy.shape[2], dtype=torch.float32, device=gy.device)
-        for l in range(L):
-            gxp[:, l:l + T].addcmul_(gy, w[l])
-            gw_pos[l] = (gy * xp[:, l:l + T]).sum(0, dtype=torch.float32)
-        onehot = F.one_hot(types, 3).to(gw_pos.dtype)       # [T, 3]: sum positions of each type
-        gw = torch.einsum("ltd,tk->kdl", gw_pos, onehot)
-        gb = torch.einsum("td,tk->kd", gy.sum(0, dtype=torch.float32), onehot)
-        return gxp[:, L - 1:], gw.to(ctx.dtypes[0]), gb.to(ctx.dtypes[1]), None
+
+class CausalSelfAttention(nn.Module):
+    """QT's token mixer (GPT-2): causal multi-head self-attention over the 3K tokens, dropout on
+    the attention weights and the output. Padded keys are hidden, as QT's attention mask does
+    (a padded query sees itself only, so no row is empty). No positional embedding but the
+    timestep embedding, as in QT and DT."""
+
+    def __init__(self, d: int, n_heads: int, dropout: float):
+        super().__init__()
+        self.n_heads, self.p = n_heads, dropout
+        self.qkv, self.proj, self.drop = nn.Linear(d, 3 * d), nn.Linear(d, d), nn.Dropout(dropout)
+
+    def forward(self, x, token_mask, first_type: int = 0):         # x [B, T, d]
+        B, T, d = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+        eye = torch.eye(T, dtype=torch.bool, device=x.device)
+        causal = torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
+        seen = causal & (token_mask[:, None, :, 0].bool() | eye)               # [B, T query, T key]
+        y = F.scaled_dot_product_attention(q, k, v, seen[:, None], dropout_p=self.p if self.training else 0.0)
+        return self.drop(self.proj(y.transpose(1, 2).reshape(B, T, d)))
 
 
 class Block(nn.Module):
-    """Eq. (6): Z = Conv(LN(τ)) + τ, then Z + FFN(LN(Z)); FFN = Linear(d,4d) → GELU → Linear(4d,d)."""
+    """Eq. (6): Z = Mix(LN(τ)) + τ, then Z + FFN(LN(Z)); FFN = Linear(d,4d) → act → Linear(4d,d).
+    Mix is the conv mixer with GELU in the FFN (DC), or attention with ReLU (QT's GPT-2 blocks)."""
 
-    def __init__(self, d: int, window: int, dropout: float):
+    def __init__(self, d: int, window: int, dropout: float, mixer: str = "conv", n_heads: int = 4):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
-        self.mixer = CausalConvMixer(d, window)
-        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d), nn.Dropout(dropout))
+        conv = mixer == "conv"
+        self.mixer = CausalConvMixer(d, window) if conv else CausalSelfAttention(d, n_heads, dropout)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU() if conv else nn.ReLU(), nn.Linear(4 * d, d),
+                                 nn.Dropout(dropout))
 
     def forward(self, x, token_mask, first_type=0, keep=None):  # x [B, T, d]; token_mask [B, T, 1]
-        # Padded tokens are zeroed before mixing so that a window padded on the left
-        # gives its real tokens the same outputs as the same steps with nothing before
-        # them (QT's attention mask does this for the transformer). DC code: no mask.
-        x = x + self.mixer(self.ln1(x) * token_mask, first_type)
+        x = x + self.mixer(self.ln1(x), token_mask, first_type)
         if keep is not None:  # positions whose output is needed later; the FFN acts per token
             x = x[:, keep]
         return x + self.mlp(self.ln2(x))
 
 
 class ConvFormer(nn.Module):
-    """The actor π_θ: (R̂, s, a) windows → actions at the state tokens."""
+    """The actor π_θ: (R̂, s, a) windows → actions at the state tokens. mixer="attention"
+    makes it QT's transformer; everything else is shared."""
 
-    def __init__(self, state_dim, act_dim, max_ep_len, d=128, n_layers=3, window=6, dropout=0.1):
+    def __init__(self, state_dim, act_dim, max_ep_len, d=128, n_layers=3, window=6, dropout=0.1, K=20,
+                 mixer="conv", n_heads=4):
         super().__init__()
-        self.state_dim, self.act_dim, self.max_ep_len = state_dim, act_dim, max_ep_len
+        self.state_dim, self.act_dim, self.max_ep_len, self.mixer = state_dim, act_dim, max_ep_len, mixer
         self.embed_rtg, self.embed_state = nn.Linear(1, d), nn.Linear(state_dim, d)
         self.embed_action, self.embed_time = nn.Linear(act_dim, d), nn.Embedding(max_ep_len, d)
         self.embed_ln, self.drop = nn.LayerNorm(d), nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(Block(d, window, dropout) for _ in range(n_layers))
+        self.blocks = nn.ModuleList(Block(d, window, dropout, mixer, n_heads) for _ in range(n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, act_dim)
-        self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see
-        # Timesteps of context inference needs: 3k-1 tokens up to s_t must cover the field.
-        self.context_needed = math.ceil((self.receptive_field + 1) / 3)
+        self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see (conv)
+        # Timesteps of context inference needs: 3k-1 tokens up to s_t must cover the field, and
+        # never more than the K steps training windows hold. Attention sees the whole window.
+        self.context_needed = min(K, math.ceil((self.receptive_field + 1) / 3)) if mixer == "conv" else K
 
     def embed(self, rtg, states, actions, timesteps):
         """Eq. (3)-(4): [B, K] R̂, [B, K, s], [B, K, a], [B, K] t → [B, 3K, d] as (R̂_0, s_0, a_0, R̂_1, ...)."""
@@ -351,16 +351,17 @@ class ConvFormer(nn.Module):
         mixer, so the paper's 3K-1 tokens and these 3K give the same actions. Only
         state tokens feed the head, so the last block runs its FFN on them alone.
         last_only=True (inference, targets) returns the action at the last state only
-        [B, act_dim], computing each block just where that action depends on it.
+        [B, act_dim]; with the conv mixer each block is computed just where that action
+        depends on it.
         """
-        B, K = timesteps.shape
         token_mask = mask.repeat_interleave(3, dim=1)[..., None]                 # [B, 3K, 1]
         x = self.drop(self.embed(rtg, states, actions, timesteps))              # [B, 3K, d]
-        N, L = len(self.blocks), self.blocks[0].mixer.window
-        if not last_only:
+        N, L = len(self.blocks), getattr(self.blocks[0].mixer, "window", 0)
+        if not last_only or self.mixer != "conv":
             for i, block in enumerate(self.blocks):
                 x = block(x, token_mask, keep=slice(1, None, 3) if i == N - 1 else None)
-            return torch.tanh(self.head(self.ln_f(x)))                          # [B, K, act]
+            a = torch.tanh(self.head(self.ln_f(x)))                             # [B, K, act]
+            return a[:, -1] if last_only else a
         x, token_mask = x[:, :-1], token_mask[:, :-1]                           # ends at s_t
         for i, block in enumerate(self.blocks):
             keep = min(x.shape[1], (N - 1 - i) * (L - 1) + 1)     # what blocks i+1.. still read
@@ -402,16 +403,16 @@ class TwinQ(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(2, n_in, n_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(2, 1, n_out).uniform_(-bound, bound)))
 
-    def forward(self, states, actions):
-        """[..., s], [..., a] → [2, ...]: Q1 and Q2 for every leading index."""
+    def forward(self, states, actions, heads: int = 2):
+        """[..., s], [..., a] → [heads, ...]: Q1 and Q2 (heads=1: Q1 alone) for every leading index."""
         lead = states.shape[:-1]
         x = torch.cat([states, actions], -1).reshape(1, -1, states.shape[-1] + actions.shape[-1])
-        x = x.expand(2, -1, -1)
+        x = x.expand(heads, -1, -1)
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
+            x = torch.baddbmm(b[:heads], x, w[:heads])
             if i < len(self.weights) - 1:
                 x = F.mish(x)
-        return x.reshape(2, *lead)
+        return x.reshape(heads, *lead)
 
 
 @torch.no_grad()
@@ -482,8 +483,8 @@ class QDC:
 
     def __init__(self, cfg: Config, s: dict, state_dim, act_dim, max_ep_len, device):
         self.cfg, self.s, self.device = cfg, s, device
-        self.actor = ConvFormer(state_dim, act_dim, max_ep_len, cfg.embed_dim, cfg.n_layers,
-                                cfg.conv_window, cfg.dropout).to(device)
+        self.actor = ConvFormer(state_dim, act_dim, max_ep_len, cfg.embed_dim, cfg.n_layers, cfg.conv_window,
+                                cfg.dropout, s["K"], cfg.mixer, cfg.n_heads).to(device)
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
@@ -537,7 +538,7 @@ class QDC:
         alpha = q_alpha(self.s["eta"], q[0], b["mask"])          # masked mean: no host sync
         with self.autocast:
             pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
-            q_pi = self.critic_fwd(b["states"], pred)[0].float()                              # [B, K]
+            q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()        # [B, K]: Q1 only
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
         self.descend(self.actor_opt, loss, self.actor)
         return l_dc, l_q, alpha
@@ -713,6 +714,10 @@ def check_config(cfg: Config):
         bad.append("--lr and --critic-lr must be > 0; --weight-decay and --rtg-noise >= 0")
     if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
         bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
+    if cfg.mixer not in ("conv", "attention"):
+        bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
+    elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
+        bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
     if cfg.eval_env and not cfg.dataset:
         bad.append("--eval-env is for --dataset FILE; a named --env brings its own eval env")
     if bad:

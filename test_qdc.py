@@ -168,16 +168,23 @@ def test_eq5_state_token_sees_exactly_the_last_six_tokens():
     assert touched == list(range(p - 5, p + 1))
 
 
-def test_conv_mixer_gradients_match_numerical_differentiation():
-    """The mixer's hand-written backward agrees with finite differences (float64 gradcheck),
-    for inputs, filters and biases, whatever the first token's type."""
-    torch.manual_seed(0)
-    x = torch.randn(2, 7, 3, dtype=torch.float64, requires_grad=True)
-    w = torch.randn(3, 3, 4, dtype=torch.float64, requires_grad=True)
-    b = torch.randn(3, 3, dtype=torch.float64, requires_grad=True)
-    for first in (0, 1, 2):
-        types = (torch.arange(7) + first) % 3
-        assert torch.autograd.gradcheck(lambda x, w, b: qdc._TypedCausalConv.apply(x, w, b, types), (x, w, b))
+def test_attention_mixer_hand_set_weights():
+    """QT's mixer, one head, d = 2, q = k = v = x and an identity output (weights set by hand).
+    Tokens x = (1, 0), (0, 1), (1, 1); scores q·k/√2; causal softmax:
+      y_0 = x_0 = (1, 0)
+      y_1: scores (0, 1)/√2 → weights (1, e^0.7071)/(1 + e^0.7071) = (0.3302, 0.6698) → (0.3302, 0.6698)
+      y_2: scores (1, 1, 2)/√2 → e^(0.7071, 0.7071, 1.4142) = (2.0281, 2.0281, 4.1133), sum 8.1695
+           → weights (0.2483, 0.2483, 0.5035) → (0.2483 + 0.5035, 0.2483 + 0.5035) = (0.7517, 0.7517)
+    With token 0 padded, token 1 sees only itself: y_1 = (0, 1)."""
+    att = qdc.CausalSelfAttention(d=2, n_heads=1, dropout=0.0)
+    with torch.no_grad():
+        att.qkv.weight.copy_(torch.eye(2).repeat(3, 1)), att.qkv.bias.zero_()
+        att.proj.weight.copy_(torch.eye(2)), att.proj.bias.zero_()
+    x = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
+    y = att(x, torch.ones(1, 3, 1))
+    assert torch.allclose(y, torch.tensor([[[1.0, 0.0], [0.3302, 0.6698], [0.7517, 0.7517]]]), atol=1e-4)
+    y = att(x, torch.tensor([[[0.0], [1.0], [1.0]]]))
+    assert torch.allclose(y[0, 1], torch.tensor([0.0, 1.0]), atol=1e-6)
 
 
 def test_eq6_block_residual_structure():
@@ -227,10 +234,11 @@ def random_window(B=2, K=6, S=3, A=2, seed=0):
                 mask=torch.ones(B, K))
 
 
-def test_causality_future_tokens_never_change_earlier_actions():
+@pytest.mark.parametrize("mixer", ["conv", "attention"])
+def test_causality_future_tokens_never_change_earlier_actions(mixer):
     """Changing R̂_j, s_j or a_j leaves π(τ)_i unchanged for every i < j; changing s_j does
-    change π(τ)_j, and a_j (the token after s_j) does not."""
-    m, w = small_actor(), random_window()
+    change π(τ)_j, and a_j (the token after s_j) does not. For both token mixers."""
+    m, w = small_actor(mixer=mixer), random_window()
     base = m(**w)
     for key in ("rtg", "states", "actions"):
         for j in range(6):
@@ -244,10 +252,11 @@ def test_causality_future_tokens_never_change_earlier_actions():
                 assert not torch.allclose(out[:, j], base[:, j])
 
 
-def test_left_padding_is_invisible_to_real_steps():
+@pytest.mark.parametrize("mixer", ["conv", "attention"])
+def test_left_padding_is_invisible_to_real_steps(mixer):
     """A window of 2 real steps padded to K = 6 (any values in the padding) gives those steps
-    the same actions as the 2 steps fed alone."""
-    m, w = small_actor(), random_window(K=6)
+    the same actions as the 2 steps fed alone. For both token mixers."""
+    m, w = small_actor(mixer=mixer), random_window(K=6)
     w["mask"][:, :4] = 0
     w["timesteps"] = torch.tensor([[0, 0, 0, 0, 0, 1]] * 2)
     padded = m(**w)[:, 4:]
@@ -620,6 +629,23 @@ def test_receptive_field_crop_gives_the_full_window_action(n_layers, window, ste
     assert torch.allclose(full, crop, atol=1e-5) and torch.allclose(qf, qc, atol=1e-5)
 
 
+def test_context_never_exceeds_the_training_window_and_attention_sees_it_all():
+    """K = 5 training steps: the conv crop (N = 3, L = 6 → 6 steps) is cut to the 5 steps training
+    windows hold; attention always takes the whole window. Attention's last_only action is its
+    full forward's last action, and select_actions gives the same with or without the crop."""
+    assert small_actor(n_layers=3, window=6, K=5).context_needed == 5
+    m = small_actor(mixer="attention", K=8)
+    assert m.context_needed == 8
+    w = random_window(B=2, K=8, seed=4)
+    w["mask"][0, :5] = 0
+    assert torch.allclose(m(**w, last_only=True), m(**w)[:, -1], atol=1e-6)
+    ctx = {k: w[k] for k in ("states", "actions", "timesteps", "mask")}
+    cand, critic = torch.randn(2, 4, 8), qdc.TwinQ(3, 2)
+    full, _, _ = qdc.select_actions(m, critic, ctx, cand, crop=False)
+    crop, _, _ = qdc.select_actions(m, critic, ctx, cand, crop=True)
+    assert torch.allclose(full, crop, atol=1e-6)
+
+
 class SeedRewardEnv:
     """Two-step episodes whose every reward equals the seed of their reset."""
     import gymnasium as _gym
@@ -775,15 +801,17 @@ def tiny_config(tmp_path, path, **kw):
     return qdc.Config(**(args | kw))
 
 
-def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze):
-    """30 steps on a tiny rebuilt maze, one evaluation episode: losses are finite, the run folder
-    holds log.csv, summary.json and a checkpoint loadable with weights_only=True."""
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke"))
+@pytest.mark.parametrize("mixer", ["conv", "attention"])
+def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
+    """30 steps on a tiny rebuilt maze, one evaluation episode, QDC (conv) and QT (attention):
+    losses are finite, the run folder holds log.csv, summary.json and a checkpoint loadable with
+    weights_only=True, which records the mixer."""
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke", mixer=mixer))
     run = tmp_path / "smoke"
     assert {"log.csv", "summary.json", "checkpoint.pt"} <= set(os.listdir(run))
     assert out["origin"] == "rebuilt" and math.isfinite(out["final"]["score"])
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
-    assert ckpt["step"] == 30 and ckpt["config"]["steps"] == 30
+    assert ckpt["step"] == 30 and ckpt["config"]["steps"] == 30 and ckpt["config"]["mixer"] == mixer
     rows = (run / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
     assert float(rows[-1].split(",")[7]) == pytest.approx(out["final"]["score"])   # eval_score of step 30
@@ -813,6 +841,9 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     assert stopped["interrupted"] and stopped["step"] == 20
     with pytest.raises(ValueError, match="another config"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
+    with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
+                 resume=str(tmp_path / "b"))
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
     # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
