@@ -32,9 +32,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import dataclasses
-import json
 import math
 import os
 import signal
@@ -42,7 +40,6 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import h5py
 import numpy as np
 import torch
 import torch.nn as nn
@@ -147,43 +144,6 @@ def dataset_settings(cfg: Config, name: str, max_return: float) -> dict:
 # ============================================================================
 # §2.1 Eq. (1), §3.2 Eq. (3): data, returns-to-go, K-step windows
 # ============================================================================
-D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
-
-
-def load_hdf5(path: str) -> dict:
-    """Read a D4RL-layout file: observations, actions, rewards, terminals, timeouts."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"dataset file {path} does not exist; check the path, or use --env NAME "
-                                "to have data/ rebuild or fetch a named dataset")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path} is not a readable HDF5 file ({e}); delete it so it is rebuilt, "
-                         "or fetch it again with --download") from None
-    with f:
-        missing = [k for k in D4RL_KEYS[:4] if k not in f]
-        if missing:
-            raise ValueError(f"{path} lacks the D4RL key(s) {missing}; a D4RL-layout file needs {list(D4RL_KEYS)} "
-                             "(timeouts may be absent in v0 files); rebuild or re-download it")
-        out = {k: f[k][()] for k in D4RL_KEYS if k in f}
-    n = len(out["observations"])
-    if n == 0:
-        raise ValueError(f"{path} holds no transitions; rebuild or re-download it")
-    out.setdefault("timeouts", np.zeros(n, bool))
-    for k, v in out.items():
-        if len(v) != n:
-            raise ValueError(f"{path}: '{k}' has {len(v)} rows but observations has {n}; the file is "
-                             "truncated or malformed, rebuild or re-download it")
-    for k in ("observations", "actions", "rewards"):
-        out[k] = out[k].astype(np.float32).reshape(n, -1) if k != "rewards" else out[k].astype(np.float32).reshape(n)
-        bad = ~np.isfinite(out[k])
-        if bad.any():
-            row = int(np.argwhere(bad)[0][0])
-            raise ValueError(f"{path}: '{k}' holds {int(bad.sum())} NaN/inf value(s), first at row {row}; "
-                             "clean the file or rebuild it")
-    return out
-
-
 def returns_to_go(rewards) -> np.ndarray:
     """Eq. (1): R̂_t = Σ_{t'=t}^{T} r_t', undiscounted, for one trajectory.
 
@@ -684,97 +644,21 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
 
 
 # ============================================================================
-# §4-5: training, checkpoints, the run
+# §4-5: training and the run (its plumbing — option checks, run folders, checkpoints, logs,
+# --eval-only — is in scripts/run_io.py)
 # ============================================================================
-# Fields that may differ when a run is resumed (they do not change the training done so far;
-# a larger --steps extends the run, and the LR schedule does not depend on it).
-RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
-                    "download"}
-LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "steps_per_s", "eval_score", "eval_return"]
-
-
-def check_config(cfg: Config):
-    """Every option is checked before anything is built: one line per problem, naming the fix."""
-    bad = []
-    for k in ("steps", "batch_size", "log_every", "embed_dim", "n_layers", "conv_window", "n_candidates",
-              "ema_every"):
-        if getattr(cfg, k) < 1:
-            bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer")
-    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start"):
-        if getattr(cfg, k) < 0:
-            bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more")
-    if cfg.K < 0 or cfg.K == 1:
-        bad.append(f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2, or 0 for the table")
-    for k, lo, hi in (("gamma", 0, 1), ("tau", 0, 1)):
-        if not lo < getattr(cfg, k) <= hi:
-            bad.append(f"--{k} {getattr(cfg, k)}: must lie in ({lo}, {hi}]")
-    if not 0 <= cfg.ema_decay < 1 or not 0 <= cfg.dropout < 1:
-        bad.append(f"--ema-decay {cfg.ema_decay} / --dropout {cfg.dropout}: each must lie in [0, 1)")
-    if cfg.lr <= 0 or cfg.critic_lr <= 0 or cfg.weight_decay < 0 or cfg.rtg_noise < 0:
-        bad.append("--lr and --critic-lr must be > 0; --weight-decay and --rtg-noise >= 0")
-    if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
-        bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
-    if cfg.mixer not in ("conv", "attention"):
-        bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
-    elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
-        bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
-    if cfg.eval_env and not cfg.dataset:
-        bad.append("--eval-env is for --dataset FILE; a named --env brings its own eval env")
-    if bad:
-        raise ValueError("invalid options:\n  " + "\n  ".join(bad))
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"--device {name} was asked for but torch sees no CUDA device; use --device cpu")
-    return torch.device(name)
-
-
-def save_checkpoint(path: str, payload: dict):
-    """Atomic: written beside its destination, then moved over it; a killed writer's leftovers go."""
-    from data._io import remove_stale_tmp
-    remove_stale_tmp(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str) -> dict:
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no checkpoint at {path}; pass a run folder holding checkpoint.pt, or the file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path} is not a readable qdc checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
-        raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint (written by another program or version)")
-    return ckpt
-
-
-def open_source(cfg: Config):
-    """The dataset and its eval env: a named dataset through data/, or any file by path.
-    A file with an official D4RL (or rebuilt) name keeps that dataset's reference scores and
-    per-dataset settings; --eval-env then only replaces the eval env."""
-    import data  # the recipes and readers in ./data (kept out of this file)
-    if not cfg.dataset:
-        return data.resolve(cfg.env, download=cfg.download)
-    source = data.resolve(cfg.dataset)
-    if source.origin == "file":
-        return data.from_path(cfg.dataset, cfg.eval_env or None)
-    if cfg.eval_env.lower() == "none":
-        return dataclasses.replace(source, env_id=None)
-    if cfg.eval_env and cfg.eval_env != source.env_id:
-        raise ValueError(f"{cfg.dataset} is the {source.origin} file of {source.name}, evaluated in "
-                         f"{source.env_id} against its reference scores; drop --eval-env {cfg.eval_env} "
-                         "(or rename the file to train on it as a plain file)")
-    return source
+def plumbing():
+    """scripts/run_io.py, the run plumbing, imported on first use."""
+    if os.path.join(ROOT, "scripts") not in sys.path:
+        sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    import run_io
+    return run_io
 
 
 def build(cfg: Config, source, device):
     """Dataset, per-dataset settings and agent for a config."""
-    arrays = load_hdf5(source.path)
+    import data
+    arrays = data.load_d4rl(source.path)
     reach = float(np.abs(arrays["actions"]).max())
     if reach > 1 + 1e-4:
         raise ValueError(f"{source.path}: actions reach {reach:.4g} but the actor's tanh head outputs [-1, 1]; "
@@ -786,156 +670,7 @@ def build(cfg: Config, source, device):
     return ds, s, agent
 
 
-def check_eval_env(source, ds):
-    """Build the eval env once before training: a wrong id or size fails now, not after the run."""
-    try:
-        env = source.make_env()
-    except Exception as e:
-        raise ValueError(f"cannot build the eval env {source.env_id!r} ({type(e).__name__}: {e}); give a "
-                         "gymnasium id with --eval-env, or --eval-env none to train without evaluation") from None
-    if env is None:
-        return
-    sizes = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
-    env.close()
-    if sizes != (ds.state_dim, ds.act_dim):
-        raise ValueError(f"the eval env {source.env_id} has observations of size {sizes[0]} and actions of size "
-                         f"{sizes[1]}, the data {ds.state_dim} and {ds.act_dim}; pass the env the data came "
-                         "from with --eval-env (or --eval-env none)")
-
-
-def new_run_dir(cfg: Config) -> str:
-    """A fresh run folder. A --run-name that holds a run is refused; default names never collide."""
-    if cfg.run_name:
-        path = os.path.join(cfg.out_dir, cfg.run_name)
-        if os.path.isdir(path) and os.listdir(path):
-            raise ValueError(f"{path} already holds a run; choose another --run-name, or continue that run "
-                             f"with --resume {path}")
-        os.makedirs(path, exist_ok=True)
-        return path
-    stem = f"{cfg.env if not cfg.dataset else os.path.basename(cfg.dataset)}-s{cfg.seed}-" \
-           f"{time.strftime('%Y%m%d-%H%M%S')}"
-    for i in range(1, 10_000):
-        path = os.path.join(cfg.out_dir, stem if i == 1 else f"{stem}-{i}")
-        try:
-            os.makedirs(path)         # fails if it exists: two runs started in the same second differ
-            return path
-        except FileExistsError:
-            continue
-    raise ValueError(f"no free run folder named {stem}-N in {cfg.out_dir}; pass --run-name")
-
-
-def write_csv(path: str, rows: list):
-    """Atomic rewrite of a log file."""
-    with open(path + ".tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, LOG_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(path + ".tmp", path)
-
-
-def progress_line(step, total, losses, sps, last_eval) -> str:
-    eta = (total - step) / max(sps, 1e-9)
-    ev = "" if last_eval is None else f" | eval@{last_eval['step']} " + (
-        f"{last_eval['score']:.1f}±{last_eval['score_se']:.1f}" if "score" in last_eval
-        else f"R {last_eval['return_mean']:.1f}")
-    ls = " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic") if k in losses)
-    return f"step {step:>7}/{total} | {ls} | {sps:6.1f} steps/s | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}{ev}"
-
-
-@dataclass
-class Run:
-    """What one training run carries: its data, agent and folder, and its evaluations so far."""
-    cfg: Config
-    source: object
-    ds: Dataset
-    s: dict
-    agent: QDC
-    gen: torch.Generator
-    run_dir: str
-    start: int = 0
-    best: dict | None = None
-    last_eval: dict | None = None
-    eval_seconds: float = 0.0
-
-    @property
-    def can_eval(self) -> bool:
-        return self.source.env_id is not None and self.cfg.eval_episodes > 0
-
-    def checkpoint(self, step: int):
-        ds, agent = self.ds, self.agent
-        save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), dict(
-            format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step, agent=agent.state_dict(),
-            state_mean=torch.as_tensor(ds.state_mean), state_std=torch.as_tensor(ds.state_std),
-            max_ep_len=agent.actor.max_ep_len, settings=dict(self.s, targets=list(self.s["targets"])),
-            source=source_record(self.source), best=self.best or {}, last_eval=self.last_eval or {},
-            rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())))
-
-    def evaluate(self, step: int) -> dict:
-        t0, cfg = time.time(), self.cfg
-        ev = evaluate(self.agent, self.source, self.s, (self.ds.state_mean, self.ds.state_std),
-                      cfg.eval_episodes, cfg.seed + 10_000 + step, cfg)
-        self.last_eval, self.eval_seconds = dict(ev, step=step), self.eval_seconds + time.time() - t0
-        key = "score" if "score" in ev else "return_mean"
-        if self.best is None or ev[key] > self.best[key]:
-            self.best = dict(self.last_eval)
-        return self.last_eval
-
-    def log(self, step: int, losses: dict, sps: float, ev: dict | None):
-        """A progress line and a log.csv row (with the evaluation made at this step, if any)."""
-        print(progress_line(step, self.cfg.steps, losses, sps, self.last_eval), flush=True)
-        with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writerow(dict(
-                losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
-                eval_return=(ev or {}).get("return_mean", "")))
-
-
-def setup_run(cfg: Config, resume: str = "") -> Run:
-    """Check everything, then load the data, build the agent and open the run folder (or resume one)."""
-    check_config(cfg)
-    device = pick_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    ckpt = load_checkpoint(ckpt_path_of(resume)) if resume else None
-    if ckpt is not None:
-        diff = sorted(k for k, v in ckpt["config"].items()
-                      if k not in RESUMABLE_FIELDS and getattr(cfg, k, None) != v)
-        if diff:
-            raise ValueError(f"the checkpoint in {resume} was trained with another config: "
-                             + ", ".join(f"{k}={ckpt['config'][k]!r} (given {getattr(cfg, k)!r})" for k in diff)
-                             + "; resume with the checkpoint's settings or start a new run")
-        if cfg.steps < ckpt["step"]:
-            raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten "
-                             "it (give a larger --steps to extend it)")
-    source = open_source(cfg)
-    if ckpt is not None and (ckpt["source"]["name"], ckpt["source"]["origin"]) != (source.name, source.origin):
-        raise ValueError(f"the checkpoint in {resume} was trained on {ckpt['source']['name']} "
-                         f"({ckpt['source']['origin']} data) but {source.name} now resolves to {source.origin} "
-                         "data; restore that data or start a new run")
-    ds, s, agent = build(cfg, source, device)
-    if cfg.eval_episodes > 0:
-        check_eval_env(source, ds)
-    print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories")
-    print(f"settings: eta={s['eta']} clip={s['grad_clip']} K={s['K']} lr_period={s['lr_period']} "
-          f"rtg_scale={s['rtg_scale']} targets={s['targets']} | device {device}")
-    gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    if ckpt is None:
-        run = Run(cfg, source, ds, s, agent, gen, new_run_dir(cfg))
-        write_csv(os.path.join(run.run_dir, "log.csv"), [])
-        return run
-    agent.load_state_dict(ckpt["agent"])
-    gen.set_state(ckpt["rng"]["sample"])
-    torch.set_rng_state(ckpt["rng"]["torch"])
-    run = Run(cfg, source, ds, s, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))),
-              ckpt["step"], ckpt["best"] or None, ckpt["last_eval"] or None)
-    log_path = os.path.join(run.run_dir, "log.csv")
-    rows = []
-    if os.path.exists(log_path):   # drop rows written after the checkpoint
-        with open(log_path) as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= run.start]
-    write_csv(log_path, rows)
-    return run
-
-
-def train(run: Run):
+def train(run) -> int | None:
     """The training loop. A checkpoint is saved before every evaluation (so a failing one loses
     nothing) and after it; Ctrl-C / SIGTERM finish the step, save and return its number."""
     cfg, stop = run.cfg, []
@@ -980,75 +715,20 @@ def train(run: Run):
     return None
 
 
-def finish(run: Run, train_seconds: float) -> dict:
-    """The final evaluation (if a resumed run still lacks it), summary.json and the closing line."""
-    cfg = run.cfg
-    if run.can_eval and (run.last_eval or {}).get("step") != cfg.steps:
-        run.log(cfg.steps, {}, 0.0, run.evaluate(cfg.steps))
-        run.checkpoint(cfg.steps)
-    final = run.last_eval if run.can_eval else {}
-    summary = dict(env=run.source.name, source=run.source.describe(), origin=run.source.origin, seed=cfg.seed,
-                   steps=cfg.steps, train_seconds=round(train_seconds, 1),
-                   steps_per_s=round((cfg.steps - run.start) / max(train_seconds, 1e-9), 2), final=final,
-                   best=run.best, settings=dict(run.s, targets=list(run.s["targets"])),
-                   config=dataclasses.asdict(cfg), run_dir=run.run_dir)
-    tmp = os.path.join(run.run_dir, "summary.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(tmp, os.path.join(run.run_dir, "summary.json"))
-    if final:
-        msg = (f"normalized score {final['score']:.1f} ± {final['score_se']:.1f} | return {final['return_mean']:.1f}"
-               if "score" in final else f"return {final['return_mean']:.1f}")
-        print(f"final ({final['episodes']} episodes): {msg} | data: {run.source.origin} | run: {run.run_dir}")
-    else:
-        print(f"finished {cfg.steps} steps without evaluation | data: {run.source.origin} | run: {run.run_dir}")
-    return summary
-
-
 def main(cfg: Config, resume: str = "") -> dict:
     """Train QDC on cfg.env (or cfg.dataset), evaluating as it goes; returns the summary.
 
     Writes RUN_DIR/log.csv, summary.json and checkpoint.pt. resume=RUN_DIR continues a
-    run from its checkpoint (same config but for RESUMABLE_FIELDS) with identical losses.
+    run from its checkpoint (same config but for run_io.RESUMABLE_FIELDS) with identical losses.
     """
-    run = setup_run(cfg, resume)
+    io = plumbing()
+    run = io.setup_run(cfg, resume)
     t0 = time.time()
     stopped = train(run)
     if stopped is not None:
         print(f"stopped at step {stopped}; continue with:  python qdc.py --resume {run.run_dir}")
         return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
-    return finish(run, time.time() - t0 - run.eval_seconds)
-
-
-def ckpt_path_of(path: str) -> str:
-    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
-
-
-def source_record(source) -> dict:
-    return {f.name: getattr(source, f.name) for f in dataclasses.fields(source)}
-
-
-def evaluate_checkpoint(path: str, episodes: int = 10, seed: int = 12345, device="auto") -> dict:
-    """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy."""
-    import data
-    ckpt = load_checkpoint(ckpt_path_of(path))
-    cfg = Config(**{k: v for k, v in ckpt["config"].items() if k in Config.__dataclass_fields__})
-    dev = pick_device(device)
-    s = dict(ckpt["settings"], targets=tuple(ckpt["settings"]["targets"]))
-    sd = ckpt["agent"]["actor"]
-    agent = QDC(cfg, s, sd["embed_state.weight"].shape[1], sd["embed_action.weight"].shape[1],
-                ckpt["max_ep_len"], dev)
-    try:
-        agent.load_state_dict({k: ckpt["agent"][k] for k in ("actor", "actor_target", "critic", "critic_target")})
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not fit the config stored with them ({e})") from None
-    source = data.Source(**ckpt["source"])
-    if source.env_id is None:
-        raise ValueError(f"{path}: its dataset {source.name} has no evaluation env")
-    stats = (ckpt["state_mean"].numpy(), ckpt["state_std"].numpy())
-    out = evaluate(agent, source, s, stats, episodes, seed, cfg)
-    print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, **out)))
-    return out
+    return io.finish(run, time.time() - t0 - run.eval_seconds)
 
 
 # ============================================================================
@@ -1078,16 +758,16 @@ def parse_args(argv=None):
 
 def cli(argv=None):
     given, extra = parse_args(argv)
+    io = plumbing()
     if extra["eval_only"]:
-        return evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10),
-                                   device=given.get("device", "auto"))
+        return io.evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10),
+                                      device=given.get("device", "auto"))
     if extra["bench"]:   # the benchmark lives beside the algorithm, in scripts/bench.py
-        sys.path.insert(0, os.path.join(ROOT, "scripts"))
         from bench import bench
         return bench(Config(**given))
     base = {}
     if extra["resume"]:  # start from the checkpoint's config; flags given on the command line override it
-        saved = load_checkpoint(ckpt_path_of(extra["resume"]))["config"]
+        saved = io.load_checkpoint(io.ckpt_path_of(extra["resume"]))["config"]
         base = {k: v for k, v in saved.items() if k in Config.__dataclass_fields__}
     cfg = Config(**(base | given))
     import data
@@ -1097,6 +777,7 @@ def cli(argv=None):
 
 
 if __name__ == "__main__":
+    sys.modules.setdefault("qdc", sys.modules[__name__])   # run_io's `import qdc` is this module
     try:
         result = cli()
     except (ValueError, FileNotFoundError, RuntimeError) as e:

@@ -18,6 +18,8 @@ import torch.nn as nn
 import data
 import qdc
 
+run_io = qdc.plumbing()   # scripts/run_io.py: option checks, run folders, checkpoints
+
 if "OMP_NUM_THREADS" not in os.environ:   # OMP_NUM_THREADS=1 when other work shares the cores
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -740,13 +742,14 @@ def test_loader_reads_a_hand_written_file(tmp_path):
         f["actions"] = np.array([[0.5], [0.5], [-0.5]])
         f["rewards"] = np.array([1.0, 2.0, 3.0])
         f["terminals"] = np.array([False, True, False])
-    arr = qdc.load_hdf5(str(p))
+    arr = data.load_d4rl(str(p))
     assert arr["observations"].dtype == np.float32 and arr["timeouts"].tolist() == [False] * 3
     assert qdc.Dataset(arr).rtg.tolist() == [3, 2, 3]
 
 
 @pytest.mark.parametrize("problem, message", [
-    ("missing_key", "lacks the D4RL key"), ("nan", "NaN"), ("lengths", "has 2 rows"), ("not_h5", "not a readable HDF5")])
+    ("missing_key", "missing key 'rewards'"), ("nan", "'observations' holds 1 NaN/inf value.*first at row 1"),
+    ("lengths", "key 'actions' has 2 rows, observations has 3"), ("not_h5", "not an HDF5 file")])
 def test_loader_rejects_bad_files_with_a_clear_message(tmp_path, problem, message):
     p = tmp_path / "bad.hdf5"
     arrays = tiny_arrays([1.0, 2.0, 3.0], ends=[2])
@@ -764,12 +767,12 @@ def test_loader_rejects_bad_files_with_a_clear_message(tmp_path, problem, messag
                     v = v[:2]
                 f[k] = v
     with pytest.raises(ValueError, match=message):
-        qdc.load_hdf5(str(p))
+        data.load_d4rl(str(p))
 
 
 def test_missing_file_and_unknown_env_name():
-    with pytest.raises(FileNotFoundError, match="does not exist"):
-        qdc.load_hdf5("/nonexistent/x.hdf5")
+    with pytest.raises(FileNotFoundError, match="no such file; check the path, or use --env NAME"):
+        data.load_d4rl("/nonexistent/x.hdf5")
     with pytest.raises(ValueError, match="hopper-medium"):
         data.canonical("hoper-medium")
 
@@ -816,7 +819,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
     assert float(rows[-1].split(",")[7]) == pytest.approx(out["final"]["score"])   # eval_score of step 30
     # --eval-only on the checkpoint, with the final evaluation's seed (seed + 10000 + step), replays it
-    again = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
+    again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
 
 
@@ -897,13 +900,13 @@ def test_an_official_d4rl_file_keeps_its_reference_scores_and_settings(tmp_path,
     official = str(tmp_path / "maze2d-umaze-dense-v1.hdf5")
     shutil.copy(tiny_maze, official)
     for eval_env in ("", "PointMaze_UMazeDense-v3", "none"):
-        src = qdc.open_source(qdc.Config(dataset=official, eval_env=eval_env))
+        src = run_io.open_source(qdc.Config(dataset=official, eval_env=eval_env))
         s = qdc.dataset_settings(qdc.Config(), src.name, 0.0)
         assert (src.name, src.origin, src.ref_min, s["eta"], s["grad_clip"]) == \
             ("maze2d-umaze-dense", "d4rl", 68.537689, 3.0, 5), eval_env
         assert src.env_id == (None if eval_env == "none" else "PointMaze_UMazeDense-v3")
     with pytest.raises(ValueError, match="drop --eval-env Hopper-v5"):
-        qdc.open_source(qdc.Config(dataset=official, eval_env="Hopper-v5"))
+        run_io.open_source(qdc.Config(dataset=official, eval_env="Hopper-v5"))
 
 
 def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, monkeypatch, capsys):
@@ -1006,7 +1009,7 @@ def test_checkpoint_from_another_program_is_refused(tmp_path):
     p = tmp_path / "x.pt"
     torch.save({"weights": torch.zeros(1)}, p)
     with pytest.raises(ValueError, match="not a qdc-checkpoint"):
-        qdc.load_checkpoint(str(p))
+        run_io.load_checkpoint(str(p))
 
 
 def test_walkthrough_cites_only_names_that_exist():

@@ -223,7 +223,8 @@ def validate_h5(path: str) -> dict:
     the problem and the fix. (NaN / inf checks are the reader's job.)
     """
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file")
+        raise FileNotFoundError(f"{path}: no such file; check the path, or use --env NAME to have data/ "
+                                "rebuild or fetch a named dataset")
     import h5py
 
     def bad(problem: str):
@@ -258,6 +259,27 @@ def validate_h5(path: str) -> dict:
         keys = sorted(k for k in f if isinstance(f[k], h5py.Dataset))
     return {"n": int(n), "obs_dim": int(obs_shape[1]) if len(obs_shape) > 1 else 1,
             "act_dim": int(act_shape[1]) if len(act_shape) > 1 else 1, "keys": keys}
+
+
+def load_d4rl(path: str) -> dict:
+    """Read a D4RL-layout file after validate_h5's checks: float32 observations [N, s], actions
+    [N, a] and rewards [N], bool terminals and timeouts (all False when the file has none).
+    NaN or inf in the float arrays is refused, naming the first bad row."""
+    import h5py
+    import numpy as np
+    validate_h5(path)
+    with h5py.File(path, "r") as f:
+        out = {k: f[k][()] for k in REQUIRED_KEYS + ("timeouts",) if k in f}
+    n = len(out["observations"])
+    out["timeouts"] = out.get("timeouts", np.zeros(n, bool)).astype(bool).reshape(n)
+    out["terminals"] = out["terminals"].astype(bool).reshape(n)
+    for k in ("observations", "actions", "rewards"):
+        out[k] = out[k].astype(np.float32).reshape(n, -1) if k != "rewards" else out[k].astype(np.float32).reshape(n)
+        bad = ~np.isfinite(out[k])
+        if bad.any():
+            raise ValueError(f"{path}: '{k}' holds {int(bad.sum())} NaN/inf value(s), first at row "
+                             f"{int(np.argwhere(bad)[0][0])}; {_fix_hint(path)}")
+    return out
 
 
 def _read_attrs(path: str) -> dict:
@@ -524,4 +546,4 @@ def from_path(path: str, env_id: str | None = None) -> Source:
 
 
 __all__ = ["NAMES", "TABLE", "DatasetInfo", "Source", "canonical", "info", "resolve", "from_path",
-           "validate_h5", "minari_root", "d4rl_download_dir", "DATA_DIR", "D4RL_BASE_URL"]
+           "validate_h5", "load_d4rl", "minari_root", "d4rl_download_dir", "DATA_DIR", "D4RL_BASE_URL"]

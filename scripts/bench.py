@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from qdc import QDC, Config, Dataset, evaluate, pick_device  # noqa: E402
+from qdc import QDC, Config, Dataset, evaluate  # noqa: E402
+from run_io import pick_device  # noqa: E402
 
 QT_SECONDS_PER_STEP = 3.5   # QT's official code, batch 256, K 20, embed 256, 4 layers, this 2-core machine
 QT_EVAL_STEPS_PER_S = 7.0   # QT's official evaluation, one episode, 50 candidates (shared notes)
