@@ -11,17 +11,19 @@ Map from the paper to this file, in order:
   §2.1 Eq. (1)      returns_to_go, Dataset (K-step windows)
   §3.2 Eq. (3)-(4)  ConvFormer.embed            token order R̂_t, s_t, a_t
   §3.2 Eq. (5)      CausalConvMixer             per-type causal depthwise conv
+                    CausalSelfAttention         QT's mixer instead (--mixer attention: QT's method)
   §3.2 Eq. (6)      Block                        LN → mixer → +, LN → MLP → +
   §3.1 Eq. (2)      bc_loss                      masked action MSE (L_DC)
   §3.3              TwinQ, polyak_update, ema_update
-  §3.3 Eq. (7)-(8)  nstep_targets, critic_loss
+  §3.3 Eq. (7)-(8)  nstep_targets, critic_loss, QDC.critic_targets (terminals: Q(s_t, a_t) = r_t)
   §3.3 Eq. (9)-(10) q_alpha, actor_loss
   §3.3 (inference)  candidate_rtgs, select_actions   batched candidate-RTG scoring
-  §3.3 (training)   QDC.train_step               critics, actor, targets: one step
-  §4-5              evaluate, normalized score, train / main (benchmark: scripts/bench.py)
+  §3.3 (training)   QDC.train_step               critic_update, actor_update, update_targets
+  §4-5              evaluate, build, train, main    (plumbing: scripts/run_io.py; speed: scripts/bench.py)
 
 Run:   python qdc.py --env maze2d-umaze --steps 1000
        python qdc.py --env hopper-medium --steps 100000 --eval-every 5000
+       python qdc.py --env maze2d-umaze --mixer attention   # QT: the same framework, attention
        python qdc.py --eval-only runs/<run>/checkpoint.pt
        python qdc.py --bench                 # speed table + one JSON line
 Test:  pytest -q

@@ -136,6 +136,35 @@ def test_eq4_token_order_rtg_state_action():
         assert torch.allclose(x[0, p], torch.tensor(expected), atol=1e-4), p
 
 
+def test_eq4_timestep_embedding_is_added_to_all_three_tokens():
+    """With the R̂, s and a embeddings zeroed, every token of step t is LN(time[t]); time[1] =
+    (c, 0, 0) gives (1.414, -0.707, -0.707) at all three tokens of step 1, and time[0] = 0 gives
+    0 at the tokens of step 0."""
+    m = qdc.ConvFormer(state_dim=1, act_dim=1, max_ep_len=10, d=3, n_layers=1, window=2, dropout=0.0)
+    with torch.no_grad():
+        for lin in (m.embed_rtg, m.embed_state, m.embed_action):
+            lin.weight.zero_(), lin.bias.zero_()
+        m.embed_time.weight.zero_()
+        m.embed_time.weight[1, 0] = 5.0
+    x = m.embed(torch.ones(1, 2), torch.ones(1, 2, 1), torch.ones(1, 2, 1), torch.tensor([[0, 1]]))
+    big = 2 / math.sqrt(2)
+    assert torch.allclose(x[0, 3:], torch.tensor([big, -big / 2, -big / 2]).expand(3, 3), atol=1e-4)
+    assert torch.allclose(x[0, :3], torch.zeros(3, 3))
+
+
+def test_final_layernorm_makes_the_action_ignore_the_stream_scale():
+    """One block whose mixer and FFN add nothing: the stream reaching the head is the embedding
+    LN's output. Scaling that LN's weight and bias by 10 scales the stream by 10, and ln_f
+    undoes it: the actions do not move."""
+    m, w = small_actor(n_layers=1), random_window()
+    with torch.no_grad():
+        blk = m.blocks[0]
+        blk.mixer.weight.zero_(), blk.mixer.bias.zero_(), blk.mlp[2].weight.zero_(), blk.mlp[2].bias.zero_()
+        base = m(**w)
+        m.embed_ln.weight.mul_(10), m.embed_ln.bias.mul_(10)
+        assert torch.allclose(m(**w), base, atol=1e-5)
+
+
 def test_eq4_timestep_above_max_ep_len_is_clamped():
     """max_ep_len = 10: timesteps 9, 10 and 500 all use the last embedding row (9); 3 uses row 3."""
     m = small_actor(max_ep_len=10)
@@ -319,6 +348,19 @@ def test_eq8_bootstrap_is_the_min_of_the_target_critics_or_r_at_a_terminal():
         assert agent.critic_targets(b).tolist() == [[3.375, 4.75, 5.5, 3.0], [4, 6, 8, 8]]
 
 
+def test_eq8_bootstrap_is_the_target_critics_at_s_t_and_the_target_policys_action():
+    """Eq. (8)'s bootstrap is min_i Q'_i(s_t, â_t) with â_t = π_θ'(τ_t)_t for the whole window:
+    with γ = 1 and zero rewards every target equals it. The cropped π_θ' call must give the
+    same â_t as the full window, and Q' must be read at s_t (not s_{t-1})."""
+    b = window_batch([[0.0] * 8] * 3, [False] * 3)
+    b["mask"][0, :5] = 0
+    agent = make_agent(1.0, gamma=1.0)
+    with torch.no_grad():
+        a_hat = agent.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])[:, -1]
+        want = agent.critic_target(b["states"][:, -1], a_hat).min(0).values
+    assert torch.allclose(agent.critic_targets(b), want[:, None].expand(3, 8), atol=1e-5)
+
+
 def test_eq7_critic_loss_skips_last_step_and_padding():
     """K = 3, mask (0, 1, 1): only m = 1 is trained (m = 0 is padding, m = 2 = t is excluded).
     Q1 = (9, 2, 9), Q2 = (9, 5, 9), Q̂ = (0, 3, 6): (2-3)² + (5-3)² = 1 + 4 = 5, over 1 position.
@@ -427,6 +469,25 @@ def test_eta_zero_is_pure_behaviour_cloning():
         p1 = torch.cat([p.flatten() for p in a1.actor.parameters()])
         p2 = torch.cat([p.flatten() for p in a2.actor.parameters()])
         assert torch.equal(p1, p2) == same
+        assert not torch.equal(p1, params(make_agent(eta, critic_seed=1).actor))   # L_DC moved it
+    # --eta 0 is kept as 0, not replaced by the table's η (5 for maze2d-umaze); -1 means the table
+    assert qdc.dataset_settings(qdc.Config(eta=0.0), "maze2d-umaze", 0.0)["eta"] == 0.0
+    assert qdc.dataset_settings(qdc.Config(eta=-1.0), "maze2d-umaze", 0.0)["eta"] == 5.0
+
+
+def test_gradient_norm_clipping_applies_to_actor_and_critic():
+    """Adam's first step moves each parameter by about lr·g/(|g| + 1e-8) = ±lr when |g| ≫ 1e-8.
+    Clipping the gradient norm to 1e-12 makes every |g| ≪ 1e-8, so nothing moves by more than
+    1e-3·lr; with clipping off (0) the largest move is lr."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    for clip, small in ((1e-12, True), (0.0, False)):
+        agent = make_agent(1.0, lr=1e-3, critic_lr=1e-3)
+        agent.s["grad_clip"] = clip
+        before = {k: params(getattr(agent, k)) for k in ("actor", "critic")}
+        agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
+        for k in ("actor", "critic"):
+            move = (params(getattr(agent, k)) - before[k]).abs().max().item()
+            assert (move < 1e-6) if small else math.isclose(move, 1e-3, rel_tol=1e-2), (clip, k, move)
 
 
 def test_target_policy_is_a_copy_then_an_ema():
@@ -458,14 +519,15 @@ def zero_(module):
 
 
 def test_train_step_moves_the_targets_by_polyak_and_ema():
-    """τ = 0.25, EMA decay 0.5 from step 1 on. From all-zero targets, one train_step leaves
-    φ' = (1-τ)·0 + τ·φ = 0.25·φ and θ' = 0.5·0 + (1-0.5)·θ = 0.5·θ, with φ, θ after the step."""
+    """τ = 0.25, EMA decay 0.75 from step 1 on. From all-zero targets, one train_step leaves
+    φ' = (1-τ)·0 + τ·φ = 0.25·φ and θ' = 0.75·0 + (1-0.75)·θ = 0.25·θ, with φ, θ after the step
+    (1-τ or 1-decay in their place would give 0.75·φ, 0.75·θ)."""
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
-    agent = make_agent(1.0, tau=0.25, ema_decay=0.5, ema_start=1, ema_every=1)
+    agent = make_agent(1.0, tau=0.25, ema_decay=0.75, ema_start=1, ema_every=1)
     zero_(agent.critic_target), zero_(agent.actor_target)
     agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
     assert torch.allclose(params(agent.critic_target), 0.25 * params(agent.critic), atol=1e-7)
-    assert torch.allclose(params(agent.actor_target), 0.5 * params(agent.actor), atol=1e-7)
+    assert torch.allclose(params(agent.actor_target), 0.25 * params(agent.actor), atol=1e-7)
 
 
 def test_critic_update_bootstraps_from_the_target_policy_and_the_data_actions():
@@ -504,6 +566,11 @@ def test_actor_q_term_uses_the_online_q1_and_alpha_over_the_data():
     l_dc, l_q, alpha = agent.actor_update(b, q)
     assert (alpha.item(), l_q.item()) == (1.5, -3.0)
     assert l_dc.item() > 0
+    # α averages over real steps only: mask (0, 1, 1, 1), Q1 at the data = (100, 1, -2, 3) →
+    # mean|Q1| = (1 + 2 + 3)/3 = 2 → α = 1.5 (the padded 100 would make it 3 / 26.5)
+    b["mask"][0, 0] = 0
+    q = torch.tensor([[[100.0, 1, -2, 3]], [[0.0, 0, 0, 0]]])
+    assert agent.actor_update(b, q)[2].item() == 1.5
 
 
 def test_actor_update_changes_only_the_actor():
@@ -685,7 +752,7 @@ class CountingEnv:
 
 
 class RecordingActor(nn.Module):
-    """Stub π_θ' that records what it is fed and proposes action 0."""
+    """Stub π_θ' that records what it is fed and proposes action 0.25."""
     state_dim, act_dim, context_needed = 1, 1, 2
 
     def __init__(self):
@@ -693,8 +760,8 @@ class RecordingActor(nn.Module):
         self.seen = []
 
     def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
-        self.seen.append((rtg.clone(), states.clone(), timesteps.clone()))
-        return torch.zeros(rtg.shape[0], 1)
+        self.seen.append((rtg.clone(), states.clone(), timesteps.clone(), actions.clone()))
+        return torch.full((rtg.shape[0], 1), 0.25)
 
 
 def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
@@ -711,23 +778,39 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     out = qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
     assert out["return_mean"] == 1 + 3 + 5
     seen = agent.actor_target.seen
-    assert [round(r[0, -1].item(), 5) for r, _, _ in seen] == [2.0, 1.8, 1.2]     # row 0 = the target
-    assert [st[0, -1, 0].item() for _, st, _ in seen] == [1.0, 1.5, 2.0]
-    assert [t[0, -1].item() for _, _, t in seen] == [0, 1, 2]
+    assert [round(r[0, -1].item(), 5) for r, *_ in seen] == [2.0, 1.8, 1.2]     # row 0 = the target
+    assert [st[0, -1, 0].item() for _, st, *_ in seen] == [1.0, 1.5, 2.0]
+    assert [t[0, -1].item() for _, _, t, _ in seen] == [0, 1, 2]
     assert seen[2][0][0].tolist() == pytest.approx([1.8, 1.2]) and seen[2][1][0, :, 0].tolist() == [1.5, 2.0]
+    # the action taken (0.25) is in the history; the slot of the action still to choose is 0
+    assert seen[2][3][0, :, 0].tolist() == [0.25, 0.0]
+
+
+def test_critic_candidate_is_q_minus_the_reward_just_received():
+    """Q1' ≡ 7, Q2' ≡ 9: the critic's row (the last candidate) gets the current R̂
+    (min Q'(s_{t-1}, a_{t-1}) - r_{t-1}) / scale = (7 - 1)/5 = 1.2 at step 1 and (7 - 3)/5 = 0.8 at step 2."""
+    import types
+    source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
+    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=True)
+    s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
+    agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+    agent.actor_target = RecordingActor()
+    constant_critic(agent.critic_target, 7.0, 9.0)
+    qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+    assert [round(r[-1, -1].item(), 5) for r, *_ in agent.actor_target.seen[1:]] == [1.2, 0.8]
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():
-    """Episodes seeded 0 and 1 return 0 and 2. With REF_MIN 0 and REF_MAX 4 the normalized
-    scores 100·(R - 0)/(4 - 0) are 0 and 50: mean 25, standard error std/√n = 35.36/√2 = 25."""
+    """Episodes seeded 0 and 1 return 0 and 2. With REF_MIN -2 and REF_MAX 4 the normalized
+    scores 100·(R + 2)/(4 + 2) are 33.33 and 66.67: mean 50, standard error std/√n = 23.57/√2 = 16.67."""
     import types
-    source = types.SimpleNamespace(make_env=SeedRewardEnv, ref_min=0.0, ref_max=4.0)
+    source = types.SimpleNamespace(make_env=SeedRewardEnv, ref_min=-2.0, ref_max=4.0)
     cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=4)
     s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,))
     agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
     out = qdc.evaluate(agent, source, s, (np.zeros(1), np.ones(1)), episodes=2, seed=0, cfg=cfg)
     assert out["return_mean"] == 1.0 and out["length_mean"] == 2
-    assert math.isclose(out["score"], 25.0) and math.isclose(out["score_se"], 25.0)
+    assert math.isclose(out["score"], 50.0) and math.isclose(out["score_se"], 100 / 6, rel_tol=1e-9)
 
 
 # --------------------------------------------------------------------------

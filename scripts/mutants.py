@@ -1,0 +1,557 @@
+"""Mutation check of QDC's test suite: does test_qdc.py notice plausible bugs in qdc.py?
+
+MUTANTS below lists one-line bugs, each a small record: a name, the exact text
+to find in qdc.py (`old`, which must occur there exactly once), its replacement
+(`new`) and a note on the bug it models. For each mutant the script builds a
+temporary copy of the repository with that one edit applied to qdc.py and runs
+
+    python -m pytest -x -q -p no:cacheprovider test_qdc.py
+
+in it. A failing (or timed-out) suite KILLS the mutant; a passing one lets it
+SURVIVE. A surviving mutant is a missing test, unless its note explains why the
+mutant is equivalent (behaves exactly like the original code).
+
+A mutant whose `old` text occurs zero or several times in qdc.py, or whose
+mutated file no longer compiles, is STALE: the code changed under the list and
+the entry needs updating. Stale mutants are counted separately and make the
+script exit 1; survivors are reported but do not change the exit status.
+
+Run (from the repository root):
+
+    python scripts/mutants.py -j 2              # all mutants, two pytest processes at a time
+    python scripts/mutants.py --list            # each mutant, whether it applies, its note
+    python scripts/mutants.py --only target_max_q,select_argmin
+    python scripts/mutants.py --timeout 300     # seconds per mutant (default 600)
+
+Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it;
+a conftest.py written into each temporary copy re-applies that thread count after
+test_qdc.py is imported (the module itself asks torch for up to 2 threads).
+The unmutated copy runs first, as a baseline: if it fails, nothing else runs.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import NamedTuple
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TARGET = "qdc.py"
+COPIED = ("test_qdc.py", "walkthrough.md")      # small files the tests read: copied into every work dir
+SNAPSHOT_DIRS = ("data", "scripts")             # packages/folders: one snapshot, symlinked from every work dir
+PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "test_qdc.py"]
+CONFTEST = '''\
+import os
+
+
+def pytest_collection_finish(session):
+    # test_qdc.py calls torch.set_num_threads(2) at import; keep the thread count the caller asked for.
+    import torch
+    torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "1") or 1)))
+'''
+
+
+class Mutant(NamedTuple):
+    name: str
+    old: str
+    new: str
+    note: str
+    file: str = TARGET      # qdc.py, or the run plumbing in scripts/run_io.py
+
+
+M = Mutant
+MUTANTS = [
+    # ---- §2.1 Eq. (1): returns-to-go, trajectory split -------------------------------------
+    M("rtg_suffix_off_by_one", "rtg = suffix[:n] - suffix[ends[traj_of]]",
+      "rtg = suffix[1:n + 1] - suffix[ends[traj_of]]",
+      "Eq. (1) suffix sum starts one row late: the dataset's R̂_t leaves out r_t"),
+    M("rtg_end_off_by_one", "suffix[:n] - suffix[ends[traj_of]]", "suffix[:n] - suffix[ends[traj_of] - 1]",
+      "Eq. (1) suffix sum stops one row early: R̂_t leaves out the trajectory's last reward"),
+    M("returns_to_go_off_by_one", "return np.cumsum(r[::-1])[::-1].copy()",
+      "return (np.cumsum(r[::-1])[::-1] - r).copy()",
+      "returns_to_go sums t' > t instead of t' >= t"),
+    M("split_ignores_timeouts",
+      'np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))',
+      'np.flatnonzero(arrays["terminals"].astype(bool))',
+      "trajectories split at terminals only: a timeout joins two episodes into one"),
+    M("state_std_no_eps", "(obs.std(0) + 1e-6)", "obs.std(0)",
+      "state std without QT's +1e-6; may be equivalent: it differs only where a state dimension is "
+      "constant in the data (0/0 gives NaN states, and NumPy only warns)"),
+    M("train_states_unnormalized", "self.states = t((obs - self.state_mean) / self.state_std)",
+      "self.states = t(obs)",
+      "training windows hold raw states while evaluation feeds normalized ones"),
+    M("timeouts_as_terminals", 'self.terminal = t(arrays["terminals"], torch.bool)',
+      'self.terminal = t(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool), torch.bool)',
+      "a timeout is treated as a terminal: the critic stops bootstrapping at time-limit ends"),
+    # ---- §3.2 Eq. (3): K-step windows -------------------------------------------------------
+    M("sample_skips_last_row", "torch.randint(0, self.n, (batch_size,)", "torch.randint(0, self.n - 1, (batch_size,)",
+      "the last transition of the data is never drawn (wrong upper bound of randint)"),
+    M("window_crosses_traj_end", "torch.minimum(i + K, self.end_of[i])", "torch.minimum(i + K, torch.full_like(i, self.n))",
+      "windows are cut at the end of the data (end_of -> n), so they run into the next trajectory"),
+    M("window_ends_one_early", "idx = last[:, None] - (K - 1) + torch.arange(K, device=dev)",
+      "idx = last[:, None] - K + torch.arange(K, device=dev)",
+      "window indices shifted by one: position K-1 holds step t-1, not t"),
+    M("mask_drops_first_step", "mask = idx >= i[:, None]", "mask = idx > i[:, None]",
+      "the window's first real step is masked as padding"),
+    M("pad_states_nonzero", "states=self.states[idx] * m[..., None]", "states=self.states[idx]",
+      "padded states left as copies of s_t instead of zeros (the model and losses mask padding, so only "
+      "sample()'s output and the logged q_mean can show it)"),
+    M("pad_actions_nonzero", "actions=self.actions[idx] * m[..., None]", "actions=self.actions[idx]",
+      "padded actions left non-zero"),
+    M("pad_rewards_nonzero", "rewards=self.rewards[idx] * m", "rewards=self.rewards[idx]",
+      "padded rewards left non-zero; they reach only the targets of padded (masked) positions, since "
+      "Q̂_m sums r_j for j >= m, so only a test of sample()'s output sees it"),
+    M("pad_rtg_nonzero", "rtg=self.rtg[idx] * m", "rtg=self.rtg[idx]",
+      "padded returns-to-go left non-zero"),
+    M("pad_timesteps_nonzero", "timesteps=self.timesteps[idx] * mask", "timesteps=self.timesteps[idx]",
+      "padded timesteps left at t instead of 0"),
+    M("terminal_of_first_row", "terminal=self.terminal[last]", "terminal=self.terminal[i]",
+      "the window's terminal flag read at its first row instead of its last step t"),
+    # ---- §3.2 Eq. (4)-(6): the ConvFormer -----------------------------------------------
+    M("token_order_swapped",
+      "torch.stack([self.embed_rtg(rtg[..., None]) + time, self.embed_state(states) + time,",
+      "torch.stack([self.embed_state(states) + time, self.embed_rtg(rtg[..., None]) + time,",
+      "token order (s, R̂, a) instead of Eq. (3)'s (R̂, s, a)"),
+    M("state_token_no_time", "self.embed_state(states) + time", "self.embed_state(states)",
+      "the timestep embedding is not added to the state token"),
+    M("no_timestep_clamp", "self.embed_time(timesteps.clamp(max=self.max_ep_len - 1))", "self.embed_time(timesteps)",
+      "timestep clamp removed: an episode longer than max_ep_len indexes past the embedding table"),
+    M("no_embed_ln", "return self.embed_ln(tokens.reshape(B, 3 * K, -1))", "return tokens.reshape(B, 3 * K, -1)",
+      "the embedding LayerNorm is dropped"),
+    M("mixer_pad_wrong_side", "F.pad(x, (0, 0, L - 1, 0))", "F.pad(x, (0, 0, 0, L - 1))",
+      "the conv mixer pads after the sequence: it reads future tokens (not causal)"),
+    M("mixer_types_shifted", "+ first_type) % 3", "+ first_type + 1) % 3",
+      "token types shifted by one: R̂ tokens get the state filter, and so on"),
+    M("mixer_no_bias", "y = self.bias[types] + xp[:, :T] * w[..., 0]", "y = xp[:, :T] * w[..., 0]",
+      "the conv mixer's per-type bias is dropped"),
+    M("block_no_ln1", "self.mixer(self.ln1(x), token_mask, first_type)", "self.mixer(x, token_mask, first_type)",
+      "a Block's first LayerNorm (before the mixer) is dropped"),
+    M("block_no_ln2", "return x + self.mlp(self.ln2(x))", "return x + self.mlp(x)",
+      "a Block's second LayerNorm (before the FFN) is dropped"),
+    M("block_no_token_mask", "x = x * token_mask", "x = x",
+      "padded tokens are not zeroed before mixing: left padding leaks into real steps"),
+    M("block_no_mixer_residual", "x = x + self.mixer(", "x = self.mixer(",
+      "the mixer's residual connection is dropped"),
+    M("mixer_bias_detached", "y = self.bias[types] + xp[:, :T]", "y = self.bias[types].detach() + xp[:, :T]",
+      "the conv mixer's biases get no gradient (a bug of a hand-written backward, now autograd's)"),
+    M("mixer_skips_middle_taps", "for l in range(1, L):", "for l in range(L - 1, L):",
+      "the conv mixer sums only its oldest and newest taps"),
+    M("attention_sees_padding", "seen = causal & (token_mask[:, None, :, 0].bool() | eye)", "seen = causal",
+      "attention's mask ignores padding: padded keys leak into real steps"),
+    M("attention_not_causal", "seen = causal & (", "seen = torch.ones_like(causal) & (",
+      "attention sees future tokens"),
+    M("attention_no_scale", "y = F.scaled_dot_product_attention(q, k, v, seen[:, None],",
+      "y = F.scaled_dot_product_attention(q, k, v, seen[:, None], scale=1.0,",
+      "attention scores are not divided by √(d/heads)"),
+    M("attention_ffn_gelu", "nn.GELU() if conv else nn.ReLU()", "nn.GELU()",
+      "the attention blocks use GELU, not QT's ReLU (a departure from QT, not a crash)"),
+    M("context_not_capped_at_K", "self.context_needed = min(K, math.ceil(", "self.context_needed = max(K, math.ceil(",
+      "inference feeds more history than the K-step windows training saw"),
+    M("no_final_ln", "self.ln_f = nn.LayerNorm(d)", "self.ln_f = nn.Identity()",
+      "the final LayerNorm before the action head is dropped (in both forward paths)"),
+    M("no_tanh_head", "torch.tanh(self.head(self.ln_f(x)))", "self.head(self.ln_f(x))",
+      "the tanh on the action head is dropped (full-window path)"),
+    M("receptive_field_short", "self.receptive_field = n_layers * (window - 1) + 1",
+      "self.receptive_field = n_layers * (window - 1)",
+      "the receptive field counts one token too few, so the crop may cut a token the action needs"),
+    M("crop_ceil_rf_over_3", "math.ceil((self.receptive_field + 1) / 3)", "math.ceil(self.receptive_field / 3)",
+      "receptive-field crop one token short: ceil(rf/3) steps give 3k-1 < rf tokens when rf = 0 mod 3 "
+      "(e.g. N=1, L=6 or N=3, L=3); the same number of steps otherwise"),
+    M("head_reads_rtg_tokens", "keep=slice(1, None, 3) if i == N - 1", "keep=slice(0, None, 3) if i == N - 1",
+      "the full forward feeds the head the R̂ tokens instead of the state tokens"),
+    M("last_only_first_type", "first_type=(2 - x.shape[1]) % 3", "first_type=(1 - x.shape[1]) % 3",
+      "last_only path: the cropped sequence's first token type is off by one"),
+    M("last_only_keep_short", "keep = min(x.shape[1], (N - 1 - i) * (L - 1) + 1)",
+      "keep = min(x.shape[1], (N - 1 - i) * (L - 1))",
+      "last_only path keeps one token too few for the later blocks"),
+    M("last_only_reads_a_t", "x, token_mask = x[:, :-1], token_mask[:, :-1]", "x, token_mask = x, token_mask",
+      "last_only path ends at a_t, so the head reads the a_t token instead of s_t"),
+    # ---- §3.1 Eq. (2): L_DC -------------------------------------------------------------------
+    M("bc_no_mask", "(se * mask).sum()", "se.sum()",
+      "bc_loss forgets the mask: padded steps count in the behaviour-cloning loss"),
+    M("bc_sum_over_dims", "se = ((pred - target) ** 2).mean(-1)", "se = ((pred - target) ** 2).sum(-1)",
+      "bc_loss sums over action dimensions instead of averaging (η values assume the mean)"),
+    # ---- §3.3: twin critics, targets ---------------------------------------------------------
+    M("critic_mish_on_output", "if i < len(self.weights) - 1:", "if i < len(self.weights):",
+      "TwinQ applies Mish to its output layer too"),
+    M("polyak_formula_flipped", "list(online.parameters()), tau)", "list(online.parameters()), 1.0 - tau)",
+      "polyak_update moves the target by 1-τ instead of τ"),
+    M("ema_formula_flipped", "polyak_update(target, online, 1.0 - decay)", "polyak_update(target, online, decay)",
+      "ema_update moves the target by decay instead of 1-decay"),
+    M("polyak_call_one_minus_tau", "polyak_update(self.critic_target, self.critic, self.cfg.tau)",
+      "polyak_update(self.critic_target, self.critic, 1.0 - self.cfg.tau)",
+      "train step passes 1-τ to the Polyak update: target critics jump almost onto the online ones"),
+    M("ema_call_one_minus_decay", "ema_update(self.actor_target, self.actor, self.cfg.ema_decay)",
+      "ema_update(self.actor_target, self.actor, 1.0 - self.cfg.ema_decay)",
+      "train step passes 1-decay to the EMA update: π_θ' jumps almost onto the actor"),
+    M("ema_start_off_by_one", "if self.step_count < self.cfg.ema_start:", "if self.step_count <= self.cfg.ema_start:",
+      "π_θ' is still copied at step ema_start"),
+    M("no_copy_before_ema_start", "polyak_update(self.actor_target, self.actor, 1.0)", "pass",
+      "π_θ' is not copied before ema_start (stays at its initial weights)"),
+    M("ema_every_inverted", "% self.cfg.ema_every == 0", "% self.cfg.ema_every != 0",
+      "the EMA runs on every step except each ema_every-th"),
+    M("step_count_not_incremented", "self.step_count += 1", "pass",
+      "step_count never advances: π_θ' is a copy forever, EMA never starts"),
+    M("target_policy_dropout", "copy.deepcopy(self.actor).requires_grad_(False).eval()",
+      "copy.deepcopy(self.actor).requires_grad_(False)",
+      "π_θ' left in train mode: dropout in the targets and at evaluation"),
+    # ---- §3.3 Eq. (7)-(8): n-step targets, critic loss -----------------------------------------
+    M("nstep_gamma_exponent", "gamma ** (K - 1 - m)", "gamma ** (K - 2 - m)",
+      "the bootstrap's discount γ^(t-m) off by one"),
+    M("nstep_skips_r_m", "G = torch.where(power >= 0,", "G = torch.where(power > 0,",
+      "n-step sum starts at r_{m+1}: each target leaves out its own reward r_m"),
+    M("a_hat_online_actor", "a_hat = self.actor_target(", "a_hat = self.actor(",
+      "â_t for the bootstrap taken from the online actor instead of the target policy π_θ'"),
+    M("a_hat_context_one_step", "k = -self.actor.context_needed", "k = -1",
+      "π_θ' sees only step t when proposing â_t (its context is dropped)"),
+    M("target_max_q", "a_hat.float()).min(0)", "a_hat.float()).max(0)",
+      "bootstrap with max over the target critics instead of min (clipped double Q lost)"),
+    M("bootstrap_wrong_state", 'self.critic_target(b["states"][:, -1], a_hat', 'self.critic_target(b["states"][:, -2], a_hat',
+      "the bootstrap evaluates â_t at s_{t-1} instead of s_t"),
+    M("bootstrap_through_terminal", 'v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)', "v_t = q_next",
+      "the critic bootstraps past a terminal step instead of using Q(s_t, a_t) = r_t"),
+    M("critic_on_policy_actions", 'self.critic_fwd(b["states"], b["actions"])',
+      'self.critic_fwd(b["states"], self.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"]))',
+      "the critic is trained at the policy's actions instead of the data's"),
+    M("critic_loss_always_last", "torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)",
+      "torch.cat([mask[:, :-1], torch.ones_like(mask[:, -1:])], 1)",
+      "the last window position is always in the critic loss (regressed on its own bootstrap), "
+      "not only at terminals"),
+    M("critic_loss_never_last", "torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)",
+      "torch.cat([mask[:, :-1], torch.zeros_like(mask[:, -1:])], 1)",
+      "a terminal step t is never trained (its reward r_t is never learned)"),
+    M("critic_loss_mask_shifted", "torch.cat([mask[:, :-1], terminal", "torch.cat([mask[:, 1:], terminal",
+      "the critic loss mask is shifted by one: the last padded position is trained"),
+    # ---- §3.3 Eq. (9)-(10): α and the actor loss ---------------------------------------------
+    M("alpha_eta_times_mean", "return eta / mean.clamp(min=1e-6)", "return eta * mean.clamp(min=1e-6)",
+      "α = η·mean|Q| instead of η / mean|Q|"),
+    M("alpha_mask_ignored", "(a * mask).sum() / mask.sum()", "a.sum() / mask.sum()",
+      "q_alpha's masked mean sums padded entries too"),
+    M("alpha_no_mask_in_step", 'alpha = q_alpha(self.s["eta"], q[0], b["mask"])', 'alpha = q_alpha(self.s["eta"], q[0])',
+      "the training step computes α without the mask: padded positions count in mean|Q|"),
+    M("alpha_with_gradient", "a = q.detach().abs()", "a = q.abs()",
+      "α is not detached: gradient flows through the normalization"),
+    M("actor_q_target_critic", 'q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()',
+      'q_pi = self.critic_target(b["states"], pred, heads=1)[0].float()',
+      "the actor's Q term uses the target critic Q_φ1' instead of the online critic"),
+    M("actor_q_from_q2", "pred, heads=1)[0].float()", "pred)[1].float()",
+      "the actor's Q term uses Q_φ2 instead of Q_φ1"),
+    M("twinq_heads_share_q1", "x = torch.baddbmm(b[:heads], x, w[:heads])",
+      "x = torch.baddbmm(b[:1].expand(heads, -1, -1), x, w[:1].expand(heads, -1, -1))",
+      "both critic heads use Q1's weights"),
+    M("actor_q_sign", "l_q = -alpha *", "l_q = alpha *",
+      "the actor minimizes Q instead of maximizing it"),
+    M("actor_q_no_mask", "(q_pi * mask).sum()", "q_pi.sum()",
+      "the actor's Q term sums padded steps too"),
+    M("bc_term_detached", "actor_loss(pred.float(), b, q_pi, alpha)", "actor_loss(pred.float().detach(), b, q_pi, alpha)",
+      "the behaviour-cloning term carries no gradient: the actor learns from Q alone"),
+    # ---- optimization -------------------------------------------------------------------------
+    M("no_zero_grad", "opt.zero_grad(set_to_none=True)", "pass",
+      "zero_grad missing: gradients accumulate over steps (actor and critic)"),
+    M("no_grad_clip", 'nn.utils.clip_grad_norm_(module.parameters(), self.s["grad_clip"])', "pass",
+      "gradient-norm clipping never applied (actor and critic)"),
+    M("actor_sched_not_stepped", "self.actor_sched.step()", "pass",
+      "the actor's LR schedule is never stepped"),
+    M("critic_sched_not_stepped", "self.critic_sched.step()", "pass",
+      "the critic's LR schedule is never stepped"),
+    M("lr_period_from_steps", 'T = s.get("lr_period", T_QT)', "T = max(1, cfg.steps)",
+      "cosine period taken from --steps instead of the per-dataset table (extending a run changes its LR)"),
+    M("eta_zero_means_table", "eta=cfg.eta if cfg.eta >= 0 else eta", "eta=cfg.eta if cfg.eta > 0 else eta",
+      "--eta 0 (pure behaviour cloning) is replaced by the table's η"),
+    # ---- §3.3 inference ---------------------------------------------------------------------
+    M("select_argmin", "best = q.argmax(1)", "best = q.argmin(1)",
+      "inference keeps the candidate the critic values least"),
+    M("select_max_q", "pred.float()).min(0)", "pred.float()).max(0)",
+      "inference scores candidates with max(Q1', Q2') instead of min"),
+    M("select_first_candidate", "[torch.arange(E), best]", "[torch.arange(E), 0]",
+      "inference returns candidate 0's action whatever the scores"),
+    M("select_scores_oldest_state", "rep(s[:, -1]).float()", "rep(s[:, 0]).float()",
+      "candidates scored at the oldest state of the context instead of s_t"),
+    M("select_crop_one_short", "k = min(k, actor.context_needed)", "k = min(k, actor.context_needed - 1)",
+      "inference crops the history one step shorter than the receptive field"),
+    M("candidate_noise_whole_history", "cand[:, T:, -1] += noise", "cand[:, T:] += noise[..., None]",
+      "noise added to the noisy candidates' whole R̂ history, not only the current R̂"),
+    M("candidate_critic_row_added", "cand[:, -1, -1] = q_estimate", "cand[:, -1, -1] += q_estimate",
+      "the critic's estimate is added to a noisy R̂ instead of replacing it"),
+    M("eval_rtg_added", 'cur = cur - r_t[:, None] / s["rtg_scale"]', 'cur = cur + r_t[:, None] / s["rtg_scale"]',
+      "inference R̂ increased by r/scale after a step instead of decreased"),
+    M("eval_rtg_unscaled", 'cur = cur - r_t[:, None] / s["rtg_scale"]', "cur = cur - r_t[:, None]",
+      "inference R̂ decremented by the unscaled reward"),
+    M("eval_target_unscaled", '(torch.tensor(s["targets"], device=dev) / s["rtg_scale"])',
+      '(torch.tensor(s["targets"], device=dev))',
+      "inference starts from the unscaled target return"),
+    M("eval_no_state_norm", "(torch.as_tensor(obs, device=dev) - mean) / std", "torch.as_tensor(obs, device=dev)",
+      "evaluation skips state normalization"),
+    M("eval_online_actor", "actor, critic_t, dev = agent.actor_target, agent.critic_target, agent.device",
+      "actor, critic_t, dev = agent.actor, agent.critic_target, agent.device",
+      "evaluation acts with the online actor (in train mode, dropout on) instead of π_θ'"),
+    M("eval_no_action_history", 'hist["actions"][live, -1] = act.float()', "pass",
+      "the actions taken are never written into the history (the actor sees zeros)"),
+    M("eval_timesteps_zero", "torch.full((E,), t, device=dev)", "torch.full((E,), 0, device=dev)",
+      "evaluation feeds timestep 0 at every step"),
+    M("eval_history_reversed", "torch.cat([x[:, 1:], new[:, None]], 1)", "torch.cat([new[:, None], x[:, :-1]], 1)",
+      "evaluation history shifted the wrong way: the newest step lands first"),
+    M("eval_q_est_keeps_reward", 'q_est = (q_sa - r_t) / s["rtg_scale"]', 'q_est = q_sa / s["rtg_scale"]',
+      "the critic-derived candidate forgets to subtract the reward just received"),
+    M("eval_se_population_std", "x.std(ddof=1)", "x.std()",
+      "standard error from the population std (ddof 0) instead of the sample std"),
+    M("eval_score_ignores_ref_min", "100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)",
+      "100 * returns / source.ref_max",
+      "normalized score ignores REF_MIN (right only when REF_MIN = 0)"),
+    # ---- the run ---------------------------------------------------------------------------
+    M("build_rtg_unscaled", 'ds.rtg = ds.rtg / s["rtg_scale"]', "ds.rtg = ds.rtg",
+      "build() does not divide the training R̂ by the scale (inference still does)"),
+    # ---- the run plumbing (scripts/run_io.py) -----------------------------------------------
+    M("resume_sample_rng_lost", 'gen.set_state(ckpt["rng"]["sample"])', "pass",
+      "a resumed run does not restore the window sampler's RNG", "scripts/run_io.py"),
+    M("resume_torch_rng_lost", 'torch.set_rng_state(ckpt["rng"]["torch"])', "pass",
+      "a resumed run does not restore torch's RNG (dropout draws differ)", "scripts/run_io.py"),
+    M("resume_steps_can_shorten", 'if cfg.steps < ckpt["step"]:', "if False:",
+      "--resume with a smaller --steps is accepted", "scripts/run_io.py"),
+    M("resume_config_unchecked", "        if diff:\n", "        if False:\n",
+      "a checkpoint trained with another config is resumed", "scripts/run_io.py"),
+    M("run_folder_overwritten", "if os.path.isdir(path) and os.listdir(path):", "if False:",
+      "a --run-name that already holds a run is reused", "scripts/run_io.py"),
+    M("default_names_collide", "os.makedirs(path)         # fails if it exists", "os.makedirs(path, exist_ok=True)  #",
+      "two runs started in the same second share a folder", "scripts/run_io.py"),
+    M("eval_env_size_unchecked", "if sizes != (ds.state_dim, ds.act_dim):", "if False:",
+      "an eval env whose sizes do not fit the data is not refused before training", "scripts/run_io.py"),
+    M("option_check_skipped", "    check_config(cfg)\n", "    pass\n",
+      "options are not checked before the run starts", "scripts/run_io.py"),
+    M("official_file_settings_dropped", 'if source.origin == "file":', "if True:",
+      "an officially named D4RL file given with --dataset loses its reference scores and settings",
+      "scripts/run_io.py"),
+    M("final_eval_retry_skipped", 'if run.can_eval and (run.last_eval or {}).get("step") != cfg.steps:',
+      "if False:", "a resumed run whose final evaluation failed never evaluates", "scripts/run_io.py"),
+    M("log_rows_after_ckpt_kept", 'if int(r["step"]) <= run.start]', "]",
+      "a resumed run keeps log rows written after its checkpoint", "scripts/run_io.py"),
+]
+
+
+def count(source: str, old: str) -> int:
+    return source.count(old)
+
+
+def check(sources: dict, mutant: Mutant) -> str | None:
+    """None when the mutant applies cleanly; else why it is stale."""
+    n = count(sources[mutant.file], mutant.old)
+    if n != 1:
+        return f"`old` occurs {n} times in {mutant.file}"
+    mutated = sources[mutant.file].replace(mutant.old, mutant.new)
+    try:
+        compile(mutated, mutant.file, "exec")
+    except SyntaxError as e:
+        return f"the mutated {mutant.file} does not compile (line {e.lineno}: {e.msg})"
+    return None
+
+
+def snapshot_copy(src: str, dst: str):
+    """Copy a file, but link the big generated datasets instead (the tests build their own)."""
+    if src.endswith(".hdf5"):
+        os.symlink(os.path.abspath(src), dst)
+    else:
+        shutil.copy2(src, dst)
+
+
+def make_snapshot(root: str):
+    """Copies of the files and folders the tests read, taken once so every mutant sees the same ones."""
+    snap = os.path.join(root, "snapshot")
+    os.makedirs(snap)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "cache", "train_state", "*.tmp*", ".pytest_cache")
+    for d in SNAPSHOT_DIRS:
+        if os.path.isdir(os.path.join(REPO, d)):
+            shutil.copytree(os.path.join(REPO, d), os.path.join(snap, d), ignore=ignore,
+                            copy_function=snapshot_copy, symlinks=True)
+    for f in COPIED:
+        shutil.copy2(os.path.join(REPO, f), os.path.join(snap, f))
+    return snap
+
+
+def make_workdir(root: str, snap: str, tag: str, sources: dict) -> str:
+    """A work dir with `sources` ({relative path: text}) written in and the snapshot linked around them."""
+    work = os.path.join(root, tag)
+    os.makedirs(work)
+    for name in COPIED:
+        shutil.copy2(os.path.join(snap, name), os.path.join(work, name))
+    for d in SNAPSHOT_DIRS:
+        if not os.path.isdir(os.path.join(snap, d)):
+            continue
+        if any(path.startswith(d + "/") for path in sources):      # a folder holding a mutated file
+            os.makedirs(os.path.join(work, d))
+            for name in os.listdir(os.path.join(snap, d)):
+                if f"{d}/{name}" not in sources:
+                    os.symlink(os.path.join(snap, d, name), os.path.join(work, d, name))
+        else:
+            os.symlink(os.path.join(snap, d), os.path.join(work, d))
+    for path, text in sources.items():
+        with open(os.path.join(work, path), "w") as f:
+            f.write(text)
+    with open(os.path.join(work, "conftest.py"), "w") as f:
+        f.write(CONFTEST)
+    return work
+
+
+_procs: set = set()
+_procs_lock = threading.Lock()
+
+
+def run_pytest(work: str, timeout: float) -> tuple[int | None, str, float]:
+    """(exit code or None on timeout, combined output, seconds)."""
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("MKL_NUM_THREADS", env["OMP_NUM_THREADS"])
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    env.pop("PYTHONPATH", None)
+    t0 = time.time()
+    proc = subprocess.Popen([sys.executable, *PYTEST], cwd=work, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    with _procs_lock:
+        _procs.add(proc)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+        rc = proc.returncode
+    except subprocess.TimeoutExpired:
+        kill_group(proc)
+        out, _ = proc.communicate()
+        rc = None
+    finally:
+        with _procs_lock:
+            _procs.discard(proc)
+    return rc, out or "", time.time() - t0
+
+
+def kill_group(proc: subprocess.Popen):
+    """Kill the process group this script started for one pytest run (its id is the child's pid)."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+FAIL_RE = re.compile(r"^(?:FAILED|ERROR) (\S+)", re.M)
+
+
+def first_failure(rc: int | None, out: str) -> str:
+    if rc is None:
+        return "(timeout)"
+    m = FAIL_RE.search(out)
+    if m:
+        return m.group(1)
+    return f"(exit {rc})"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="Mutation check of test_qdc.py against one-line bugs in qdc.py.")
+    p.add_argument("-j", type=int, default=1, metavar="N", help="parallel pytest processes (default 1)")
+    p.add_argument("--only", default="", metavar="NAME[,NAME]", help="run only these mutants")
+    p.add_argument("--list", action="store_true", help="print the mutants and whether each applies, then exit")
+    p.add_argument("--timeout", type=float, default=600, help="seconds per pytest run (default 600)")
+    args = p.parse_args(argv)
+
+    names = [m.name for m in MUTANTS]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        print(f"error: duplicate mutant names {dup}", file=sys.stderr)
+        return 2
+    chosen = MUTANTS
+    if args.only:
+        wanted = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in wanted if n not in names]
+        if unknown:
+            print(f"error: unknown mutant(s) {unknown}; see --list", file=sys.stderr)
+            return 2
+        chosen = [m for m in MUTANTS if m.name in wanted]
+
+    sources = {}
+    for path in sorted({TARGET} | {m.file for m in MUTANTS}):
+        with open(os.path.join(REPO, path)) as f:
+            sources[path] = f.read()            # read once: every mutant is made from these texts
+    stale = {m.name: why for m in chosen if (why := check(sources, m)) is not None}
+
+    if args.list:
+        width = max(len(m.name) for m in chosen)
+        for m in chosen:
+            state = "STALE  " if m.name in stale else "applies"
+            print(f"{state}  {m.name:<{width}}  {m.note}" + (f"  [{stale[m.name]}]" if m.name in stale else ""))
+        print(f"\n{len(chosen)} mutants, {len(chosen) - len(stale)} apply, {len(stale)} stale")
+        return 1 if stale else 0
+
+    t_start = time.time()
+    root = tempfile.mkdtemp(prefix="qdc-mutants-")
+    results = {}
+    try:
+        snap = make_snapshot(root)
+        print(f"baseline: running the unmutated suite in {root} ...", flush=True)
+        rc, out, secs = run_pytest(make_workdir(root, snap, "baseline", {TARGET: sources[TARGET]}), args.timeout)
+        if rc != 0:
+            print(out[-4000:])
+            why = "timed out" if rc is None else f"failed (exit {rc}, first failure {first_failure(rc, out)})"
+            print(f"error: the unmutated test suite {why}; fix the code or the tests before checking mutants",
+                  file=sys.stderr)
+            return 2
+        print(f"baseline: passed in {secs:.1f}s", flush=True)
+
+        for m in chosen:
+            if m.name in stale:
+                results[m.name] = ("STALE", 0.0, stale[m.name])
+                print(f"STALE     {m.name}  {stale[m.name]}", flush=True)
+        todo = [(i, m) for i, m in enumerate(chosen) if m.name not in stale]
+
+        def one(item):
+            i, m = item
+            work = make_workdir(root, snap, f"m{i:03d}-{m.name}",
+                                {TARGET: sources[TARGET], m.file: sources[m.file].replace(m.old, m.new)})
+            rc, out, secs = run_pytest(work, args.timeout)
+            shutil.rmtree(work, ignore_errors=True)
+            return m, rc, out, secs
+
+        done = 0
+        with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, args.j)) as pool:
+            for m, rc, out, secs in map(lambda f: f.result(),
+                                        concurrent.futures.as_completed([pool.submit(one, t) for t in todo])):
+                done += 1
+                if rc == 0:
+                    results[m.name] = ("SURVIVED", secs, "")
+                    line = f"SURVIVED  {m.name}  {secs:.1f}s"
+                else:
+                    results[m.name] = ("KILLED", secs, first_failure(rc, out))
+                    line = f"KILLED    {m.name}  {secs:.1f}s  {results[m.name][2]}"
+                print(f"[{done:>3}/{len(todo)}] {line}", flush=True)
+    except KeyboardInterrupt:
+        with _procs_lock:
+            for proc in list(_procs):
+                kill_group(proc)
+        print("\ninterrupted", file=sys.stderr)
+        return 130
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+    killed = [n for n, r in results.items() if r[0] == "KILLED"]
+    survived = [m for m in chosen if results.get(m.name, ("",))[0] == "SURVIVED"]
+    stale_list = [m for m in chosen if m.name in stale]
+    tested = len(killed) + len(survived)
+    print(f"\n{len(chosen)} mutants: {len(killed)} killed, {len(survived)} survived, {len(stale_list)} stale"
+          f" | wall time {time.time() - t_start:.0f}s")
+    if tested:
+        print(f"kill rate: {len(killed)}/{tested} = {100 * len(killed) / tested:.1f}%")
+    if survived:
+        print("survivors (a missing test, unless the note says the mutant is equivalent):")
+        for m in survived:
+            print(f"  {m.name}: {m.note}")
+    if stale_list:
+        print(f"stale (the list needs updating for the current {TARGET}):")
+        for m in stale_list:
+            print(f"  {m.name}: {stale[m.name]}")
+    return 1 if stale_list else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
