@@ -60,6 +60,8 @@ def opt(default, help):
 
 @dataclass
 class Config:
+    method: str = opt("qdc", "qdc | qt | dc | dc-select: presets of the options below (METHODS); "
+                             "options given explicitly override them")
     env: str = opt("maze2d-umaze", "dataset name, e.g. hopper-medium, maze2d-umaze-dense, pen-human (see data/)")
     dataset: str = opt("", "train on any D4RL-layout HDF5 file instead of a named dataset")
     eval_env: str = opt("", "with --dataset: gymnasium id of the eval env, or 'none'")
@@ -90,6 +92,7 @@ class Config:
     n_candidates: int = opt(50, "candidate RTG rows scored per env step (QT: 50)")
     rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units, QT: 0.1)")
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
+    critic: bool = opt(True, "train the twin critics (off: plain DC, with η = 0 and one target return)")
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
     eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep")
     log_every: int = opt(100, "progress line and CSV row every this many steps")
@@ -98,6 +101,22 @@ class Config:
     compile: bool = opt(False, "torch.compile the actor and critics")
     out_dir: str = opt("runs", "runs are written to OUT_DIR/<env>-s<seed>-<time>/")
     run_name: str = opt("", "name of the run folder (default: <env>-s<seed>-<time>)")
+
+
+# The methods the paper compares, as presets over the options above.
+METHODS = {
+    "qdc": {},                            # conv mixer, table η, candidate R̂s scored by the critic
+    "qt": {"mixer": "attention"},         # the same framework with QT's attention mixer
+    "dc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False},   # DC: BC, one target R̂
+    "dc-select": {"eta": 0.0},            # DC's actor; the critic trained only to choose among candidates
+}
+
+
+def method_config(method: str, **options) -> Config:
+    """The Config of a method's preset, with `options` given explicitly on top."""
+    if method not in METHODS:
+        raise ValueError(f"--method {method!r}: use one of {', '.join(METHODS)}")
+    return Config(**(METHODS[method] | {"method": method} | options))
 
 
 # Per-dataset settings of QT's code (run.sh): (η, grad clip, K, cosine period T in steps).
@@ -138,6 +157,8 @@ def dataset_settings(cfg: Config, name: str, max_return: float) -> dict:
     scale, targets = ENV_SETTINGS.get(prefix, (max(1.0, abs(max_return)), (max_return,)))
     if cfg.targets:
         targets = tuple(float(t) for t in cfg.targets.split(","))
+    if not cfg.critic:   # nothing scores candidates: DC conditions on one target, the first (highest)
+        targets = targets[:1]
     return dict(eta=cfg.eta if cfg.eta >= 0 else eta, grad_clip=cfg.grad_clip if cfg.grad_clip >= 0 else clip,
                 K=cfg.K or K, lr_period=cfg.lr_period or period, rtg_scale=cfg.rtg_scale or scale,
                 targets=tuple(float(t) for t in targets))
@@ -494,20 +515,27 @@ class QDC:
         return loss, q.detach()
 
     def actor_update(self, b: dict, q):
-        """Eq. (9)-(10) with the online critic. q [2, B, K]: the critics at the data's actions."""
-        # Eq. (10) averages |Q_φ(s, a)| over the window's (s, a) pairs: the data's actions,
-        # already evaluated in critic_update. QT and TD3+BC code use |Q| at the policy's actions.
-        alpha = q_alpha(self.s["eta"], q[0], b["mask"])          # masked mean: no host sync
+        """Eq. (9)-(10) with the online critic. q [2, B, K]: the critics at the data's actions.
+        Returns (L_DC, L_Q, α, mean Q1(s, π(τ)) over real steps)."""
         with self.autocast:
             pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
-            q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()        # [B, K]: Q1 only
+        if self.s["eta"] > 0:
+            # Eq. (10) averages |Q_φ(s, a)| over the window's (s, a) pairs: the data's actions,
+            # already evaluated in critic_update. QT and TD3+BC code use |Q| at the policy's actions.
+            alpha = q_alpha(self.s["eta"], q[0], b["mask"])      # masked mean: no host sync
+            with self.autocast:
+                q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
+        else:   # η = 0: α·Q is 0, so the critic's forward and backward here would be wasted
+            alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
         self.descend(self.actor_opt, loss, self.actor)
-        return l_dc, l_q, alpha
+        q_pi_mean = (q_pi.detach() * b["mask"]).sum() / b["mask"].sum().clamp(min=1)
+        return l_dc, l_q, alpha, q_pi_mean
 
     def update_targets(self):
         """Q_φ' by Polyak every step; π_θ' a copy before ema_start, then an EMA every ema_every steps."""
-        polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        if self.cfg.critic:
+            polyak_update(self.critic_target, self.critic, self.cfg.tau)
         if self.step_count < self.cfg.ema_start:
             # QT code never syncs π_θ' before step 1000 (it stays at the initial weights).
             polyak_update(self.actor_target, self.actor, 1.0)
@@ -517,13 +545,17 @@ class QDC:
     def train_step(self, b: dict) -> dict:
         """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
         Returns detached loss tensors; nothing here waits for the device."""
-        l_critic, q = self.critic_update(b)
-        l_dc, l_q, alpha = self.actor_update(b, q)
+        zero = torch.zeros((), device=b["mask"].device)
+        l_critic, q = self.critic_update(b) if self.cfg.critic else (zero, None)   # DC: no critic at all
+        l_dc, l_q, alpha, q_pi = self.actor_update(b, q)
         self.actor_sched.step()
-        self.critic_sched.step()
+        if self.cfg.critic:
+            self.critic_sched.step()
         self.step_count += 1
         self.update_targets()
-        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha, q_mean=q.mean())
+        q_data = zero if q is None else (q[0] * b["mask"]).sum() / b["mask"].sum().clamp(min=1)
+        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha,
+                    q_mean=q_data, q_pi=q_pi)
 
     def state_dict(self) -> dict:
         return {k: getattr(self, k).state_dict() for k in
@@ -590,8 +622,11 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
 
     Each base target R̂ starts at target / scale and is decremented by r / scale
     after every step (Eq. 1 run forwards). Returns raw and normalized scores,
-    mean ± standard error over episodes. Acts with π_θ' (the EMA actor the critic's
-    targets use); QT code acts with the online actor in eval mode.
+    mean ± standard error over episodes, which base target each chosen candidate came
+    from (fractions; "critic" for the critic's row) and, where the env reports
+    `success` (Maze2D), the fraction of episodes that reach the goal and their mean
+    steps to it. Acts with π_θ' (the EMA actor the critic's targets use); QT code
+    acts with the online actor in eval mode.
     """
     actor, critic_t, dev = agent.actor_target, agent.critic_target, agent.device   # π_θ' and Q_φ'
     envs = [source.make_env() for _ in range(episodes)]
@@ -606,6 +641,9 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
     base = torch.zeros(E, k, cur.shape[1], device=dev)                                   # R̂ history
     gen = torch.Generator().manual_seed(seed)
     returns, lengths, active = np.zeros(E), np.zeros(E, int), np.ones(E, bool)
+    reached, success_seen = np.full(E, -1), False                  # step at which each episode hit the goal
+    T = cur.shape[1]
+    chosen = np.zeros(T + 1)                                       # picks per base target, then the critic row
     q_est, t = None, 0
     while active.any():
         hist["states"] = shift(hist["states"], (torch.as_tensor(obs, device=dev) - mean) / std)
@@ -613,19 +651,25 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
         hist["timesteps"] = shift(hist["timesteps"], torch.full((E,), t, device=dev))
         hist["mask"] = shift(hist["mask"], torch.ones(E, device=dev))
         base = shift(base, cur)
-        cand = candidate_rtgs(base.transpose(1, 2), q_est if cfg.critic_rtg and t > 0 else None,
+        critic_row = q_est is not None and cfg.critic_rtg and t > 0 and cfg.n_candidates > T
+        cand = candidate_rtgs(base.transpose(1, 2), q_est if critic_row else None,
                               cfg.rtg_noise, cfg.n_candidates, gen)
         live_np = np.flatnonzero(active)
         live = torch.as_tensor(live_np, device=dev)
         with agent.autocast:
-            act, _, _ = select_actions(actor, critic_t, {key: v[live] for key, v in hist.items()}, cand[live])
+            act, best, _ = select_actions(actor, critic_t, {key: v[live] for key, v in hist.items()}, cand[live])
         hist["actions"][live, -1] = act.float()
-        r, act_np = np.zeros(E), act.float().cpu().numpy()          # one device → host copy per step
+        r, act_np, best = np.zeros(E), act.float().cpu().numpy(), best.cpu().numpy()   # host copies
+        np.add.at(chosen, np.where(critic_row & (best == cand.shape[1] - 1), T, best % T), 1)
         for j, i in enumerate(live_np):
-            obs[i], r[i], term, trunc, _ = envs[i].step(act_np[j])
+            obs[i], r[i], term, trunc, info = envs[i].step(act_np[j])
             returns[i] += r[i]
             lengths[i] += 1
             active[i] = not (term or trunc)
+            if "success" in info:
+                success_seen = True
+                if info["success"] and reached[i] < 0:
+                    reached[i] = lengths[i]
         r_t = torch.as_tensor(r, device=dev, dtype=torch.float32)
         cur = cur - r_t[:, None] / s["rtg_scale"]
         if cfg.critic_rtg:
@@ -638,7 +682,11 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
         env.close()
     se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0   # standard error of the mean
     out = dict(return_mean=float(returns.mean()), return_se=se(returns), length_mean=float(lengths.mean()),
-               episodes=E)
+               episodes=E, chosen={**{f"{g:g}": float(c) for g, c in zip(s["targets"], chosen[:T] / chosen.sum())},
+                                   "critic": float(chosen[T] / chosen.sum())})
+    if success_seen:
+        out.update(success_rate=float((reached >= 0).mean()),
+                   steps_to_goal=float(reached[reached >= 0].mean()) if (reached >= 0).any() else None)
     if source.ref_min is not None and source.ref_max is not None:
         norm = 100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)
         out.update(score=float(norm.mean()), score_se=se(norm))
@@ -767,11 +815,11 @@ def cli(argv=None):
     if extra["bench"]:   # the benchmark lives beside the algorithm, in scripts/bench.py
         from bench import bench
         return bench(Config(**given))
-    base = {}
     if extra["resume"]:  # start from the checkpoint's config; flags given on the command line override it
         saved = io.load_checkpoint(io.ckpt_path_of(extra["resume"]))["config"]
-        base = {k: v for k, v in saved.items() if k in Config.__dataclass_fields__}
-    cfg = Config(**(base | given))
+        cfg = Config(**({k: v for k, v in saved.items() if k in Config.__dataclass_fields__} | given))
+    else:                # the method's preset, then the flags given
+        cfg = method_config(given.pop("method", "qdc"), **given)
     import data
     if not cfg.dataset:
         cfg.env = data.canonical(cfg.env)       # unknown names fail here, with the closest matches

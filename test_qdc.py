@@ -185,6 +185,11 @@ def test_eq5_conv_mixer_hand_set_weights():
         mix.bias.copy_(torch.tensor([[0.5], [0.0], [-1.0]]))
     y = mix(torch.arange(1.0, 7.0).reshape(1, 6, 1))
     assert y.flatten().tolist() == [2.5, 11, 27, 11.5, 32, 60]
+    # Gradients of Σ_p y_p: ∂/∂b_k = number of type-k positions = 2; ∂/∂w[k, l] = Σ_{p of type k} x_{p-1+l}:
+    #   R̂ (p = 0, 3): (0 + 3, 1 + 4) = (3, 5);  s (p = 1, 4): (1 + 4, 2 + 5) = (5, 7);  a: (2 + 5, 3 + 6) = (7, 9)
+    y.sum().backward()
+    assert mix.bias.grad.flatten().tolist() == [2, 2, 2]
+    assert mix.weight.grad.reshape(3, 2).tolist() == [[3, 5], [5, 7], [7, 9]]
 
 
 def test_eq5_state_token_sees_exactly_the_last_six_tokens():
@@ -490,6 +495,37 @@ def test_gradient_norm_clipping_applies_to_actor_and_critic():
             assert (move < 1e-6) if small else math.isclose(move, 1e-3, rel_tol=1e-2), (clip, k, move)
 
 
+def test_methods_are_presets_that_explicit_options_override():
+    """qt is qdc with attention; dc has η = 0, no critic and one candidate; dc-select keeps the critic.
+    An option given explicitly wins over the preset; a bad combination is refused before training."""
+    assert qdc.method_config("qt").mixer == "attention" and qdc.method_config("qdc").mixer == "conv"
+    dc = qdc.method_config("dc")
+    assert (dc.eta, dc.critic, dc.n_candidates, dc.critic_rtg) == (0.0, False, 1, False)
+    assert qdc.method_config("dc-select").eta == 0.0 and qdc.method_config("dc-select").critic
+    assert qdc.method_config("qt", n_heads=2).n_heads == 2
+    with pytest.raises(ValueError, match="--no-critic leaves nothing"):
+        run_io.check_config(qdc.method_config("dc", eta=1.0))
+    with pytest.raises(ValueError, match="--method 'bc'"):
+        qdc.method_config("bc")
+    # dc conditions on one target return: the first (highest) of the table
+    assert qdc.dataset_settings(dc, "maze2d-umaze", 0.0)["targets"] == (300.0,)
+
+
+def test_dc_trains_no_critic_at_all():
+    """--method dc: a step leaves both critics and their targets untouched and reports no critic loss,
+    while the actor learns; its α and Q term are 0."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    cfg = qdc.method_config("dc", steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3)
+    torch.manual_seed(0)
+    agent = qdc.QDC(cfg, qdc.dataset_settings(cfg, "maze2d-umaze", 0.0) | {"K": 4}, 2, 1, 50, torch.device("cpu"))
+    before = {k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor")}
+    out = agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
+    assert (out["critic"].item(), out["q"].item(), out["alpha"].item()) == (0.0, 0.0, 0.0)
+    assert torch.equal(params(agent.critic), before["critic"])
+    assert torch.equal(params(agent.critic_target), before["critic_target"])
+    assert not torch.equal(params(agent.actor), before["actor"])
+
+
 def test_target_policy_is_a_copy_then_an_ema():
     """Before ema_start, π_θ' equals the actor after every step; afterwards it moves by EMA
     only every ema_every steps, so it lags the actor."""
@@ -563,7 +599,7 @@ def test_actor_q_term_uses_the_online_q1_and_alpha_over_the_data():
     constant_critic(agent.critic, 2.0, 4.0), constant_critic(agent.critic_target, 3.0, 7.0)
     with torch.no_grad():
         q = agent.critic(b["states"], b["actions"])
-    l_dc, l_q, alpha = agent.actor_update(b, q)
+    l_dc, l_q, alpha, _ = agent.actor_update(b, q)
     assert (alpha.item(), l_q.item()) == (1.5, -3.0)
     assert l_dc.item() > 0
     # α averages over real steps only: mask (0, 1, 1, 1), Q1 at the data = (100, 1, -2, 3) →
@@ -745,7 +781,7 @@ class CountingEnv:
 
     def step(self, action):
         r, self.t = 2 * self.t + 1, self.t + 1
-        return np.array([3.0 + self.t], np.float32), float(r), False, self.t == 3, {}
+        return np.array([3.0 + self.t], np.float32), float(r), False, self.t == 3, {"success": self.t >= 2}
 
     def close(self):
         pass
@@ -777,6 +813,8 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     agent.actor_target = RecordingActor()
     out = qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
     assert out["return_mean"] == 1 + 3 + 5
+    # the env reports success from its 2nd step on; every pick (ties: the first row) is target 10's
+    assert (out["success_rate"], out["steps_to_goal"], out["chosen"]) == (1.0, 2.0, {"10": 1.0, "critic": 0.0})
     seen = agent.actor_target.seen
     assert [round(r[0, -1].item(), 5) for r, *_ in seen] == [2.0, 1.8, 1.2]     # row 0 = the target
     assert [st[0, -1, 0].item() for _, st, *_ in seen] == [1.0, 1.5, 2.0]
@@ -900,7 +938,8 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert ckpt["step"] == 30 and ckpt["config"]["steps"] == 30 and ckpt["config"]["mixer"] == mixer
     rows = (run / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
-    assert float(rows[-1].split(",")[7]) == pytest.approx(out["final"]["score"])   # eval_score of step 30
+    last = dict(zip(rows[0].split(","), rows[-1].split(",")))
+    assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])   # the final evaluation, logged
     # --eval-only on the checkpoint, with the final evaluation's seed (seed + 10000 + step), replays it
     again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
     assert again["return_mean"] == out["final"]["return_mean"] > 0

@@ -1,7 +1,8 @@
 """QDC speed benchmark: `python qdc.py --bench [--bf16] [--device cuda]` or `python scripts/bench.py`.
 
-Measures in one process, and prints as a table and then one JSON line: full QDC
-training steps/s at the default sizes and at QT's sizes, the FLOPs of a step
+Measures in one process, and prints as a table and then one JSON line: full training
+steps/s at the default sizes (1 and 2 threads, conv = QDC and attention = QT) and at QT's
+sizes (both mixers), the FLOPs of a step
 (counted by torch.utils.flop_counter), the matmul peak of this process for the
 precision in use, MFU, and evaluation env steps/s against plain simulation.
 """
@@ -55,7 +56,13 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
     peak = 2 * 4096 ** 3 * time_fn(lambda: a @ a, 3.0)       # FLOP/s of a large matmul
     res, rows = dict(device=str(dev), dtype=str(dtype).replace("torch.", ""), threads=torch.get_num_threads(),
                      matmul_peak_flops=peak), []
-    for tag, over in (("", {}), ("_qt_size", dict(batch_size=256, K=20, embed_dim=256, n_layers=4))):
+    threads0 = torch.get_num_threads()
+    cases = [(f"_{mixer}_{t}t", t, dict(mixer=mixer)) for mixer in ("conv", "attention")
+             for t in sorted({1, min(2, threads0)})]
+    cases += [(f"_qt_size_{mixer}", threads0, dict(mixer=mixer, batch_size=256, K=20, embed_dim=256, n_layers=4))
+              for mixer in ("conv", "attention")]
+    for tag, threads, over in cases:
+        torch.set_num_threads(threads)
         c = dataclasses.replace(cfg, **({"K": cfg.K or 20} | over))
         s = dict(eta=1.0, grad_clip=9.0, K=c.K, rtg_scale=1000.0, targets=(3600.0,))
         agent = QDC(c, s, S, A, 1000, dev)
@@ -63,13 +70,17 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
         step = lambda: agent.train_step(ds.sample(c.batch_size, c.K, g))
         with FlopCounterMode(display=False) as fc:
             step()
-        sps = time_fn(step, seconds / 2)
+        sps = time_fn(step, seconds / len(cases) * 2)
         flops = fc.get_total_flops()
         res |= {f"train_steps_per_s{tag}": sps, f"train_flops_per_step{tag}": flops,
                 f"train_mfu{tag}": flops * sps / peak}
-        rows.append((f"train{tag or '_default'} (B {c.batch_size}, K {c.K}, d {c.embed_dim}, N {c.n_layers})",
+        rows.append((f"train{tag} (B {c.batch_size}, K {c.K}, d {c.embed_dim}, N {c.n_layers})",
                      f"{sps:8.2f} steps/s", f"{flops / 1e9:7.1f} GFLOP/step", f"MFU {flops * sps / peak:.2f}"))
+    torch.set_num_threads(threads0)
+    res["train_steps_per_s"] = res[f"train_steps_per_s_conv_{min(2, threads0)}t"]     # the default run
+    res["train_steps_per_s_qt_size"] = res["train_steps_per_s_qt_size_conv"]
     res["train_speedup_vs_qt"] = res["train_steps_per_s_qt_size"] * QT_SECONDS_PER_STEP
+    res["train_speedup_vs_qt_attention"] = res["train_steps_per_s_qt_size_attention"] * QT_SECONDS_PER_STEP
     # Evaluation: 10 HalfCheetah-v5 episodes (never terminate; cut at 200 steps) in lockstep, 50 candidates
     # each, vs random actions on the same env.
     with tempfile.TemporaryDirectory() as tmp:
@@ -102,7 +113,8 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
     print(f"device {dev}, {res['threads']} threads, {res['dtype']}; QT's code: {QT_SECONDS_PER_STEP} s/step")
     for r in rows:
         print(f"  {r[0]:<52} {r[1]:>20} {r[2]:>18} {r[3]}")
-    print(f"  training at QT's sizes: {res['train_speedup_vs_qt']:.1f}x QT's code")
+    print(f"  at QT's sizes, against QT's code: QDC {res['train_speedup_vs_qt']:.1f}x, "
+          f"this code's QT (attention) {res['train_speedup_vs_qt_attention']:.1f}x")
     print(json.dumps(res))
     return res
 

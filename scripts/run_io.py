@@ -22,7 +22,8 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 # a larger --steps extends the run, and the LR schedule does not depend on it).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download"}
-LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "steps_per_s", "eval_score", "eval_return"]
+LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "steps_per_s", "eval_score", "eval_return",
+              "eval_success"]
 
 
 def check_config(cfg: Config):
@@ -46,6 +47,11 @@ def check_config(cfg: Config):
         bad.append("--lr and --critic-lr must be > 0; --weight-decay and --rtg-noise >= 0")
     if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
         bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
+    if cfg.method not in qdc.METHODS:
+        bad.append(f"--method {cfg.method!r}: use one of {', '.join(qdc.METHODS)}")
+    if not cfg.critic and (cfg.eta != 0 or cfg.n_candidates != 1 or cfg.critic_rtg):
+        bad.append("--no-critic leaves nothing to compute the Q term or score candidates: it needs --eta 0, "
+                   "--n-candidates 1 and --no-critic-rtg (or --method dc)")
     if cfg.mixer not in ("conv", "attention"):
         bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
     elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
@@ -205,7 +211,7 @@ class Run:
         with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
             csv.DictWriter(f, LOG_FIELDS).writerow(dict(
                 losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
-                eval_return=(ev or {}).get("return_mean", "")))
+                eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", "")))
 
 
 def setup_run(cfg: Config, resume: str = "") -> Run:
@@ -233,7 +239,8 @@ def setup_run(cfg: Config, resume: str = "") -> Run:
     if cfg.eval_episodes > 0:
         check_eval_env(source, ds)
     print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories")
-    print(f"settings: eta={s['eta']} clip={s['grad_clip']} K={s['K']} lr_period={s['lr_period']} "
+    print(f"settings: method {cfg.method} (mixer {cfg.mixer}, critic {'on' if cfg.critic else 'off'}) | "
+          f"eta={s['eta']} clip={s['grad_clip']} K={s['K']} lr_period={s['lr_period']} "
           f"rtg_scale={s['rtg_scale']} targets={s['targets']} | device {device}")
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
     if ckpt is None:
@@ -262,7 +269,7 @@ def finish(run: Run, train_seconds: float) -> dict:
         run.log(cfg.steps, {}, 0.0, run.evaluate(cfg.steps))
         run.checkpoint(cfg.steps)
     final = run.last_eval if run.can_eval else {}
-    summary = dict(env=run.source.name, source=run.source.describe(), origin=run.source.origin, seed=cfg.seed,
+    summary = dict(method=cfg.method, env=run.source.name, source=run.source.describe(), origin=run.source.origin, seed=cfg.seed,
                    steps=cfg.steps, train_seconds=round(train_seconds, 1),
                    steps_per_s=round((cfg.steps - run.start) / max(train_seconds, 1e-9), 2), final=final,
                    best=run.best, settings=dict(run.s, targets=list(run.s["targets"])),
