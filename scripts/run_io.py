@@ -23,7 +23,7 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "steps_per_s", "eval_score", "eval_return",
-              "eval_success"]
+              "eval_success", "eval_score_se"]
 
 
 def check_config(cfg: Config):
@@ -211,7 +211,8 @@ class Run:
         with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
             csv.DictWriter(f, LOG_FIELDS).writerow(dict(
                 losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
-                eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", "")))
+                eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", ""),
+                eval_score_se=(ev or {}).get("score_se", "")))
 
 
 def setup_run(cfg: Config, resume: str = "") -> Run:

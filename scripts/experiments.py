@@ -1,0 +1,252 @@
+"""Experiment grids: run them, resume them, collect them into results/.
+
+    python scripts/experiments.py run A              # one qdc.py process per core, one thread each
+    python scripts/experiments.py status A           # done / running / waiting, with an ETA
+    python scripts/experiments.py collect A          # results/A.csv and results/A.svg
+    python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
+
+Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
+in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
+started, resumes from its checkpoint every run that stopped before its last step (a killed or
+interrupted one), skips finished ones (summary.json with the run's step count) and extends
+finished runs whose grid entry now asks for more steps. SIGINT / SIGTERM are passed on to the
+running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
+continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
+(one row per evaluation, with the run's settings) and draws results/<grid>.svg: normalized
+score against steps, mean ± standard error over seeds, one line per method.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "results")
+
+
+def runs(method, env, seeds, steps, every, episodes=10, tag="", **options):
+    return [dict(name=f"{env}-{method}{tag}-s{seed}", label=f"{method}{tag}", method=method, env=env, seed=seed,
+                 steps=steps,
+                 eval_every=every, eval_episodes=episodes, options=options) for seed in seeds]
+
+
+GRIDS = {
+    # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
+    "A": sum((runs(m, "maze2d-umaze", (0, 1, 2), 20_000, 2_000) for m in ("qdc", "dc", "dc-select", "qt")), [])
+    + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), []),
+    # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
+    "B": sum((runs(m, "hopper-medium-replay", (0, 1), 20_000, 4_000) for m in ("qdc", "dc")), []),
+}
+
+
+def run_dir(root, grid, r):
+    return os.path.join(root, grid, r["name"])
+
+
+def state(root, grid, r):
+    """('done' | 'partial' | 'new', step reached)."""
+    d = run_dir(root, grid, r)
+    summary = os.path.join(d, "summary.json")
+    if os.path.isfile(summary):
+        with open(summary) as f:
+            steps = json.load(f).get("steps", 0)
+        if steps >= r["steps"]:
+            return "done", steps
+        return "partial", steps
+    rows = read_log(d)
+    if os.path.isfile(os.path.join(d, "checkpoint.pt")):
+        return "partial", int(rows[-1]["step"]) if rows else 0
+    return "new", 0
+
+
+def read_log(d):
+    path = os.path.join(d, "log.csv")
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def command(root, grid, r):
+    d = run_dir(root, grid, r)
+    args = [sys.executable, os.path.join(REPO, "qdc.py")]
+    kind, _ = state(root, grid, r)
+    if kind == "partial":
+        return args + ["--resume", d, "--steps", str(r["steps"])]
+    if os.path.isdir(d):          # started but stopped before its first checkpoint: start it again
+        for name in os.listdir(d):
+            os.remove(os.path.join(d, name))
+    args += ["--method", r["method"], "--env", r["env"], "--seed", str(r["seed"]), "--steps", str(r["steps"]),
+             "--eval-every", str(r["eval_every"]), "--eval-episodes", str(r["eval_episodes"]),
+             "--out-dir", os.path.join(root, grid), "--run-name", r["name"]]
+    for k, v in r["options"].items():
+        args += [f"--{k.replace('_', '-')}", str(v)]
+    return args
+
+
+def status(root, grid, entries, running=()):
+    """Print done / running / waiting and an ETA from the runs' measured speeds."""
+    counts, left, speeds = defaultdict(int), 0, []
+    for r in entries:
+        kind, step = state(root, grid, r)
+        kind = "running" if r["name"] in running else {"done": "done", "partial": "waiting", "new": "waiting"}[kind]
+        counts[kind] += 1
+        rows = [x for x in read_log(run_dir(root, grid, r)) if x.get("steps_per_s")]
+        if rows:
+            step = int(rows[-1]["step"])
+            speeds.append(float(rows[-1]["steps_per_s"]))
+        if kind != "done":
+            left += r["steps"] - step
+            print(f"  {kind:<8} {r['name']:<40} step {step:>6}/{r['steps']}")
+    sps = (sum(speeds) / len(speeds)) if speeds else None
+    eta = "unknown" if not sps else time.strftime("%H:%M", time.gmtime(left / sps / max(1, len(running) or 1)))
+    print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
+          f"{left} steps left" + (f", about {eta} (h:m) at {sps:.1f} steps/s a run" if sps else ""))
+
+
+def run(root, grid, entries, jobs):
+    todo = [r for r in entries if state(root, grid, r)[0] != "done"]
+    procs, stop = {}, []
+
+    def forward(signum, frame):
+        stop.append(signum)
+        for p in procs.values():
+            p.send_signal(signal.SIGINT)          # qdc.py: finish the step, checkpoint, exit 130
+
+    signal.signal(signal.SIGINT, forward)
+    signal.signal(signal.SIGTERM, forward)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    t_status = 0.0
+    while (todo or procs) and not (stop and not procs):
+        while todo and len(procs) < jobs and not stop:
+            r = todo.pop(0)
+            os.makedirs(os.path.join(root, grid), exist_ok=True)
+            log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
+            procs[r["name"]] = subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
+                                                env=env, cwd=REPO)
+        for name, p in list(procs.items()):
+            if p.poll() is not None:
+                del procs[name]
+                print(f"{name}: exit {p.returncode}", flush=True)
+        if time.time() - t_status > 600:
+            status(root, grid, entries, running=procs)
+            t_status = time.time()
+        time.sleep(2)
+    collect(root, grid, entries)
+
+
+def collect(root, grid, entries):
+    """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg."""
+    os.makedirs(RESULTS, exist_ok=True)
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
+              "eta", "mixer", "K", "batch_size", "lr_period", "steps", "data", "origin"]
+    out = []
+    for r in entries:
+        d = run_dir(root, grid, r)
+        summary = {}
+        if os.path.isfile(os.path.join(d, "summary.json")):
+            with open(os.path.join(d, "summary.json")) as f:
+                summary = json.load(f)
+        settings = summary.get("settings", {})
+        config = summary.get("config", {})
+        for row in read_log(d):
+            if row.get("eval_score") in ("", None):
+                continue
+            out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
+                            step=int(row["step"]), score=float(row["eval_score"]),
+                            score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},
+                            success_rate=row.get("eval_success", ""), eta=settings.get("eta", ""),
+                            mixer=config.get("mixer", ""), K=settings.get("K", ""),
+                            batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
+                            steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
+    path = os.path.join(RESULTS, f"{grid}.csv")
+    with open(path + ".tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(out)
+    os.replace(path + ".tmp", path)
+    svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
+    print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs")
+
+
+def curves(rows):
+    """{line label: [(step, mean, standard error, n seeds)]} over seeds, one line per method and options."""
+    by = defaultdict(lambda: defaultdict(list))
+    for o in rows:
+        by[(o["env"], o["label"])][o["step"]].append(o["score"])
+    out = {}
+    for key, steps in by.items():
+        pts = []
+        for step in sorted(steps):
+            v = steps[step]
+            m = sum(v) / len(v)
+            se = (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) / math.sqrt(len(v))) if len(v) > 1 else 0.0
+            pts.append((step, m, se, len(v)))
+        out[key] = pts
+    return out
+
+
+def svg(rows, path, grid):
+    """Score against steps, mean ± standard error (shaded) over seeds; plain SVG, no plotting package."""
+    lines = curves(rows)
+    W, H, pad = 640, 360, 50
+    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f"]
+    xs = [p[0] for pts in lines.values() for p in pts] or [1]
+    ys = [v for pts in lines.values() for p in pts for v in (p[1] - p[2], p[1] + p[2])] or [0.0, 1.0]
+    xmax, ymin, ymax = max(xs), min(min(ys), 0.0), max(max(ys), 1.0)
+    X = lambda v: pad + (W - pad - 150) * v / xmax
+    Y = lambda v: 20 + (H - 20 - pad) * (1 - (v - ymin) / (ymax - ymin))
+    s = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="11">',
+         f'<rect width="{W}" height="{H}" fill="white"/>',
+         f'<rect x="{pad}" y="20" width="{W - pad - 150}" height="{H - 20 - pad}" fill="none" stroke="black"/>']
+    for v in (ymin, 0.0, ymax / 2, ymax):
+        s.append(f'<text x="{pad - 4}" y="{Y(v) + 4:.1f}" text-anchor="end">{v:.0f}</text>')
+    s.append(f'<text x="{pad}" y="{H - pad + 14}">0</text>')
+    s.append(f'<text x="{W - 150}" y="{H - pad + 14}" text-anchor="end">{xmax / 1000:g}k steps</text>')
+    envs = sorted({e for e, _ in lines})
+    s.append(f'<text x="{pad}" y="14">grid {grid}: normalized score on {", ".join(envs)} (rebuilt data), '
+             'mean ± s.e. over seeds</text>')
+    for i, ((env, label), pts) in enumerate(sorted(lines.items())):
+        c = colours[i % len(colours)]
+        band = [(X(p[0]), Y(p[1] + p[2])) for p in pts] + [(X(p[0]), Y(p[1] - p[2])) for p in reversed(pts)]
+        s.append(f'<polygon points="{" ".join(f"{a:.1f},{b:.1f}" for a, b in band)}" fill="{c}" opacity="0.15"/>')
+        s.append(f'<polyline points="{" ".join(f"{X(p[0]):.1f},{Y(p[1]):.1f}" for p in pts)}" fill="none" '
+                 f'stroke="{c}" stroke-width="2"/>')
+        n = max(p[3] for p in pts)
+        s.append(f'<text x="{W - 140}" y="{30 + 14 * i}" fill="{c}">{label} ({n} seed{"s" * (n > 1)})</text>')
+    s.append("</svg>")
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(s) + "\n")
+    os.replace(path + ".tmp", path)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("action", choices=("run", "status", "collect", "list"))
+    ap.add_argument("grid", choices=sorted(GRIDS))
+    ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
+    ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
+    ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
+    a = ap.parse_args(argv)
+    entries = [r for r in GRIDS[a.grid] if not a.only or any(k in r["name"] for k in a.only.split(","))]
+    if a.action == "list":
+        for r in entries:
+            print(" ".join(command(a.root, a.grid, r)[1:]) if state(a.root, a.grid, r)[0] != "new" else r["name"])
+    elif a.action == "status":
+        status(a.root, a.grid, entries)
+    elif a.action == "collect":
+        collect(a.root, a.grid, entries)
+    else:
+        run(a.root, a.grid, entries, a.j)
+
+
+if __name__ == "__main__":
+    main()
