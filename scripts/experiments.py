@@ -44,6 +44,16 @@ GRIDS = {
     + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), []),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
     "B": sum((runs(m, "hopper-medium-replay", (0, 1), 20_000, 4_000) for m in ("qdc", "dc")), []),
+    # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
+    # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
+    "stitching": [r for maze in ("open", "umaze", "medium", "large") for dense in ("", "-dense")
+                  for m in ("qdc", "qt") for r in runs(m, f"maze2d-{maze}{dense}", (0, 1, 2), 51_000, 5_000)],
+    # Fig. 2, long horizons: K in {10, 20, 40, 60, 80} on walker2d-medium-replay, QDC and QT.
+    "horizon": [r for K in (10, 20, 40, 60, 80) for m in ("qdc", "qt")
+                for r in runs(m, "walker2d-medium-replay", (0, 1, 2), 100_000, 10_000, tag=f"-K{K}", K=K)],
+    # DC against QDC (Table 1's DC column) on the Gym datasets of Table 1.
+    "gym": [r for env in ("halfcheetah", "hopper", "walker2d") for kind in ("medium", "medium-replay", "medium-expert")
+            for m in ("qdc", "dc") for r in runs(m, f"{env}-{kind}", (0, 1, 2), 100_000, 10_000)],
 }
 
 
