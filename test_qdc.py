@@ -239,6 +239,21 @@ def test_eq6_block_residual_structure():
     assert blk(x, torch.ones(1, 3, 1)).flatten().tolist() == [16, 18, 20]
 
 
+def test_eq6_ffn_activation_is_gelu_for_conv_and_relu_for_attention():
+    """d = 1, mixer silenced, LN2's output set to -1 (its bias), FFN weights 1, biases 0: each of
+    the 4 hidden units sees -1, so the block adds 4·act(-1): GELU(-1) = -0.1587 → -0.6346 (DC);
+    ReLU(-1) = 0 → 0 (QT's GPT-2 blocks)."""
+    for mixer, added in (("conv", -0.6346), ("attention", 0.0)):
+        blk = qdc.Block(d=1, window=2, dropout=0.0, mixer=mixer, n_heads=1)
+        with torch.no_grad():
+            for p in blk.mixer.parameters():
+                p.zero_()
+            blk.ln2.bias.fill_(-1.0)
+            blk.mlp[0].weight.fill_(1.0), blk.mlp[0].bias.zero_(), blk.mlp[2].weight.fill_(1.0), blk.mlp[2].bias.zero_()
+        x = torch.full((1, 3, 1), 2.0)
+        assert torch.allclose(blk(x, torch.ones(1, 3, 1)) - x, torch.full((1, 3, 1), added), atol=1e-4), mixer
+
+
 def test_eq6_each_layernorm_makes_its_branch_scale_invariant():
     """LN(c·x) = LN(x) for c > 0, so each sub-block's branch ignores the input's scale:
     with the FFN silenced, block(x) - x = Conv(LN1(x)) is the same for x and 10·x; with the
@@ -474,7 +489,12 @@ def test_eta_zero_is_pure_behaviour_cloning():
         p1 = torch.cat([p.flatten() for p in a1.actor.parameters()])
         p2 = torch.cat([p.flatten() for p in a2.actor.parameters()])
         assert torch.equal(p1, p2) == same
-        assert not torch.equal(p1, params(make_agent(eta, critic_seed=1).actor))   # L_DC moved it
+    # L_DC is what moves the actor: 30 steps on one batch with η = 0 more than halve it
+    agent, b = make_agent(0.0), ds.sample(8, 4, torch.Generator().manual_seed(0))
+    first = agent.train_step(b)["bc"].item()
+    for _ in range(29):
+        last = agent.train_step(b)["bc"].item()
+    assert last < first / 2, (first, last)
     # --eta 0 is kept as 0, not replaced by the table's η (5 for maze2d-umaze); -1 means the table
     assert qdc.dataset_settings(qdc.Config(eta=0.0), "maze2d-umaze", 0.0)["eta"] == 0.0
     assert qdc.dataset_settings(qdc.Config(eta=-1.0), "maze2d-umaze", 0.0)["eta"] == 5.0
