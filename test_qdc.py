@@ -967,7 +967,8 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
 
 def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
     """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
-    (the step finishes, a checkpoint is saved), then resumed to 30. Run C: 20 steps, finished,
+    (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
+    the checkpoint, as a kill -9 would leave, is dropped). Run C: 20 steps, finished,
     then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
     logged loss of B and C equals A's. Resuming with another config is refused."""
     import signal
@@ -984,6 +985,8 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     stopped = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
     monkeypatch.setattr(qdc.QDC, "train_step", real_step)
     assert stopped["interrupted"] and stopped["step"] == 20
+    with open(tmp_path / "b" / "log.csv", "a") as f:      # a row logged after the checkpoint (then kill -9)
+        f.write("25,9,9,9,9,9,9,9,,,,\n")
     with pytest.raises(ValueError, match="another config"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
     with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
