@@ -340,8 +340,8 @@ def test_eq8_nstep_targets_gamma_half():
 def constant_critic(critic, q1, q2):
     """Make a TwinQ output Q1 ≡ q1 and Q2 ≡ q2 whatever (s, a): zero last layer, biases set."""
     with torch.no_grad():
-        critic.weights[-1].zero_()
-        critic.biases[-1][0].fill_(q1), critic.biases[-1][1].fill_(q2)
+        for head, q in ((critic.q1, q1), (critic.q2, q2)):
+            head[-1].weight.zero_(), head[-1].bias.fill_(q)
     return critic
 
 
@@ -451,17 +451,19 @@ def test_polyak_and_ema_arithmetic():
 
 def test_twin_critics_are_two_independent_mlps():
     """Q1 and Q2 differ (separate weights), and each is QT's 3-hidden-layer Mish MLP:
-    recomputing Q1 layer by layer from its own weights gives the same value."""
+    recomputing each layer by layer from its own weights gives the same value; heads=1 is Q1 alone."""
     torch.manual_seed(0)
     c = qdc.TwinQ(3, 2, hidden=8)
     s, a = torch.randn(5, 3), torch.randn(5, 2)
     q = c(s, a)
     assert q.shape == (2, 5) and not torch.allclose(q[0], q[1])
-    x = torch.cat([s, a], -1)
-    for i in range(4):
-        x = x @ c.weights[i][0] + c.biases[i][0]
-        x = torch.nn.functional.mish(x) if i < 3 else x
-    assert torch.allclose(x.flatten(), q[0], atol=1e-6)
+    for head, mlp in enumerate((c.q1, c.q2)):
+        x = torch.cat([s, a], -1)
+        for i, layer in enumerate(mlp[::2]):
+            x = x @ layer.weight.T + layer.bias
+            x = torch.nn.functional.mish(x) if i < 3 else x
+        assert torch.allclose(x.flatten(), q[head], atol=1e-6), head
+    assert torch.equal(c(s, a, heads=1), q[:1])
 
 
 # --------------------------------------------------------------------------
