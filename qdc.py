@@ -356,6 +356,11 @@ class ConvFormer(nn.Module):
 # ============================================================================
 # §3.1 Eq. (2): behaviour-cloning loss L_DC
 # ============================================================================
+def masked_mean(x, mask) -> torch.Tensor:
+    """Mean of x over the entries where mask = 1 (real steps; mask broadcasts over x's leading dims)."""
+    return (x * mask).sum() / mask.sum().clamp(min=1)
+
+
 def bc_loss(pred, target, mask) -> torch.Tensor:
     """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions.
 
@@ -364,7 +369,7 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
     QT code adds a next-state prediction loss (weight 1) to this; Eq. (2) has none.
     """
     se = ((pred - target) ** 2).mean(-1)                                   # [B, K]
-    return (se * mask).sum() / mask.sum().clamp(min=1)
+    return masked_mean(se, mask)
 
 
 # ============================================================================
@@ -426,8 +431,7 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     q [2, B, K], q_hat [B, K], mask [B, K], terminal [B]. Position t is trained only
     where s_t is terminal (toward r_t); elsewhere Q̂_t would be its own bootstrap."""
     m = torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)
-    se = (q - q_hat[None]) ** 2
-    return (se * m).sum() / m.sum().clamp(min=1)
+    return masked_mean((q - q_hat[None]) ** 2, m)             # a sum over the two heads of their means
 
 
 # ============================================================================
@@ -437,7 +441,7 @@ def q_alpha(eta: float, q, mask=None) -> torch.Tensor:
     """Eq. (10): α = η / E|Q_φ(s, a)|, with no gradient through α (TD3+BC's normalization).
     With a mask, the mean runs over the entries where mask = 1."""
     a = q.detach().abs()
-    mean = a.mean() if mask is None else (a * mask).sum() / mask.sum().clamp(min=1)
+    mean = a.mean() if mask is None else masked_mean(a, mask)
     return eta / mean.clamp(min=1e-6)
 
 
@@ -447,7 +451,7 @@ def actor_loss(pred, batch, q_pi, alpha):
     the paper writes one Q_φ, so this uses Q_φ1."""
     mask = batch["mask"]
     l_dc = bc_loss(pred, batch["actions"], mask)
-    l_q = -alpha * (q_pi * mask).sum() / mask.sum().clamp(min=1)
+    l_q = -alpha * masked_mean(q_pi, mask)
     return l_dc + l_q, l_dc, l_q
 
 
@@ -520,8 +524,7 @@ class QDC:
             alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
         self.descend(self.actor_opt, loss, self.actor)
-        q_pi_mean = (q_pi.detach() * b["mask"]).sum() / b["mask"].sum().clamp(min=1)
-        return l_dc, l_q, alpha, q_pi_mean
+        return l_dc, l_q, alpha, masked_mean(q_pi.detach(), b["mask"])
 
     def update_targets(self):
         """Q_φ' by Polyak every step; π_θ' a copy before ema_start, then an EMA every ema_every steps."""
@@ -544,7 +547,7 @@ class QDC:
             self.critic_sched.step()
         self.step_count += 1
         self.update_targets()
-        q_data = zero if q is None else (q[0] * b["mask"]).sum() / b["mask"].sum().clamp(min=1)
+        q_data = zero if q is None else masked_mean(q[0], b["mask"])
         return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha,
                     q_mean=q_data, q_pi=q_pi)
 

@@ -1,4 +1,5 @@
-"""QDC speed benchmark: `python qdc.py --bench [--bf16] [--device cuda]` or `python scripts/bench.py`.
+"""QDC speed benchmark: `python qdc.py --bench [--bf16] [--device cuda]` or `python scripts/bench.py`;
+`python scripts/bench.py --devices` measures what each speed device of qdc.py buys.
 
 Measures in one process, and prints as a table and then one JSON line: full training
 steps/s at the default sizes (1 and 2 threads, conv = QDC and attention = QT) and at QT's
@@ -119,7 +120,55 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
     return res
 
 
+def devices(cfg: Config, reps: int = 5) -> dict:
+    """What each speed device of qdc.py buys: steps/s with all on over steps/s with one switched
+    off, steps of the variants interleaved in this one process (so machine drift cancels)."""
+    import qdc
+    rng = np.random.default_rng(0)
+    n, S, A = 100_000, 17, 6
+    ds = Dataset(dict(observations=rng.standard_normal((n, S), dtype=np.float32),
+                      actions=rng.uniform(-1, 1, (n, A)).astype(np.float32), rewards=rng.random(n, dtype=np.float32),
+                      terminals=np.zeros(n, bool), timeouts=np.arange(n) % 1000 == 999))
+    conv_fwd, block_fwd = qdc.ConvFormer.forward, qdc.Block.forward
+
+    def no_last_only(self, *a, last_only=False):         # every â_t from the full window's forward
+        out = conv_fwd(self, *a)
+        return out[:, -1] if last_only else out
+
+    def ffn_all_tokens(self, x, token_mask, first_type=0, keep=None):   # FFN first, then keep
+        x = x + self.mixer(self.ln1(x), token_mask, first_type)
+        x = x + self.mlp(self.ln2(x))
+        return x if keep is None else x[:, keep]
+
+    variants = {"all on": {}, "last_only off": dict(conv=no_last_only), "state-token FFN off": dict(block=ffn_all_tokens)}
+    c = dataclasses.replace(cfg, K=cfg.K or 20)
+    s = dict(eta=1.0, grad_clip=9.0, K=c.K, rtg_scale=1000.0, targets=(3600.0,))
+    agents, g = {}, torch.Generator().manual_seed(0)
+    for k in variants:
+        torch.manual_seed(0)
+        agents[k] = QDC(c, s, S, A, 1000, pick_device(c.device))
+    agents["last_only off"].actor_target.context_needed = c.K
+    batches = [ds.sample(c.batch_size, c.K, g) for _ in range(5)]
+    times = {k: [] for k in variants}
+    for rep in range(reps + 1):
+        for k, ag in agents.items():
+            qdc.ConvFormer.forward = variants[k].get("conv", conv_fwd)
+            qdc.Block.forward = variants[k].get("block", block_fwd)
+            t0 = time.perf_counter()
+            for b in batches:
+                ag.train_step(b)
+            if rep:                                          # rep 0 warms up
+                times[k].append(len(batches) / (time.perf_counter() - t0))
+    qdc.ConvFormer.forward, qdc.Block.forward = conv_fwd, block_fwd
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    out = {k: med["all on"] / med[k] for k in variants if k != "all on"}
+    print(f"{torch.get_num_threads()} threads, B {c.batch_size} d {c.embed_dim} N {c.n_layers}: all on "
+          f"{med['all on']:.2f} steps/s; " + ", ".join(f"{k}: the device buys {v:.2f}x" for k, v in out.items()))
+    return out
+
+
 if __name__ == "__main__":
     import qdc
-    given, _ = qdc.parse_args(sys.argv[1:])
-    bench(Config(**given))
+    args = [a for a in sys.argv[1:] if a != "--devices"]
+    given, _ = qdc.parse_args(args)
+    devices(Config(**given)) if "--devices" in sys.argv else bench(Config(**given))

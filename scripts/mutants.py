@@ -175,8 +175,10 @@ MUTANTS = [
     M("last_only_reads_a_t", "x, token_mask = x[:, :-1], token_mask[:, :-1]", "x, token_mask = x, token_mask",
       "last_only path ends at a_t, so the head reads the a_t token instead of s_t"),
     # ---- §3.1 Eq. (2): L_DC -------------------------------------------------------------------
-    M("bc_no_mask", "(se * mask).sum()", "se.sum()",
+    M("bc_no_mask", "return masked_mean(se, mask)", "return se.mean()",
       "bc_loss forgets the mask: padded steps count in the behaviour-cloning loss"),
+    M("masked_mean_counts_padding", "return (x * mask).sum() / mask.sum().clamp(min=1)",
+      "return (x * mask).sum() / mask.numel()", "masked means divide by every position, padding included"),
     M("bc_sum_over_dims", "se = ((pred - target) ** 2).mean(-1)", "se = ((pred - target) ** 2).sum(-1)",
       "bc_loss sums over action dimensions instead of averaging (η values assume the mean)"),
     # ---- §3.3: twin critics, targets ---------------------------------------------------------
@@ -236,7 +238,7 @@ MUTANTS = [
     # ---- §3.3 Eq. (9)-(10): α and the actor loss ---------------------------------------------
     M("alpha_eta_times_mean", "return eta / mean.clamp(min=1e-6)", "return eta * mean.clamp(min=1e-6)",
       "α = η·mean|Q| instead of η / mean|Q|"),
-    M("alpha_mask_ignored", "(a * mask).sum() / mask.sum()", "a.sum() / mask.sum()",
+    M("alpha_mask_ignored", "else masked_mean(a, mask)", "else a.mean()",
       "q_alpha's masked mean sums padded entries too"),
     M("alpha_no_mask_in_step", 'alpha = q_alpha(self.s["eta"], q[0], b["mask"])', 'alpha = q_alpha(self.s["eta"], q[0])',
       "the training step computes α without the mask: padded positions count in mean|Q|"),
@@ -253,7 +255,7 @@ MUTANTS = [
       "Q1 and Q2 swapped: the actor's Q term and heads=1 read Q2"),
     M("actor_q_sign", "l_q = -alpha *", "l_q = alpha *",
       "the actor minimizes Q instead of maximizing it"),
-    M("actor_q_no_mask", "(q_pi * mask).sum()", "q_pi.sum()",
+    M("actor_q_no_mask", "l_q = -alpha * masked_mean(q_pi, mask)", "l_q = -alpha * q_pi.mean()",
       "the actor's Q term sums padded steps too"),
     M("bc_term_detached", "actor_loss(pred.float(), b, q_pi, alpha)", "actor_loss(pred.float().detach(), b, q_pi, alpha)",
       "the behaviour-cloning term carries no gradient: the actor learns from Q alone"),
