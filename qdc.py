@@ -720,10 +720,11 @@ def train(run) -> int | None:
     cfg, stop = run.cfg, []
 
     def request_stop(signum, frame):
-        if stop:
+        if stop and time.time() - stop[0] > 2:   # a second signal within 2 s (a driver passing it on) is one
             raise KeyboardInterrupt
-        stop.append(signum)
-        print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
+        if not stop:
+            stop.append(time.time())
+            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
 
     handlers = {}
     try:

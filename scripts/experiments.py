@@ -42,6 +42,11 @@ GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
     "A": sum((runs(m, "maze2d-umaze", (0, 1, 2), 20_000, 2_000) for m in ("qdc", "dc", "dc-select", "qt")), [])
     + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), []),
+    # A at QT's budget on one GPU (scripts/gpu_grid.sh): batch 256, 51k steps, evaluation every 5k, bf16.
+    "A-gpu": sum((runs(m, "maze2d-umaze", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True)
+                  for m in ("qdc", "dc", "dc-select", "qt")), [])
+    + sum((runs("qdc", "maze2d-umaze", (0,), 51_000, 5_000, tag=f"-eta{eta:g}", eta=eta, batch_size=256,
+                device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
     "B": sum((runs(m, "hopper-medium-replay", (0, 1), 20_000, 4_000) for m in ("qdc", "dc")), []),
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
@@ -98,7 +103,8 @@ def command(root, grid, r):
              "--eval-every", str(r["eval_every"]), "--eval-episodes", str(r["eval_episodes"]),
              "--out-dir", os.path.join(root, grid), "--run-name", r["name"]]
     for k, v in r["options"].items():
-        args += [f"--{k.replace('_', '-')}", str(v)]
+        flag = k.replace("_", "-")
+        args += [f"--{flag}" if v is True else f"--no-{flag}"] if isinstance(v, bool) else [f"--{flag}", str(v)]
     return args
 
 
@@ -141,7 +147,7 @@ def run(root, grid, entries, jobs):
             os.makedirs(os.path.join(root, grid), exist_ok=True)
             log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
             procs[r["name"]] = subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
-                                                env=env, cwd=REPO)
+                                                env=env, cwd=REPO, start_new_session=True)   # signals: ours only
         for name, p in list(procs.items()):
             if p.poll() is not None:
                 del procs[name]
