@@ -246,13 +246,13 @@ class CausalConvMixer(nn.Module):
         self.weight = nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
         self.bias = nn.Parameter(torch.zeros(3, d))
 
-    def forward(self, x, token_mask=None, first_type: int = 0):   # x [B, T, d]; T = 3K in training
+    def forward(self, x, token_mask=None):                # x [B, T, d], T = 3k tokens from an R̂ token
         # Padded tokens are zeroed before mixing, so a window padded on the left gives its
         # real tokens the outputs they would have with nothing before them. DC code: no mask.
         if token_mask is not None:
             x = x * token_mask
         T, L = x.shape[1], self.window
-        types = (torch.arange(T, device=x.device) + first_type) % 3      # 0 R̂, 1 s, 2 a
+        types = torch.arange(T, device=x.device) % 3                       # 0 R̂, 1 s, 2 a
         w, xp = self.weight[types], F.pad(x, (0, 0, L - 1, 0))           # [T, d, L]; zeros before the start
         y = self.bias[types] + xp[:, :T] * w[..., 0]
         for l in range(1, L):                                           # L taps, not a loop over samples
@@ -271,7 +271,7 @@ class CausalSelfAttention(nn.Module):
         self.n_heads, self.p = n_heads, dropout
         self.qkv, self.proj, self.drop = nn.Linear(d, 3 * d), nn.Linear(d, d), nn.Dropout(dropout)
 
-    def forward(self, x, token_mask, first_type: int = 0):         # x [B, T, d]
+    def forward(self, x, token_mask):                               # x [B, T, d]
         B, T, d = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
         eye = torch.eye(T, dtype=torch.bool, device=x.device)
@@ -293,8 +293,8 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU() if conv else nn.ReLU(), nn.Linear(4 * d, d),
                                  nn.Dropout(dropout))
 
-    def forward(self, x, token_mask, first_type=0, keep=None):  # x [B, T, d]; token_mask [B, T, 1]
-        x = x + self.mixer(self.ln1(x), token_mask, first_type)
+    def forward(self, x, token_mask, keep=None):  # x [B, T, d]; token_mask [B, T, 1]
+        x = x + self.mixer(self.ln1(x), token_mask)
         if keep is not None:  # positions whose output is needed later; the FFN acts per token
             x = x[:, keep]
         return x + self.mlp(self.ln2(x))
@@ -317,6 +317,7 @@ class ConvFormer(nn.Module):
         self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see (conv)
         # Timesteps of context inference needs: 3k-1 tokens up to s_t must cover the field, and
         # never more than the K steps training windows hold. Attention sees the whole window.
+        # Feeding only these (â_t, inference) makes a default-size step 1.24x (bench --devices).
         self.context_needed = min(K, math.ceil((self.receptive_field + 1) / 3)) if mixer == "conv" else K
 
     def embed(self, rtg, states, actions, timesteps):
@@ -328,29 +329,20 @@ class ConvFormer(nn.Module):
         return self.embed_ln(tokens.reshape(B, 3 * K, -1))
 
     def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
-        """Actions π(τ)_i at every state token: [B, K, act_dim]. mask [B, K]: 1 = real step.
+        """Actions π(τ)_i at every state token: [B, K, act_dim]; last_only: the one at s_t, [B, act_dim].
+        mask [B, K]: 1 = real step.
 
         The final a_t token of the 3K sequence cannot reach s_t through the causal
         mixer, so the paper's 3K-1 tokens and these 3K give the same actions. Only
-        state tokens feed the head, so the last block runs its FFN on them alone.
-        last_only=True (inference, targets) returns the action at the last state only
-        [B, act_dim]; with the conv mixer each block is computed just where that action
-        depends on it.
+        state tokens feed the head, so the last block runs its FFN on them alone
+        (1.17x a default-size step on one thread: scripts/bench.py --devices).
         """
         token_mask = mask.repeat_interleave(3, dim=1)[..., None]                 # [B, 3K, 1]
         x = self.drop(self.embed(rtg, states, actions, timesteps))              # [B, 3K, d]
-        N, L = len(self.blocks), getattr(self.blocks[0].mixer, "window", 0)
-        if not last_only or self.mixer != "conv":
-            for i, block in enumerate(self.blocks):
-                x = block(x, token_mask, keep=slice(1, None, 3) if i == N - 1 else None)
-            a = torch.tanh(self.head(self.ln_f(x)))                             # [B, K, act]
-            return a[:, -1] if last_only else a
-        x, token_mask = x[:, :-1], token_mask[:, :-1]                           # ends at s_t
         for i, block in enumerate(self.blocks):
-            keep = min(x.shape[1], (N - 1 - i) * (L - 1) + 1)     # what blocks i+1.. still read
-            x = block(x, token_mask, first_type=(2 - x.shape[1]) % 3, keep=slice(-keep, None))
-            token_mask = token_mask[:, -keep:]
-        return torch.tanh(self.head(self.ln_f(x[:, -1])))                       # [B, act]
+            x = block(x, token_mask, keep=slice(1, None, 3) if i == len(self.blocks) - 1 else None)
+        a = torch.tanh(self.head(self.ln_f(x)))                                 # [B, K, act]
+        return a[:, -1] if last_only else a
 
 
 # ============================================================================
@@ -585,7 +577,7 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True)
     s, a = ctx["states"][:, -k:], ctx["actions"][:, -k:]
     args = (cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), rep(a), rep(ctx["timesteps"][:, -k:]),
             rep(ctx["mask"][:, -k:]))
-    pred = actor(*args, last_only=True) if crop else actor(*args)[:, -1]              # [E·C, act]
+    pred = actor(*args, last_only=True)                                                # [E·C, act]
     with torch.autocast(pred.device.type, enabled=False):   # fp32 scores: bf16 would tie close Q's
         q = critic_target(rep(s[:, -1]).float(), pred.float()).min(0).values.reshape(E, C)
     best = q.argmax(1)

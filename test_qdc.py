@@ -729,8 +729,7 @@ def test_candidate_rtgs_targets_noise_and_critic_row():
 
 @pytest.mark.parametrize("n_layers, window, K", [(2, 3, 8), (3, 6, 20), (1, 2, 3), (4, 6, 10), (1, 6, 8), (2, 2, 5)])
 def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
-    """last_only=True computes each block only where the final action depends on it; the
-    action equals the full forward's action at the last state, padding included."""
+    """last_only=True returns the full forward's action at the last state, padding included."""
     m = small_actor(n_layers=n_layers, window=window)
     w = random_window(B=3, K=K, seed=K)
     w["mask"][0, :K - 1] = 0                              # one window with a single real step

@@ -120,7 +120,7 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
     return res
 
 
-def devices(cfg: Config, reps: int = 5) -> dict:
+def devices(cfg: Config, reps: int = 8) -> dict:
     """What each speed device of qdc.py buys: steps/s with all on over steps/s with one switched
     off, steps of the variants interleaved in this one process (so machine drift cancels)."""
     import qdc
@@ -129,37 +129,33 @@ def devices(cfg: Config, reps: int = 5) -> dict:
     ds = Dataset(dict(observations=rng.standard_normal((n, S), dtype=np.float32),
                       actions=rng.uniform(-1, 1, (n, A)).astype(np.float32), rewards=rng.random(n, dtype=np.float32),
                       terminals=np.zeros(n, bool), timeouts=np.arange(n) % 1000 == 999))
-    conv_fwd, block_fwd = qdc.ConvFormer.forward, qdc.Block.forward
+    block_fwd = qdc.Block.forward
 
-    def no_last_only(self, *a, last_only=False):         # every â_t from the full window's forward
-        out = conv_fwd(self, *a)
-        return out[:, -1] if last_only else out
-
-    def ffn_all_tokens(self, x, token_mask, first_type=0, keep=None):   # FFN first, then keep
-        x = x + self.mixer(self.ln1(x), token_mask, first_type)
+    def ffn_all_tokens(self, x, token_mask, keep=None):      # the last block's FFN on every token, then keep
+        x = x + self.mixer(self.ln1(x), token_mask)
         x = x + self.mlp(self.ln2(x))
         return x if keep is None else x[:, keep]
 
-    variants = {"all on": {}, "last_only off": dict(conv=no_last_only), "state-token FFN off": dict(block=ffn_all_tokens)}
+    variants = {"all on": {}, "receptive-field crop off": {}, "state-token FFN off": dict(block=ffn_all_tokens)}
     c = dataclasses.replace(cfg, K=cfg.K or 20)
     s = dict(eta=1.0, grad_clip=9.0, K=c.K, rtg_scale=1000.0, targets=(3600.0,))
     agents, g = {}, torch.Generator().manual_seed(0)
     for k in variants:
         torch.manual_seed(0)
         agents[k] = QDC(c, s, S, A, 1000, pick_device(c.device))
-    agents["last_only off"].actor_target.context_needed = c.K
+    for m in (agents["receptive-field crop off"].actor, agents["receptive-field crop off"].actor_target):
+        m.context_needed = c.K                               # â_t (and inference) from the whole window
     batches = [ds.sample(c.batch_size, c.K, g) for _ in range(5)]
     times = {k: [] for k in variants}
     for rep in range(reps + 1):
         for k, ag in agents.items():
-            qdc.ConvFormer.forward = variants[k].get("conv", conv_fwd)
             qdc.Block.forward = variants[k].get("block", block_fwd)
             t0 = time.perf_counter()
             for b in batches:
                 ag.train_step(b)
             if rep:                                          # rep 0 warms up
                 times[k].append(len(batches) / (time.perf_counter() - t0))
-    qdc.ConvFormer.forward, qdc.Block.forward = conv_fwd, block_fwd
+    qdc.Block.forward = block_fwd
     med = {k: float(np.median(v)) for k, v in times.items()}
     out = {k: med["all on"] / med[k] for k in variants if k != "all on"}
     print(f"{torch.get_num_threads()} threads, B {c.batch_size} d {c.embed_dim} N {c.n_layers}: all on "
