@@ -152,6 +152,14 @@ def test_eq4_timestep_embedding_is_added_to_all_three_tokens():
     assert torch.allclose(x[0, :3], torch.zeros(3, 3))
 
 
+def test_actions_are_tanh_of_the_head():
+    """Head weights zeroed, biases (3, -0.5): every action is (tanh 3, tanh -0.5) = (0.9951, -0.4621)."""
+    m, w = small_actor(), random_window()
+    with torch.no_grad():
+        m.head.weight.zero_(), m.head.bias.copy_(torch.tensor([3.0, -0.5]))
+    assert torch.allclose(m(**w), torch.tensor([0.99505, -0.46212]).expand(2, 6, 2), atol=1e-5)
+
+
 def test_final_layernorm_makes_the_action_ignore_the_stream_scale():
     """One block whose mixer and FFN add nothing: the stream reaching the head is the embedding
     LN's output. Scaling that LN's weight and bias by 10 scales the stream by 10, and ln_f

@@ -158,7 +158,7 @@ MUTANTS = [
     M("no_final_ln", "self.ln_f = nn.LayerNorm(d)", "self.ln_f = nn.Identity()",
       "the final LayerNorm before the action head is dropped (in both forward paths)"),
     M("no_tanh_head", "torch.tanh(self.head(self.ln_f(x)))", "self.head(self.ln_f(x))",
-      "the tanh on the action head is dropped (full-window path)"),
+      "the tanh on the action head is dropped"),
     M("receptive_field_short", "self.receptive_field = n_layers * (window - 1) + 1",
       "self.receptive_field = n_layers * (window - 1)",
       "the receptive field counts one token too few, so the crop may cut a token the action needs"),
