@@ -108,12 +108,17 @@ def command(root, grid, r):
     return args
 
 
-def status(root, grid, entries, running=()):
-    """Print done / running / waiting and an ETA from the runs' measured speeds."""
+def status(root, grid, entries, running=None, jobs=1):
+    """Print done / running / waiting and an ETA from the runs' measured speeds, `jobs` at a time.
+    Without `running` (another process drives the grid), a run whose output moved in the last
+    2 minutes counts as running."""
     counts, left, speeds = defaultdict(int), 0, []
     for r in entries:
         kind, step = state(root, grid, r)
-        kind = "running" if r["name"] in running else {"done": "done", "partial": "waiting", "new": "waiting"}[kind]
+        out = os.path.join(root, grid, r["name"] + ".out")
+        busy = r["name"] in running if running is not None else \
+            (kind != "done" and os.path.isfile(out) and time.time() - os.path.getmtime(out) < 120)
+        kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting"}[kind]
         counts[kind] += 1
         rows = [x for x in read_log(run_dir(root, grid, r)) if x.get("steps_per_s")]
         if rows:
@@ -123,9 +128,10 @@ def status(root, grid, entries, running=()):
             left += r["steps"] - step
             print(f"  {kind:<8} {r['name']:<40} step {step:>6}/{r['steps']}")
     sps = (sum(speeds) / len(speeds)) if speeds else None
-    eta = "unknown" if not sps else time.strftime("%H:%M", time.gmtime(left / sps / max(1, len(running) or 1)))
+    hours = left / sps / max(1, jobs) / 3600 if sps else None
+    eta = f"about {hours:.1f} h of {jobs} process(es)" if sps else "unknown"
     print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
-          f"{left} steps left" + (f", about {eta} (h:m) at {sps:.1f} steps/s a run" if sps else ""))
+          f"{left} steps left" + (f", {eta} at {sps:.1f} steps/s a run (evaluations not counted)" if sps else ""))
 
 
 def run(root, grid, entries, jobs):
@@ -153,7 +159,7 @@ def run(root, grid, entries, jobs):
                 del procs[name]
                 print(f"{name}: exit {p.returncode}", flush=True)
         if time.time() - t_status > 600:
-            status(root, grid, entries, running=procs)
+            status(root, grid, entries, running=procs, jobs=jobs)
             t_status = time.time()
         time.sleep(2)
     collect(root, grid, entries)
@@ -257,7 +263,7 @@ def main(argv=None):
         for r in entries:
             print(" ".join(command(a.root, a.grid, r)[1:]) if state(a.root, a.grid, r)[0] != "new" else r["name"])
     elif a.action == "status":
-        status(a.root, a.grid, entries)
+        status(a.root, a.grid, entries, jobs=a.j)
     elif a.action == "collect":
         collect(a.root, a.grid, entries)
     else:
