@@ -230,13 +230,8 @@ def validate_h5(path: str) -> dict:
     def bad(problem: str):
         return ValueError(f"{path}: {problem}; {_fix_hint(path)}")
 
-    if not h5py.is_hdf5(path):
-        raise bad("not an HDF5 file (a partial download or an error page saved as the file?)")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise bad(f"not a readable HDF5 file ({e})") from None
-    with f:
+    from data._io import open_h5
+    with open_h5(path, bad) as f:
         if "observations" not in f and any(k.startswith("episode_") for k in f):
             raise ValueError(
                 f"{path}: this is a Minari main_data.hdf5 (episode groups), not a D4RL-layout file; "

@@ -62,6 +62,16 @@ def remove_stale_tmp(path: str) -> list[str]:
     return removed
 
 
+def open_h5(path: str, bad) -> h5py.File:
+    """Open an HDF5 file for reading; bad(problem) builds the error for a file that is not one."""
+    if not h5py.is_hdf5(path):
+        raise bad("not an HDF5 file (a partial download or copy, or an error page saved as the file?)")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise bad(f"not a readable HDF5 file ({' '.join(str(e).split())})") from None
+
+
 def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
     """Write `arrays` (D4RL keys, optional "infos/..." and "metadata/..." keys) to `path` atomically.
 

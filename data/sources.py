@@ -219,7 +219,6 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
     observations, actions or rewards) raises a one-line ValueError naming the
     file, the episode, the problem and the fix; nothing is written then.
     """
-    import h5py
     main = _minari_main(dataset_dir)
     source_key = minari_source_key(dataset_dir)  # before reading: a change meanwhile shows next time
     meta = read_minari_metadata(dataset_dir)
@@ -228,12 +227,8 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
     def bad(problem: str, ep: str | None = None) -> ValueError:
         return ValueError(f"{main}: {ep + ' ' if ep else ''}{problem}; {fix}")
 
-    if not h5py.is_hdf5(main):
-        raise bad("not an HDF5 file (a partial download or copy, or an error page saved as the file?)")
-    try:
-        f = h5py.File(main, "r")
-    except OSError as e:
-        raise bad(f"not a readable HDF5 file ({' '.join(str(e).split())})") from None
+    from data._io import open_h5
+    f = open_h5(main, bad)
     try:
         with f:
             cols, goals, obs_keys, episodes, dataset_id, env_id = _read_minari(f, meta, dataset_dir, bad)
