@@ -99,8 +99,8 @@ class Config:
     device: str = opt("auto", "auto, cpu or cuda")
     bf16: bool = opt(False, "bfloat16 autocast for the forward passes (CUDA or recent CPUs)")
     compile: bool = opt(False, "torch.compile the actor and critics")
-    out_dir: str = opt("runs", "runs are written to OUT_DIR/<env>-s<seed>-<time>/")
-    run_name: str = opt("", "name of the run folder (default: <env>-s<seed>-<time>)")
+    out_dir: str = opt("runs", "runs are written to OUT_DIR/<env>-<method>-s<seed>-<time>/")
+    run_name: str = opt("", "name of the run folder (default: <env>-<method>-s<seed>-<time>)")
 
 
 # The methods the paper compares, as presets over the options above.

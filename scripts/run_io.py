@@ -137,7 +137,7 @@ def new_run_dir(cfg: Config) -> str:
                              f"with --resume {path}")
         os.makedirs(path, exist_ok=True)
         return path
-    stem = f"{cfg.env if not cfg.dataset else os.path.basename(cfg.dataset)}-s{cfg.seed}-" \
+    stem = f"{cfg.env if not cfg.dataset else os.path.basename(cfg.dataset)}-{cfg.method}-s{cfg.seed}-" \
            f"{time.strftime('%Y%m%d-%H%M%S')}"
     for i in range(1, 10_000):
         path = os.path.join(cfg.out_dir, stem if i == 1 else f"{stem}-{i}")
