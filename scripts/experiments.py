@@ -177,6 +177,14 @@ def collect(root, grid, entries):
         if os.path.isfile(os.path.join(d, "summary.json")):
             with open(os.path.join(d, "summary.json")) as f:
                 summary = json.load(f)
+        elif os.path.isfile(os.path.join(d, "checkpoint.pt")):     # a run still going: its checkpoint
+            import torch
+            try:
+                ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
+                summary = dict(settings=ckpt["settings"], config=ckpt["config"], origin=ckpt["source"]["origin"],
+                               source=f"{ckpt['source']['name']} ({ckpt['source']['origin']})")
+            except Exception as e:   # being replaced right now, or not a qdc checkpoint: settings unknown
+                print(f"{d}: settings not read from its checkpoint ({type(e).__name__})")
         settings = summary.get("settings", {})
         config = summary.get("config", {})
         for row in read_log(d):
