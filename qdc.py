@@ -93,6 +93,8 @@ class Config:
     rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units, QT: 0.1)")
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
     critic: bool = opt(True, "train the twin critics (off: plain DC, with η = 0 and one target return)")
+    holdout: float = opt(0.02, "fraction of trajectories kept out of training; the critic's TD error on "
+                               "a fixed set of their windows is logged as td_heldout (0 = train on all)")
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
     eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep")
     log_every: int = opt(100, "progress line and CSV row every this many steps")
@@ -186,9 +188,12 @@ class Dataset:
     followed here). The window covers start … min(start+K, end)-1 and is left-padded
     to K steps, so its last real step t is always position K-1. `terminal` says
     whether s_t is a terminal row (the episode ended there, not by a timeout).
+
+    `holdout` keeps floor(holdout · n_traj) trajectories out of training, the same ones for
+    every seed and method; `heldout_windows` draws a fixed set of windows from them.
     """
 
-    def __init__(self, arrays: dict, device="cpu"):
+    def __init__(self, arrays: dict, device="cpu", holdout: float = 0.0):
         obs, act, rew = arrays["observations"], arrays["actions"], arrays["rewards"]
         n = len(obs)
         ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
@@ -211,11 +216,16 @@ class Dataset:
         self.terminal = t(arrays["terminals"], torch.bool)       # [N] a terminal row ends its trajectory
         self.timesteps = t(np.arange(n) - starts[traj_of], torch.long)
         self.start_of, self.end_of = t(starts[traj_of], torch.long), t(ends[traj_of], torch.long)
+        held = np.random.default_rng(0).permutation(len(lengths))[:min(int(holdout * len(lengths)), len(lengths) - 1)]
+        is_held = np.isin(traj_of, held)
+        self.train_rows, self.heldout_rows = t(np.flatnonzero(~is_held), torch.long), t(np.flatnonzero(is_held), torch.long)
 
-    def sample(self, batch_size: int, K: int, generator: torch.Generator) -> dict:
-        """Eq. (3): B windows of K steps; every tensor is [B, K, ...]; mask 1 = real step."""
+    def sample(self, batch_size: int, K: int, generator: torch.Generator, rows=None) -> dict:
+        """Eq. (3): B windows of K steps; every tensor is [B, K, ...]; mask 1 = real step.
+        The windows start at rows drawn uniformly from `rows` (default: the training rows)."""
         dev = self.states.device
-        i = torch.randint(0, self.n, (batch_size,), device=dev, generator=generator)
+        rows = self.train_rows if rows is None else rows
+        i = rows[torch.randint(0, len(rows), (batch_size,), device=dev, generator=generator)]
         last = torch.minimum(i + K, self.end_of[i]) - 1                    # [B] index of step t
         idx = last[:, None] - (K - 1) + torch.arange(K, device=dev)        # [B, K]
         mask = idx >= i[:, None]                                           # left padding
@@ -224,6 +234,13 @@ class Dataset:
         return dict(states=self.states[idx] * m[..., None], actions=self.actions[idx] * m[..., None],
                     rewards=self.rewards[idx] * m, rtg=self.rtg[idx] * m,
                     timesteps=self.timesteps[idx] * mask, mask=m, terminal=self.terminal[last])
+
+    def heldout_windows(self, n: int, K: int) -> dict | None:
+        """A fixed set of n windows from the held-out trajectories (None when none are held out)."""
+        if len(self.heldout_rows) == 0:
+            return None
+        gen = torch.Generator(device=self.states.device).manual_seed(0)
+        return self.sample(n, K, gen, rows=self.heldout_rows)
 
 
 # ============================================================================
@@ -484,6 +501,13 @@ class QDC:
         v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)    # terminal: Q(s_t, a_t) = r_t
         return nstep_targets(b["rewards"], v_t, self.cfg.gamma)
 
+    @torch.no_grad()
+    def td_error(self, b: dict) -> torch.Tensor:
+        """Eq. (7)'s loss on windows without a gradient step: the TD error on held-out data."""
+        with self.autocast:
+            q = self.critic_fwd(b["states"], b["actions"]).float()
+        return critic_loss(q, self.critic_targets(b), b["mask"], b["terminal"])
+
     def descend(self, opt, loss, module):
         """One clipped gradient step of `module` on `loss` (gradients into module only)."""
         opt.zero_grad(set_to_none=True)
@@ -699,7 +723,7 @@ def build(cfg: Config, source, device):
     if reach > 1 + 1e-4:
         raise ValueError(f"{source.path}: actions reach {reach:.4g} but the actor's tanh head outputs [-1, 1]; "
                          "rescale the file's actions (and the env's) into [-1, 1]")
-    ds = Dataset(arrays, device=device)
+    ds = Dataset(arrays, device=device, holdout=cfg.holdout)
     s = dataset_settings(cfg, source.name, float(ds.traj_returns.max()))
     ds.rtg = ds.rtg / s["rtg_scale"]
     agent = QDC(cfg, s, ds.state_dim, ds.act_dim, max(ds.max_len, 1000), device)
@@ -724,6 +748,7 @@ def train(run) -> int | None:
     except ValueError:   # not the main thread: no signal handling
         pass
     sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
+    held = run.ds.heldout_windows(512, run.s["K"]) if cfg.critic else None   # the same windows all run
     try:
         for step in range(run.start + 1, cfg.steps + 1):
             out = run.agent.train_step(run.ds.sample(cfg.batch_size, run.s["K"], run.gen))
@@ -740,6 +765,8 @@ def train(run) -> int | None:
             if step % cfg.log_every == 0 or last or ev or stop:
                 losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
                 sps = n_sum / max(time.time() - t_log - (run.eval_seconds - ev_s), 1e-9)
+                if held is not None:
+                    losses["td_heldout"] = float(run.agent.td_error(held))
                 run.log(step, losses, sps, ev)
                 sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
             if ev or stop:

@@ -113,6 +113,23 @@ def test_eq3_trajectories_drawn_in_proportion_to_length():
     assert abs(frac - 0.75) < 0.015
 
 
+def test_heldout_trajectories_never_enter_training():
+    """Ten 3-step trajectories (episode e has state[1] = 10·e), holdout 0.2: floor(0.2·10) = 2 are
+    held out. Training windows come from the other 8 only, the held-out windows from those 2
+    only, and the held-out set is the same windows at every call. holdout 0.05 holds out
+    floor(0.5) = 0; a single trajectory is never held out (training needs one)."""
+    arrays = tiny_arrays([0.0] * 30, ends=list(range(2, 30, 3)))
+    ds = qdc.Dataset(arrays, holdout=0.2)
+    episode = lambda b: set((b["states"][:, -1, 1] * ds.state_std[1] + ds.state_mean[1]).div(10).round().long().tolist())
+    train = episode(ds.sample(2000, 1, torch.Generator().manual_seed(0)))
+    held = episode(ds.heldout_windows(300, 1))
+    assert len(train) == 8 and len(held) == 2 and train | held == set(range(10))
+    a, b = ds.heldout_windows(16, 3), ds.heldout_windows(16, 3)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert qdc.Dataset(arrays, holdout=0.05).heldout_windows(4, 1) is None
+    assert qdc.Dataset(tiny_arrays([0.0] * 5, ends=[4]), holdout=0.5).heldout_windows(4, 1) is None
+
+
 # --------------------------------------------------------------------------
 # §3.2 Eq. (4)-(6): the ConvFormer
 # --------------------------------------------------------------------------
@@ -387,6 +404,18 @@ def test_eq8_bootstrap_is_the_target_critics_at_s_t_and_the_target_policys_actio
         a_hat = agent.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])[:, -1]
         want = agent.critic_target(b["states"][:, -1], a_hat).min(0).values
     assert torch.allclose(agent.critic_targets(b), want[:, None].expand(3, 8), atol=1e-5)
+
+
+def test_heldout_td_error_is_eq7_without_a_step():
+    """Online critics Q1 ≡ 2, Q2 ≡ 4, targets Q1' ≡ 3, Q2' ≡ 7, γ = ½, r = (1, 2, 4, 8): Q̂ = (3.375, 4.75, 5.5, ·).
+    Eq. (7) over m = 0, 1, 2: Q1 gives 1.375² + 2.75² + 3.5² = 21.703125, Q2 0.625² + 0.75² + 1.5² = 3.203125;
+    (21.703125 + 3.203125) / 3 = 8.3020833. Measuring it changes no weight."""
+    agent = make_agent(1.0, gamma=0.5)
+    constant_critic(agent.critic_target, 3.0, 7.0), constant_critic(agent.critic, 2.0, 4.0)
+    before = [p.clone() for p in agent.critic.parameters()]
+    td = agent.td_error(window_batch([[1.0, 2, 4, 8]], [False]))
+    assert td.item() == pytest.approx(24.90625 / 3, abs=1e-6)
+    assert all(torch.equal(p, q) for p, q in zip(before, agent.critic.parameters()))
 
 
 def test_eq7_critic_loss_skips_last_step_and_padding():
@@ -959,7 +988,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     """30 steps on a tiny rebuilt maze, one evaluation episode, QDC (conv) and QT (attention):
     losses are finite, the run folder holds log.csv, summary.json and a checkpoint loadable with
     weights_only=True, which records the mixer."""
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke", mixer=mixer))
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke", mixer=mixer, holdout=0.1))
     run = tmp_path / "smoke"
     assert {"log.csv", "summary.json", "checkpoint.pt"} <= set(os.listdir(run))
     assert out["origin"] == "rebuilt" and math.isfinite(out["final"]["score"])
@@ -969,6 +998,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
     last = dict(zip(rows[0].split(","), rows[-1].split(",")))
     assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])   # the final evaluation, logged
+    assert float(last["td_heldout"]) > 0    # the critic's TD error on the held-out trajectories (--holdout 0.1)
     # --eval-only on the checkpoint, with the final evaluation's seed (seed + 10000 + step), replays it
     again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
@@ -1025,11 +1055,11 @@ def qdc_cli(*args, timeout=120):
 def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
     """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
     code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
+                             "--log-every", "0", "--holdout", "0.7", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
     assert code == 1 and "Traceback" not in err
     for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
                  "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--device 'foo': use auto, cpu, cuda or cuda:N"):
+                 "--holdout 0.7: must lie in [0, 0.5]", "--device 'foo': use auto, cpu, cuda or cuda:N"):
         assert line in err, line
     assert not (tmp_path / "runs").exists()
 

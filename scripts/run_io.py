@@ -22,7 +22,7 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 # a larger --steps extends the run, and the LR schedule does not depend on it).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download"}
-LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "steps_per_s", "eval_score", "eval_return",
+LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_score_se"]
 
 
@@ -41,6 +41,8 @@ def check_config(cfg: Config):
     for k, lo, hi in (("gamma", 0, 1), ("tau", 0, 1)):
         if not lo < getattr(cfg, k) <= hi:
             bad.append(f"--{k} {getattr(cfg, k)}: must lie in ({lo}, {hi}]")
+    if not 0 <= cfg.holdout <= 0.5:
+        bad.append(f"--holdout {cfg.holdout}: must lie in [0, 0.5] (a fraction of the trajectories)")
     if not 0 <= cfg.ema_decay < 1 or not 0 <= cfg.dropout < 1:
         bad.append(f"--ema-decay {cfg.ema_decay} / --dropout {cfg.dropout}: each must lie in [0, 1)")
     if cfg.lr <= 0 or cfg.critic_lr <= 0 or cfg.weight_decay < 0 or cfg.rtg_noise < 0:
@@ -163,7 +165,7 @@ def progress_line(step, total, losses, sps, last_eval) -> str:
     ev = "" if last_eval is None else f" | eval@{last_eval['step']} " + (
         f"{last_eval['score']:.1f}±{last_eval['score_se']:.1f}" if "score" in last_eval
         else f"R {last_eval['return_mean']:.1f}")
-    ls = " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic") if k in losses)
+    ls = " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic", "td_heldout") if k in losses)
     return f"step {step:>7}/{total} | {ls} | {sps:6.1f} steps/s | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}{ev}"
 
 
@@ -224,6 +226,11 @@ def setup_run(cfg: Config, resume: str = "") -> Run:
     if ckpt is not None:
         diff = sorted(k for k, v in ckpt["config"].items()
                       if k not in RESUMABLE_FIELDS and getattr(cfg, k, None) != v)
+        unknown = sorted(set(dataclasses.asdict(cfg)) - set(ckpt["config"]) - RESUMABLE_FIELDS)
+        if unknown:   # options added to qdc.py after the checkpoint was written
+            raise ValueError(f"the checkpoint in {resume} predates the option(s) "
+                             + ", ".join("--" + k.replace("_", "-") for k in unknown)
+                             + "; finish it with the qdc.py that wrote it, or start a new run")
         if diff:
             raise ValueError(f"the checkpoint in {resume} was trained with another config: "
                              + ", ".join(f"{k}={ckpt['config'][k]!r} (given {getattr(cfg, k)!r})" for k in diff)
