@@ -40,15 +40,18 @@ def runs(method, env, seeds, steps, every, episodes=10, tag="", **options):
 
 GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
-    "A": sum((runs(m, "maze2d-umaze", (0, 1, 2), 20_000, 2_000) for m in ("qdc", "dc", "dc-select", "qt")), [])
-    + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), []),
+    # Seed-major order, so a grid stopped early has every method at the same seeds.
+    "A": [r for seed in (0, 1) for m in ("qdc", "dc", "dc-select", "qt")
+          for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000)]
+    + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), [])
+    + [r for m in ("qdc", "dc", "dc-select", "qt") for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000)],
     # A at QT's budget on one GPU (scripts/gpu_grid.sh): batch 256, 51k steps, evaluation every 5k, bf16.
     "A-gpu": sum((runs(m, "maze2d-umaze", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True)
                   for m in ("qdc", "dc", "dc-select", "qt")), [])
     + sum((runs("qdc", "maze2d-umaze", (0,), 51_000, 5_000, tag=f"-eta{eta:g}", eta=eta, batch_size=256,
                 device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
-    "B": sum((runs(m, "hopper-medium-replay", (0, 1), 20_000, 4_000) for m in ("qdc", "dc")), []),
+    "B": [r for seed in (0, 1) for m in ("qdc", "dc") for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [r for maze in ("open", "umaze", "medium", "large") for dense in ("", "-dense")
