@@ -3,6 +3,7 @@
     python scripts/experiments.py run A              # one qdc.py process per core, one thread each
     python scripts/experiments.py status A           # done / running / waiting, with an ETA
     python scripts/experiments.py collect A          # results/A.csv and results/A.svg
+    python scripts/experiments.py verdicts           # the README's table, from results/A.csv and B.csv
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
 
 Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
@@ -172,6 +173,7 @@ def collect(root, grid, entries):
     """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg."""
     os.makedirs(RESULTS, exist_ok=True)
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
+              "bc", "q_data", "q_pi", "td_heldout", "alpha",
               "eta", "mixer", "K", "batch_size", "lr_period", "steps", "data", "origin"]
     out = []
     for r in entries:
@@ -196,7 +198,9 @@ def collect(root, grid, entries):
             out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
                             step=int(row["step"]), score=float(row["eval_score"]),
                             score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},
-                            success_rate=row.get("eval_success", ""), eta=settings.get("eta", ""),
+                            success_rate=row.get("eval_success", ""), bc=row.get("bc", ""),
+                            q_data=row.get("q_mean", ""), q_pi=row.get("q_pi", ""),
+                            td_heldout=row.get("td_heldout", ""), alpha=row.get("alpha", ""), eta=settings.get("eta", ""),
                             mixer=config.get("mixer", ""), K=settings.get("K", ""),
                             batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
                             steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
@@ -261,16 +265,75 @@ def svg(rows, path, grid):
     os.replace(path + ".tmp", path)
 
 
+# The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
+CLAIMS = [
+    ("A", "maze2d-umaze", "qdc", ">", "dc", "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
+     "DT 31.0 ± 21.3; DC not reported there)"),
+    ("A", "maze2d-umaze", "qdc", ">", "qt", "the convolution beats attention under the Q term (Table 2: QDC 160.8, QT 105.4)"),
+    ("A", "maze2d-umaze", "qdc", ">", "dc-select", "the Q term, not only the critic's choice of R̂, does the stitching "
+     "(no number in the paper; its method section claims it)"),
+    ("B", "hopper-medium-replay", "qdc", "≈", "dc", "locomotion with terminals: QDC ≈ DC (Table 1: QDC 99.6 ± 0.6, DC 94.2)"),
+]
+
+
+def final_scores(rows, env, label):
+    """{seed: score} at the run's last evaluation, and that step (the smallest last step over seeds)."""
+    last = {}
+    for o in rows:
+        if o["env"] == env and o["label"] == label:
+            last.setdefault(int(o["seed"]), []).append((int(o["step"]), float(o["score"])))
+    if not last:
+        return {}, 0
+    step = min(max(st for st, _ in v) for v in last.values())
+    return {seed: dict(v)[step] for seed, v in last.items() if step in dict(v)}, step
+
+
+def mean_se(v):
+    m = sum(v) / len(v)
+    return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
+
+
+def verdicts():
+    """The README's table: for each claim, both methods' scores at their last common evaluation,
+    mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
+    (or goes the other way); within it, the claim is not shown at this budget."""
+    print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
+    for grid, env, a, rel, b, paper in CLAIMS:
+        path = os.path.join(RESULTS, f"{grid}.csv")
+        rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+        (sa, step_a), (sb, step_b) = final_scores(rows, env, a), final_scores(rows, env, b)
+        if not sa or not sb:
+            print(f"| {paper} | grid {grid}: {a if not sa else b} not run yet | | not measured |")
+            continue
+        step = min(step_a, step_b)
+        sa, sb = final_scores([o for o in rows if int(o["step"]) <= step], env, a)[0], \
+            final_scores([o for o in rows if int(o["step"]) <= step], env, b)[0]
+        (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
+        d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
+        if math.isnan(ed):
+            verdict = "one seed: no verdict"
+        elif rel == ">":
+            verdict = "holds" if d > 2 * ed else "goes the other way" if d < -2 * ed else "not shown at this budget"
+        else:
+            verdict = "holds" if abs(d) <= 2 * ed else "does not hold"
+        o = next(o for o in rows if o["env"] == env and o["label"] == a)
+        print(f"| {paper} | {env} ({o['origin']} data), {step // 1000}k steps of batch {o['batch_size']}: "
+              f"{a} {ma:.1f} ± {ea:.1f} ({len(sa)} seeds), {b} {mb:.1f} ± {eb:.1f} ({len(sb)} seeds) | "
+              f"{d:+.1f} ± {ed:.1f} | {verdict} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list"))
-    ap.add_argument("grid", choices=sorted(GRIDS))
+    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts"))
+    ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
     a = ap.parse_args(argv)
     entries = [r for r in GRIDS[a.grid] if not a.only or any(k in r["name"] for k in a.only.split(","))]
-    if a.action == "list":
+    if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
+        verdicts()
+    elif a.action == "list":
         for r in entries:
             print(" ".join(command(a.root, a.grid, r)[1:]) if state(a.root, a.grid, r)[0] != "new" else r["name"])
     elif a.action == "status":

@@ -58,3 +58,29 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
     pts = ex.curves([dict(r, score=float(r["score"]), step=int(r["step"])) for r in rows])[("maze2d-umaze", "qdc")]
     assert pts[0][:2] == (2000, 15.0) and abs(pts[0][2] - 5.0) < 1e-9 and pts[1] == (4000, 30.0, 0.0, 1)
     assert (tmp_path / "results" / "A.svg").read_text().startswith("<svg")
+
+
+def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys):
+    """qdc seeds score 10, 12, 14 and dc 1, 2, 3 at step 4000 (qdc s0 also has 6000, unused: dc
+    stops at 4000). Means 12 and 2, standard errors 2/√3 = 1.155 and 1/√3 = 0.577, so the
+    difference is +10.0 ± √(4/3 + 1/3) = ±1.291, beyond twice its error: holds. On B, qdc
+    (50, 60) against dc (52, 58): +0.0 ± √(25 + 9) = 5.8, so QDC ≈ DC holds."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
+    rows = [("A", "maze2d-umaze", m, seed, step, score) for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
+            for seed, score in enumerate(scores) for step in (2000, 4000)]
+    rows += [("A", "maze2d-umaze", "qdc", 0, 6000, 99.0)]
+    rows += [("B", "hopper-medium-replay", m, seed, 20000, score)
+             for m, scores in (("qdc", (50, 60)), ("dc", (52, 58))) for seed, score in enumerate(scores)]
+    for grid in "AB":
+        with open(tmp_path / f"{grid}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, ["env", "label", "seed", "step", "score", "origin", "batch_size"])
+            w.writeheader()
+            for g, env, m, seed, step, score in rows:
+                if g == grid:
+                    w.writerow(dict(env=env, label=m, seed=seed, step=step, score=score, origin="rebuilt", batch_size=64))
+    ex.verdicts()
+    lines = capsys.readouterr().out.splitlines()
+    assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 | holds |" in lines[2]
+    assert "4k steps of batch 64" in lines[2]
+    assert lines[3].endswith("| grid A: qt not run yet | | not measured |")
+    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[5]
