@@ -51,6 +51,8 @@ GRIDS = {
                   for m in ("qdc", "dc", "dc-select", "qt")), [])
     + sum((runs("qdc", "maze2d-umaze", (0,), 51_000, 5_000, tag=f"-eta{eta:g}", eta=eta, batch_size=256,
                 device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
+    # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
+    "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
     "B": [r for seed in (0, 1) for m in ("qdc", "dc") for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
