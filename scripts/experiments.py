@@ -114,6 +114,26 @@ def command(root, grid, r):
     return args
 
 
+def core_hours(root, grid, entries):
+    """(hours, runs whose evaluations were not timed): one core per run, so the training time
+    of each log interval (its steps over its steps/s) plus each evaluation's eval_seconds."""
+    seconds, untimed = 0.0, 0
+    for r in entries:
+        prev, timed = 0, True
+        for row in read_log(run_dir(root, grid, r)):
+            step = int(row["step"])
+            if row.get("steps_per_s") and float(row["steps_per_s"]) > 0:
+                seconds += (step - prev) / float(row["steps_per_s"])
+            if row.get("eval_score") not in ("", None):
+                if row.get("eval_seconds") in ("", None):
+                    timed = False
+                else:
+                    seconds += float(row["eval_seconds"])
+            prev = step
+        untimed += not timed
+    return seconds / 3600, untimed
+
+
 def status(root, grid, entries, running=None, jobs=1):
     """Print done / running / waiting and an ETA from the runs' measured speeds, `jobs` at a time.
     Without `running` (another process drives the grid), a run whose output moved in the last
@@ -138,6 +158,9 @@ def status(root, grid, entries, running=None, jobs=1):
     eta = f"about {hours:.1f} h of {jobs} process(es)" if sps else "unknown"
     print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
           f"{left} steps left" + (f", {eta} at {sps:.1f} steps/s a run (evaluations not counted)" if sps else ""))
+    hours, untimed = core_hours(root, grid, entries)
+    print(f"{time.strftime('%Y-%m-%d %H:%M')}: {hours:.2f} core-hours so far"
+          + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
 
 
 def run(root, grid, entries, jobs):

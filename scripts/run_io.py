@@ -23,7 +23,7 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
-              "eval_success", "eval_score_se"]
+              "eval_success", "eval_score_se", "eval_seconds"]
 
 
 def check_config(cfg: Config):
@@ -201,7 +201,8 @@ class Run:
         t0, cfg = time.time(), self.cfg
         ev = qdc.evaluate(self.agent, self.source, self.s, (self.ds.state_mean, self.ds.state_std),
                       cfg.eval_episodes, cfg.seed + 10_000 + step, cfg)
-        self.last_eval, self.eval_seconds = dict(ev, step=step), self.eval_seconds + time.time() - t0
+        dt = time.time() - t0
+        self.last_eval, self.eval_seconds = dict(ev, step=step, seconds=round(dt, 1)), self.eval_seconds + dt
         key = "score" if "score" in ev else "return_mean"
         if self.best is None or ev[key] > self.best[key]:
             self.best = dict(self.last_eval)
@@ -214,7 +215,7 @@ class Run:
             csv.DictWriter(f, LOG_FIELDS).writerow(dict(
                 losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
                 eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", ""),
-                eval_score_se=(ev or {}).get("score_se", "")))
+                eval_score_se=(ev or {}).get("score_se", ""), eval_seconds=(ev or {}).get("seconds", "")))
 
 
 def setup_run(cfg: Config, resume: str = "") -> Run:

@@ -84,3 +84,15 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     assert "4k steps of batch 64" in lines[2]
     assert lines[3].endswith("| grid A: qt not run yet | | not measured |")
     assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[5]
+
+
+def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
+    """Rows at steps 100 (4 steps/s) and 300 (2 steps/s, with an evaluation of 50 s):
+    100/4 + 200/2 + 50 = 175 s. A second run's evaluation has no time: counted as untimed."""
+    d = tmp_path / "A" / "maze2d-umaze-qdc-s0"
+    d.mkdir(parents=True)
+    (d / "log.csv").write_text("step,steps_per_s,eval_score,eval_seconds\n100,4.0,,\n300,2.0,7.5,50\n")
+    fake_run(str(tmp_path), "maze2d-umaze-qdc-s1", {2000: 1.0})     # 2000 steps at 4 steps/s, eval untimed
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    hours, untimed = ex.core_hours(str(tmp_path), "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]])
+    assert abs(hours * 3600 - (175 + 500)) < 1e-6 and untimed == 1
