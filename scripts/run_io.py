@@ -23,7 +23,7 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
-              "eval_success", "eval_score_se", "eval_seconds"]
+              "eval_success", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 
 
 def check_config(cfg: Config):
@@ -215,7 +215,13 @@ class Run:
             csv.DictWriter(f, LOG_FIELDS).writerow(dict(
                 losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
                 eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", ""),
-                eval_score_se=(ev or {}).get("score_se", ""), eval_seconds=(ev or {}).get("seconds", "")))
+                eval_score_se=(ev or {}).get("score_se", ""), eval_seconds=(ev or {}).get("seconds", ""),
+                eval_steps_to_goal=_blank((ev or {}).get("steps_to_goal")),
+                eval_chosen=" ".join(f"{k}:{v:.3f}" for k, v in (ev or {}).get("chosen", {}).items())))
+
+
+def _blank(v):
+    return "" if v is None else v
 
 
 def setup_run(cfg: Config, resume: str = "") -> Run:
