@@ -10,7 +10,9 @@ Each grid below is data: a list of runs (method, dataset, seed, steps, options).
 in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
 started, resumes from its checkpoint every run that stopped before its last step (a killed or
 interrupted one), skips finished ones (summary.json with the run's step count) and extends
-finished runs whose grid entry now asks for more steps. SIGINT / SIGTERM are passed on to the
+finished runs whose grid entry now asks for more steps. Several drivers may run one grid at once
+(say one per machine core, started at different times): a lock file per run keeps them apart.
+SIGINT / SIGTERM are passed on to the
 running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
 continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
 (one row per evaluation, with the run's settings) and draws results/<grid>.svg: normalized
@@ -136,13 +138,13 @@ def core_hours(root, grid, entries):
 
 def status(root, grid, entries, running=None, jobs=1):
     """Print done / running / waiting and an ETA from the runs' measured speeds, `jobs` at a time.
-    Without `running` (another process drives the grid), a run whose output moved in the last
-    2 minutes counts as running."""
+    A run counts as running when this driver runs it, a live driver holds its lock, or its
+    output moved in the last 2 minutes."""
     counts, left, speeds = defaultdict(int), 0, []
     for r in entries:
         kind, step = state(root, grid, r)
         out = os.path.join(root, grid, r["name"] + ".out")
-        busy = r["name"] in running if running is not None else \
+        busy = r["name"] in (running or {}) or locked(root, grid, r) or \
             (kind != "done" and os.path.isfile(out) and time.time() - os.path.getmtime(out) < 120)
         kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting"}[kind]
         counts[kind] += 1
@@ -163,13 +165,50 @@ def status(root, grid, entries, running=None, jobs=1):
           + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
 
 
+def claim(root, grid, r) -> bool:
+    """Take the run's lock file (ROOT/grid/NAME.lock, holding this driver's PID), so that two
+    drivers of one grid never run the same run; a lock whose process is gone is taken over."""
+    os.makedirs(os.path.join(root, grid), exist_ok=True)
+    path = os.path.join(root, grid, r["name"] + ".lock")
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        try:
+            pid = int(open(path).read().strip() or 0)
+            os.kill(pid, 0)                      # raises if no such process
+            return False
+        except (ValueError, ProcessLookupError):
+            os.remove(path)                      # a dead driver's lock
+            return claim(root, grid, r)
+        except PermissionError:                  # alive, another user's
+            return False
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    return True
+
+
+def locked(root, grid, r) -> bool:
+    """Whether a live driver holds the run's lock."""
+    try:
+        os.kill(int(open(os.path.join(root, grid, r["name"] + ".lock")).read().strip()), 0)
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def release(root, grid, r):
+    path = os.path.join(root, grid, r["name"] + ".lock")
+    if os.path.isfile(path):
+        os.remove(path)
+
+
 def run(root, grid, entries, jobs):
     todo = [r for r in entries if state(root, grid, r)[0] != "done"]
     procs, stop = {}, []
 
     def forward(signum, frame):
         stop.append(signum)
-        for p in procs.values():
+        for _, p in procs.values():
             p.send_signal(signal.SIGINT)          # qdc.py: finish the step, checkpoint, exit 130
 
     signal.signal(signal.SIGINT, forward)
@@ -179,13 +218,15 @@ def run(root, grid, entries, jobs):
     while (todo or procs) and not (stop and not procs):
         while todo and len(procs) < jobs and not stop:
             r = todo.pop(0)
-            os.makedirs(os.path.join(root, grid), exist_ok=True)
+            if state(root, grid, r)[0] == "done" or not claim(root, grid, r):
+                continue                          # finished meanwhile, or another driver runs it
             log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
-            procs[r["name"]] = subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
-                                                env=env, cwd=REPO, start_new_session=True)   # signals: ours only
-        for name, p in list(procs.items()):
+            procs[r["name"]] = (r, subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
+                                                    env=env, cwd=REPO, start_new_session=True))  # signals: ours only
+        for name, (r, p) in list(procs.items()):
             if p.poll() is not None:
                 del procs[name]
+                release(root, grid, r)
                 print(f"{name}: exit {p.returncode}", flush=True)
         if time.time() - t_status > 600:
             status(root, grid, entries, running=procs, jobs=jobs)

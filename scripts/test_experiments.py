@@ -96,3 +96,19 @@ def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
     hours, untimed = ex.core_hours(str(tmp_path), "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]])
     assert abs(hours * 3600 - (175 + 500)) < 1e-6 and untimed == 1
+
+
+def test_a_run_is_claimed_by_one_driver_at_a_time(tmp_path):
+    """The first claim takes the lock (this process's PID); a second claim while this process
+    lives fails; a lock left by a dead process is taken over; release frees it."""
+    r = ex.GRIDS["A"][0]
+    root = str(tmp_path)
+    assert ex.claim(root, "A", r) and ex.locked(root, "A", r)
+    assert not ex.claim(root, "A", r)
+    ex.release(root, "A", r)
+    assert not ex.locked(root, "A", r) and ex.claim(root, "A", r)
+    dead = __import__("subprocess").Popen(["true"])
+    dead.wait()
+    (tmp_path / "A" / (r["name"] + ".lock")).write_text(str(dead.pid))
+    assert not ex.locked(root, "A", r) and ex.claim(root, "A", r)
+    assert (tmp_path / "A" / (r["name"] + ".lock")).read_text() == str(os.getpid())
