@@ -1013,7 +1013,8 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
     the checkpoint, as a kill -9 would leave, is dropped). Run C: 20 steps, finished,
     then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
-    logged loss of B and C equals A's. Resuming with another config is refused."""
+    logged loss of B and C equals A's. Resuming with another config, or from a checkpoint
+    older than one of the options, is refused."""
     import signal
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
     real_step = qdc.QDC.train_step
@@ -1035,6 +1036,13 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
                  resume=str(tmp_path / "b"))
+    old = tmp_path / "old"                 # a checkpoint written before --holdout existed
+    old.mkdir()
+    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    del ckpt["config"]["holdout"]
+    torch.save(ckpt, old / "checkpoint.pt")
+    with pytest.raises(ValueError, match="predates the option.s. --holdout"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0), resume=str(old))
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
     # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
