@@ -684,7 +684,8 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
         cur = cur - r_t[:, None] / s["rtg_scale"]
         if cfg.critic_rtg:
             # Q(s_t, a_t) ≈ r_t + γ·V(s_{t+1}), so Q - r_t estimates the return still to come.
-            # Q is discounted and R̂ is not: a rough, critic-derived candidate.
+            # Q is discounted and R̂ is not: a rough, critic-derived candidate. QT code: Q - r_t / scale,
+            # raw Q less a scaled reward (and it scores one at t = 0 too, from the zero padding).
             q_sa = critic_t(hist["states"][:, -1], hist["actions"][:, -1]).min(0).values
             q_est = (q_sa - r_t) / s["rtg_scale"]
         t += 1
