@@ -311,10 +311,15 @@ def svg(rows, path, grid):
     s = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="11">',
          f'<rect width="{W}" height="{H}" fill="white"/>',
          f'<rect x="{pad}" y="20" width="{W - pad - 150}" height="{H - 20 - pad}" fill="none" stroke="black"/>']
-    for v in (ymin, 0.0, ymax / 2, ymax):
+    for v in sorted({ymin, 0.0, ymax / 2, ymax}):
+        s.append(f'<line x1="{pad}" x2="{W - 150}" y1="{Y(v):.1f}" y2="{Y(v):.1f}" stroke="#ddd"/>')
         s.append(f'<text x="{pad - 4}" y="{Y(v) + 4:.1f}" text-anchor="end">{v:.0f}</text>')
-    s.append(f'<text x="{pad}" y="{H - pad + 14}">0</text>')
-    s.append(f'<text x="{W - 150}" y="{H - pad + 14}" text-anchor="end">{xmax / 1000:g}k steps</text>')
+    for i in range(5):
+        v = xmax * i / 4
+        s.append(f'<text x="{X(v):.1f}" y="{H - pad + 14}" text-anchor="middle">{v / 1000:g}k</text>')
+    s.append(f'<text x="{(pad + W - 150) / 2:.0f}" y="{H - pad + 30}" text-anchor="middle">gradient steps</text>')
+    s.append(f'<text x="12" y="{(20 + H - pad) / 2:.0f}" text-anchor="middle" '
+             f'transform="rotate(-90 12 {(20 + H - pad) / 2:.0f})">normalized score</text>')
     envs = sorted({e for e, _ in lines})
     s.append(f'<text x="{pad}" y="14">grid {grid}: normalized score on {", ".join(envs)} (rebuilt data), '
              'mean ± s.e. over seeds</text>')
