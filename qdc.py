@@ -814,7 +814,8 @@ def parse_args(argv=None):
             p.add_argument(flag, type=typ, default=argparse.SUPPRESS,
                            help=f.metadata["help"] + f" (default: {getattr(defaults, f.name)!r})")
     p.add_argument("--resume", default="", help="continue the run in this folder from its checkpoint")
-    p.add_argument("--eval-only", default="", metavar="CKPT", help="evaluate a checkpoint and exit")
+    p.add_argument("--eval-only", default="", metavar="CKPT", help="evaluate a checkpoint and exit (it may change "
+                   "--n-candidates, --critic-rtg, --rtg-noise, --targets; --seed: default replays the run's own)")
     p.add_argument("--bench", action="store_true", help="measure training and evaluation speed and exit")
     args = vars(p.parse_args(argv))
     extra = {k: args.pop(k) for k in ("resume", "eval_only", "bench")}
@@ -825,8 +826,9 @@ def cli(argv=None):
     given, extra = parse_args(argv)
     io = plumbing()
     if extra["eval_only"]:
-        return io.evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10),
-                                      device=given.get("device", "auto"))
+        rest = {k: v for k, v in given.items() if k not in ("eval_episodes", "device", "seed")}
+        return io.evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10), given.get("seed"),
+                                      given.get("device", "auto"), inference=rest)
     if extra["bench"]:   # the benchmark lives beside the algorithm, in scripts/bench.py
         from bench import bench
         return bench(Config(**given))

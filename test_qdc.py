@@ -1003,9 +1003,15 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from
     assert set(shares) == {f"{g:g}" for g in out["settings"]["targets"]} | {"critic"}
     assert sum(map(float, shares.values())) == pytest.approx(1, abs=0.01)
-    # --eval-only on the checkpoint, with the final evaluation's seed (seed + 10000 + step), replays it
-    again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, seed=0 + 10_000 + 30)
+    # --eval-only on the checkpoint uses the final evaluation's seed (seed + 10000 + step): it replays it
+    again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
+    # ... and may change the inference rule: one target, no critic row, so every pick is that target
+    dc_rule = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1,
+                                         inference=dict(n_candidates=1, critic_rtg=False, targets="77"))
+    assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
+    with pytest.raises(ValueError, match="only the inference options"):
+        run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, inference=dict(lr=1.0))
 
 
 def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):

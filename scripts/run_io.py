@@ -311,13 +311,29 @@ def source_record(source) -> dict:
     return {f.name: getattr(source, f.name) for f in dataclasses.fields(source)}
 
 
-def evaluate_checkpoint(path: str, episodes: int = 10, seed: int = 12345, device="auto") -> dict:
-    """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy."""
+# What --eval-only may change: the inference rule, not the trained networks.
+INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets")
+
+
+def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto",
+                        inference: dict | None = None) -> dict:
+    """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy. The
+    default seed is the run's own for that step (seed + 10000 + step), so the run's evaluation
+    at the checkpoint's step is replayed; `inference` overrides INFERENCE_FIELDS, e.g.
+    n_candidates=1, critic_rtg=False, targets="3600" for DC's rule on a QDC actor."""
     import data
     ckpt = load_checkpoint(ckpt_path_of(path))
     cfg = Config(**{k: v for k, v in ckpt["config"].items() if k in Config.__dataclass_fields__})
+    bad = sorted(set(inference or {}) - set(INFERENCE_FIELDS))
+    if bad:
+        raise ValueError(f"--eval-only can change only the inference options ({', '.join(INFERENCE_FIELDS)}), "
+                         f"not {', '.join(bad)}")
+    cfg = dataclasses.replace(cfg, **(inference or {}))
+    seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed
     dev = pick_device(device)
     s = dict(ckpt["settings"], targets=tuple(ckpt["settings"]["targets"]))
+    if (inference or {}).get("targets"):
+        s["targets"] = tuple(float(t) for t in inference["targets"].split(","))
     sd = ckpt["agent"]["actor"]
     agent = QDC(cfg, s, sd["embed_state.weight"].shape[1], sd["embed_action.weight"].shape[1],
                 ckpt["max_ep_len"], dev)
@@ -330,5 +346,6 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int = 12345, device
         raise ValueError(f"{path}: its dataset {source.name} has no evaluation env")
     stats = (ckpt["state_mean"].numpy(), ckpt["state_std"].numpy())
     out = qdc.evaluate(agent, source, s, stats, episodes, seed, cfg)
-    print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, **out)))
+    print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed,
+                          inference={k: getattr(cfg, k) for k in INFERENCE_FIELDS}, **out)))
     return out
