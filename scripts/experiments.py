@@ -55,6 +55,9 @@ GRIDS = {
                 device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
     # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
+    # Probes of B's gap at seed 0: the inference rule alone (dc-select) and QDC with a smaller η.
+    "B-probe": runs("dc-select", "hopper-medium-replay", (0,), 20_000, 4_000)
+    + sum((runs("qdc", "hopper-medium-replay", (0,), 20_000, 4_000, tag=f"-eta{eta:g}", eta=eta) for eta in (1, 0.3)), []),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
     "B": [r for seed in (0, 1) for m in ("qdc", "dc") for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
