@@ -392,9 +392,10 @@ def verdicts():
         else:
             verdict = "holds" if abs(d) <= 2 * ed else "does not hold"
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
+        pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
         print(f"| {paper} | {env} ({o['origin']} data), {step // 1000}k steps of batch {o['batch_size']}: "
-              f"{a} {ma:.1f} ± {ea:.1f} ({len(sa)} seeds), {b} {mb:.1f} ± {eb:.1f} ({len(sb)} seeds) | "
-              f"{d:+.1f} ± {ed:.1f} | {verdict} |")
+              f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))} | "
+              + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
 
 
 def main(argv=None):
