@@ -1,0 +1,51 @@
+"""How hard does the Q term pull against behaviour cloning? At a checkpoint, the gradients of
+the actor's two loss terms (Eq. 9: L_DC and -α·Q) on the actor's weights, over a few batches:
+the ratio of their norms and their cosine. A ratio near 1 with a cosine near -1 means the
+actor sits where the Q term's pull away from the data's actions balances BC's pull back.
+
+    python scripts/grad_balance.py RUN/checkpoint.pt [--batches 20] [--seed 1]
+"""
+import argparse
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import data  # noqa: E402
+import qdc  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--batches", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args(argv)
+    io = qdc.plumbing()
+    ckpt = io.load_checkpoint(io.ckpt_path_of(a.checkpoint))
+    cfg = qdc.Config(**{k: v for k, v in ckpt["config"].items() if k in qdc.Config.__dataclass_fields__})
+    ds, s, agent = qdc.build(cfg, data.Source(**ckpt["source"]), torch.device("cpu"))
+    agent.load_state_dict(ckpt["agent"])
+    if s["eta"] <= 0:
+        sys.exit(f"{a.checkpoint}: η = 0, the actor has no Q term")
+    torch.manual_seed(a.seed)                    # the dropout draws
+    gen, params = torch.Generator().manual_seed(a.seed), list(agent.actor.parameters())
+    flat = lambda gs: torch.cat([g.flatten() for g in gs if g is not None])
+    ratios, cosines = [], []
+    for _ in range(a.batches):   # the actor as in training (dropout on), the online critic
+        b = ds.sample(cfg.batch_size, s["K"], gen)
+        pred = agent.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+        alpha = qdc.q_alpha(s["eta"], agent.critic(b["states"], b["actions"])[0], b["mask"])
+        _, l_dc, l_q = qdc.actor_loss(pred, b, agent.critic(b["states"], pred, heads=1)[0], alpha)
+        g_dc = flat(torch.autograd.grad(l_dc, params, retain_graph=True, allow_unused=True))
+        g_q = flat(torch.autograd.grad(l_q, params, allow_unused=True))
+        ratios.append(float(g_q.norm() / g_dc.norm()))
+        cosines.append(float(torch.nn.functional.cosine_similarity(g_dc, g_q, 0)))
+    n = len(ratios)
+    print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): |∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
+          f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches")
+
+
+if __name__ == "__main__":
+    main()
