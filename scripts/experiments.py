@@ -168,41 +168,41 @@ def status(root, grid, entries, running=None, jobs=1):
           + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
 
 
-def claim(root, grid, r) -> bool:
-    """Take the run's lock file (ROOT/grid/NAME.lock, holding this driver's PID), so that two
-    drivers of one grid never run the same run; a lock whose process is gone is taken over."""
-    os.makedirs(os.path.join(root, grid), exist_ok=True)
-    path = os.path.join(root, grid, r["name"] + ".lock")
-    try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        try:
-            pid = int(open(path).read().strip() or 0)
-            os.kill(pid, 0)                      # raises if no such process
-            return False
-        except (ValueError, ProcessLookupError):
-            os.remove(path)                      # a dead driver's lock
-            return claim(root, grid, r)
-        except PermissionError:                  # alive, another user's
-            return False
-    os.write(fd, str(os.getpid()).encode())
-    os.close(fd)
-    return True
+def lock_path(root, grid, r):
+    return os.path.join(root, grid, r["name"] + ".lock")
 
 
 def locked(root, grid, r) -> bool:
     """Whether a live driver holds the run's lock."""
     try:
-        os.kill(int(open(os.path.join(root, grid, r["name"] + ".lock")).read().strip()), 0)
+        os.kill(int(open(lock_path(root, grid, r)).read().strip()), 0)   # raises if no such process
+        return True
+    except PermissionError:                  # alive, another user's
         return True
     except (OSError, ValueError):
         return False
 
 
+def claim(root, grid, r) -> bool:
+    """Take the run's lock file (ROOT/grid/NAME.lock, holding this driver's PID), so that two
+    drivers of one grid never run the same run; a lock whose process is gone is taken over."""
+    os.makedirs(os.path.join(root, grid), exist_ok=True)
+    path = lock_path(root, grid, r)
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        if locked(root, grid, r):
+            return False
+        os.remove(path)                      # a dead driver's lock
+        return claim(root, grid, r)
+    os.write(fd, str(os.getpid()).encode())
+    os.close(fd)
+    return True
+
+
 def release(root, grid, r):
-    path = os.path.join(root, grid, r["name"] + ".lock")
-    if os.path.isfile(path):
-        os.remove(path)
+    if os.path.isfile(lock_path(root, grid, r)):
+        os.remove(lock_path(root, grid, r))
 
 
 def run(root, grid, entries, jobs):
@@ -293,10 +293,8 @@ def curves(rows):
     for key, steps in by.items():
         pts = []
         for step in sorted(steps):
-            v = steps[step]
-            m = sum(v) / len(v)
-            se = (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) / math.sqrt(len(v))) if len(v) > 1 else 0.0
-            pts.append((step, m, se, len(v)))
+            m, se = mean_se(steps[step])
+            pts.append((step, m, 0.0 if math.isnan(se) else se, len(steps[step])))
         out[key] = pts
     return out
 
@@ -351,19 +349,20 @@ CLAIMS = [
 ]
 
 
-def final_scores(rows, env, label):
-    """{seed: score} at the run's last evaluation, and that step (the smallest last step over seeds)."""
-    last = {}
+def scores_at(rows, env, label, step=None):
+    """({seed: score} at `step`, that step); step None: the last step every seed has reached."""
+    by_seed = defaultdict(dict)
     for o in rows:
         if o["env"] == env and o["label"] == label:
-            last.setdefault(int(o["seed"]), []).append((int(o["step"]), float(o["score"])))
-    if not last:
+            by_seed[int(o["seed"])][int(o["step"])] = float(o["score"])
+    if not by_seed:
         return {}, 0
-    step = min(max(st for st, _ in v) for v in last.values())
-    return {seed: dict(v)[step] for seed, v in last.items() if step in dict(v)}, step
+    step = min(max(v) for v in by_seed.values()) if step is None else step
+    return {seed: v[step] for seed, v in by_seed.items() if step in v}, step
 
 
 def mean_se(v):
+    """Mean and standard error of the mean (nan for a single value)."""
     m = sum(v) / len(v)
     return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
 
@@ -376,13 +375,12 @@ def verdicts():
     for grid, env, a, rel, b, paper in CLAIMS:
         path = os.path.join(RESULTS, f"{grid}.csv")
         rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
-        (sa, step_a), (sb, step_b) = final_scores(rows, env, a), final_scores(rows, env, b)
+        (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
             print(f"| {paper} | grid {grid}: {a if not sa else b} not run yet | | not measured |")
             continue
         step = min(step_a, step_b)
-        sa, sb = final_scores([o for o in rows if int(o["step"]) <= step], env, a)[0], \
-            final_scores([o for o in rows if int(o["step"]) <= step], env, b)[0]
+        sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
         d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
         if math.isnan(ed):

@@ -24,6 +24,9 @@ RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device
                     "download"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
+# log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
+EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate",
+                    eval_steps_to_goal="steps_to_goal", eval_score_se="score_se", eval_seconds="seconds")
 
 
 def check_config(cfg: Config):
@@ -211,17 +214,11 @@ class Run:
     def log(self, step: int, losses: dict, sps: float, ev: dict | None):
         """A progress line and a log.csv row (with the evaluation made at this step, if any)."""
         print(progress_line(step, self.cfg.steps, losses, sps, self.last_eval), flush=True)
+        ev = ev or {}
+        evals = {column: "" if ev.get(key) is None else ev[key] for column, key in EVAL_COLUMNS.items()}
+        evals["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in ev.get("chosen", {}).items())
         with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writerow(dict(
-                losses, step=step, steps_per_s=round(sps, 2), eval_score=(ev or {}).get("score", ""),
-                eval_return=(ev or {}).get("return_mean", ""), eval_success=(ev or {}).get("success_rate", ""),
-                eval_score_se=(ev or {}).get("score_se", ""), eval_seconds=(ev or {}).get("seconds", ""),
-                eval_steps_to_goal=_blank((ev or {}).get("steps_to_goal")),
-                eval_chosen=" ".join(f"{k}:{v:.3f}" for k, v in (ev or {}).get("chosen", {}).items())))
-
-
-def _blank(v):
-    return "" if v is None else v
+            csv.DictWriter(f, LOG_FIELDS).writerow(dict(losses, step=step, steps_per_s=round(sps, 2), **evals))
 
 
 def setup_run(cfg: Config, resume: str = "") -> Run:
@@ -324,15 +321,16 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, 
     import data
     ckpt = load_checkpoint(ckpt_path_of(path))
     cfg = Config(**{k: v for k, v in ckpt["config"].items() if k in Config.__dataclass_fields__})
-    bad = sorted(set(inference or {}) - set(INFERENCE_FIELDS))
+    inference = inference or {}
+    bad = sorted(set(inference) - set(INFERENCE_FIELDS))
     if bad:
         raise ValueError(f"--eval-only can change only the inference options ({', '.join(INFERENCE_FIELDS)}), "
                          f"not {', '.join(bad)}")
-    cfg = dataclasses.replace(cfg, **(inference or {}))
+    cfg = dataclasses.replace(cfg, **inference)
     seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed
     dev = pick_device(device)
     s = dict(ckpt["settings"], targets=tuple(ckpt["settings"]["targets"]))
-    if (inference or {}).get("targets"):
+    if inference.get("targets"):
         s["targets"] = tuple(float(t) for t in inference["targets"].split(","))
     sd = ckpt["agent"]["actor"]
     agent = QDC(cfg, s, sd["embed_state.weight"].shape[1], sd["embed_action.weight"].shape[1],
