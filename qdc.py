@@ -98,6 +98,8 @@ class Config:
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
     eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep")
     log_every: int = opt(100, "progress line and CSV row every this many steps")
+    checkpoint_minutes: float = opt(10.0, "also save a checkpoint at the first logged step after this many "
+                                          "minutes, so a run killed without warning loses at most that (0 = off)")
     device: str = opt("auto", "auto, cpu or cuda")
     bf16: bool = opt(False, "bfloat16 autocast for the forward passes (CUDA or recent CPUs)")
     compile: bool = opt(False, "torch.compile the actor and critics")
@@ -733,7 +735,8 @@ def build(cfg: Config, source, device):
 
 def train(run) -> int | None:
     """The training loop. A checkpoint is saved before every evaluation (so a failing one loses
-    nothing) and after it; Ctrl-C / SIGTERM finish the step, save and return its number."""
+    nothing) and after it, and every cfg.checkpoint_minutes at a logged step (a kill -9 loses at most
+    that); Ctrl-C / SIGTERM finish the step, save and return its number."""
     cfg, stop = run.cfg, []
 
     def request_stop(signum, frame):
@@ -749,6 +752,7 @@ def train(run) -> int | None:
     except ValueError:   # not the main thread: no signal handling
         pass
     sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
+    t_ckpt = t_log
     held = run.ds.heldout_windows(512, run.s["K"]) if cfg.critic else None   # the same windows all run
     try:
         for step in range(run.start + 1, cfg.steps + 1):
@@ -770,8 +774,11 @@ def train(run) -> int | None:
                     losses["td_heldout"] = float(run.agent.td_error(held))
                 run.log(step, losses, sps, ev)
                 sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
-            if ev or stop:
-                run.checkpoint(step)
+                # at a logged step, so a resumed run's log rows average the same steps
+                due = cfg.checkpoint_minutes > 0 and t_log - t_ckpt >= 60 * cfg.checkpoint_minutes
+                if ev or stop or due:
+                    run.checkpoint(step)
+                    t_ckpt = t_log
             if stop:
                 return step
     finally:

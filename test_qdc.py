@@ -1073,11 +1073,11 @@ def qdc_cli(*args, timeout=120):
 def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
     """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
     code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--holdout", "0.7", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
+                             "--log-every", "0", "--holdout", "0.7", "--checkpoint-minutes", "-1", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
     assert code == 1 and "Traceback" not in err
     for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
                  "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--holdout 0.7: must lie in [0, 0.5]", "--device 'foo': use auto, cpu, cuda or cuda:N"):
+                 "--holdout 0.7: must lie in [0, 0.5]", "--checkpoint-minutes -1.0: must be 0 or more", "--device 'foo': use auto, cpu, cuda or cuda:N"):
         assert line in err, line
     assert not (tmp_path / "runs").exists()
 
@@ -1145,6 +1145,23 @@ def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypat
     assert f"eval@20 {out['final']['score']:.1f}" in last
     rows = list(__import__("csv").DictReader(open(tmp_path / "r" / "log.csv")))
     assert rows[-1]["step"] == "20" and float(rows[-1]["eval_score"]) == pytest.approx(out["final"]["score"])
+
+
+def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
+    """A run killed without warning (kill -9, a machine stopped) keeps the work of its last timed
+    checkpoint. 7 steps, a row every 2, no evaluation: with a timer that is always due, a checkpoint
+    at every logged step (2, 4, 6) and at the last (7); with the timer off (0), only at the last.
+    A timed checkpoint never falls between logged steps, where a resumed log row would average
+    fewer steps than the uninterrupted run's."""
+    run_io = qdc.plumbing()
+    saved = []
+    real = run_io.Run.checkpoint
+    monkeypatch.setattr(run_io.Run, "checkpoint", lambda self, step: (saved.append(step), real(self, step)))
+    for minutes, expected in ((1e-9, {2, 4, 6, 7}), (0.0, {7})):
+        saved.clear()
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name=f"t{minutes:g}", steps=7, log_every=2, eval_episodes=0,
+                             checkpoint_minutes=minutes))
+        assert set(saved) == expected, minutes
 
 
 def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):

@@ -43,8 +43,9 @@ def runs(method, env, seeds, steps, every, episodes=10, tag="", **options):
 
 GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
-    # Seed-major order, so a grid stopped early has every method at the same seeds.
-    "A": [r for seed in (0, 1) for m in ("qdc", "dc", "dc-select", "qt")
+    # Seed-major order, so a grid stopped early has every method at the same seeds; QDC and DC
+    # (the stitching claim) come first at seeds 0 and 1.
+    "A": [r for pair in (("qdc", "dc"), ("dc-select", "qt")) for seed in (0, 1) for m in pair
           for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000)]
     + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), [])
     + [r for m in ("qdc", "dc", "dc-select", "qt") for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000)],

@@ -21,7 +21,7 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 # Fields that may differ when a run is resumed (they do not change the training done so far;
 # a larger --steps extends the run, and the LR schedule does not depend on it).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
-                    "download"}
+                    "download", "checkpoint_minutes"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 # log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
@@ -36,7 +36,7 @@ def check_config(cfg: Config):
               "ema_every"):
         if getattr(cfg, k) < 1:
             bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer")
-    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start"):
+    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start", "checkpoint_minutes"):
         if getattr(cfg, k) < 0:
             bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more")
     if cfg.K < 0 or cfg.K == 1:
