@@ -1149,19 +1149,23 @@ def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypat
 
 def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
     """A run killed without warning (kill -9, a machine stopped) keeps the work of its last timed
-    checkpoint. 7 steps, a row every 2, no evaluation: with a timer that is always due, a checkpoint
-    at every logged step (2, 4, 6) and at the last (7); with the timer off (0), only at the last.
-    A timed checkpoint never falls between logged steps, where a resumed log row would average
-    fewer steps than the uninterrupted run's."""
+    checkpoint. qdc.py's clock here advances one minute per training step; 9 steps, no evaluation,
+    --checkpoint-minutes 3. A row every step: checkpoints at 3, 6 (3 minutes after 3) and the last, 9.
+    A row every 2 steps: the timer is checked only at logged steps (2, 4, 6, 8), so 4 and 8 (a
+    timed checkpoint between rows would make a resumed row average fewer steps), and 9.
+    Timer off (0): only the last."""
+    import types
     run_io = qdc.plumbing()
-    saved = []
-    real = run_io.Run.checkpoint
-    monkeypatch.setattr(run_io.Run, "checkpoint", lambda self, step: (saved.append(step), real(self, step)))
-    for minutes, expected in ((1e-9, {2, 4, 6, 7}), (0.0, {7})):
+    saved, clock = [], [0.0]
+    real_ckpt, real_step = run_io.Run.checkpoint, qdc.QDC.train_step
+    monkeypatch.setattr(run_io.Run, "checkpoint", lambda self, step: (saved.append(step), real_ckpt(self, step)))
+    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
+    monkeypatch.setattr(qdc, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    for minutes, every, expected in ((3.0, 1, [3, 6, 9]), (3.0, 2, [4, 8, 9]), (0.0, 1, [9])):
         saved.clear()
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name=f"t{minutes:g}", steps=7, log_every=2, eval_episodes=0,
-                             checkpoint_minutes=minutes))
-        assert set(saved) == expected, minutes
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name=f"t{minutes:g}-{every}", steps=9, log_every=every,
+                             eval_episodes=0, checkpoint_minutes=minutes))
+        assert sorted(set(saved)) == expected, (minutes, every)
 
 
 def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):

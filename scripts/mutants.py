@@ -348,6 +348,14 @@ MUTANTS = [
       "if False:", "a resumed run whose final evaluation failed never evaluates", "scripts/run_io.py"),
     M("log_rows_after_ckpt_kept", 'if int(r["step"]) <= run.start]', "]",
       "a resumed run keeps log rows written after its checkpoint", "scripts/run_io.py"),
+    M("ckpt_timer_in_seconds", "t_log - t_ckpt >= 60 * cfg.checkpoint_minutes", "t_log - t_ckpt >= cfg.checkpoint_minutes",
+      "--checkpoint-minutes read as seconds: a checkpoint at nearly every logged step"),
+    M("ckpt_timer_not_reset", "                    t_ckpt = t_log\n", "                    pass\n",
+      "after the first timed checkpoint, one at every logged step"),
+    M("ckpt_timer_off_ignored", "due = cfg.checkpoint_minutes > 0 and", "due = cfg.checkpoint_minutes >= 0 and",
+      "--checkpoint-minutes 0 does not turn the timer off"),
+    M("ckpt_timer_strict", "t_log - t_ckpt >= 60", "t_log - t_ckpt > 60",
+      "the timer waits a logged step longer than its period"),
 ]
 
 
