@@ -16,6 +16,25 @@ import data  # noqa: E402
 import qdc  # noqa: E402
 
 
+def balance(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
+    """Per batch, |∇ Q term| / |∇ L_DC| and their cosine, on the actor's weights (dropout on, as in
+    training; the online critic). Same seed, same batches and dropout draws."""
+    torch.manual_seed(seed)                    # the dropout draws
+    gen, params = torch.Generator().manual_seed(seed), list(agent.actor.parameters())
+    flat = lambda gs: torch.cat([g.flatten() for g in gs if g is not None])
+    ratios, cosines = [], []
+    for _ in range(batches):
+        b = ds.sample(batch_size, s["K"], gen)
+        pred = agent.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+        alpha = qdc.q_alpha(s["eta"], agent.critic(b["states"], b["actions"])[0], b["mask"])
+        _, l_dc, l_q = qdc.actor_loss(pred, b, agent.critic(b["states"], pred, heads=1)[0], alpha)
+        g_dc = flat(torch.autograd.grad(l_dc, params, retain_graph=True, allow_unused=True))
+        g_q = flat(torch.autograd.grad(l_q, params, allow_unused=True))
+        ratios.append(float(g_q.norm() / g_dc.norm()))
+        cosines.append(float(torch.nn.functional.cosine_similarity(g_dc, g_q, 0)))
+    return ratios, cosines
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
@@ -29,19 +48,7 @@ def main(argv=None):
     agent.load_state_dict(ckpt["agent"])
     if s["eta"] <= 0:
         sys.exit(f"{a.checkpoint}: η = 0, the actor has no Q term")
-    torch.manual_seed(a.seed)                    # the dropout draws
-    gen, params = torch.Generator().manual_seed(a.seed), list(agent.actor.parameters())
-    flat = lambda gs: torch.cat([g.flatten() for g in gs if g is not None])
-    ratios, cosines = [], []
-    for _ in range(a.batches):   # the actor as in training (dropout on), the online critic
-        b = ds.sample(cfg.batch_size, s["K"], gen)
-        pred = agent.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
-        alpha = qdc.q_alpha(s["eta"], agent.critic(b["states"], b["actions"])[0], b["mask"])
-        _, l_dc, l_q = qdc.actor_loss(pred, b, agent.critic(b["states"], pred, heads=1)[0], alpha)
-        g_dc = flat(torch.autograd.grad(l_dc, params, retain_graph=True, allow_unused=True))
-        g_q = flat(torch.autograd.grad(l_q, params, allow_unused=True))
-        ratios.append(float(g_q.norm() / g_dc.norm()))
-        cosines.append(float(torch.nn.functional.cosine_similarity(g_dc, g_q, 0)))
+    ratios, cosines = balance(agent, ds, s, cfg.batch_size, a.batches, a.seed)
     n = len(ratios)
     print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): |∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
           f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches")

@@ -1,0 +1,35 @@
+"""scripts/grad_balance.py on a tiny agent: the Q term is α·Q̄ with α = η / mean|Q| (Eq. 10), so
+its gradient is linear in η while BC's does not depend on it."""
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import grad_balance  # noqa: E402
+import qdc  # noqa: E402
+
+
+def test_doubling_eta_doubles_the_gradient_ratio_and_keeps_the_cosine():
+    """Same weights, batches and dropout draws, η 1 then 2: every |∇ Q term| / |∇ L_DC| doubles
+    and every cosine stays. (A script that took both gradients from one term would give ratio 1
+    and cosine 1 at every η.)"""
+    n, ends = 24, (11, 23)
+    obs = np.stack([np.arange(n), 10 * (np.arange(n) > 11)], 1).astype(np.float32)
+    ds = qdc.Dataset(dict(observations=obs, actions=(np.arange(n, dtype=np.float32)[:, None] % 7) / 10,
+                          rewards=np.ones(n, np.float32), terminals=np.isin(np.arange(n), ends),
+                          timeouts=np.zeros(n, bool)))
+    out = {}
+    for eta in (1.0, 2.0):
+        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=3)
+        s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT)
+        torch.manual_seed(0)
+        agent = qdc.QDC(cfg, s, 2, 1, 50, torch.device("cpu"))
+        out[eta] = grad_balance.balance(agent, ds, s, batch_size=8, batches=3, seed=1)
+    (r1, c1), (r2, c2) = out[1.0], out[2.0]
+    assert len(r1) == 3 and all(r > 0 for r in r1) and any(abs(r - 1) > 1e-3 for r in r1)
+    assert r2 == pytest.approx([2 * r for r in r1], rel=1e-5)
+    assert c2 == pytest.approx(c1, abs=1e-5) and all(-1 <= c <= 1 for c in c1)
