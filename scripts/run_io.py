@@ -312,12 +312,9 @@ def source_record(source) -> dict:
 INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets")
 
 
-def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto",
-                        inference: dict | None = None) -> dict:
-    """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy. The
-    default seed is the run's own for that step (seed + 10000 + step), so the run's evaluation
-    at the checkpoint's step is replayed; `inference` overrides INFERENCE_FIELDS, e.g.
-    n_candidates=1, critic_rtg=False, targets="3600" for DC's rule on a QDC actor."""
+def load_agent(path: str, device="auto", inference: dict | None = None):
+    """A checkpoint's agent, ready to act: (ckpt, cfg, settings, agent, source, state stats), with
+    `inference` (INFERENCE_FIELDS only) overriding the stored inference options."""
     import data
     ckpt = load_checkpoint(ckpt_path_of(path))
     cfg = Config(**{k: v for k, v in ckpt["config"].items() if k in Config.__dataclass_fields__})
@@ -327,7 +324,6 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, 
         raise ValueError(f"--eval-only can change only the inference options ({', '.join(INFERENCE_FIELDS)}), "
                          f"not {', '.join(bad)}")
     cfg = dataclasses.replace(cfg, **inference)
-    seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed
     dev = pick_device(device)
     s = dict(ckpt["settings"], targets=tuple(ckpt["settings"]["targets"]))
     if inference.get("targets"):
@@ -343,6 +339,17 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, 
     if source.env_id is None:
         raise ValueError(f"{path}: its dataset {source.name} has no evaluation env")
     stats = (ckpt["state_mean"].numpy(), ckpt["state_std"].numpy())
+    return ckpt, cfg, s, agent, source, stats
+
+
+def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto",
+                        inference: dict | None = None) -> dict:
+    """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy. The
+    default seed is the run's own for that step (seed + 10000 + step), so the run's evaluation
+    at the checkpoint's step is replayed; `inference` overrides INFERENCE_FIELDS, e.g.
+    n_candidates=1, critic_rtg=False, targets="3600" for DC's rule on a QDC actor."""
+    ckpt, cfg, s, agent, source, stats = load_agent(path, device, inference)
+    seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed
     out = qdc.evaluate(agent, source, s, stats, episodes, seed, cfg)
     print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed,
                           inference={k: getattr(cfg, k) for k in INFERENCE_FIELDS}, **out)))

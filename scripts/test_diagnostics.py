@@ -1,5 +1,6 @@
-"""scripts/grad_balance.py on a tiny agent: the Q term is α·Q̄ with α = η / mean|Q| (Eq. 10), so
-its gradient is linear in η while BC's does not depend on it."""
+"""The diagnostic scripts' arithmetic: grad_balance.py on a tiny agent (the Q term is α·Q̄ with
+α = η / mean|Q|, Eq. 10, so its gradient is linear in η while BC's does not depend on it), and
+critic_on_policy.py's discounted returns by hand."""
 import os
 import sys
 
@@ -9,6 +10,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import critic_on_policy  # noqa: E402
 import grad_balance  # noqa: E402
 import qdc  # noqa: E402
 
@@ -33,3 +35,15 @@ def test_doubling_eta_doubles_the_gradient_ratio_and_keeps_the_cosine():
     assert len(r1) == 3 and all(r > 0 for r in r1) and any(abs(r - 1) > 1e-3 for r in r1)
     assert r2 == pytest.approx([2 * r for r in r1], rel=1e-5)
     assert c2 == pytest.approx(c1, abs=1e-5) and all(-1 <= c <= 1 for c in c1)
+
+
+def test_on_policy_returns_by_hand():
+    """Rewards (1, 0, 2), γ = ½. Ended in a terminal: G = (1 + 0 + ½·½·2, 0 + ½·2, 2) = (1.5, 1, 2),
+    every position counted, B = G. Cut by the time limit, critic's last value 4, --min-tail 2:
+    only t with T - t >= 2 (t = 0, 1), B_t = G_t + γ^(3-t)·4 = (1.5 + 0.5, 1 + 1) = (2, 2)."""
+    keep, g, b = critic_on_policy.targets([1.0, 0.0, 2.0], True, 4.0, 0.5, 2)
+    assert keep.tolist() == [0, 1, 2] and g.tolist() == [1.5, 1.0, 2.0] == b.tolist()
+    keep, g, b = critic_on_policy.targets([1.0, 0.0, 2.0], False, 4.0, 0.5, 2)
+    assert keep.tolist() == [0, 1] and g.tolist() == [1.5, 1.0] and b.tolist() == [2.0, 2.0]
+    keep, _, _ = critic_on_policy.targets([1.0, 0.0, 2.0], False, 4.0, 0.5, 5)   # no position has the tail
+    assert keep.tolist() == []

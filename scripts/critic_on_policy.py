@@ -1,0 +1,120 @@
+"""Does the critic know what the policy's own actions are worth? The actor's Q term (Eq. 9)
+climbs Q(s, π(s)); that helps only where the critic is right about the actions π takes, which
+the data need not contain. This runs a checkpoint's policy with its own inference rule (as
+`--eval-only` does, on the same evaluation seeds), records every step, and compares the
+critic's Q on the actions taken with the discounted return the episode then collected:
+
+    G_t = Σ_{k=t}^{T-1} γ^{k-t} r_k                           (the rewards seen)
+    B_t = G_t + γ^{T-t} · min Q'(s_{T-1}, a_{T-1})            (a time-limit cut, tail bootstrapped)
+
+An episode that ends in a terminal has B_t = G_t exactly. One cut by the time limit would have
+gone on, so G_t is a lower bound there; B_t fills the missing tail with the critic's own last
+value, whose error is damped by γ^{T-t}. Only positions with T - t >= --min-tail (default
+200, γ^200 = 0.13) of a cut episode are counted. Printed: Q1 (what the Q term maximizes) and
+min Q' (what scores the candidates) against G and B, their mean bias and their correlation.
+
+    python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200]
+"""
+import argparse
+import json
+import os
+import sys
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import qdc  # noqa: E402
+
+
+def discounted_tails(rewards, gamma: float) -> np.ndarray:
+    """G_t = Σ_{k>=t} γ^{k-t} r_k for every t of one episode."""
+    out, g = np.zeros(len(rewards)), 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        g = rewards[t] + gamma * g
+        out[t] = g
+    return out
+
+
+def targets(rewards, terminated: bool, q_last: float, gamma: float, min_tail: int):
+    """(positions counted, G_t, B_t) of one episode; see the module's docstring."""
+    T = len(rewards)
+    g = discounted_tails(np.asarray(rewards, np.float64), gamma)
+    if terminated:
+        return np.arange(T), g, g
+    keep = np.arange(max(T - min_tail + 1, 0))
+    return keep, g[keep], g[keep] + gamma ** (T - keep) * q_last
+
+
+class Recorder(gym.Wrapper):
+    """Keeps each step's observation, action, reward, and how the episode ended."""
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.obs, self.actions, self.rewards, self.terminated = [obs], [], [], False
+        return obs, info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.actions.append(np.asarray(action, np.float32))
+        self.rewards.append(float(r))
+        self.terminated = bool(term)
+        self.obs.append(obs)
+        return obs, r, term, trunc, info
+
+
+class RecordingSource:
+    """The checkpoint's data source, whose eval envs record what they see."""
+
+    def __init__(self, source):
+        self.source, self.envs = source, []
+
+    def __getattr__(self, name):
+        return getattr(self.source, name)
+
+    def make_env(self):
+        self.envs.append(Recorder(self.source.make_env()))
+        return self.envs[-1]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--min-tail", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=None, help="default: the run's own evaluation seed at that step")
+    a = ap.parse_args(argv)
+    io = qdc.plumbing()
+    ckpt, cfg, s, agent, source, (mean, std) = io.load_agent(a.checkpoint, "cpu")
+    if not cfg.critic:
+        sys.exit(f"{a.checkpoint}: trained without a critic (--method dc)")
+    seed = cfg.seed + 10_000 + ckpt["step"] if a.seed is None else a.seed
+    rec = RecordingSource(source)
+    ev = qdc.evaluate(agent, rec, s, (mean, std), a.episodes, seed, cfg)
+    q1s, qts, gs, bs = [], [], [], []
+    for env in rec.envs:
+        states = torch.as_tensor((np.stack(env.obs[:-1]) - mean) / std, dtype=torch.float32)
+        actions = torch.as_tensor(np.stack(env.actions))
+        with torch.no_grad():
+            q1 = agent.critic(states, actions, heads=1)[0].numpy()
+            qt = agent.critic_target(states, actions).min(0).values.numpy()
+        keep, g, b = targets(env.rewards, env.terminated, float(qt[-1]), cfg.gamma, a.min_tail)
+        q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
+    q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
+    corr = lambda x, y: float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0 else float("nan")
+    out = dict(checkpoint=a.checkpoint, step=ckpt["step"], method=cfg.method, env=source.name, seed=seed,
+               episodes=a.episodes, score=ev.get("score"), return_mean=ev["return_mean"], positions=len(g),
+               terminated=sum(e.terminated for e in rec.envs), q1=float(q1.mean()), q_target_min=float(qt.mean()),
+               g_seen=float(g.mean()), g_bootstrapped=float(b.mean()), bias_q1=float((q1 - b).mean()),
+               corr_q1=corr(q1, b), corr_q_target=corr(qt, b))
+    print(f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}): {len(g)} positions of "
+          f"{a.episodes} episodes ({out['terminated']} ended in a terminal) | Q1 {out['q1']:.2f}, min Q' "
+          f"{out['q_target_min']:.2f} | return seen G {out['g_seen']:.2f}, bootstrapped B {out['g_bootstrapped']:.2f} "
+          f"| Q1 - B {out['bias_q1']:+.2f}, corr(Q1, B) {out['corr_q1']:.2f}, corr(min Q', B) {out['corr_q_target']:.2f}")
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
