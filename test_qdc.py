@@ -1000,6 +1000,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])   # the final evaluation, logged
     assert float(last["td_heldout"]) > 0    # the critic's TD error on the held-out trajectories (--holdout 0.1)
     assert float(last["eval_seconds"]) > 0  # how long that evaluation took
+    assert float(last["eval_length"]) == out["final"]["length_mean"] > 0   # the episodes' mean length
     shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from
     assert set(shares) == {f"{g:g}" for g in out["settings"]["targets"]} | {"critic"}
     assert sum(map(float, shares.values())) == pytest.approx(1, abs=0.01)

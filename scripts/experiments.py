@@ -243,7 +243,7 @@ def collect(root, grid, entries):
     """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg."""
     os.makedirs(RESULTS, exist_ok=True)
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
-              "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
+              "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
               "eta", "mixer", "K", "batch_size", "lr_period", "steps", "data", "origin"]
     out = []
     for r in entries:
@@ -268,7 +268,8 @@ def collect(root, grid, entries):
             out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
                             step=int(row["step"]), score=float(row["eval_score"]),
                             score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},
-                            success_rate=row.get("eval_success", ""), steps_to_goal=row.get("eval_steps_to_goal", ""),
+                            success_rate=row.get("eval_success", ""), length=row.get("eval_length", ""),
+                            steps_to_goal=row.get("eval_steps_to_goal", ""),
                             chosen=row.get("eval_chosen", ""), bc=row.get("bc", ""),
                             q_data=row.get("q_mean", ""), q_pi=row.get("q_pi", ""),
                             td_heldout=row.get("td_heldout", ""), alpha=row.get("alpha", ""), eta=settings.get("eta", ""),

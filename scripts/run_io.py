@@ -23,9 +23,9 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download", "checkpoint_minutes"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
-              "eval_success", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
+              "eval_success", "eval_length", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 # log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
-EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate",
+EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate", eval_length="length_mean",
                     eval_steps_to_goal="steps_to_goal", eval_score_se="score_se", eval_seconds="seconds")
 
 
