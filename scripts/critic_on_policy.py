@@ -1,4 +1,4 @@
-"""Does the critic know what the policy's own actions are worth? The actor's Q term (Eq. 9)
+"""Does the critic know what the policy's own actions are worth, and what does it ask for? The actor's Q term (Eq. 9)
 climbs Q(s, π(s)); that helps only where the critic is right about the actions π takes, which
 the data need not contain. This runs a checkpoint's policy with its own inference rule (as
 `--eval-only` does, on the same evaluation seeds), records every step, and compares the
@@ -11,7 +11,9 @@ An episode that ends in a terminal has B_t = G_t exactly. One cut by the time li
 gone on, so G_t is a lower bound there; B_t fills the missing tail with the critic's own last
 value, whose error is damped by γ^{T-t}. Only positions with T - t >= --min-tail (default
 200, γ^200 = 0.13) of a cut episode are counted. Printed: Q1 (what the Q term maximizes) and
-min Q' (what scores the candidates) against G and B, their mean bias and their correlation.
+min Q' (what scores the candidates) against G and B, their mean bias and their correlation;
+and, for any checkpoint (one trained without a critic too), the return and the discounted
+return G_0 from the start: what the critic's objective sees against what the score counts.
 
     python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200]
 """
@@ -87,31 +89,37 @@ def main(argv=None):
     a = ap.parse_args(argv)
     io = qdc.plumbing()
     ckpt, cfg, s, agent, source, (mean, std) = io.load_agent(a.checkpoint, "cpu")
-    if not cfg.critic:
-        sys.exit(f"{a.checkpoint}: trained without a critic (--method dc)")
     seed = cfg.seed + 10_000 + ckpt["step"] if a.seed is None else a.seed
     rec = RecordingSource(source)
     ev = qdc.evaluate(agent, rec, s, (mean, std), a.episodes, seed, cfg)
-    q1s, qts, gs, bs = [], [], [], []
-    for env in rec.envs:
-        states = torch.as_tensor((np.stack(env.obs[:-1]) - mean) / std, dtype=torch.float32)
-        actions = torch.as_tensor(np.stack(env.actions))
-        with torch.no_grad():
-            q1 = agent.critic(states, actions, heads=1)[0].numpy()
-            qt = agent.critic_target(states, actions).min(0).values.numpy()
-        keep, g, b = targets(env.rewards, env.terminated, float(qt[-1]), cfg.gamma, a.min_tail)
-        q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
-    q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
-    corr = lambda x, y: float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0 else float("nan")
+    g0 = [discounted_tails(np.asarray(env.rewards), cfg.gamma)[0] for env in rec.envs]
     out = dict(checkpoint=a.checkpoint, step=ckpt["step"], method=cfg.method, env=source.name, seed=seed,
-               episodes=a.episodes, score=ev.get("score"), return_mean=ev["return_mean"], positions=len(g),
-               terminated=sum(e.terminated for e in rec.envs), q1=float(q1.mean()), q_target_min=float(qt.mean()),
-               g_seen=float(g.mean()), g_bootstrapped=float(b.mean()), bias_q1=float((q1 - b).mean()),
-               corr_q1=corr(q1, b), corr_q_target=corr(qt, b))
-    print(f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}): {len(g)} positions of "
-          f"{a.episodes} episodes ({out['terminated']} ended in a terminal) | Q1 {out['q1']:.2f}, min Q' "
-          f"{out['q_target_min']:.2f} | return seen G {out['g_seen']:.2f}, bootstrapped B {out['g_bootstrapped']:.2f} "
-          f"| Q1 - B {out['bias_q1']:+.2f}, corr(Q1, B) {out['corr_q1']:.2f}, corr(min Q', B) {out['corr_q_target']:.2f}")
+               episodes=a.episodes, score=ev.get("score"), return_mean=ev["return_mean"],
+               length_mean=ev["length_mean"], g0_mean=float(np.mean(g0)),
+               terminated=sum(e.terminated for e in rec.envs))
+    line = (f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}), {a.episodes} episodes "
+            f"({out['terminated']} ended in a terminal): return {out['return_mean']:.1f} in {out['length_mean']:.1f} "
+            f"steps, discounted from the start G_0 {out['g0_mean']:.2f}")
+    if cfg.critic:
+        q1s, qts, gs, bs = [], [], [], []
+        for env in rec.envs:
+            states = torch.as_tensor((np.stack(env.obs[:-1]) - mean) / std, dtype=torch.float32)
+            actions = torch.as_tensor(np.stack(env.actions))
+            with torch.no_grad():
+                q1 = agent.critic(states, actions, heads=1)[0].numpy()
+                qt = agent.critic_target(states, actions).min(0).values.numpy()
+            keep, g, b = targets(env.rewards, env.terminated, float(qt[-1]), cfg.gamma, a.min_tail)
+            q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
+        q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
+        corr = lambda x, y: (float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0
+                             else float("nan"))
+        out.update(positions=len(g), q1=float(q1.mean()), q_target_min=float(qt.mean()), g_seen=float(g.mean()),
+                   g_bootstrapped=float(b.mean()), bias_q1=float((q1 - b).mean()), corr_q1=corr(q1, b),
+                   corr_q_target=corr(qt, b))
+        line += (f" | {len(g)} positions: Q1 {out['q1']:.2f}, min Q' {out['q_target_min']:.2f}, return seen G "
+                 f"{out['g_seen']:.2f}, bootstrapped B {out['g_bootstrapped']:.2f} | Q1 - B {out['bias_q1']:+.2f}, "
+                 f"corr(Q1, B) {out['corr_q1']:.2f}, corr(min Q', B) {out['corr_q_target']:.2f}")
+    print(line)
     print(json.dumps(out))
     return out
 
