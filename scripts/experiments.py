@@ -207,8 +207,11 @@ def release(root, grid, r):
 
 
 def run(root, grid, entries, jobs):
+    """Run the grid's unfinished runs, `jobs` at a time, until every one is done (or a signal
+    stops them). A run that another driver holds is retried when its lock frees: that driver
+    may stop, or exit, before the run is finished."""
     todo = [r for r in entries if state(root, grid, r)[0] != "done"]
-    procs, stop = {}, []
+    procs, stop, held = {}, [], []
 
     def forward(signum, frame):
         stop.append(signum)
@@ -219,11 +222,17 @@ def run(root, grid, entries, jobs):
     signal.signal(signal.SIGTERM, forward)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     t_status = 0.0
-    while (todo or procs) and not (stop and not procs):
+    while (todo or procs or held) and not (stop and not procs):
+        if not todo and held and len(procs) < jobs:   # runs other drivers held: retry those now free
+            todo = [r for r in held if not locked(root, grid, r)]
+            held = [r for r in held if r not in todo]
         while todo and len(procs) < jobs and not stop:
             r = todo.pop(0)
-            if state(root, grid, r)[0] == "done" or not claim(root, grid, r):
-                continue                          # finished meanwhile, or another driver runs it
+            if state(root, grid, r)[0] == "done":
+                continue                          # finished meanwhile
+            if not claim(root, grid, r):
+                held.append(r)                    # another driver runs it
+                continue
             log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
             procs[r["name"]] = (r, subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
                                                     env=env, cwd=REPO, start_new_session=True))  # signals: ours only

@@ -112,3 +112,30 @@ def test_a_run_is_claimed_by_one_driver_at_a_time(tmp_path):
     (tmp_path / "A" / (r["name"] + ".lock")).write_text(str(dead.pid))
     assert not ex.locked(root, "A", r) and ex.claim(root, "A", r)
     assert (tmp_path / "A" / (r["name"] + ".lock")).read_text() == str(os.getpid())
+
+
+def test_a_run_held_by_another_driver_is_run_once_that_driver_lets_go(tmp_path, monkeypatch):
+    """Two runs, the first locked by another live driver (a process that exits after 3 s without
+    finishing it). The driver runs the second at once, then the first when its lock frees, and
+    returns with both done. Each "run" here writes the summary.json of a finished run."""
+    import subprocess
+    import threading
+    root, (r1, r2) = str(tmp_path), ex.GRIDS["A"][:2]
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
+    threading.Thread(target=other.wait, daemon=True).start()    # reaped when it exits, as its shell would
+    os.makedirs(tmp_path / "A")
+    (tmp_path / "A" / (r1["name"] + ".lock")).write_text(str(other.pid))
+    order = []
+
+    def finish(root_, grid, r):
+        order.append(r["name"])
+        d = ex.run_dir(root_, grid, r)
+        code = (f"import json, os; os.makedirs({d!r}, exist_ok=True); "
+                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
+        return [sys.executable, "-c", code]
+
+    monkeypatch.setattr(ex, "command", finish)
+    monkeypatch.setattr(ex, "collect", lambda *a: None)
+    ex.run(root, "A", [r1, r2], jobs=1)
+    assert order == [r2["name"], r1["name"]]
+    assert [ex.state(root, "A", r)[0] for r in (r1, r2)] == ["done", "done"]
