@@ -208,8 +208,8 @@ def release(root, grid, r):
 
 def run(root, grid, entries, jobs):
     """Run the grid's unfinished runs, `jobs` at a time, until every one is done (or a signal
-    stops them). A run that another driver holds is retried when its lock frees: that driver
-    may stop, or exit, before the run is finished."""
+    stops them; then False). A run that another driver holds is retried when its lock frees:
+    that driver may stop, or exit, before the run is finished."""
     todo = [r for r in entries if state(root, grid, r)[0] != "done"]
     procs, stop, held = {}, [], []
 
@@ -218,8 +218,7 @@ def run(root, grid, entries, jobs):
         for _, p in procs.values():
             p.send_signal(signal.SIGINT)          # qdc.py: finish the step, checkpoint, exit 130
 
-    signal.signal(signal.SIGINT, forward)
-    signal.signal(signal.SIGTERM, forward)
+    before = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     t_status = 0.0
     while (todo or procs or held) and not (stop and not procs):
@@ -245,7 +244,10 @@ def run(root, grid, entries, jobs):
             status(root, grid, entries, running=procs, jobs=jobs)
             t_status = time.time()
         time.sleep(2)
+    for sig, h in before.items():
+        signal.signal(sig, h)
     collect(root, grid, entries)
+    return not stop
 
 
 def collect(root, grid, entries):
@@ -425,8 +427,8 @@ def main(argv=None):
         status(a.root, a.grid, entries, jobs=a.j)
     elif a.action == "collect":
         collect(a.root, a.grid, entries)
-    else:
-        run(a.root, a.grid, entries, a.j)
+    elif not run(a.root, a.grid, entries, a.j):
+        sys.exit(130)     # stopped by a signal: a chain `run B && run A` stops here too
 
 
 if __name__ == "__main__":

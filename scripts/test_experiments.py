@@ -136,6 +136,21 @@ def test_a_run_held_by_another_driver_is_run_once_that_driver_lets_go(tmp_path, 
 
     monkeypatch.setattr(ex, "command", finish)
     monkeypatch.setattr(ex, "collect", lambda *a: None)
-    ex.run(root, "A", [r1, r2], jobs=1)
+    assert ex.run(root, "A", [r1, r2], jobs=1)    # True: not stopped
     assert order == [r2["name"], r1["name"]]
     assert [ex.state(root, "A", r)[0] for r in (r1, r2)] == ["done", "done"]
+
+
+def test_a_stopped_driver_passes_the_signal_on_and_reports_it(tmp_path, monkeypatch):
+    """SIGTERM to the driver: its run gets SIGINT (qdc.py's cue to checkpoint and exit), and run()
+    returns False, so `experiments.py run` exits 130 and a chain `run B && run A` stops there."""
+    import signal
+    import threading
+    monkeypatch.setattr(ex, "command", lambda *a: [sys.executable, "-c", "import time; time.sleep(60)"])
+    monkeypatch.setattr(ex, "collect", lambda *a: None)
+    before = signal.getsignal(signal.SIGTERM)
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    t0 = __import__("time").time()
+    assert ex.run(str(tmp_path), "A", ex.GRIDS["A"][:1], jobs=1) is False
+    assert __import__("time").time() - t0 < 30
+    assert signal.getsignal(signal.SIGTERM) == before      # the driver's handlers are given back
