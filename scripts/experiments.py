@@ -4,6 +4,8 @@
     python scripts/experiments.py status A           # done / running / waiting, with an ETA
     python scripts/experiments.py collect A          # results/A.csv and results/A.svg
     python scripts/experiments.py verdicts           # the README's table, from results/A.csv and B.csv
+    python scripts/experiments.py final A --episodes 50   # finished runs' last checkpoints, evaluated again
+    python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
 
 Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
@@ -352,6 +354,50 @@ def svg(rows, path, grid):
 
 
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
+# `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state (the
+# runs' own evaluations use seed + 10000 + step, so seeds s and s + 1 share 9 of 10 start states
+# at each step), and every method of a seed is evaluated on the same states.
+FINAL_SEED = 1_000_000
+FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
+                "return", "length", "success_rate", "steps_to_goal", "origin"]
+
+
+def eval_only(checkpoint, episodes, seed) -> dict:
+    """`qdc.py --eval-only` in a one-thread process; its JSON line."""
+    p = subprocess.run([sys.executable, os.path.join(REPO, "qdc.py"), "--eval-only", checkpoint, "--eval-episodes",
+                        str(episodes), "--seed", str(seed)], capture_output=True, text=True, cwd=REPO,
+                       env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))
+    lines = [line for line in p.stdout.splitlines() if line.startswith("{")]
+    if p.returncode or not lines:
+        raise RuntimeError(f"--eval-only {checkpoint} failed: {p.stderr.strip().splitlines()[-1:]}")
+    return json.loads(lines[-1])
+
+
+def final(root, grid, entries, episodes):
+    """results/<grid>-final.csv: each finished run's last checkpoint evaluated again on `episodes`
+    episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
+    os.makedirs(RESULTS, exist_ok=True)
+    path = os.path.join(RESULTS, f"{grid}-final.csv")
+    rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    have = {(o["run"], int(o["episodes"])) for o in rows}
+    for r in entries:
+        if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have:
+            continue
+        seed = FINAL_SEED * (r["seed"] + 1)
+        ev = eval_only(os.path.join(run_dir(root, grid, r), "checkpoint.pt"), episodes, seed)
+        rows.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
+                         step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
+                         score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
+                         success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
+                         origin=ev["origin"]))
+        with open(path + ".tmp", "w", newline="") as f:
+            w = csv.DictWriter(f, FINAL_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(path + ".tmp", path)
+        print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
+
+
 CLAIMS = [
     ("A", "maze2d-umaze", "qdc", ">", "dc", "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
      "DT 31.0 ± 21.3; DC not reported there)"),
@@ -380,13 +426,14 @@ def mean_se(v):
     return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
 
 
-def verdicts():
+def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation,
     mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
-    (or goes the other way); within it, the claim is not shown at this budget."""
+    (or goes the other way); within it, the claim is not shown at this budget. final_evals: from
+    results/<grid>-final.csv (`final`) instead of the runs' own evaluations."""
     print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
     for grid, env, a, rel, b, paper in CLAIMS:
-        path = os.path.join(RESULTS, f"{grid}.csv")
+        path = os.path.join(RESULTS, f"{grid}-final.csv" if final_evals else f"{grid}.csv")
         rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
@@ -404,22 +451,28 @@ def verdicts():
             verdict = "holds" if abs(d) <= 2 * ed else "does not hold"
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
         pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
-        print(f"| {paper} | {env} ({o['origin']} data), {step // 1000}k steps of batch {o['batch_size']}: "
+        how = (f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
+               if final_evals else f"{step // 1000}k steps of batch {o['batch_size']}")
+        print(f"| {paper} | {env} ({o['origin']} data), {how}: "
               f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))} | "
               + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts"))
+    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final"))
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
+    ap.add_argument("--episodes", type=int, default=50, help="final: episodes per checkpoint")
+    ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
     a = ap.parse_args(argv)
     entries = [r for r in GRIDS[a.grid] if not a.only or any(k in r["name"] for k in a.only.split(","))]
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
-        verdicts()
+        verdicts(a.final)
+    elif a.action == "final":
+        final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":
         for r in entries:
             print(" ".join(command(a.root, a.grid, r)[1:]) if state(a.root, a.grid, r)[0] != "new" else r["name"])

@@ -154,3 +154,39 @@ def test_a_stopped_driver_passes_the_signal_on_and_reports_it(tmp_path, monkeypa
     assert ex.run(str(tmp_path), "A", ex.GRIDS["A"][:1], jobs=1) is False
     assert __import__("time").time() - t0 < 30
     assert signal.getsignal(signal.SIGTERM) == before      # the driver's handlers are given back
+
+
+def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, monkeypatch, capsys):
+    """`final`: finished runs only, each evaluated once from seed 1e6·(seed + 1), the same for
+    both methods of a seed; a second call evaluates nothing new. qdc 40, 50 and dc 45, 45 on seeds
+    0, 1: means 45 and 45, s.e. 7.071/√2 = 5 and 0, so +0.0 ± 5.0, within twice its error."""
+    root = str(tmp_path)
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    scores = {"maze2d-umaze-qdc-s0": 40.0, "maze2d-umaze-qdc-s1": 50.0, "maze2d-umaze-dc-s0": 45.0,
+              "maze2d-umaze-dc-s1": 45.0}
+    for name in scores:
+        fake_run(root, name, {20000: 1.0}, steps=20_000)
+    fake_run(root, "maze2d-umaze-qt-s0", {2000: 1.0})                 # not finished: not evaluated
+    calls = []
+
+    def fake_eval(checkpoint, episodes, seed):
+        name = os.path.basename(os.path.dirname(checkpoint))
+        calls.append((name, episodes, seed))
+        return dict(step=20000, score=scores[name], score_se=1.0, return_mean=2 * scores[name], length_mean=300.0,
+                    success_rate=1.0, steps_to_goal=80.0, origin="rebuilt")
+
+    monkeypatch.setattr(ex, "eval_only", fake_eval)
+    entries = [grid[n] for n in scores] + [grid["maze2d-umaze-qt-s0"]]
+    ex.final(root, "A", entries, 30)
+    ex.final(root, "A", entries, 30)
+    assert sorted(calls) == [("maze2d-umaze-dc-s0", 30, 1_000_000), ("maze2d-umaze-dc-s1", 30, 2_000_000),
+                             ("maze2d-umaze-qdc-s0", 30, 1_000_000), ("maze2d-umaze-qdc-s1", 30, 2_000_000)]
+    with open(tmp_path / "results" / "A-final.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4 and {r["episodes"] for r in rows} == {"30"} and rows[0]["length"] == "300.0"
+    capsys.readouterr()
+    ex.verdicts(final_evals=True)
+    line = capsys.readouterr().out.splitlines()[2]
+    assert "20k steps, final checkpoints, 30 episodes each" in line
+    assert "qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 | not shown at this budget |" in line
