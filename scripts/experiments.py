@@ -448,7 +448,7 @@ def verdicts(final_evals=False):
         elif rel == ">":
             verdict = "holds" if d > 2 * ed else "goes the other way" if d < -2 * ed else "not shown at this budget"
         else:
-            verdict = "holds" if abs(d) <= 2 * ed else "does not hold"
+            verdict = "holds" if abs(d) <= 2 * ed else "does not hold at this budget"
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
         pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
         how = (f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
