@@ -252,6 +252,15 @@ def run(root, grid, entries, jobs):
     return not stop
 
 
+def write_rows(path, fields, rows):
+    """A CSV file, written atomically."""
+    with open(path + ".tmp", "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
 def collect(root, grid, entries):
     """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg."""
     os.makedirs(RESULTS, exist_ok=True)
@@ -290,11 +299,7 @@ def collect(root, grid, entries):
                             batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
                             steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
     path = os.path.join(RESULTS, f"{grid}.csv")
-    with open(path + ".tmp", "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        w.writerows(out)
-    os.replace(path + ".tmp", path)
+    write_rows(path, fields, out)
     svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
     print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs")
 
@@ -353,7 +358,6 @@ def svg(rows, path, grid):
     os.replace(path + ".tmp", path)
 
 
-# The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
 # `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state (the
 # runs' own evaluations use seed + 10000 + step, so seeds s and s + 1 share 9 of 10 start states
 # at each step), and every method of a seed is evaluated on the same states.
@@ -390,14 +394,11 @@ def final(root, grid, entries, episodes):
                          score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
                          success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
                          origin=ev["origin"]))
-        with open(path + ".tmp", "w", newline="") as f:
-            w = csv.DictWriter(f, FINAL_FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(path + ".tmp", path)
+        write_rows(path, FINAL_FIELDS, rows)
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
+# The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
 CLAIMS = [
     ("A", "maze2d-umaze", "qdc", ">", "dc", "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
      "DT 31.0 ± 21.3; DC not reported there)"),

@@ -350,7 +350,7 @@ MUTANTS = [
       "a resumed run keeps log rows written after its checkpoint", "scripts/run_io.py"),
     M("eval_only_inference_ignored", "    cfg = dataclasses.replace(cfg, **inference)\n", "    pass\n",
       "--eval-only ignores the inference options it was given", "scripts/run_io.py"),
-    M("eval_only_seed_not_replayed", 'seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed',
+    M("eval_only_seed_not_replayed", 'seed = eval_seed(cfg, ckpt["step"]) if seed is None else seed',
       "seed = 10_000 if seed is None else seed",
       "--eval-only's default seed is not the run's own for that step", "scripts/run_io.py"),
     M("ckpt_timer_in_seconds", "t_log - t_ckpt >= 60 * cfg.checkpoint_minutes", "t_log - t_ckpt >= cfg.checkpoint_minutes",

@@ -29,6 +29,11 @@ EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success=
                     eval_steps_to_goal="steps_to_goal", eval_score_se="score_se", eval_seconds="seconds")
 
 
+def eval_seed(cfg: Config, step: int) -> int:
+    """The seed of a run's evaluation at `step` (its episodes use this + 0, 1, ...)."""
+    return cfg.seed + 10_000 + step
+
+
 def check_config(cfg: Config):
     """Every option is checked before anything is built: one line per problem, naming the fix."""
     bad = []
@@ -203,7 +208,7 @@ class Run:
     def evaluate(self, step: int) -> dict:
         t0, cfg = time.time(), self.cfg
         ev = qdc.evaluate(self.agent, self.source, self.s, (self.ds.state_mean, self.ds.state_std),
-                      cfg.eval_episodes, cfg.seed + 10_000 + step, cfg)
+                      cfg.eval_episodes, eval_seed(cfg, step), cfg)
         dt = time.time() - t0
         self.last_eval, self.eval_seconds = dict(ev, step=step, seconds=round(dt, 1)), self.eval_seconds + dt
         key = "score" if "score" in ev else "return_mean"
@@ -349,7 +354,7 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, 
     at the checkpoint's step is replayed; `inference` overrides INFERENCE_FIELDS, e.g.
     n_candidates=1, critic_rtg=False, targets="3600" for DC's rule on a QDC actor."""
     ckpt, cfg, s, agent, source, stats = load_agent(path, device, inference)
-    seed = cfg.seed + 10_000 + ckpt["step"] if seed is None else seed
+    seed = eval_seed(cfg, ckpt["step"]) if seed is None else seed
     out = qdc.evaluate(agent, source, s, stats, episodes, seed, cfg)
     print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed,
                           inference={k: getattr(cfg, k) for k in INFERENCE_FIELDS}, **out)))
