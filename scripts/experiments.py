@@ -93,7 +93,24 @@ def state(root, grid, r):
     rows = read_log(d)
     if os.path.isfile(os.path.join(d, "checkpoint.pt")):
         return "partial", int(rows[-1]["step"]) if rows else 0
+    if not rows:                   # no folder here: finished on a machine that is gone, its rows committed?
+        reached = max((o["step"] for o in committed(grid).get(r["name"], [])), default=0)
+        if reached >= r["steps"]:
+            return "done", reached
     return "new", 0
+
+
+def committed(grid):
+    """{run: its rows} in results/<grid>.csv (step int, score float). A new machine keeps only what
+    is committed, so these stand for runs whose folders are gone: such a run is done if its rows
+    reach its last step, and collect keeps its rows."""
+    path = os.path.join(RESULTS, f"{grid}.csv")
+    by = defaultdict(list)
+    if os.path.isfile(path):
+        with open(path) as f:
+            for o in csv.DictReader(f):
+                by[o["run"]].append(dict(o, step=int(o["step"]), score=float(o["score"])))
+    return by
 
 
 def read_log(d):
@@ -262,7 +279,9 @@ def write_rows(path, fields, rows):
 
 
 def collect(root, grid, entries):
-    """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg."""
+    """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg.
+    A run's rows are replaced only by its own log on disk: the committed rows of runs not among
+    `entries`, or whose folders are gone, are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
               "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
@@ -299,9 +318,13 @@ def collect(root, grid, entries):
                             batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
                             steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
     path = os.path.join(RESULTS, f"{grid}.csv")
+    on_disk = {o["run"] for o in out}
+    kept = [o for run, rows in committed(grid).items() if run not in on_disk for o in rows]
+    out += kept
     write_rows(path, fields, out)
     svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
-    print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs")
+    print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
+          + (f" ({len({o['run'] for o in kept})} kept as committed: no log of theirs here)" if kept else ""))
 
 
 def curves(rows):
@@ -385,10 +408,11 @@ def final(root, grid, entries, episodes):
     rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
     have = {(o["run"], int(o["episodes"])) for o in rows}
     for r in entries:
-        if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have:
-            continue
+        ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
+        if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
+            continue                      # unfinished, evaluated already, or finished on a machine that is gone
         seed = FINAL_SEED * (r["seed"] + 1)
-        ev = eval_only(os.path.join(run_dir(root, grid, r), "checkpoint.pt"), episodes, seed)
+        ev = eval_only(ckpt, episodes, seed)
         rows.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
                          step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
                          score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],

@@ -6,6 +6,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import experiments as ex  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def own_results(tmp_path, monkeypatch):
+    """Every test gets its own results/: the repo's committed results must not leak in."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
 
 FIELDS = ["step", "critic", "bc", "eval_score", "eval_return", "eval_success", "eval_score_se", "steps_per_s"]
 
@@ -58,6 +65,37 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
     pts = ex.curves([dict(r, score=float(r["score"]), step=int(r["step"])) for r in rows])[("maze2d-umaze", "qdc")]
     assert pts[0][:2] == (2000, 15.0) and abs(pts[0][2] - 5.0) < 1e-9 and pts[1] == (4000, 30.0, 0.0, 1)
     assert (tmp_path / "results" / "A.svg").read_text().startswith("<svg")
+
+
+def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monkeypatch):
+    """A new machine has results/A.csv but no run folders. qdc-s0's committed rows reach its last
+    step (20000), so it is done and is not run again; dc-s0's stop at 6000, so it starts anew.
+    Collecting qdc-s1 (on disk) keeps both committed runs' rows; once dc-s0 is on disk again,
+    its own log (2000 only) replaces its committed rows."""
+    root = str(tmp_path)
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    fake_run(root, "maze2d-umaze-qdc-s0", {2000: 10.0, 20000: 40.0}, steps=20_000)
+    fake_run(root, "maze2d-umaze-dc-s0", {2000: 20.0, 6000: 30.0})
+    ex.collect(root, "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-dc-s0"]])
+    for name in ("maze2d-umaze-qdc-s0", "maze2d-umaze-dc-s0"):          # the machine is gone
+        for f in os.listdir(os.path.join(root, "A", name)):
+            os.remove(os.path.join(root, "A", name, f))
+        os.rmdir(os.path.join(root, "A", name))
+    assert ex.state(root, "A", grid["maze2d-umaze-qdc-s0"]) == ("done", 20_000)
+    assert ex.state(root, "A", grid["maze2d-umaze-dc-s0"]) == ("new", 0)
+    fake_run(root, "maze2d-umaze-qdc-s1", {2000: 5.0})
+    ex.collect(root, "A", [grid["maze2d-umaze-qdc-s1"]])
+
+    def rows():
+        with open(tmp_path / "results" / "A.csv") as f:
+            return sorted((r["run"][13:], r["step"], r["score"]) for r in csv.DictReader(f))
+    assert rows() == [("dc-s0", "2000", "20.0"), ("dc-s0", "6000", "30.0"), ("qdc-s0", "2000", "10.0"),
+                      ("qdc-s0", "20000", "40.0"), ("qdc-s1", "2000", "5.0")]
+    fake_run(root, "maze2d-umaze-dc-s0", {2000: 21.0})
+    ex.collect(root, "A", [grid["maze2d-umaze-dc-s0"]])
+    assert rows() == [("dc-s0", "2000", "21.0"), ("qdc-s0", "2000", "10.0"), ("qdc-s0", "20000", "40.0"),
+                      ("qdc-s1", "2000", "5.0")]
 
 
 def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys):
