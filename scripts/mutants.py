@@ -7,7 +7,8 @@ temporary copy of the repository with that one edit applied to qdc.py and runs
 
     python -m pytest -x -q -p no:cacheprovider test_qdc.py
 
-in it. A failing (or timed-out) suite KILLS the mutant; a passing one lets it
+in it (a mutant of the experiment driver runs scripts/test_experiments.py instead:
+its `tests` field). A failing (or timed-out) suite KILLS the mutant; a passing one lets it
 SURVIVE. A surviving mutant is a missing test, unless its note explains why the
 mutant is equivalent (behaves exactly like the original code).
 
@@ -47,7 +48,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TARGET = "qdc.py"
 COPIED = ("test_qdc.py", "walkthrough.md")      # small files the tests read: copied into every work dir
 SNAPSHOT_DIRS = ("data", "scripts")             # packages/folders: one snapshot, symlinked from every work dir
-PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "test_qdc.py"]
+PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider"]       # + the mutant's test file
 CONFTEST = '''\
 import os
 
@@ -64,7 +65,8 @@ class Mutant(NamedTuple):
     old: str
     new: str
     note: str
-    file: str = TARGET      # qdc.py, or the run plumbing in scripts/run_io.py
+    file: str = TARGET      # qdc.py, or the run plumbing in scripts/run_io.py, or the driver
+    tests: str = "test_qdc.py"   # the test file that must catch it
 
 
 M = Mutant
@@ -361,6 +363,25 @@ MUTANTS = [
       "--checkpoint-minutes 0 does not turn the timer off"),
     M("ckpt_timer_strict", "t_log - t_ckpt >= 60", "t_log - t_ckpt > 60",
       "the timer waits a logged step longer than its period"),
+    # ---- the experiment driver (scripts/experiments.py), caught by scripts/test_experiments.py ----
+    M("committed_runs_dropped", "    out += kept\n", "    pass\n",
+      "collect on a new machine drops the committed rows of runs whose folders are gone",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("committed_runs_rerun", "        if reached >= r[\"steps\"]:", "        if False:",
+      "a run finished on a machine that is gone is run again from step 0",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("committed_rows_win", 'if run not in on_disk for o in rows]', "for o in rows]",
+      "a run's committed rows are kept beside its own fresher log",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("committed_short_run_done", "        if reached >= r[\"steps\"]:", "        if reached > 0:",
+      "a run whose committed rows stop short of its last step counts as done",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("held_run_never_retried", "            todo = [r for r in held if not locked(root, grid, r)]", "            todo = []",
+      "a run another driver held is never taken up when it lets go",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("final_seed_shared", "seed = FINAL_SEED * (r[\"seed\"] + 1)", "seed = FINAL_SEED",
+      "the re-evaluations of all seeds share their start states",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
 ]
 
 
@@ -431,7 +452,7 @@ _procs: set = set()
 _procs_lock = threading.Lock()
 
 
-def run_pytest(work: str, timeout: float) -> tuple[int | None, str, float]:
+def run_pytest(work: str, timeout: float, tests: str = "test_qdc.py") -> tuple[int | None, str, float]:
     """(exit code or None on timeout, combined output, seconds)."""
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")
@@ -439,7 +460,7 @@ def run_pytest(work: str, timeout: float) -> tuple[int | None, str, float]:
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     env.pop("PYTHONPATH", None)
     t0 = time.time()
-    proc = subprocess.Popen([sys.executable, *PYTEST], cwd=work, env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, *PYTEST, tests], cwd=work, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     with _procs_lock:
         _procs.add(proc)
@@ -518,14 +539,16 @@ def main(argv=None) -> int:
     try:
         snap = make_snapshot(root)
         print(f"baseline: running the unmutated suite in {root} ...", flush=True)
-        rc, out, secs = run_pytest(make_workdir(root, snap, "baseline", {TARGET: sources[TARGET]}), args.timeout)
-        if rc != 0:
-            print(out[-4000:])
-            why = "timed out" if rc is None else f"failed (exit {rc}, first failure {first_failure(rc, out)})"
-            print(f"error: the unmutated test suite {why}; fix the code or the tests before checking mutants",
-                  file=sys.stderr)
-            return 2
-        print(f"baseline: passed in {secs:.1f}s", flush=True)
+        base = make_workdir(root, snap, "baseline", {TARGET: sources[TARGET]})
+        for tests in sorted({m.tests for m in chosen}):
+            rc, out, secs = run_pytest(base, args.timeout, tests)
+            if rc != 0:
+                print(out[-4000:])
+                why = "timed out" if rc is None else f"failed (exit {rc}, first failure {first_failure(rc, out)})"
+                print(f"error: the unmutated {tests} {why}; fix the code or the tests before checking mutants",
+                      file=sys.stderr)
+                return 2
+            print(f"baseline: {tests} passed in {secs:.1f}s", flush=True)
 
         for m in chosen:
             if m.name in stale:
@@ -537,7 +560,7 @@ def main(argv=None) -> int:
             i, m = item
             work = make_workdir(root, snap, f"m{i:03d}-{m.name}",
                                 {TARGET: sources[TARGET], m.file: sources[m.file].replace(m.old, m.new)})
-            rc, out, secs = run_pytest(work, args.timeout)
+            rc, out, secs = run_pytest(work, args.timeout, m.tests)
             shutil.rmtree(work, ignore_errors=True)
             return m, rc, out, secs
 
