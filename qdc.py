@@ -93,6 +93,8 @@ class Config:
     rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units, QT: 0.1)")
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
     critic: bool = opt(True, "train the twin critics (off: plain DC, with η = 0 and one target return)")
+    qt_code: str = opt("", "QT code's ways of training that the paper does not write, to switch on "
+                           "(comma-separated names of QT_CODE, or all); empty = the paper's equations")
     holdout: float = opt(0.02, "fraction of trajectories kept out of training; the critic's TD error on "
                                "a fixed set of their windows is logged as td_heldout (0 = train on all)")
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
@@ -114,6 +116,24 @@ METHODS = {
     "dc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False},   # DC: BC, one target R̂
     "dc-select": {"eta": 0.0},            # DC's actor; the critic trained only to choose among candidates
 }
+
+
+# The ways QT's code (ql_trainer.py, ql_DT.py) trains differently from the paper's equations.
+# --qt-code turns them on, one by one or all, so a run can measure what each changes
+# (scripts/experiments.py, grid qt-code). Off, this file follows the paper.
+QT_CODE = {
+    "q-norm": "the Q term from a random head Q_j(s, π), over the other head's E|Q(s, π)| (Eq. 10: E|Q(s, a)|)",
+    "state-loss": "a next-state prediction MSE, from the action tokens, added to the actor's loss",
+    "init": "GPT-2 initialization of the blocks' linear layers: weights N(0, 0.02), biases 0",
+    "adam-l2": "the actor's optimizer Adam with the weight decay as L2 (DC code: AdamW)",
+    "target-policy": "π_θ' keeps its initial weights before ema_start, and its dropout on",
+}
+
+
+def qt_code(cfg: Config) -> set:
+    """The names in --qt-code ('all' = every one)."""
+    names = {n.strip() for n in cfg.qt_code.split(",") if n.strip()}
+    return set(QT_CODE) if "all" in names else names
 
 
 def method_config(method: str, **options) -> Config:
@@ -324,7 +344,7 @@ class ConvFormer(nn.Module):
     makes it QT's transformer; everything else is shared."""
 
     def __init__(self, state_dim, act_dim, max_ep_len, d=128, n_layers=3, window=6, dropout=0.1, K=20,
-                 mixer="conv", n_heads=4):
+                 mixer="conv", n_heads=4, state_head=False, init="torch"):
         super().__init__()
         self.state_dim, self.act_dim, self.max_ep_len, self.mixer = state_dim, act_dim, max_ep_len, mixer
         self.embed_rtg, self.embed_state = nn.Linear(1, d), nn.Linear(state_dim, d)
@@ -333,6 +353,13 @@ class ConvFormer(nn.Module):
         self.blocks = nn.ModuleList(Block(d, window, dropout, mixer, n_heads) for _ in range(n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, act_dim)
+        if init == "gpt2":   # QT code: GPT-2's init inside the blocks (embeddings and heads keep PyTorch's)
+            for m in self.blocks.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.normal_(m.weight, 0.0, 0.02)
+                    nn.init.zeros_(m.bias)
+        # QT code predicts s_{i+1} from the a_i token and trains it beside the actions (--qt-code state-loss)
+        self.predict_state = nn.Linear(d, state_dim) if state_head else None
         self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see (conv)
         # Timesteps of context inference needs: 3k-1 tokens up to s_t must cover the field, and
         # never more than the K steps training windows hold. Attention sees the whole window.
@@ -347,9 +374,9 @@ class ConvFormer(nn.Module):
                               self.embed_action(actions) + time], dim=2)         # [B, K, 3, d]
         return self.embed_ln(tokens.reshape(B, 3 * K, -1))
 
-    def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
+    def forward(self, rtg, states, actions, timesteps, mask, last_only=False, next_states=False):
         """Actions π(τ)_i at every state token: [B, K, act_dim]; last_only: the one at s_t, [B, act_dim].
-        mask [B, K]: 1 = real step.
+        mask [B, K]: 1 = real step. next_states: also the predicted s_{i+1} [B, K, state_dim] (QT code).
 
         The final a_t token of the 3K sequence cannot reach s_t through the causal
         mixer, so the paper's 3K-1 tokens and these 3K give the same actions. Only
@@ -358,8 +385,12 @@ class ConvFormer(nn.Module):
         """
         token_mask = mask.repeat_interleave(3, dim=1)[..., None]                 # [B, 3K, 1]
         x = self.drop(self.embed(rtg, states, actions, timesteps))              # [B, 3K, d]
+        keep = None if next_states else slice(1, None, 3)
         for i, block in enumerate(self.blocks):
-            x = block(x, token_mask, keep=slice(1, None, 3) if i == len(self.blocks) - 1 else None)
+            x = block(x, token_mask, keep=keep if i == len(self.blocks) - 1 else None)
+        if next_states:
+            h = self.ln_f(x)
+            return torch.tanh(self.head(h[:, 1::3])), self.predict_state(h[:, 2::3])
         a = torch.tanh(self.head(self.ln_f(x)))                                 # [B, K, act]
         return a[:, -1] if last_only else a
 
@@ -377,10 +408,16 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
 
     The paper's 1/K becomes 1 / (number of real steps) on padded windows; the mean
     over action dimensions follows DC and QT, whose η values this file uses.
-    QT code adds a next-state prediction loss (weight 1) to this; Eq. (2) has none.
+    QT code adds a next-state prediction loss (weight 1) to this; Eq. (2) has none
+    (--qt-code state-loss: next_state_loss).
     """
     se = ((pred - target) ** 2).mean(-1)                                   # [B, K]
     return masked_mean(se, mask)
+
+
+def next_state_loss(s_pred, states, mask) -> torch.Tensor:
+    """QT code's auxiliary loss: mean of (s_{i+1} - ŝ_{i+1})² over the real steps i < K-1 and state dims."""
+    return masked_mean(((s_pred[:, :-1] - states[:, 1:]) ** 2).mean(-1), mask[:, :-1])
 
 
 # ============================================================================
@@ -471,8 +508,10 @@ class QDC:
 
     def __init__(self, cfg: Config, s: dict, state_dim, act_dim, max_ep_len, device):
         self.cfg, self.s, self.device = cfg, s, device
+        self.qt = qt_code(cfg)
         self.actor = ConvFormer(state_dim, act_dim, max_ep_len, cfg.embed_dim, cfg.n_layers, cfg.conv_window,
-                                cfg.dropout, s["K"], cfg.mixer, cfg.n_heads).to(device)
+                                cfg.dropout, s["K"], cfg.mixer, cfg.n_heads, state_head="state-loss" in self.qt,
+                                init="gpt2" if "init" in self.qt else "torch").to(device)
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
@@ -480,7 +519,8 @@ class QDC:
         # T = lr_period steps, which does not depend on --steps (so a resumed run can be
         # extended without changing the LR it already used); QT steps it every 1000 steps.
         # foreach: the same arithmetic as the per-parameter loop (bit-identical), 6 % faster a step on one thread
-        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+        adam = torch.optim.Adam if "adam-l2" in self.qt else torch.optim.AdamW
+        self.actor_opt = adam(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, foreach=True)
         T = s.get("lr_period", T_QT)
         cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
@@ -496,9 +536,11 @@ class QDC:
     def critic_targets(self, b: dict) -> torch.Tensor:
         """Eq. (8): Q̂ [B, K] for every window position, in fp32 (also under --bf16)."""
         k = -self.actor.context_needed   # â_t at the last state needs only the receptive field
+        self.actor_target.train("target-policy" in self.qt)    # QT code: dropout on in π_θ'
         with self.autocast:
             a_hat = self.actor_target(b["rtg"][:, k:], b["states"][:, k:], b["actions"][:, k:],
                                       b["timesteps"][:, k:], b["mask"][:, k:], last_only=True)
+        self.actor_target.eval()                                # evaluation acts with it
         q_next = self.critic_target(b["states"][:, -1], a_hat.float()).min(0).values             # [B]
         v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)    # terminal: Q(s_t, a_t) = r_t
         return nstep_targets(b["rewards"], v_t, self.cfg.gamma)
@@ -531,8 +573,16 @@ class QDC:
         """Eq. (9)-(10) with the online critic. q [2, B, K]: the critics at the data's actions.
         Returns (L_DC, L_Q, α, mean Q1(s, π(τ)) over real steps)."""
         with self.autocast:
-            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
-        if self.s["eta"] > 0:
+            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"],
+                                  next_states="state-loss" in self.qt)
+        pred, s_pred = pred if isinstance(pred, tuple) else (pred, None)
+        if self.s["eta"] > 0 and "q-norm" in self.qt:
+            # QT code: Q_j(s, π) of a random head j, over the other head's E|Q(s, π)|
+            with self.autocast:
+                q_both = self.critic_fwd(b["states"], pred).float()                # [2, B, K]
+            j = int(torch.randint(2, ()))      # the CPU generator: no device sync; saved with the run
+            alpha, q_pi = q_alpha(self.s["eta"], q_both[1 - j], b["mask"]), q_both[j]
+        elif self.s["eta"] > 0:
             # Eq. (10) averages |Q_φ(s, a)| over the window's (s, a) pairs: the data's actions,
             # already evaluated in critic_update. QT and TD3+BC code use |Q| at the policy's actions.
             alpha = q_alpha(self.s["eta"], q[0], b["mask"])      # masked mean: no host sync
@@ -541,6 +591,8 @@ class QDC:
         else:   # η = 0: α·Q is 0, so the critic's forward and backward here would be wasted
             alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
+        if s_pred is not None:
+            loss = loss + next_state_loss(s_pred.float(), b["states"], b["mask"])
         self.descend(self.actor_opt, loss, self.actor)
         return l_dc, l_q, alpha, masked_mean(q_pi.detach(), b["mask"])
 
@@ -550,7 +602,8 @@ class QDC:
             polyak_update(self.critic_target, self.critic, self.cfg.tau)
         if self.step_count < self.cfg.ema_start:
             # QT code never syncs π_θ' before step 1000 (it stays at the initial weights).
-            polyak_update(self.actor_target, self.actor, 1.0)
+            if "target-policy" not in self.qt:
+                polyak_update(self.actor_target, self.actor, 1.0)
         elif self.step_count % self.cfg.ema_every == 0:
             ema_update(self.actor_target, self.actor, self.cfg.ema_decay)
 

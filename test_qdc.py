@@ -507,7 +507,7 @@ def test_twin_critics_are_two_independent_mlps():
 # Training properties
 # --------------------------------------------------------------------------
 def make_agent(eta, seed=0, critic_seed=None, **kw):
-    cfg = qdc.Config(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, **kw)
+    cfg = qdc.Config(**(dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3) | kw))
     s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=cfg.lr_period or qdc.T_QT)
     torch.manual_seed(seed)
     agent = qdc.QDC(cfg, s, 2, 1, 50, torch.device("cpu"))
@@ -694,6 +694,112 @@ def test_training_lr_follows_qts_cosine_period():
             want = 0.5 * (1 + math.cos(math.pi * min(n, 8) / 8))
             assert math.isclose(agent.actor_opt.param_groups[0]["lr"], 1e-3 * want, abs_tol=1e-12), n
             assert math.isclose(agent.critic_opt.param_groups[0]["lr"], 2e-3 * want, abs_tol=1e-12), n
+
+
+# --------------------------------------------------------------------------
+# --qt-code: QT code's ways of training, each off by default (the paper)
+# --------------------------------------------------------------------------
+def test_qt_code_names_parse_and_unknown_ones_are_refused():
+    assert qdc.qt_code(qdc.Config()) == set()
+    assert qdc.qt_code(qdc.Config(qt_code="all")) == set(qdc.QT_CODE) == {
+        "q-norm", "state-loss", "init", "adam-l2", "target-policy"}
+    assert qdc.qt_code(qdc.Config(qt_code=" init, adam-l2 ")) == {"init", "adam-l2"}
+    run_io.check_config(qdc.Config(qt_code="all"))
+    with pytest.raises(ValueError, match="--qt-code 'init,adam'.*unknown adam; use all or"):
+        run_io.check_config(qdc.Config(qt_code="init,adam"))
+
+
+def test_qt_q_norm_takes_one_head_over_the_other_heads_mean_abs_q_at_pi():
+    """Online Q1 ≡ 2, Q2 ≡ -4 at every (s, a); η = 3. QT code: head j at π over the other's E|Q(s, π)|:
+    j = 1: α = 3/4, L_Q = -¾·2 = -1.5;  j = 2: α = 3/2, L_Q = -1.5·(-4) = 6.
+    (Eq. 10 at the data's Q1 ≡ 2 gives α = 1.5 and L_Q = -3 every time.) The head is drawn
+    from torch's generator: over 40 steps both heads come up."""
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    agent = make_agent(3.0, qt_code="q-norm")
+    constant_critic(agent.critic, 2.0, -4.0)
+    q = torch.full((2, 1, 4), 2.0)          # the data's Q: unused by this form
+    seen = set()
+    torch.manual_seed(0)
+    for _ in range(40):
+        constant_critic(agent.critic, 2.0, -4.0)
+        _, l_q, alpha, q_pi = agent.actor_update(b, q)
+        seen.add((alpha.item(), l_q.item(), q_pi.item()))
+    assert seen == {(0.75, -1.5, 2.0), (1.5, 6.0, -4.0)}
+
+
+def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
+    """next_state_loss, K = 3, one state dim, mask (0, 1, 1): only i = 1 has a real s_{i+1}:
+    (ŝ_2 - s_2)² = (2 - 3)² = 1 (the padded i = 0 and the last i = 2 are left out)."""
+    s_pred = torch.tensor([[[100.0], [2.0], [-50.0]]])
+    states = torch.tensor([[[7.0], [1.0], [3.0]]])
+    assert qdc.next_state_loss(s_pred, states, torch.tensor([[0.0, 1, 1]])).item() == 1.0
+    # The prediction at step i comes from the a_i token: it sees s_i, a_i, not s_{i+1}
+    torch.manual_seed(0)
+    net = qdc.ConvFormer(2, 1, 50, d=16, n_layers=2, window=3, dropout=0.0, K=4, state_head=True)
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    args = lambda st, ac: (b["rtg"], st, ac, b["timesteps"], b["mask"])
+    a, s_next = net(*args(b["states"], b["actions"]), next_states=True)
+    assert a.shape == (1, 4, 1) and s_next.shape == (1, 4, 2)
+    assert torch.equal(a, net(*args(b["states"], b["actions"])))       # the actions are unchanged by it
+    st, ac = b["states"].clone(), b["actions"].clone()
+    st[:, 2] += 1.0
+    assert torch.equal(net(*args(st, ac), next_states=True)[1][:, :2], s_next[:, :2])
+    ac[:, 1] += 1.0
+    assert not torch.equal(net(*args(b["states"], ac), next_states=True)[1][:, 1], s_next[:, 1])
+    # and the actor's step trains the state head only with state-loss on
+    for on in (False, True):
+        agent = make_agent(1.0, qt_code="state-loss" if on else "")
+        assert (agent.actor.predict_state is not None) == on
+        if on:
+            w = agent.actor.predict_state.weight.clone()
+            agent.actor_update(b, agent.critic(b["states"], b["actions"]).detach())
+            assert not torch.equal(w, agent.actor.predict_state.weight)
+
+
+def test_qt_init_is_gpt2s_inside_the_blocks_only():
+    """init: every Linear in the blocks N(0, 0.02) with zero bias; embeddings and head as PyTorch's."""
+    torch.manual_seed(0)
+    plain = qdc.ConvFormer(3, 2, 50, d=64, n_layers=2, mixer="attention")
+    torch.manual_seed(0)
+    gpt2 = qdc.ConvFormer(3, 2, 50, d=64, n_layers=2, mixer="attention", init="gpt2")
+    for name in ("embed_state", "embed_time", "head"):
+        assert torch.equal(getattr(plain, name).weight, getattr(gpt2, name).weight), name
+    lin = [m for m in gpt2.blocks.modules() if isinstance(m, nn.Linear)]
+    assert len(lin) == 2 * 4                       # qkv, proj, two FFN layers per block
+    w = torch.cat([m.weight.flatten() for m in lin])
+    assert abs(w.std().item() - 0.02) < 0.001 and abs(w.mean().item()) < 0.001
+    assert all(not m.bias.any() for m in lin)
+    assert any(m.bias.any() for m in plain.blocks.modules() if isinstance(m, nn.Linear))
+
+
+@pytest.mark.parametrize("code", ["", "adam-l2"])
+def test_qt_adam_l2_decays_through_the_gradient_and_adamw_beside_it(code):
+    """One step with zero loss gradient, lr 0.1, decay 0.5, from θ = 2. AdamW (DC): θ·(1 - lr·λ) = 1.9.
+    Adam with L2 (QT): the gradient is λθ = 1, and Adam's first step is lr·sign(g): θ = 1.9 too,
+    so θ = -3 tells them apart: AdamW -3·0.95 = -2.85, Adam-L2 -3 + 0.1 = -2.9."""
+    agent = make_agent(1.0, qt_code=code, lr=0.1, weight_decay=0.5)
+    p = agent.actor.head.bias
+    with torch.no_grad():
+        p.fill_(-3.0)
+    for q in agent.actor.parameters():
+        q.grad = torch.zeros_like(q)
+    agent.actor_opt.step()
+    assert math.isclose(p.item(), -2.9 if code else -2.85, rel_tol=1e-5)
+
+
+def test_qt_target_policy_keeps_its_initial_weights_and_dropout():
+    """target-policy: before ema_start π_θ' stays as built (not a copy of the actor) and its
+    dropout is on in the critic's target (two calls differ), off for evaluation afterwards."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    for on in (False, True):
+        agent = make_agent(1.0, qt_code="target-policy" if on else "", ema_start=3, dropout=0.5)
+        start = params(agent.actor_target)
+        g = torch.Generator().manual_seed(0)
+        agent.train_step(ds.sample(8, 4, g)), agent.train_step(ds.sample(8, 4, g))
+        assert torch.equal(params(agent.actor_target), start if on else params(agent.actor))
+        assert torch.equal(agent.critic_targets(b), agent.critic_targets(b)) != on
+        assert not agent.actor_target.training
 
 
 def test_build_divides_training_rtg_by_the_scale(tmp_path):
@@ -1050,6 +1156,12 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     torch.save(ckpt, old / "checkpoint.pt")
     with pytest.raises(ValueError, match="predates the option.s. --holdout"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0), resume=str(old))
+    del ckpt["config"]["qt_code"]          # and one from before --qt-code: resumes as the code before it
+    ckpt["config"]["holdout"] = 0.02
+    torch.save(ckpt, old / "checkpoint.pt")
+    with pytest.raises(ValueError, match="predates the option.s. --qt-code"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0, qt_code="init"), resume=str(old))
+    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0), resume=str(old))
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
     # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))

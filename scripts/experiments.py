@@ -58,6 +58,11 @@ GRIDS = {
                 device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
     # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
+    # Issue 9's probe of QT's training code: QDC at seed 0 for 4k steps with QT code's ways of training
+    # (qdc.QT_CODE) all on, then each alone; the last run is QDC as it is (A's qdc-s0 to 4k, again).
+    "qt-code": sum((runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag=f"-qt-{c}", qt_code=c)
+                    for c in ("all", "q-norm", "state-loss", "init", "target-policy", "adam-l2")), [])
+    + runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-4k"),
     # Probes of B's gap at seed 0: the inference rule alone (dc-select) and QDC with a smaller η.
     "B-probe": runs("dc-select", "hopper-medium-replay", (0,), 20_000, 4_000)
     + sum((runs("qdc", "hopper-medium-replay", (0,), 20_000, 4_000, tag=f"-eta{eta:g}", eta=eta) for eta in (1, 0.3)), []),

@@ -22,6 +22,9 @@ from qdc import CKPT_FORMAT, QDC, Config, Dataset, build
 # a larger --steps extends the run, and the LR schedule does not depend on it).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name",
                     "download", "checkpoint_minutes"}
+# Options added after some checkpoints were written, each with the value that trains exactly as
+# the code before it did: a checkpoint without one resumes as if given that value.
+ADDED_OPTIONS = {"qt_code": ""}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_length", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 # log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
@@ -66,6 +69,10 @@ def check_config(cfg: Config):
         bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
     elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
         bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
+    unknown = qdc.qt_code(cfg) - set(qdc.QT_CODE)
+    if unknown:
+        bad.append(f"--qt-code {cfg.qt_code!r}: unknown {', '.join(sorted(unknown))}; use all or a "
+                   f"comma-separated list of {', '.join(qdc.QT_CODE)}")
     if cfg.eval_env and not cfg.dataset:
         bad.append("--eval-env is for --dataset FILE; a named --env brings its own eval env")
     if bad:
@@ -235,7 +242,8 @@ def setup_run(cfg: Config, resume: str = "") -> Run:
     if ckpt is not None:
         diff = sorted(k for k, v in ckpt["config"].items()
                       if k not in RESUMABLE_FIELDS and getattr(cfg, k, None) != v)
-        unknown = sorted(set(dataclasses.asdict(cfg)) - set(ckpt["config"]) - RESUMABLE_FIELDS)
+        unknown = sorted(k for k in set(dataclasses.asdict(cfg)) - set(ckpt["config"]) - RESUMABLE_FIELDS
+                         if k not in ADDED_OPTIONS or getattr(cfg, k) != ADDED_OPTIONS[k])
         if unknown:   # options added to qdc.py after the checkpoint was written
             raise ValueError(f"the checkpoint in {resume} predates the option(s) "
                              + ", ".join("--" + k.replace("_", "-") for k in unknown)
