@@ -729,9 +729,10 @@ def test_qt_q_norm_takes_one_head_over_the_other_heads_mean_abs_q_at_pi():
 
 def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
     """next_state_loss, K = 3, one state dim, mask (0, 1, 1): only i = 1 has a real s_{i+1}:
-    (ŝ_2 - s_2)² = (2 - 3)² = 1 (the padded i = 0 and the last i = 2 are left out)."""
+    (ŝ_2 - s_2)² = (2 - 3)² = 1 (the padded i = 0 and the last i = 2 are left out; s_1 = 0 in
+    the place of s_2 would give 4)."""
     s_pred = torch.tensor([[[100.0], [2.0], [-50.0]]])
-    states = torch.tensor([[[7.0], [1.0], [3.0]]])
+    states = torch.tensor([[[7.0], [0.0], [3.0]]])
     assert qdc.next_state_loss(s_pred, states, torch.tensor([[0.0, 1, 1]])).item() == 1.0
     # The prediction at step i comes from the a_i token: it sees s_i, a_i, not s_{i+1}
     torch.manual_seed(0)

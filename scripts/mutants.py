@@ -23,6 +23,7 @@ Run (from the repository root):
     python scripts/mutants.py --list            # each mutant, whether it applies, its note
     python scripts/mutants.py --only target_max_q,select_argmin
     python scripts/mutants.py --timeout 300     # seconds per mutant (default 600)
+    python scripts/mutants.py --only qt_init_skipped -k qt_   # against a subset of the tests only
 
 Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it;
 a conftest.py written into each temporary copy re-applies that thread count after
@@ -179,7 +180,7 @@ MUTANTS = [
     M("crop_ceil_rf_over_3", "math.ceil((self.receptive_field + 1) / 3)", "math.ceil(self.receptive_field / 3)",
       "receptive-field crop one token short: ceil(rf/3) steps give 3k-1 < rf tokens when rf = 0 mod 3 "
       "(e.g. N=1, L=6 or N=3, L=3); the same number of steps otherwise"),
-    M("head_reads_rtg_tokens", "keep=slice(1, None, 3)", "keep=slice(0, None, 3)",
+    M("head_reads_rtg_tokens", "keep = None if next_states else slice(1, None, 3)", "keep = None if next_states else slice(0, None, 3)",
       "the head reads the R̂ tokens instead of the state tokens"),
     # ---- §3.1 Eq. (2): L_DC -------------------------------------------------------------------
     M("bc_no_mask", "return masked_mean(se, mask)", "return se.mean()",
@@ -363,6 +364,39 @@ MUTANTS = [
       "--checkpoint-minutes 0 does not turn the timer off"),
     M("ckpt_timer_strict", "t_log - t_ckpt >= 60", "t_log - t_ckpt > 60",
       "the timer waits a logged step longer than its period"),
+    # ---- --qt-code: QT code's ways of training, each off by default -------------------------
+    M("qt_code_all_is_nothing", 'return set(QT_CODE) if "all" in names else names', "return names",
+      "--qt-code all switches nothing on"),
+    M("qt_qnorm_ignored", 'if self.s["eta"] > 0 and "q-norm" in self.qt:', "if False:",
+      "--qt-code q-norm trains with Eq. (10)'s form all the same"),
+    M("qt_qnorm_same_head", 'q_alpha(self.s["eta"], q_both[1 - j], b["mask"]), q_both[j]',
+      'q_alpha(self.s["eta"], q_both[j], b["mask"]), q_both[j]',
+      "QT's Q term normalized by its own head's |Q(s, π)| instead of the other head's"),
+    M("qt_qnorm_fixed_head", "j = int(torch.randint(2, ()))", "j = 0",
+      "QT's Q term always from Q1 (QT draws the head at random)"),
+    M("qt_state_loss_current_state", "(s_pred[:, :-1] - states[:, 1:])", "(s_pred[:, :-1] - states[:, :-1])",
+      "the state head is trained toward s_i, which its token already holds, not s_{i+1}"),
+    M("qt_state_loss_last_step", "mask[:, :-1])\n", "mask[:, 1:])\n",
+      "the next-state loss counts a padded step and leaves out a real one"),
+    M("qt_state_loss_not_added", "loss = loss + next_state_loss(s_pred.float(), b[\"states\"], b[\"mask\"])",
+      "loss = loss", "--qt-code state-loss builds the head but never trains it"),
+    M("qt_state_head_on_state_token", "self.predict_state(h[:, 2::3])", "self.predict_state(h[:, 1::3])",
+      "s_{i+1} predicted from the s_i token (QT: from the a_i token, which has seen a_i)"),
+    M("qt_state_path_actions_from_rtg_tokens", "torch.tanh(self.head(h[:, 1::3]))", "torch.tanh(self.head(h[:, 0::3]))",
+      "with the state head on, the actions are read from the R̂ tokens"),
+    M("qt_init_skipped", 'if init == "gpt2":', "if False:", "--qt-code init keeps PyTorch's init"),
+    M("qt_init_bias_kept", "nn.init.zeros_(m.bias)", "pass", "GPT-2 init leaves the biases as PyTorch drew them"),
+    M("qt_adam_l2_ignored", 'adam = torch.optim.Adam if "adam-l2" in self.qt else torch.optim.AdamW',
+      "adam = torch.optim.AdamW", "--qt-code adam-l2 keeps AdamW"),
+    M("qt_target_synced", 'if "target-policy" not in self.qt:', "if True:",
+      "--qt-code target-policy still copies the actor into π_θ' before ema_start"),
+    M("qt_target_dropout_off", 'self.actor_target.train("target-policy" in self.qt)', "self.actor_target.train(False)",
+      "--qt-code target-policy leaves π_θ's dropout off in the critic's target"),
+    M("qt_target_left_training", "self.actor_target.eval()                                # evaluation acts with it",
+      "pass", "π_θ' is left with dropout on after a target, so evaluation acts with dropout"),
+    M("added_option_checkpoint_resumes_changed", "if k not in ADDED_OPTIONS or getattr(cfg, k) != ADDED_OPTIONS[k])",
+      "if k not in ADDED_OPTIONS)", "a checkpoint from before --qt-code resumes with --qt-code given, training "
+      "differently from how it began", "scripts/run_io.py"),
     # ---- the experiment driver (scripts/experiments.py), caught by scripts/test_experiments.py ----
     M("committed_runs_dropped", "    out += kept\n", "    pass\n",
       "collect on a new machine drops the committed rows of runs whose folders are gone",
@@ -452,7 +486,7 @@ _procs: set = set()
 _procs_lock = threading.Lock()
 
 
-def run_pytest(work: str, timeout: float, tests: str = "test_qdc.py") -> tuple[int | None, str, float]:
+def run_pytest(work: str, timeout: float, tests: str = "test_qdc.py", select: str = "") -> tuple[int | None, str, float]:
     """(exit code or None on timeout, combined output, seconds)."""
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")
@@ -460,7 +494,7 @@ def run_pytest(work: str, timeout: float, tests: str = "test_qdc.py") -> tuple[i
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     env.pop("PYTHONPATH", None)
     t0 = time.time()
-    proc = subprocess.Popen([sys.executable, *PYTEST, tests], cwd=work, env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, *PYTEST, tests] + (["-k", select] if select else []), cwd=work, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     with _procs_lock:
         _procs.add(proc)
@@ -503,6 +537,8 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="", metavar="NAME[,NAME]", help="run only these mutants")
     p.add_argument("--list", action="store_true", help="print the mutants and whether each applies, then exit")
     p.add_argument("--timeout", type=float, default=600, help="seconds per pytest run (default 600)")
+    p.add_argument("-k", default="", metavar="EXPR", help="run only the tests pytest -k EXPR selects: a quick "
+                   "check of new mutants against the tests written for them (a survivor may still die to the rest)")
     args = p.parse_args(argv)
 
     names = [m.name for m in MUTANTS]
@@ -541,7 +577,7 @@ def main(argv=None) -> int:
         print(f"baseline: running the unmutated suite in {root} ...", flush=True)
         base = make_workdir(root, snap, "baseline", {TARGET: sources[TARGET]})
         for tests in sorted({m.tests for m in chosen}):
-            rc, out, secs = run_pytest(base, args.timeout, tests)
+            rc, out, secs = run_pytest(base, args.timeout, tests, args.k)
             if rc != 0:
                 print(out[-4000:])
                 why = "timed out" if rc is None else f"failed (exit {rc}, first failure {first_failure(rc, out)})"
@@ -560,7 +596,7 @@ def main(argv=None) -> int:
             i, m = item
             work = make_workdir(root, snap, f"m{i:03d}-{m.name}",
                                 {TARGET: sources[TARGET], m.file: sources[m.file].replace(m.old, m.new)})
-            rc, out, secs = run_pytest(work, args.timeout, m.tests)
+            rc, out, secs = run_pytest(work, args.timeout, m.tests, args.k)
             shutil.rmtree(work, ignore_errors=True)
             return m, rc, out, secs
 
