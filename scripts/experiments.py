@@ -60,8 +60,11 @@ GRIDS = {
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
     # Issue 9's probe of QT's training code: QDC at seed 0 for 4k steps with QT code's ways of training
     # (qdc.QT_CODE) all on, then each alone; the last run is QDC as it is (A's qdc-s0 to 4k, again).
-    "qt-code": sum((runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag=f"-qt-{c}", qt_code=c)
-                    for c in ("all", "q-norm", "state-loss", "init", "target-policy", "adam-l2")), [])
+    # QT's transformer with all of them on is the nearest this repo comes to QT's own trainer.
+    "qt-code": runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
+    + runs("qt", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
+    + sum((runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag=f"-qt-{c}", qt_code=c)
+                    for c in ("q-norm", "state-loss", "init", "target-policy", "adam-l2")), [])
     + runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-4k"),
     # Probes of B's gap at seed 0: the inference rule alone (dc-select) and QDC with a smaller η.
     "B-probe": runs("dc-select", "hopper-medium-replay", (0,), 20_000, 4_000)
