@@ -289,7 +289,8 @@ def write_rows(path, fields, rows):
 def collect(root, grid, entries):
     """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg.
     A run's rows are replaced only by its own log on disk: the committed rows of runs not among
-    `entries`, or whose folders are gone, are kept."""
+    `entries`, or whose folders are gone, are kept, and so are those past the reach of a rerun
+    that has reproduced the committed scores before them."""
     os.makedirs(RESULTS, exist_ok=True)
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
               "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
@@ -326,8 +327,16 @@ def collect(root, grid, entries):
                             batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
                             steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
     path = os.path.join(RESULTS, f"{grid}.csv")
-    on_disk = {o["run"] for o in out}
-    kept = [o for run, rows in committed(grid).items() if run not in on_disk for o in rows]
+    new = defaultdict(dict)
+    for o in out:
+        new[o["run"]][o["step"]] = o["score"]
+    kept = []
+    for run, rows in committed(grid).items():
+        mine = new.get(run, {})
+        # A run run again on a new machine that has so far reproduced its committed scores keeps
+        # the committed rows it has not reached yet; one that scores differently replaces them all.
+        if all(abs(mine[o["step"]] - o["score"]) < 1e-3 for o in rows if o["step"] in mine):
+            kept += [o for o in rows if o["step"] > max(mine, default=-1)]
     out += kept
     write_rows(path, fields, out)
     svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)

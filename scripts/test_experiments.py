@@ -2,6 +2,7 @@
 import csv
 import json
 import os
+import shutil
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -70,8 +71,9 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
 def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monkeypatch):
     """A new machine has results/A.csv but no run folders. qdc-s0's committed rows reach its last
     step (20000), so it is done and is not run again; dc-s0's stop at 6000, so it starts anew.
-    Collecting qdc-s1 (on disk) keeps both committed runs' rows; once dc-s0 is on disk again,
-    its own log (2000 only) replaces its committed rows."""
+    Collecting qdc-s1 (on disk) keeps both committed runs' rows. When dc-s0 runs again and has
+    reproduced its 2000-step score (20.0), its committed 6000 row stays until the rerun gets there;
+    a rerun that scores 21.0 at 2000 is another run, and its own log replaces all its rows."""
     root = str(tmp_path)
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
@@ -92,6 +94,10 @@ def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monke
             return sorted((r["run"][13:], r["step"], r["score"]) for r in csv.DictReader(f))
     assert rows() == [("dc-s0", "2000", "20.0"), ("dc-s0", "6000", "30.0"), ("qdc-s0", "2000", "10.0"),
                       ("qdc-s0", "20000", "40.0"), ("qdc-s1", "2000", "5.0")]
+    fake_run(root, "maze2d-umaze-dc-s0", {2000: 20.0})
+    ex.collect(root, "A", [grid["maze2d-umaze-dc-s0"]])
+    assert rows()[:2] == [("dc-s0", "2000", "20.0"), ("dc-s0", "6000", "30.0")]
+    shutil.rmtree(os.path.join(root, "A", "maze2d-umaze-dc-s0"))
     fake_run(root, "maze2d-umaze-dc-s0", {2000: 21.0})
     ex.collect(root, "A", [grid["maze2d-umaze-dc-s0"]])
     assert rows() == [("dc-s0", "2000", "21.0"), ("qdc-s0", "2000", "10.0"), ("qdc-s0", "20000", "40.0"),
