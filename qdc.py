@@ -92,6 +92,8 @@ class Config:
     n_candidates: int = opt(50, "candidate RTG rows scored per env step (QT: 50)")
     rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units, QT: 0.1)")
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
+    eval_actor: str = opt("target", "the actor evaluation acts with: target (π_θ', the EMA actor the critic's "
+                                    "targets use) or online (QT code: the actor being trained, without dropout)")
     critic: bool = opt(True, "train the twin critics (off: plain DC, with η = 0 and one target return)")
     qt_code: str = opt("", "QT code's ways of training that the paper does not write, to switch on "
                            "(comma-separated names of QT_CODE, or all); empty = the paper's equations")
@@ -691,9 +693,11 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
     from (fractions; "critic" for the critic's row) and, where the env reports
     `success` (Maze2D), the fraction of episodes that reach the goal and their mean
     steps to it. Acts with π_θ' (the EMA actor the critic's targets use); QT code
-    acts with the online actor in eval mode.
+    acts with the online actor in eval mode (--eval-actor online).
     """
-    actor, critic_t, dev = agent.actor_target, agent.critic_target, agent.device   # π_θ' and Q_φ'
+    actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target
+    critic_t, dev, was_training = agent.critic_target, agent.device, actor.training   # Q_φ'
+    actor.eval()
     envs = [source.make_env() for _ in range(episodes)]
     mean, std = (torch.as_tensor(x, device=dev, dtype=torch.float32) for x in stats)
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
@@ -747,6 +751,7 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
     for env in envs:
         env.close()
     se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0   # standard error of the mean
+    actor.train(was_training)                  # the online actor goes back to training, dropout on
     out = dict(return_mean=float(returns.mean()), return_se=se(returns), length_mean=float(lengths.mean()),
                episodes=E, chosen={**{f"{g:g}": float(c) for g, c in zip(s["targets"], chosen[:T] / chosen.sum())},
                                    "critic": float(chosen[T] / chosen.sum())})

@@ -965,6 +965,26 @@ class RecordingActor(nn.Module):
         return torch.full((rtg.shape[0], 1), 0.25)
 
 
+def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout():
+    """--eval-actor target (default) feeds π_θ' only; online feeds the trained actor, switched to
+    eval mode for the episode (QT code) and back to training mode afterwards."""
+    import types
+    source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
+    for who in ("target", "online"):
+        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False, eval_actor=who)
+        s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
+        agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+        agent.actor, agent.actor_target = RecordingActor(), RecordingActor()
+        modes = []
+        agent.actor.register_forward_hook(lambda m, i, o: modes.append(m.training))
+        qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+        used, unused = (agent.actor, agent.actor_target) if who == "online" else (agent.actor_target, agent.actor)
+        assert len(used.seen) == 3 and not unused.seen
+        assert agent.actor.training and modes == ([False] * 3 if who == "online" else [])
+    with pytest.raises(ValueError, match="--eval-actor 'ema'"):
+        run_io.check_config(qdc.Config(eval_actor="ema"))
+
+
 def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     """Target 10, scale 5, state mean 1, std 2. Rewards 1, 3 come after steps 0, 1, so the base
     candidate's current R̂ is 10/5 = 2, then (10-1)/5 = 1.8, then (10-1-3)/5 = 1.2; the current

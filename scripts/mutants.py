@@ -394,6 +394,12 @@ MUTANTS = [
       "--qt-code target-policy leaves π_θ's dropout off in the critic's target"),
     M("qt_target_left_training", "self.actor_target.eval()                                # evaluation acts with it",
       "pass", "π_θ' is left with dropout on after a target, so evaluation acts with dropout"),
+    M("eval_actor_ignored", 'actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target',
+      "actor = agent.actor_target", "--eval-actor online still acts with π_θ'"),
+    M("eval_online_with_dropout", "actor.training   # Q_φ'\n    actor.eval()\n", "actor.training   # Q_φ'\n",
+      "the online actor acts with its dropout on"),
+    M("eval_online_left_in_eval", "    actor.train(was_training)", "    pass",
+      "after an evaluation with it, the online actor trains on with its dropout off"),
     M("added_option_checkpoint_resumes_changed", "if k not in ADDED_OPTIONS or getattr(cfg, k) != ADDED_OPTIONS[k])",
       "if k not in ADDED_OPTIONS)", "a checkpoint from before --qt-code resumes with --qt-code given, training "
       "differently from how it began", "scripts/run_io.py"),

@@ -24,7 +24,7 @@ RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device
                     "download", "checkpoint_minutes"}
 # Options added after some checkpoints were written, each with the value that trains exactly as
 # the code before it did: a checkpoint without one resumes as if given that value.
-ADDED_OPTIONS = {"qt_code": ""}
+ADDED_OPTIONS = {"qt_code": "", "eval_actor": "target"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_length", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 # log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
@@ -69,6 +69,8 @@ def check_config(cfg: Config):
         bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
     elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
         bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
+    if cfg.eval_actor not in ("target", "online"):
+        bad.append(f"--eval-actor {cfg.eval_actor!r}: use target (π_θ') or online (the actor being trained)")
     unknown = qdc.qt_code(cfg) - set(qdc.QT_CODE)
     if unknown:
         bad.append(f"--qt-code {cfg.qt_code!r}: unknown {', '.join(sorted(unknown))}; use all or a "
@@ -322,7 +324,7 @@ def source_record(source) -> dict:
 
 
 # What --eval-only may change: the inference rule, not the trained networks.
-INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets")
+INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets", "eval_actor")
 
 
 def load_agent(path: str, device="auto", inference: dict | None = None):
