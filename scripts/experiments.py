@@ -294,7 +294,7 @@ def collect(root, grid, entries):
     os.makedirs(RESULTS, exist_ok=True)
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
               "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
-              "eta", "mixer", "K", "batch_size", "lr_period", "steps", "data", "origin"]
+              "eta", "mixer", "K", "batch_size", "lr_period", "qt_code", "steps", "data", "origin"]
     out = []
     for r in entries:
         d = run_dir(root, grid, r)
@@ -325,6 +325,7 @@ def collect(root, grid, entries):
                             td_heldout=row.get("td_heldout", ""), alpha=row.get("alpha", ""), eta=settings.get("eta", ""),
                             mixer=config.get("mixer", ""), K=settings.get("K", ""),
                             batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
+                            qt_code=config.get("qt_code", ""),
                             steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
     path = os.path.join(RESULTS, f"{grid}.csv")
     new = defaultdict(dict)
