@@ -32,9 +32,7 @@ rebuilt locally by D4RL's recipes); see README.md.
 """
 from __future__ import annotations
 
-import argparse
 import copy
-import dataclasses
 import math
 import os
 import signal
@@ -865,26 +863,8 @@ def main(cfg: Config, resume: str = "") -> dict:
 # Command line
 # ============================================================================
 def parse_args(argv=None):
-    """The CLI is generated from Config: one flag per field, its help from the field."""
-    p = argparse.ArgumentParser(description="Train and evaluate QDC (Q-value Regularized Decision ConvFormer).",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    defaults = Config()
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
-                           help=f.metadata["help"] + f" (default: {getattr(defaults, f.name)})")
-        else:
-            typ = type(getattr(defaults, f.name))
-            p.add_argument(flag, type=typ, default=argparse.SUPPRESS,
-                           help=f.metadata["help"] + f" (default: {getattr(defaults, f.name)!r})")
-    p.add_argument("--resume", default="", help="continue the run in this folder from its checkpoint")
-    p.add_argument("--eval-only", default="", metavar="CKPT", help="evaluate a checkpoint and exit (it may change "
-                   "--n-candidates, --critic-rtg, --rtg-noise, --targets; --seed: default replays the run's own)")
-    p.add_argument("--bench", action="store_true", help="measure training and evaluation speed and exit")
-    args = vars(p.parse_args(argv))
-    extra = {k: args.pop(k) for k in ("resume", "eval_only", "bench")}
-    return args, extra
+    """The CLI is generated from Config: one flag per field (scripts/run_io.py)."""
+    return plumbing().parse_args(argv)
 
 
 def cli(argv=None):
