@@ -342,7 +342,8 @@ def collect(root, grid, entries):
     write_rows(path, fields, out)
     svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
     print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
-          + (f" ({len({o['run'] for o in kept})} kept as committed: no log of theirs here)" if kept else ""))
+          + (f" (committed rows kept for {len({o['run'] for o in kept})} runs past where their logs here reach)"
+             if kept else ""))
 
 
 def curves(rows):
