@@ -481,7 +481,9 @@ def verdicts(final_evals=False):
         rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
-            print(f"| {paper} | grid {grid}: {a if not sa else b} not run yet | | not measured |")
+            missing = a if not sa else b
+            what = "no finished run re-evaluated (`final`)" if final_evals else "not run yet"
+            print(f"| {paper} | grid {grid}: {missing}: {what} | | not measured |")
             continue
         step = min(step_a, step_b)
         sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]

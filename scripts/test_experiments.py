@@ -126,8 +126,11 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     lines = capsys.readouterr().out.splitlines()
     assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 | holds |" in lines[2]
     assert "4k steps of batch 64" in lines[2]
-    assert lines[3].endswith("| grid A: qt not run yet | | not measured |")
+    assert lines[3].endswith("| grid A: qt: not run yet | | not measured |")
     assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[5]
+    ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) | | not measured |")
 
 
 def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
