@@ -585,6 +585,25 @@ def test_dc_trains_no_critic_at_all():
     assert not torch.equal(params(agent.actor), before["actor"])
 
 
+def test_dc_select_trains_the_same_actor_as_dc():
+    """With η = 0 the trained critic cannot reach the actor: dc and dc-select, from the same seed and
+    batches (dropout on), end with bit-identical actors, so grid A's dc-select rows differ from dc's by
+    the inference rule alone. qdc (η = 5) from the same start does not."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    actors = {}
+    for method in ("dc", "dc-select", "qdc"):
+        cfg = qdc.method_config(method, steps=10, dropout=0.1, embed_dim=16, n_layers=2, conv_window=3, ema_start=2)
+        torch.manual_seed(0)
+        agent = qdc.QDC(cfg, qdc.dataset_settings(cfg, "maze2d-umaze", 0.0) | {"K": 4}, 2, 1, 50,
+                        torch.device("cpu"))
+        g = torch.Generator().manual_seed(0)
+        for _ in range(4):
+            agent.train_step(ds.sample(8, 4, g))
+        actors[method] = params(agent.actor)
+    assert torch.equal(actors["dc"], actors["dc-select"])
+    assert not torch.equal(actors["dc"], actors["qdc"])
+
+
 def test_target_policy_is_a_copy_then_an_ema():
     """Before ema_start, π_θ' equals the actor after every step; afterwards it moves by EMA
     only every ema_every steps, so it lags the actor."""
