@@ -304,10 +304,12 @@ def collect(root, grid, entries):
                 summary = json.load(f)
         elif os.path.isfile(os.path.join(d, "checkpoint.pt")):     # a run still going: its checkpoint
             import torch
+            sys.path.insert(0, REPO)
+            import data
             try:
                 ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
                 summary = dict(settings=ckpt["settings"], config=ckpt["config"], origin=ckpt["source"]["origin"],
-                               source=f"{ckpt['source']['name']} ({ckpt['source']['origin']})")
+                               source=data.Source(**ckpt["source"]).describe())   # as its summary.json will say
             except Exception as e:   # being replaced right now, or not a qdc checkpoint: settings unknown
                 print(f"{d}: settings not read from its checkpoint ({type(e).__name__})")
         settings = summary.get("settings", {})

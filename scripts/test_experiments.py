@@ -68,6 +68,26 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
     assert (tmp_path / "results" / "A.svg").read_text().startswith("<svg")
 
 
+def test_a_running_runs_rows_name_its_data_as_a_finished_runs_do(tmp_path):
+    """A run still going has no summary.json: its settings and data come from its checkpoint, and
+    its data column must read as the summary.json's will once it finishes (Source.describe)."""
+    import torch
+    root = str(tmp_path)
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    fake_run(root, "maze2d-umaze-qt-s1", {2000: 5.0}, checkpoint=False)
+    source = dict(name="maze2d-umaze", path="/d/m.hdf5", origin="rebuilt", family="maze2d", ref_min=12.96,
+                  ref_max=213.3, ref_note="planner", env_id="PointMaze_UMaze-v3", n_transitions=1_000_000,
+                  obs_keys=None)
+    torch.save(dict(settings=dict(eta=5.0, K=20, lr_period=100000), config=dict(mixer="attention", batch_size=64),
+                    source=source), os.path.join(root, "A", "maze2d-umaze-qt-s1", "checkpoint.pt"))
+    ex.collect(root, "A", [grid["maze2d-umaze-qt-s1"]])
+    with open(tmp_path / "results" / "A.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["data"] == ("dataset maze2d-umaze: origin rebuilt, /d/m.hdf5, 1,000,000 transitions, family maze2d, "
+                           "eval env PointMaze_UMaze-v3, ref [12.96, 213.3] (planner)")
+    assert (row["origin"], row["mixer"], row["eta"]) == ("rebuilt", "attention", "5.0")
+
+
 def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monkeypatch):
     """A new machine has results/A.csv but no run folders. qdc-s0's committed rows reach its last
     step (20000), so it is done and is not run again; dc-s0's stop at 6000, so it starts anew.
