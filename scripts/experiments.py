@@ -50,6 +50,8 @@ GRIDS = {
     "A": [r for pair in (("qdc", "dc"), ("dc-select", "qt")) for seed in (0, 1) for m in pair
           for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000)]
     + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), [])
+    # η = 1 led dc-select at every evaluation from 8k on at seed 0: its other seeds test that
+    + runs("qdc", "maze2d-umaze", (1, 2), 20_000, 2_000, tag="-eta1", eta=1.0)
     + [r for m in ("qdc", "dc", "dc-select", "qt") for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000)],
     # A at QT's budget on one GPU (scripts/gpu_grid.sh): batch 256, 51k steps, evaluation every 5k, bf16.
     "A-gpu": sum((runs(m, "maze2d-umaze", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True)
