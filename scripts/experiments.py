@@ -452,6 +452,8 @@ CLAIMS = [
     ("A", "maze2d-umaze", "qdc", ">", "qt", "the convolution beats attention under the Q term (Table 2: QDC 160.8, QT 105.4)"),
     ("A", "maze2d-umaze", "qdc", ">", "dc-select", "the Q term, not only the critic's choice of R̂, does the stitching "
      "(no number in the paper; its method section claims it)"),
+    ("A", "maze2d-umaze", "qdc-eta1", ">", "dc-select", "not the paper's claim, its η sweep: QDC with η = 1 (QT's table "
+     "gives 5) beats the same actor trained without the Q term"),
     ("B", "hopper-medium-replay", "qdc", "≈", "dc", "locomotion with terminals: QDC ≈ DC (Table 1: QDC 99.6 ± 0.6, DC 94.2)"),
 ]
 

@@ -133,6 +133,8 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     rows = [("A", "maze2d-umaze", m, seed, step, score) for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
             for seed, score in enumerate(scores) for step in (2000, 4000)]
     rows += [("A", "maze2d-umaze", "qdc", 0, 6000, 99.0)]
+    rows += [("A", "maze2d-umaze", "qdc-eta1", 0, 4000, 20.0)]
+    rows += [("A", "maze2d-umaze", "dc-select", seed, 4000, score) for seed, score in enumerate((4.0, 6.0))]
     rows += [("B", "hopper-medium-replay", m, seed, 20000, score)
              for m, scores in (("qdc", (50, 60)), ("dc", (52, 58))) for seed, score in enumerate(scores)]
     for grid in "AB":
@@ -147,7 +149,9 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 | holds |" in lines[2]
     assert "4k steps of batch 64" in lines[2]
     assert lines[3].endswith("| grid A: qt: not run yet | | not measured |")
-    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[5]
+    # the η sweep's row: 20 against dc-select's (4 + 6)/2 = 5 is +15, but one seed has no standard error
+    assert lines[5].endswith("qdc-eta1 20.0 (1 seed), dc-select 5.0 ± 1.0 (2 seeds) | +15.0 | one seed: no verdict |")
+    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[6]
     ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
     lines = capsys.readouterr().out.splitlines()
     assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) | | not measured |")
