@@ -2,6 +2,8 @@
 the actor's two loss terms (Eq. 9: L_DC and -α·Q) on the actor's weights, over a few batches:
 the ratio of their norms and their cosine. A ratio near 1 with a cosine near -1 means the
 actor sits where the Q term's pull away from the data's actions balances BC's pull back.
+It also prints how often the acting actor (π_θ', eval mode) puts an action component at the
+tanh head's bounds on the data's windows, against the data's own actions (any η, 0 too).
 
     python scripts/grad_balance.py RUN/checkpoint.pt [--batches 20] [--seed 1]
 """
@@ -35,6 +37,27 @@ def balance(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
     return ratios, cosines
 
 
+def saturated(actions, mask, at: float = 0.99) -> float:
+    """The fraction of action components with |a| > at, over the steps that mask keeps."""
+    keep = mask.bool()
+    return float((actions[keep].abs() > at).float().mean())
+
+
+def saturation(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
+    """(π_θ' in eval mode, the data): saturated() over the same batches."""
+    gen, actor, was = torch.Generator().manual_seed(seed), agent.actor_target, agent.actor_target.training
+    actor.eval()
+    pol, dat = [], []
+    with torch.no_grad():
+        for _ in range(batches):
+            b = ds.sample(batch_size, s["K"], gen)
+            pred = actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+            pol.append(saturated(pred, b["mask"]))
+            dat.append(saturated(b["actions"], b["mask"]))
+    actor.train(was)
+    return sum(pol) / len(pol), sum(dat) / len(dat)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
@@ -46,11 +69,15 @@ def main(argv=None):
     cfg = qdc.Config(**{k: v for k, v in ckpt["config"].items() if k in qdc.Config.__dataclass_fields__})
     ds, s, agent = qdc.build(cfg, data.Source(**ckpt["source"]), torch.device("cpu"))
     agent.load_state_dict(ckpt["agent"])
+    pol, dat = saturation(agent, ds, s, cfg.batch_size, a.batches, a.seed)
+    print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): action components at |a| > 0.99 on the data's "
+          f"windows: π_θ' {100 * pol:.1f} %, the data {100 * dat:.1f} %")
     if s["eta"] <= 0:
-        sys.exit(f"{a.checkpoint}: η = 0, the actor has no Q term")
+        print("η = 0: the actor has no Q term to balance")
+        return
     ratios, cosines = balance(agent, ds, s, cfg.batch_size, a.batches, a.seed)
     n = len(ratios)
-    print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): |∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
+    print(f"|∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
           f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches")
 
 

@@ -37,6 +37,16 @@ def test_doubling_eta_doubles_the_gradient_ratio_and_keeps_the_cosine():
     assert c2 == pytest.approx(c1, abs=1e-5) and all(-1 <= c <= 1 for c in c1)
 
 
+def test_saturation_counts_components_at_the_bounds_on_kept_steps_only():
+    """Two windows of two steps, two action components: the kept steps hold 1.0, 0.5, -0.995,
+    0.2, 0.99, -1.0 (the last step of window 2 is padding, its 1.0s not counted). |a| > 0.99:
+    1.0, -0.995 and -1.0 (0.99 itself is not beyond it): 3 of 6."""
+    actions = torch.tensor([[[1.0, 0.5], [-0.995, 0.2]], [[0.99, -1.0], [1.0, 1.0]]])
+    mask = torch.tensor([[1.0, 1.0], [1.0, 0.0]])
+    assert grad_balance.saturated(actions, mask) == pytest.approx(0.5)
+    assert grad_balance.saturated(actions, mask, at=0.4) == pytest.approx(5 / 6)
+
+
 def test_on_policy_returns_by_hand():
     """Rewards (1, 0, 2), γ = ½. Ended in a terminal: G = (1 + 0 + ½·½·2, 0 + ½·2, 2) = (1.5, 1, 2),
     every position counted, B = G. Cut by the time limit, critic's last value 4, --min-tail 2:
