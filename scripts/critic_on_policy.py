@@ -14,6 +14,9 @@ value, whose error is damped by γ^{T-t}. Only positions with T - t >= --min-tai
 min Q' (what scores the candidates) against G and B, their mean bias and their correlation;
 and, for any checkpoint (one trained without a critic too), the return and the discounted
 return G_0 from the start: what the critic's objective sees against what the score counts.
+Where the env reports `success` (Maze2D), also when the episodes reach the goal and how they
+behave after it: the fraction of the remaining steps at the goal, the mean action norm |a| and
+the mean speed |v| (the observation's last two entries) after arrival.
 
     python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200]
 """
@@ -49,12 +52,24 @@ def targets(rewards, terminated: bool, q_last: float, gamma: float, min_tail: in
     return keep, g[keep], g[keep] + gamma ** (T - keep) * q_last
 
 
+def after_arrival(success, actions, speeds):
+    """One episode: (first step at the goal, or None; the fraction of the steps from there on that are
+    at the goal; mean |a| and mean speed over those steps). success[t] is the info after step t."""
+    hit = np.flatnonzero(np.asarray(success, bool))
+    if not len(hit):
+        return None, float("nan"), float("nan"), float("nan")
+    t = int(hit[0])
+    rest = slice(t, len(success))
+    return (t, float(np.mean(np.asarray(success, bool)[rest])),
+            float(np.linalg.norm(np.asarray(actions)[rest], axis=-1).mean()), float(np.mean(np.asarray(speeds)[rest])))
+
+
 class Recorder(gym.Wrapper):
     """Keeps each step's observation, action, reward, and how the episode ended."""
 
     def reset(self, **kw):
         obs, info = self.env.reset(**kw)
-        self.obs, self.actions, self.rewards, self.terminated = [obs], [], [], False
+        self.obs, self.actions, self.rewards, self.terminated, self.success = [obs], [], [], False, []
         return obs, info
 
     def step(self, action):
@@ -62,6 +77,8 @@ class Recorder(gym.Wrapper):
         self.actions.append(np.asarray(action, np.float32))
         self.rewards.append(float(r))
         self.terminated = bool(term)
+        if "success" in info:
+            self.success.append(bool(info["success"]))
         self.obs.append(obs)
         return obs, r, term, trunc, info
 
@@ -100,6 +117,18 @@ def main(argv=None):
     line = (f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}), {a.episodes} episodes "
             f"({out['terminated']} ended in a terminal): return {out['return_mean']:.1f} in {out['length_mean']:.1f} "
             f"steps, discounted from the start G_0 {out['g0_mean']:.2f}")
+    if all(len(env.success) == len(env.actions) > 0 for env in rec.envs):     # Maze2D: the goal
+        per = [after_arrival(env.success, env.actions, np.linalg.norm(np.stack(env.obs[1:])[:, -2:], axis=-1))
+               for env in rec.envs]
+        got = [p for p in per if p[0] is not None]
+        out.update(reached=len(got), arrival=float(np.mean([p[0] + 1 for p in got])) if got else None,
+                   held=float(np.mean([p[1] for p in got])) if got else None,
+                   action_after=float(np.mean([p[2] for p in got])) if got else None,
+                   speed_after=float(np.mean([p[3] for p in got])) if got else None)
+        if got:
+            line += (f" | {len(got)} reached the goal, after {out['arrival']:.1f} steps; from there on at the goal "
+                     f"{100 * out['held']:.0f} % of the steps, |a| {out['action_after']:.2f}, speed "
+                     f"{out['speed_after']:.2f}")
     if cfg.critic:
         q1s, qts, gs, bs = [], [], [], []
         for env in rec.envs:

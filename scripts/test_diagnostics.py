@@ -57,3 +57,16 @@ def test_on_policy_returns_by_hand():
     assert keep.tolist() == [0, 1] and g.tolist() == [1.5, 1.0] and b.tolist() == [2.0, 2.0]
     keep, _, _ = critic_on_policy.targets([1.0, 0.0, 2.0], False, 4.0, 0.5, 5)   # no position has the tail
     assert keep.tolist() == []
+
+
+def test_after_arrival_by_hand():
+    """At the goal after steps 2, 4 and 5 of six (not 3): it arrives at step 2, and of the four steps
+    from there it is at the goal in 3 (75 %). Their actions have norms 1, 0, 0.5, 1 (mean 0.625)
+    and their speeds are 1, 2, 3, 4 (mean 2.5); the two steps before arrival do not count."""
+    success = [False, False, True, False, True, True]
+    actions = [[9.0, 9.0], [9.0, 9.0], [0.6, 0.8], [0.0, 0.0], [0.3, 0.4], [0.0, 1.0]]
+    speeds = [9.0, 9.0, 1.0, 2.0, 3.0, 4.0]
+    t, held, act, speed = critic_on_policy.after_arrival(success, actions, speeds)
+    assert t == 2 and held == pytest.approx(0.75) and act == pytest.approx(0.625) and speed == pytest.approx(2.5)
+    t, held, _, _ = critic_on_policy.after_arrival([False] * 3, actions[:3], speeds[:3])
+    assert t is None and np.isnan(held)
