@@ -459,14 +459,17 @@ CLAIMS = [
 
 
 def scores_at(rows, env, label, step=None):
-    """({seed: score} at `step`, that step); step None: the last step every seed has reached."""
+    """({seed: score} at `step`, that step). step None: the last step that two seeds have reached
+    (one, if there is one seed), so a seed just started does not pull finished ones back to its 2k."""
     by_seed = defaultdict(dict)
     for o in rows:
         if o["env"] == env and o["label"] == label:
             by_seed[int(o["seed"])][int(o["step"])] = float(o["score"])
     if not by_seed:
         return {}, 0
-    step = min(max(v) for v in by_seed.values()) if step is None else step
+    if step is None:
+        reach = sorted((max(v) for v in by_seed.values()), reverse=True)
+        step = reach[min(2, len(reach)) - 1]
     return {seed: v[step] for seed, v in by_seed.items() if step in v}, step
 
 
@@ -477,7 +480,8 @@ def mean_se(v):
 
 
 def verdicts(final_evals=False):
-    """The README's table: for each claim, both methods' scores at their last common evaluation,
+    """The README's table: for each claim, both methods' scores at their last common evaluation
+    (of the seeds that reach it: scores_at),
     mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
     (or goes the other way); within it, the claim is not shown at this budget. final_evals: from
     results/<grid>-final.csv (`final`) instead of the runs' own evaluations."""

@@ -133,7 +133,9 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     rows = [("A", "maze2d-umaze", m, seed, step, score) for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
             for seed, score in enumerate(scores) for step in (2000, 4000)]
     rows += [("A", "maze2d-umaze", "qdc", 0, 6000, 99.0)]
-    rows += [("A", "maze2d-umaze", "qdc-eta1", 0, 4000, 20.0)]
+    rows += [("A", "maze2d-umaze", "qdc-eta1", seed, step, score)
+             for seed, step, score in ((0, 4000, 20.0), (1, 4000, 30.0), (2, 2000, 99.0))]
+    rows += [("A", "maze2d-umaze", "qt", 0, 4000, 5.0)]
     rows += [("A", "maze2d-umaze", "dc-select", seed, 4000, score) for seed, score in enumerate((4.0, 6.0))]
     rows += [("B", "hopper-medium-replay", m, seed, 20000, score)
              for m, scores in (("qdc", (50, 60)), ("dc", (52, 58))) for seed, score in enumerate(scores)]
@@ -148,13 +150,17 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     lines = capsys.readouterr().out.splitlines()
     assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 | holds |" in lines[2]
     assert "4k steps of batch 64" in lines[2]
-    assert lines[3].endswith("| grid A: qt: not run yet | | not measured |")
-    # the η sweep's row: 20 against dc-select's (4 + 6)/2 = 5 is +15, but one seed has no standard error
-    assert lines[5].endswith("qdc-eta1 20.0 (1 seed), dc-select 5.0 ± 1.0 (2 seeds) | +15.0 | one seed: no verdict |")
+    assert lines[3].endswith("qdc 12.0 ± 1.2 (3 seeds), qt 5.0 (1 seed) | +7.0 | one seed: no verdict |")
+    # the η sweep's row: seed 2 has only reached 2000, so seeds 0 and 1 are compared at 4000:
+    # (20 + 30)/2 = 25 ± 5 against dc-select's 5 ± 1 is +20 ± √26 = 5.1, beyond twice its error
+    assert lines[5].endswith("qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 | holds |")
     assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[6]
     ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
     lines = capsys.readouterr().out.splitlines()
     assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) | | not measured |")
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "none"))
+    ex.verdicts()
+    assert capsys.readouterr().out.splitlines()[2].endswith("| grid A: qdc: not run yet | | not measured |")
 
 
 def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
