@@ -120,12 +120,11 @@ def main(argv=None):
     if all(len(env.success) == len(env.actions) > 0 for env in rec.envs):     # Maze2D: the goal
         per = [after_arrival(env.success, env.actions, np.linalg.norm(np.stack(env.obs[1:])[:, -2:], axis=-1))
                for env in rec.envs]
-        got = [p for p in per if p[0] is not None]
-        out.update(reached=len(got), arrival=float(np.mean([p[0] + 1 for p in got])) if got else None,
-                   held=float(np.mean([p[1] for p in got])) if got else None,
-                   action_after=float(np.mean([p[2] for p in got])) if got else None,
-                   speed_after=float(np.mean([p[3] for p in got])) if got else None)
-        if got:
+        got = np.array([p for p in per if p[0] is not None], float).reshape(-1, 4)
+        out.update(reached=len(got), arrival=None, held=None, action_after=None, speed_after=None)
+        if len(got):
+            t, held, act, speed = got.mean(0)
+            out.update(arrival=float(t + 1), held=float(held), action_after=float(act), speed_after=float(speed))
             line += (f" | {len(got)} reached the goal, after {out['arrival']:.1f} steps; from there on at the goal "
                      f"{100 * out['held']:.0f} % of the steps, |a| {out['action_after']:.2f}, speed "
                      f"{out['speed_after']:.2f}")

@@ -306,7 +306,8 @@ def collect(root, grid, entries):
                 summary = json.load(f)
         elif os.path.isfile(os.path.join(d, "checkpoint.pt")):     # a run still going: its checkpoint
             import torch
-            sys.path.insert(0, REPO)
+            if REPO not in sys.path:
+                sys.path.insert(0, REPO)
             import data
             try:
                 ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
