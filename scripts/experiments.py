@@ -280,12 +280,24 @@ def run(root, grid, entries, jobs):
 
 
 def write_rows(path, fields, rows):
-    """A CSV file, written atomically."""
-    with open(path + ".tmp", "w", newline="") as f:
+    """A CSV file, written atomically (through a temporary file of this process's own)."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()
         w.writerows(rows)
-    os.replace(path + ".tmp", path)
+    os.replace(tmp, path)
+
+
+def add_row(path, fields, row, key):
+    """Add `row` to the CSV at `path` (replacing a row of the same `key`), reading the file again
+    under an exclusive lock: two `final` processes evaluating side by side keep each other's rows."""
+    import fcntl
+    with open(path + ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)          # released when the file closes
+        rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+        rows = [o for o in rows if key(o) != key(row)] + [row]
+        write_rows(path, fields, rows)
 
 
 def collect(root, grid, entries):
@@ -429,20 +441,19 @@ def final(root, grid, entries, episodes):
     episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-final.csv")
-    rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
-    have = {(o["run"], int(o["episodes"])) for o in rows}
+    have = {(o["run"], int(o["episodes"])) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
             continue                      # unfinished, evaluated already, or finished on a machine that is gone
         seed = FINAL_SEED * (r["seed"] + 1)
         ev = eval_only(ckpt, episodes, seed)
-        rows.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
-                         step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
-                         score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
-                         success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
-                         origin=ev["origin"]))
-        write_rows(path, FINAL_FIELDS, rows)
+        row = dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
+                   step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
+                   score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
+                   success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
+                   origin=ev["origin"])
+        add_row(path, FINAL_FIELDS, row, key=lambda o: (o["run"], int(o["episodes"])))
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 

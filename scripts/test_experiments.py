@@ -267,3 +267,31 @@ def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, mo
     line = capsys.readouterr().out.splitlines()[2]
     assert "20k steps, final checkpoints, 30 episodes each" in line
     assert "qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 | not shown at this budget |" in line
+
+
+def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
+    """Two `final` processes side by side (one per core): while this one evaluates, the other adds
+    its row to A-final.csv. Both rows must be there at the end. Holding the rows read at the start
+    and writing them back lost the other's row (it happened to QDC's seed 2 on the grid's machine)."""
+    root = str(tmp_path)
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
+    os.makedirs(tmp_path / "results")
+    path = str(tmp_path / "results" / "A-final.csv")
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    fake_run(root, "maze2d-umaze-qt-s1", {20000: 1.0}, steps=20_000)
+    other = dict.fromkeys(ex.FINAL_FIELDS, "")
+    other.update(grid="A", run="maze2d-umaze-qdc-s2", label="qdc", method="qdc", env="maze2d-umaze", seed=2,
+                 step=20000, episodes=50, score=54.0)
+
+    def fake_eval(checkpoint, episodes, seed):
+        before = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+        ex.write_rows(path, ex.FINAL_FIELDS, before + [other])           # the other process adds its row
+        return dict(step=20000, score=44.9, score_se=2.2, return_mean=102.9, length_mean=300.0,
+                    success_rate=0.96, steps_to_goal=87.3, origin="rebuilt")
+
+    monkeypatch.setattr(ex, "eval_only", fake_eval)
+    ex.final(root, "A", [grid["maze2d-umaze-qt-s1"]], 50)
+    with open(path) as f:
+        rows = {o["run"]: o["score"] for o in csv.DictReader(f)}
+    assert rows == {"maze2d-umaze-qdc-s2": "54.0", "maze2d-umaze-qt-s1": "44.9"}
+    assert sorted(os.listdir(tmp_path / "results")) == ["A-final.csv", "A-final.csv.lock"]   # no temporary left
