@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import json
 import math
 import os
@@ -292,7 +293,6 @@ def write_rows(path, fields, rows):
 def add_row(path, fields, row, key):
     """Add `row` to the CSV at `path` (replacing a row of the same `key`), reading the file again
     under an exclusive lock: two `final` processes evaluating side by side keep each other's rows."""
-    import fcntl
     with open(path + ".lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)          # released when the file closes
         rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
@@ -441,7 +441,8 @@ def final(root, grid, entries, episodes):
     episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-final.csv")
-    have = {(o["run"], int(o["episodes"])) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
+    key = lambda o: (o["run"], int(o["episodes"]))                  # one row per run and episode count
+    have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
@@ -453,7 +454,7 @@ def final(root, grid, entries, episodes):
                    score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
                    success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
                    origin=ev["origin"])
-        add_row(path, FINAL_FIELDS, row, key=lambda o: (o["run"], int(o["episodes"])))
+        add_row(path, FINAL_FIELDS, row, key)
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
