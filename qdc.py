@@ -790,9 +790,11 @@ def build(cfg: Config, source, device):
 
 
 def train(run) -> int | None:
-    """The training loop. A checkpoint is saved before every evaluation (so a failing one loses
-    nothing) and after it, and every cfg.checkpoint_minutes at a logged step (a kill -9 loses at most
-    that); Ctrl-C / SIGTERM finish the step, save and return its number."""
+    """The training loop. A checkpoint is saved before every evaluation and after it, and every
+    cfg.checkpoint_minutes at a logged step (a kill -9 loses at most that); Ctrl-C / SIGTERM finish
+    the step, save and return its number. The checkpoint before an evaluation also holds the loss
+    sums of its row (`pending`): a run that dies during that evaluation resumes by making it and
+    writing the row it would have written, so no evaluation step goes missing from log.csv."""
     cfg, stop = run.cfg, []
 
     def request_stop(signum, frame):
@@ -810,7 +812,18 @@ def train(run) -> int | None:
     sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
     t_ckpt = t_log
     held = run.ds.heldout_windows(512, run.s["K"]) if cfg.critic else None   # the same windows all run
+
+    def write_row(step, ev, sums, n_sum, seconds):
+        losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
+        if held is not None:
+            losses["td_heldout"] = float(run.agent.td_error(held))
+        run.log(step, losses, n_sum / max(seconds, 1e-9), ev)
+
     try:
+        if run.pending:   # the run stopped between this step's checkpoint and its row: write the row
+            p = run.pending
+            write_row(run.start, run.evaluate(run.start) if p["evaluate"] else None, p["sums"], p["n_sum"],
+                      p["seconds"])
         for step in range(run.start + 1, cfg.steps + 1):
             out = run.agent.train_step(run.ds.sample(cfg.batch_size, run.s["K"], run.gen))
             for k, v in out.items():
@@ -818,17 +831,13 @@ def train(run) -> int | None:
             n_sum += 1
             last = step == cfg.steps
             ev = None
-            if run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0)):
-                run.checkpoint(step)
-                ev = run.evaluate(step)
-            elif last:
-                run.checkpoint(step)
+            evaluate = run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
+            if evaluate or last:
+                run.checkpoint(step, pending=dict(sums={k: float(v) for k, v in sums.items()}, n_sum=n_sum,
+                               seconds=time.time() - t_log - (run.eval_seconds - ev_s), evaluate=evaluate))
+                ev = run.evaluate(step) if evaluate else None
             if step % cfg.log_every == 0 or last or ev or stop:
-                losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
-                sps = n_sum / max(time.time() - t_log - (run.eval_seconds - ev_s), 1e-9)
-                if held is not None:
-                    losses["td_heldout"] = float(run.agent.td_error(held))
-                run.log(step, losses, sps, ev)
+                write_row(step, ev, sums, n_sum, time.time() - t_log - (run.eval_seconds - ev_s))
                 sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
                 # at a logged step, so a resumed run's log rows average the same steps
                 due = cfg.checkpoint_minutes > 0 and t_log - t_ckpt >= 60 * cfg.checkpoint_minutes

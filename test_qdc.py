@@ -1280,7 +1280,7 @@ def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, monkeypatch, cap
 def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
     """The checkpoint is written before the final evaluation: when that evaluation fails, the
     run resumes at its last step, evaluates, and logs the final score in log.csv and in the
-    last progress line."""
+    last progress line. A checkpoint written before checkpoints held their pending row resumes so too."""
     real = qdc.evaluate
 
     def broken(*a, **k):
@@ -1298,6 +1298,54 @@ def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypat
     assert f"eval@20 {out['final']['score']:.1f}" in last
     rows = list(__import__("csv").DictReader(open(tmp_path / "r" / "log.csv")))
     assert rows[-1]["step"] == "20" and float(rows[-1]["eval_score"]) == pytest.approx(out["final"]["score"])
+    # a checkpoint from before `pending` existed (no loss sums for the row): the last step is still evaluated
+    monkeypatch.setattr(qdc, "evaluate", broken)
+    with pytest.raises(RuntimeError, match="crashed"):
+        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", steps=20))
+    ckpt = torch.load(tmp_path / "old" / "checkpoint.pt", weights_only=True)
+    del ckpt["pending"]
+    torch.save(ckpt, tmp_path / "old" / "checkpoint.pt")
+    monkeypatch.setattr(qdc, "evaluate", real)
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", steps=20), resume=str(tmp_path / "old"))
+    assert out["final"]["step"] == 20 and math.isfinite(out["final"]["score"])
+
+
+def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_path, tiny_maze, monkeypatch):
+    """20 steps, a row every 5, an evaluation at 10 and 20. Run b dies during the evaluation at 10
+    (after the checkpoint saved before it); run c dies after writing step 10's row but before the
+    checkpoint after it. Each resumes by evaluating at 10 and writing that row once: both logs then
+    equal uninterrupted run a's in every loss and score, with a positive steps/s in the restored row."""
+    import csv
+    conf = lambda name: tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
+    qdc.main(conf("a"))
+    real_eval, real_ckpt = qdc.evaluate, run_io.Run.checkpoint
+
+    def dies(*a, **k):
+        raise RuntimeError("the eval env crashed")
+
+    monkeypatch.setattr(qdc, "evaluate", dies)
+    with pytest.raises(RuntimeError, match="crashed"):
+        qdc.main(conf("b"))
+    monkeypatch.setattr(qdc, "evaluate", real_eval)
+
+    def killed_after_the_row(self, step, pending=None):
+        if step == 10 and pending is None:
+            raise RuntimeError("killed")
+        real_ckpt(self, step, pending)
+
+    monkeypatch.setattr(run_io.Run, "checkpoint", killed_after_the_row)
+    with pytest.raises(RuntimeError, match="killed"):
+        qdc.main(conf("c"))
+    monkeypatch.setattr(run_io.Run, "checkpoint", real_ckpt)
+    assert [r.split(",")[0] for r in (tmp_path / "c" / "log.csv").read_text().splitlines()] == ["step", "5", "10"]
+    for name in "bc":
+        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["step"] == 10
+        qdc.main(conf(name), resume=str(tmp_path / name))
+    a, b, c = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "abc")
+    same = lambda rows: [{k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")} for r in rows]
+    assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
+    assert same(a) == same(b) == same(c)
+    assert all(0 < float(rows[1]["steps_per_s"]) < 1e5 for rows in (b, c))   # measured before it died
 
 
 def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
@@ -1311,7 +1359,8 @@ def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_ma
     run_io = qdc.plumbing()
     saved, clock = [], [0.0]
     real_ckpt, real_step = run_io.Run.checkpoint, qdc.QDC.train_step
-    monkeypatch.setattr(run_io.Run, "checkpoint", lambda self, step: (saved.append(step), real_ckpt(self, step)))
+    monkeypatch.setattr(run_io.Run, "checkpoint",
+                        lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)))
     monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
     monkeypatch.setattr(qdc, "time", types.SimpleNamespace(time=lambda: clock[0]))
     for minutes, every, expected in ((3.0, 1, [3, 6, 9]), (3.0, 2, [4, 8, 9]), (0.0, 1, [9])):

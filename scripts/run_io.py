@@ -201,19 +201,20 @@ class Run:
     best: dict | None = None
     last_eval: dict | None = None
     eval_seconds: float = 0.0
+    pending: dict | None = None    # a checkpointed step whose log row is not written yet (qdc.train)
 
     @property
     def can_eval(self) -> bool:
         return self.source.env_id is not None and self.cfg.eval_episodes > 0
 
-    def checkpoint(self, step: int):
+    def checkpoint(self, step: int, pending: dict | None = None):
         ds, agent = self.ds, self.agent
         save_checkpoint(os.path.join(self.run_dir, "checkpoint.pt"), dict(
             format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step, agent=agent.state_dict(),
             state_mean=torch.as_tensor(ds.state_mean), state_std=torch.as_tensor(ds.state_std),
             max_ep_len=agent.actor.max_ep_len, settings=dict(self.s, targets=list(self.s["targets"])),
             source=source_record(self.source), best=self.best or {}, last_eval=self.last_eval or {},
-            rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())))
+            pending=pending or {}, rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())))
 
     def evaluate(self, step: int) -> dict:
         t0, cfg = time.time(), self.cfg
@@ -279,12 +280,12 @@ def setup_run(cfg: Config, resume: str = "") -> Run:
     gen.set_state(ckpt["rng"]["sample"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     run = Run(cfg, source, ds, s, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))),
-              ckpt["step"], ckpt["best"] or None, ckpt["last_eval"] or None)
+              ckpt["step"], ckpt["best"] or None, ckpt["last_eval"] or None, pending=ckpt.get("pending") or None)
     log_path = os.path.join(run.run_dir, "log.csv")
     rows = []
-    if os.path.exists(log_path):   # drop rows written after the checkpoint
+    if os.path.exists(log_path):   # drop rows written after the checkpoint (and its own, if it is pending)
         with open(log_path) as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= run.start]
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) < run.start + (run.pending is None)]
     write_csv(log_path, rows)
     return run
 
