@@ -35,7 +35,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -792,26 +791,13 @@ def build(cfg: Config, source, device):
 def train(run) -> int | None:
     """The training loop. A checkpoint is saved before every evaluation and after it, and every
     cfg.checkpoint_minutes at a logged step (a kill -9 loses at most that); Ctrl-C / SIGTERM finish
-    the step, save and return its number. The checkpoint before an evaluation also holds the loss
-    sums of its row (`pending`): a run that dies during that evaluation resumes by making it and
-    writing the row it would have written, so no evaluation step goes missing from log.csv."""
-    cfg, stop = run.cfg, []
-
-    def request_stop(signum, frame):
-        if stop and time.time() - stop[0] > 2:   # a second signal within 2 s (a driver passing it on) is one
-            raise KeyboardInterrupt
-        if not stop:
-            stop.append(time.time())
-            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
-
-    handlers = {}
-    try:
-        handlers = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    except ValueError:   # not the main thread: no signal handling
-        pass
+    the step, save and return its number. The checkpoint before an evaluation holds its row's loss
+    sums (`pending`): a run that dies in that evaluation resumes by making it and writing the row."""
+    cfg, stop = run.cfg, plumbing().StopRequests()   # Ctrl-C / SIGTERM: stop after this step
     sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
     t_ckpt = t_log
     held = run.ds.heldout_windows(512, run.s["K"]) if cfg.critic else None   # the same windows all run
+    busy = lambda: time.time() - t_log - (run.eval_seconds - ev_s)   # training seconds since the last row
 
     def write_row(step, ev, sums, n_sum, seconds):
         losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
@@ -819,7 +805,7 @@ def train(run) -> int | None:
             losses["td_heldout"] = float(run.agent.td_error(held))
         run.log(step, losses, n_sum / max(seconds, 1e-9), ev)
 
-    try:
+    with stop:
         if run.pending:   # the run stopped between this step's checkpoint and its row: write the row
             p = run.pending
             write_row(run.start, run.evaluate(run.start) if p["evaluate"] else None, p["sums"], p["n_sum"],
@@ -834,10 +820,10 @@ def train(run) -> int | None:
             evaluate = run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
             if evaluate or last:
                 run.checkpoint(step, pending=dict(sums={k: float(v) for k, v in sums.items()}, n_sum=n_sum,
-                               seconds=time.time() - t_log - (run.eval_seconds - ev_s), evaluate=evaluate))
+                                                  seconds=busy(), evaluate=evaluate))
                 ev = run.evaluate(step) if evaluate else None
             if step % cfg.log_every == 0 or last or ev or stop:
-                write_row(step, ev, sums, n_sum, time.time() - t_log - (run.eval_seconds - ev_s))
+                write_row(step, ev, sums, n_sum, busy())
                 sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
                 # at a logged step, so a resumed run's log rows average the same steps
                 due = cfg.checkpoint_minutes > 0 and t_log - t_ckpt >= 60 * cfg.checkpoint_minutes
@@ -846,9 +832,6 @@ def train(run) -> int | None:
                     t_ckpt = t_log
             if stop:
                 return step
-    finally:
-        for sig, h in handlers.items():
-            signal.signal(sig, h)
     return None
 
 

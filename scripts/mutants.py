@@ -364,7 +364,7 @@ MUTANTS = [
       "the pending row is written without its evaluation"),
     M("pending_sums_dropped", "sums={k: float(v) for k, v in sums.items()}, n_sum=n_sum,", "sums={}, n_sum=n_sum,",
       "the pending row is written without its losses"),
-    M("pending_seconds_zero", "seconds=time.time() - t_log - (run.eval_seconds - ev_s), evaluate=",
+    M("pending_seconds_zero", "seconds=busy(), evaluate=",
       "seconds=0.0, evaluate=", "the pending row's steps/s is 1e9 times its step count"),
     M("eval_only_inference_ignored", "    cfg = dataclasses.replace(cfg, **inference)\n", "    pass\n",
       "--eval-only ignores the inference options it was given", "scripts/run_io.py"),

@@ -10,6 +10,7 @@ import csv
 import dataclasses
 import json
 import os
+import signal
 import time
 from dataclasses import dataclass
 
@@ -185,6 +186,30 @@ def progress_line(step, total, losses, sps, last_eval) -> str:
         else f"R {last_eval['return_mean']:.1f}")
     ls = " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic", "td_heldout") if k in losses)
     return f"step {step:>7}/{total} | {ls} | {sps:6.1f} steps/s | ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}{ev}"
+
+
+class StopRequests(list):
+    """`with StopRequests() as stop:` Ctrl-C and SIGTERM append their time to `stop` (the training
+    loop stops after its step); a second signal more than 2 s after the first raises KeyboardInterrupt
+    (one within 2 s is a driver passing the first on). The old handlers come back on exit."""
+
+    def request(self, signum, frame):
+        if self and time.time() - self[0] > 2:
+            raise KeyboardInterrupt
+        if not self:
+            self.append(time.time())
+            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
+
+    def __enter__(self):
+        try:
+            self.handlers = {sig: signal.signal(sig, self.request) for sig in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:   # not the main thread: no signal handling
+            self.handlers = {}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.handlers.items():
+            signal.signal(sig, h)
 
 
 @dataclass
