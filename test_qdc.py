@@ -822,6 +822,21 @@ def test_qt_target_policy_keeps_its_initial_weights_and_dropout():
         assert not agent.actor_target.training
 
 
+def test_the_target_policy_is_built_without_dropout_even_where_no_critic_uses_it():
+    """π_θ' is built in eval mode. DC has no critic, so nothing in training sets π_θ''s mode:
+    after two steps at dropout 0.5 it still gives one action twice; the online actor, in
+    train mode, does not (the dropout is live)."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    agent = make_agent(0.0, critic=False, dropout=0.5)
+    g = torch.Generator().manual_seed(0)
+    agent.train_step(ds.sample(8, 4, g)), agent.train_step(ds.sample(8, 4, g))
+    b = ds.sample(8, 4, g)
+    act = lambda m: m(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+    with torch.no_grad():
+        assert torch.equal(act(agent.actor_target), act(agent.actor_target))
+        assert agent.actor.training and not torch.equal(act(agent.actor), act(agent.actor))
+
+
 def test_build_divides_training_rtg_by_the_scale(tmp_path):
     """Rewards (1, 2, 3), one episode: R̂ = (6, 5, 3); with --rtg-scale 4 the actor is trained on
     (1.5, 1.25, 0.75)."""
