@@ -57,14 +57,14 @@ def opt(default, help):
 
 @dataclass
 class Config:
-    method: str = opt("qdc", "qdc | qt | dc | dc-select: presets of the options below (METHODS); "
+    method: str = opt("qdc", "qdc | qt | dc | bc | dc-select: presets of the options below (METHODS); "
                              "options given explicitly override them")
     env: str = opt("maze2d-umaze", "dataset name, e.g. hopper-medium, maze2d-umaze-dense, pen-human (see data/)")
     dataset: str = opt("", "train on any D4RL-layout HDF5 file instead of a named dataset")
     eval_env: str = opt("", "with --dataset: gymnasium id of the eval env, or 'none'")
     download: bool = opt(False, "fetch the official D4RL file when it is not on disk (needs network)")
     steps: int = opt(100_000, "gradient steps (QT: about 100k)")
-    seed: int = opt(0, "seed of training; evaluation uses seed + 10000 + its index")
+    seed: int = opt(0, "seed of training; every evaluation's episode i starts from seed 10000 + 1000·seed + i")
     batch_size: int = opt(64, "windows per step (DC: 64; QT: 256)")
     K: int = opt(0, "context length in timesteps; 0 = per-dataset table (QT: 20, halfcheetah-medium* 5)")
     embed_dim: int = opt(128, "hidden size d (DC gym default 128; QT 256)")
@@ -76,7 +76,12 @@ class Config:
     lr: float = opt(3e-4, "actor learning rate (QT: 3e-4)")
     critic_lr: float = opt(3e-4, "critic learning rate (QT: 3e-4)")
     weight_decay: float = opt(1e-4, "actor AdamW weight decay (DC, QT: 1e-4)")
+    lr_schedule: str = opt("cosine", "cosine (QT: over --lr-period) or warmup (DC: linear warmup over "
+                                     "--warmup-steps, then constant)")
     lr_period: int = opt(0, "steps of the cosine LR period T; 0 = per-dataset table (QT: 500k, 100k on some)")
+    warmup_steps: int = opt(10_000, "steps of the linear LR warmup of --lr-schedule warmup (DC: 10k)")
+    init: str = opt("torch", "actor init: torch (PyTorch's defaults) or dc (DC code: N(0, 0.02) weights and zero "
+                             "biases for the blocks' linear layers, PyTorch's Conv1d default for the mixer)")
     eta: float = opt(-1.0, "η of Eq. (10); < 0 = per-dataset table; 0 = pure behaviour cloning")
     grad_clip: float = opt(-1.0, "gradient-norm clip for actor and critic; < 0 = per-dataset table")
     gamma: float = opt(0.99, "discount γ of Eq. (8)")
@@ -112,9 +117,23 @@ class Config:
 METHODS = {
     "qdc": {},                            # conv mixer, table η, candidate R̂s scored by the critic
     "qt": {"mixer": "attention"},         # the same framework with QT's attention mixer
-    "dc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False},   # DC: BC, one target R̂
-    "dc-select": {"eta": 0.0},            # DC's actor; the critic trained only to choose among candidates
+    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): behaviour cloning on one target R̂,
+    # lr 1e-4 (readme-gym.md line 29; experiment.py line 222's 1e-3 is only the default), AdamW with
+    # weight decay 1e-4 (experiment.py 223; utils.py 96), a linear warmup over 10k steps, then constant
+    # (experiment.py 224; utils.py 101-103), gradient-norm clip 0.25 (training/dc_trainer.py 23), GPT-2's
+    # init in the blocks, Conv1d's default in the mixer (models/decision_convformer.py 123-133, 49-52),
+    # and evaluation of the online model in eval mode (training/trainer.py 43-46).
+    # Batch 64, 3 layers, embed 128, window 6, dropout 0.1, K 20: DC's defaults (experiment.py 213-234), ours too.
+    "dc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False, "lr": 1e-4,
+           "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000, "grad_clip": 0.25,
+           "init": "dc", "eval_actor": "online"},
+    # QDC's recipe with no critic and one target R̂: the clean ablation of the Q term.
+    "bc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False},
+    "dc-select": {"eta": 0.0},            # bc's actor; the critic trained only to choose among candidates
 }
+# DC's K and width where its repository states them for a dataset: hopper-medium's command in
+# readme-gym.md line 29 (--K 8 --embed_dim 256). Elsewhere DC's defaults above.
+DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}
 
 
 # The ways QT's code (ql_trainer.py, ql_DT.py) trains differently from the paper's equations.
@@ -139,7 +158,8 @@ def method_config(method: str, **options) -> Config:
     """The Config of a method's preset, with `options` given explicitly on top."""
     if method not in METHODS:
         raise ValueError(f"--method {method!r}: use one of {', '.join(METHODS)}")
-    return Config(**(METHODS[method] | {"method": method} | options))
+    preset = METHODS[method] | (DC_DATASETS.get(options.get("env", ""), {}) if method == "dc" else {})
+    return Config(**(preset | {"method": method} | options))
 
 
 # Per-dataset settings of QT's code (run.sh): (η, grad clip, K, cosine period T in steps).
@@ -352,11 +372,15 @@ class ConvFormer(nn.Module):
         self.blocks = nn.ModuleList(Block(d, window, dropout, mixer, n_heads) for _ in range(n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, act_dim)
-        if init == "gpt2":   # QT code: GPT-2's init inside the blocks (embeddings and heads keep PyTorch's)
+        if init in ("gpt2", "dc"):   # GPT-2's init inside the blocks (embeddings and heads keep PyTorch's)
             for m in self.blocks.modules():
                 if isinstance(m, nn.Linear):
                     nn.init.normal_(m.weight, 0.0, 0.02)
                     nn.init.zeros_(m.bias)
+                elif isinstance(m, CausalConvMixer) and init == "dc":   # DC code: nn.Conv1d's default,
+                    bound = 1 / math.sqrt(window)                      # U(±1/√fan_in), fan_in = L (depthwise)
+                    nn.init.uniform_(m.weight, -bound, bound)
+                    nn.init.uniform_(m.bias, -bound, bound)
         # QT code predicts s_{i+1} from the a_i token and trains it beside the actions (--qt-code state-loss)
         self.predict_state = nn.Linear(d, state_dim) if state_head else None
         self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see (conv)
@@ -510,7 +534,7 @@ class QDC:
         self.qt = qt_code(cfg)
         self.actor = ConvFormer(state_dim, act_dim, max_ep_len, cfg.embed_dim, cfg.n_layers, cfg.conv_window,
                                 cfg.dropout, s["K"], cfg.mixer, cfg.n_heads, state_head="state-loss" in self.qt,
-                                init="gpt2" if "init" in self.qt else "torch").to(device)
+                                init="gpt2" if "init" in self.qt else cfg.init).to(device)
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
@@ -521,10 +545,12 @@ class QDC:
         adam = torch.optim.Adam if "adam-l2" in self.qt else torch.optim.AdamW
         self.actor_opt = adam(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, foreach=True)
-        T = s.get("lr_period", T_QT)
+        T, W = s.get("lr_period", T_QT), cfg.warmup_steps
         cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
-        self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, cosine)
-        self.critic_sched = torch.optim.lr_scheduler.LambdaLR(self.critic_opt, cosine)
+        warmup = lambda step: min((step + 1) / W, 1.0)           # DC: LambdaLR min((t+1)/warmup, 1)
+        factor = warmup if cfg.lr_schedule == "warmup" else cosine
+        self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
+        self.critic_sched = torch.optim.lr_scheduler.LambdaLR(self.critic_opt, factor)
         self.step_count = 0
         self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
         self.actor_fwd, self.critic_fwd = self.actor, self.critic

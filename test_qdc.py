@@ -555,19 +555,71 @@ def test_gradient_norm_clipping_applies_to_actor_and_critic():
 
 
 def test_methods_are_presets_that_explicit_options_override():
-    """qt is qdc with attention; dc has η = 0, no critic and one candidate; dc-select keeps the critic.
-    An option given explicitly wins over the preset; a bad combination is refused before training."""
+    """qt is qdc with attention; bc has η = 0, no critic and one candidate; dc-select keeps the critic;
+    dc is bc trained as DC's repository trains it. An option given explicitly wins over the preset;
+    a bad combination is refused before training."""
     assert qdc.method_config("qt").mixer == "attention" and qdc.method_config("qdc").mixer == "conv"
-    dc = qdc.method_config("dc")
-    assert (dc.eta, dc.critic, dc.n_candidates, dc.critic_rtg) == (0.0, False, 1, False)
+    bc = qdc.method_config("bc")
+    assert (bc.eta, bc.critic, bc.n_candidates, bc.critic_rtg) == (0.0, False, 1, False)
+    assert (bc.lr, bc.lr_schedule, bc.grad_clip, bc.init, bc.eval_actor) == (3e-4, "cosine", -1.0, "torch", "target")
     assert qdc.method_config("dc-select").eta == 0.0 and qdc.method_config("dc-select").critic
     assert qdc.method_config("qt", n_heads=2).n_heads == 2
     with pytest.raises(ValueError, match="--no-critic leaves nothing"):
         run_io.check_config(qdc.method_config("dc", eta=1.0))
-    with pytest.raises(ValueError, match="--method 'bc'"):
-        qdc.method_config("bc")
-    # dc conditions on one target return: the first (highest) of the table
-    assert qdc.dataset_settings(dc, "maze2d-umaze", 0.0)["targets"] == (300.0,)
+    with pytest.raises(ValueError, match="--method 'td3'"):
+        qdc.method_config("td3")
+    # bc and dc condition on one target return: the first (highest) of the table
+    assert qdc.dataset_settings(bc, "maze2d-umaze", 0.0)["targets"] == (300.0,)
+    assert qdc.dataset_settings(qdc.method_config("dc"), "maze2d-umaze", 0.0)["targets"] == (300.0,)
+
+
+def test_dc_is_trained_with_dc_repositorys_recipe():
+    """DC's gym/ code: lr 1e-4, AdamW wd 1e-4, 10k-step linear warmup then constant, clip 0.25, its init,
+    the online model at evaluation, batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20; on
+    hopper-medium its README's K 8 and width 256. No critic, one target. An explicit option still wins."""
+    dc = qdc.method_config("dc", env="maze2d-medium")
+    assert (dc.eta, dc.critic, dc.n_candidates, dc.critic_rtg) == (0.0, False, 1, False)
+    assert (dc.lr, dc.weight_decay, dc.lr_schedule, dc.warmup_steps, dc.grad_clip) == (1e-4, 1e-4, "warmup", 10_000, 0.25)
+    assert (dc.init, dc.eval_actor, dc.batch_size, dc.n_layers, dc.embed_dim) == ("dc", "online", 64, 3, 128)
+    assert (dc.conv_window, dc.dropout, dc.mixer) == (6, 0.1, "conv")
+    s = qdc.dataset_settings(dc, "maze2d-medium", 0.0)
+    assert (s["K"], s["grad_clip"], s["eta"]) == (20, 0.25, 0.0)
+    hop = qdc.method_config("dc", env="hopper-medium")
+    assert (hop.K, hop.embed_dim) == (8, 256) and qdc.dataset_settings(hop, "hopper-medium", 0.0)["K"] == 8
+    assert qdc.method_config("dc", env="hopper-medium", K=20).K == 20
+    assert qdc.method_config("bc", env="hopper-medium").K == 0          # bc keeps the K table (20)
+    run_io.check_config(dc)
+
+
+def test_dc_learning_rate_warms_up_linearly_then_stays():
+    """DC's schedule: step t (from 0) trains at lr·min((t+1)/W, 1). With W = 4 and lr 1e-4 the first
+    six steps use 0.25, 0.5, 0.75, 1, 1, 1 × 1e-4; the cosine schedule at the same steps stays near 1e-4."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    agent = make_agent(0.0, lr=1e-4, lr_schedule="warmup", warmup_steps=4, critic=False)
+    used = []
+    for _ in range(6):
+        used.append(agent.actor_opt.param_groups[0]["lr"])
+        agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
+    assert used == pytest.approx([0.25e-4, 0.5e-4, 0.75e-4, 1e-4, 1e-4, 1e-4], rel=1e-12)
+    cos = make_agent(0.0, lr=1e-4)
+    assert cos.actor_opt.param_groups[0]["lr"] == 1e-4
+
+
+def test_dc_init_is_gpt2_in_the_blocks_and_conv1d_default_in_the_mixer():
+    """init dc: the blocks' linear weights are N(0, 0.02) (std ≈ 0.02 over 8192 draws) with zero biases,
+    the mixer's weights and biases U(±1/√L) (nn.Conv1d's default for a depthwise filter of L taps);
+    the embeddings and head keep PyTorch's init, the same as init torch's from the same seed."""
+    def actor(init):
+        torch.manual_seed(0)
+        return qdc.ConvFormer(3, 2, 50, d=32, n_layers=2, window=4, init=init)
+    dc, plain = actor("dc"), actor("torch")
+    lin = dc.blocks[0].mlp[0]
+    assert abs(lin.weight.std().item() - 0.02) < 0.001 and torch.count_nonzero(lin.bias) == 0
+    mix = dc.blocks[1].mixer
+    assert mix.weight.abs().max() <= 0.5 and mix.bias.abs().max() <= 0.5 and torch.count_nonzero(mix.bias) > 0
+    assert abs(mix.weight.std().item() - 0.5 / math.sqrt(3)) < 0.02      # U(±b) has std b/√3, b = 1/√4
+    assert torch.count_nonzero(plain.blocks[1].mixer.bias) == 0 and plain.blocks[0].mlp[0].weight.std() > 0.05
+    assert torch.equal(dc.embed_state.weight, plain.embed_state.weight)
 
 
 def test_dc_trains_no_critic_at_all():
@@ -585,13 +637,13 @@ def test_dc_trains_no_critic_at_all():
     assert not torch.equal(params(agent.actor), before["actor"])
 
 
-def test_dc_select_trains_the_same_actor_as_dc():
-    """With η = 0 the trained critic cannot reach the actor: dc and dc-select, from the same seed and
-    batches (dropout on), end with bit-identical actors, so grid A's dc-select rows differ from dc's by
+def test_dc_select_trains_the_same_actor_as_bc():
+    """With η = 0 the trained critic cannot reach the actor: bc and dc-select, from the same seed and
+    batches (dropout on), end with bit-identical actors, so dc-select's rows differ from bc's (grid A's dc) by
     the inference rule alone. qdc (η = 5) from the same start does not."""
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     actors = {}
-    for method in ("dc", "dc-select", "qdc"):
+    for method in ("bc", "dc-select", "qdc"):
         cfg = qdc.method_config(method, steps=10, dropout=0.1, embed_dim=16, n_layers=2, conv_window=3, ema_start=2)
         torch.manual_seed(0)
         agent = qdc.QDC(cfg, qdc.dataset_settings(cfg, "maze2d-umaze", 0.0) | {"K": 4}, 2, 1, 50,
@@ -600,8 +652,8 @@ def test_dc_select_trains_the_same_actor_as_dc():
         for _ in range(4):
             agent.train_step(ds.sample(8, 4, g))
         actors[method] = params(agent.actor)
-    assert torch.equal(actors["dc"], actors["dc-select"])
-    assert not torch.equal(actors["dc"], actors["qdc"])
+    assert torch.equal(actors["bc"], actors["dc-select"])
+    assert not torch.equal(actors["bc"], actors["qdc"])
 
 
 def test_target_policy_is_a_copy_then_an_ema():
@@ -1241,13 +1293,28 @@ def qdc_cli(*args, timeout=120):
 def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
     """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
     code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--holdout", "0.7", "--checkpoint-minutes", "-1", "--device", "foo", "--out-dir", str(tmp_path / "runs"))
+                             "--log-every", "0", "--holdout", "0.7", "--checkpoint-minutes", "-1", "--device", "foo",
+                             "--eval-episodes", "1001", "--lr-schedule", "step", "--init", "xavier",
+                             "--out-dir", str(tmp_path / "runs"))
     assert code == 1 and "Traceback" not in err
     for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
                  "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--holdout 0.7: must lie in [0, 0.5]", "--checkpoint-minutes -1.0: must be 0 or more", "--device 'foo': use auto, cpu, cuda or cuda:N"):
+                 "--holdout 0.7: must lie in [0, 0.5]", "--checkpoint-minutes -1.0: must be 0 or more",
+                 "--device 'foo': use auto, cpu, cuda or cuda:N", "--eval-episodes 1001: at most 1000",
+                 "--lr-schedule 'step': use cosine (QT) or warmup (DC)", "--init 'xavier': use torch or dc"):
         assert line in err, line
     assert not (tmp_path / "runs").exists()
+
+
+def test_every_evaluation_of_a_run_starts_from_the_same_states():
+    """Episode i of every evaluation of seed s starts from env seed 10000 + 1000·s + i: the same at
+    every step (a curve moves with the policy, not with its start states), the same for every method at
+    one seed, and no two training seeds share one (up to the 1000 episodes check_config allows)."""
+    at = lambda seed, step, **kw: run_io.eval_seed(qdc.method_config("qdc", seed=seed, **kw), step)
+    assert at(0, 2000) == at(0, 20_000) == 10_000 and at(2, 4000) == 12_000
+    assert at(1, 2000) == run_io.eval_seed(qdc.method_config("dc", seed=1), 8000)
+    firsts = {at(s, 0) + i for s in range(3) for i in range(1000)}
+    assert len(firsts) == 3000
 
 
 def test_an_eval_env_that_does_not_fit_the_data_is_refused_before_training(tmp_path, tiny_maze):

@@ -38,8 +38,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "results")
 
 
-def runs(method, env, seeds, steps, every, episodes=10, tag="", **options):
-    return [dict(name=f"{env}-{method}{tag}-s{seed}", label=f"{method}{tag}", method=method, env=env, seed=seed,
+def runs(method, env, seeds, steps, every, episodes=10, tag="", named=None, **options):
+    """`named`: the name the runs and their rows go by, when not the method's (grids A and B ran
+    today's bc preset, then called dc)."""
+    return [dict(name=f"{env}-{named or method}{tag}-s{seed}", label=f"{named or method}{tag}", method=method, env=env,
+                 seed=seed,
                  steps=steps,
                  eval_every=every, eval_episodes=episodes, options=options) for seed in seeds]
 
@@ -48,12 +51,14 @@ GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
     # Seed-major order, so a grid stopped early has every method at the same seeds; QDC and DC
     # (the stitching claim) come first at seeds 0 and 1.
-    "A": [r for pair in (("qdc", "dc"), ("dc-select", "qt")) for seed in (0, 1) for m in pair
-          for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000)]
+    # Their "dc" was QDC's recipe without the critic: today's bc preset, run under its old name.
+    "A": [r for pair in (("qdc", "bc"), ("dc-select", "qt")) for seed in (0, 1) for m in pair
+          for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000, named="dc" if m == "bc" else None)]
     + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), [])
     # η = 1 led dc-select at every evaluation from 8k on at seed 0: its other seeds test that
     + runs("qdc", "maze2d-umaze", (1, 2), 20_000, 2_000, tag="-eta1", eta=1.0)
-    + [r for m in ("qdc", "dc", "dc-select", "qt") for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000)],
+    + [r for m in ("qdc", "bc", "dc-select", "qt")
+       for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000, named="dc" if m == "bc" else None)],
     # A at QT's budget on one GPU (scripts/gpu_grid.sh): batch 256, 51k steps, evaluation every 5k, bf16.
     "A-gpu": sum((runs(m, "maze2d-umaze", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True)
                   for m in ("qdc", "dc", "dc-select", "qt")), [])
@@ -73,7 +78,17 @@ GRIDS = {
     "B-probe": runs("dc-select", "hopper-medium-replay", (0,), 20_000, 4_000)
     + sum((runs("qdc", "hopper-medium-replay", (0,), 20_000, 4_000, tag=f"-eta{eta:g}", eta=eta) for eta in (1, 0.3)), []),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
-    "B": [r for seed in (0, 1) for m in ("qdc", "dc") for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000)],
+    "B": [r for seed in (0, 1) for m in ("qdc", "bc")
+          for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000, named="dc" if m == "bc" else None)],
+    # M, stitching where behaviour cloning fails (Table 2: DT 8.2 / 2.3, QDC 172.8 / 238.5): rebuilt
+    # maze2d-medium, then maze2d-large; qdc (QT's η), dc (DC's own recipe), bc (qdc without the critic),
+    # seed-major; then qdc at η = 1 and qt on both. Evaluation start states fixed per seed (run_io.eval_seed);
+    # no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its attention is slowest).
+    "M": [r for maze in ("medium", "large") for seed in (0, 1, 2) for m in ("qdc", "dc", "bc")
+          for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)]
+    + [r for maze in ("medium", "large") for seed in (0, 1, 2)
+       for r in runs("qdc", f"maze2d-{maze}", (seed,), 20_000, 2_000, tag="-eta1", eta=1.0, holdout=0.0)
+       + runs("qt", f"maze2d-{maze}", (seed,), 20_000, 4_000, holdout=0.0)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [r for maze in ("open", "umaze", "medium", "large") for dense in ("", "-dense")
@@ -417,9 +432,10 @@ def svg(rows, path, grid):
     os.replace(path + ".tmp", path)
 
 
-# `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state (the
-# runs' own evaluations use seed + 10000 + step, so seeds s and s + 1 share 9 of 10 start states
-# at each step), and every method of a seed is evaluated on the same states.
+# `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state, and
+# every method of a seed is evaluated on the same states. (Grids A and B's own evaluations used
+# seed + 10000 + step, where seeds s and s + 1 share 9 of 10 start states at each step; from grid M
+# on they use 10000 + 1000·seed at every step.)
 FINAL_SEED = 1_000_000
 FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
                 "return", "length", "success_rate", "steps_to_goal", "origin"]

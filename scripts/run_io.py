@@ -26,7 +26,7 @@ RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "device
                     "download", "checkpoint_minutes"}
 # Options added after some checkpoints were written, each with the value that trains exactly as
 # the code before it did: a checkpoint without one resumes as if given that value.
-ADDED_OPTIONS = {"qt_code": "", "eval_actor": "target"}
+ADDED_OPTIONS = {"qt_code": "", "eval_actor": "target", "lr_schedule": "cosine", "warmup_steps": 10_000, "init": "torch"}
 LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", "eval_score", "eval_return",
               "eval_success", "eval_length", "eval_steps_to_goal", "eval_chosen", "eval_score_se", "eval_seconds"]
 # log.csv column <- key of the evaluation's result (eval_chosen is written from its "chosen" shares)
@@ -35,8 +35,11 @@ EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success=
 
 
 def eval_seed(cfg: Config, step: int) -> int:
-    """The seed of a run's evaluation at `step` (its episodes use this + 0, 1, ...)."""
-    return cfg.seed + 10_000 + step
+    """The seed of a run's evaluations (their episodes use this + 0, 1, ...): the same start states at
+    every step, so a curve's changes are the policy's and not its start states'; distinct across training
+    seeds (up to 1000 episodes) and shared across methods at one seed. `step` is unused since grids M on;
+    grids A and B used seed + 10000 + step."""
+    return 10_000 + 1_000 * cfg.seed
 
 
 def check_config(cfg: Config):
@@ -46,7 +49,7 @@ def check_config(cfg: Config):
               "ema_every"):
         if getattr(cfg, k) < 1:
             bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer")
-    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start", "checkpoint_minutes"):
+    for k in ("eval_every", "eval_episodes", "lr_period", "ema_start", "checkpoint_minutes", "warmup_steps"):
         if getattr(cfg, k) < 0:
             bad.append(f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more")
     if cfg.K < 0 or cfg.K == 1:
@@ -66,7 +69,15 @@ def check_config(cfg: Config):
         bad.append(f"--method {cfg.method!r}: use one of {', '.join(qdc.METHODS)}")
     if not cfg.critic and (cfg.eta != 0 or cfg.n_candidates != 1 or cfg.critic_rtg):
         bad.append("--no-critic leaves nothing to compute the Q term or score candidates: it needs --eta 0, "
-                   "--n-candidates 1 and --no-critic-rtg (or --method dc)")
+                   "--n-candidates 1 and --no-critic-rtg (or --method dc or bc)")
+    if cfg.eval_episodes > 1000:
+        bad.append(f"--eval-episodes {cfg.eval_episodes}: at most 1000 (seed s's episodes would reach seed s + 1's)")
+    if cfg.lr_schedule not in ("cosine", "warmup"):
+        bad.append(f"--lr-schedule {cfg.lr_schedule!r}: use cosine (QT) or warmup (DC)")
+    if cfg.lr_schedule == "warmup" and cfg.warmup_steps < 1:
+        bad.append(f"--warmup-steps {cfg.warmup_steps}: --lr-schedule warmup needs at least 1")
+    if cfg.init not in ("torch", "dc"):
+        bad.append(f"--init {cfg.init!r}: use torch or dc")
     if cfg.mixer not in ("conv", "attention"):
         bad.append(f"--mixer {cfg.mixer!r}: use conv (QDC) or attention (QT)")
     elif cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
@@ -387,7 +398,7 @@ def load_agent(path: str, device="auto", inference: dict | None = None):
 def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto",
                         inference: dict | None = None) -> dict:
     """--eval-only: rebuild the agent from a checkpoint and evaluate its target policy. The
-    default seed is the run's own for that step (seed + 10000 + step), so the run's evaluation
+    default seed is the run's own (10000 + 1000·seed), so the run's evaluation
     at the checkpoint's step is replayed; `inference` overrides INFERENCE_FIELDS, e.g.
     n_candidates=1, critic_rtg=False, targets="3600" for DC's rule on a QDC actor."""
     ckpt, cfg, s, agent, source, stats = load_agent(path, device, inference)

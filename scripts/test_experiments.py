@@ -52,7 +52,7 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
     cmd = ex.command(root, "A", grid["maze2d-umaze-qdc-s1"])
     assert cmd[-4:] == ["--resume", os.path.join(root, "A", "maze2d-umaze-qdc-s1"), "--steps", "20000"]
     cmd = ex.command(root, "A", grid["maze2d-umaze-dc-s0"])
-    assert "--method" in cmd and cmd[cmd.index("--method") + 1] == "dc"
+    assert "--method" in cmd and cmd[cmd.index("--method") + 1] == "bc"     # grid A's "dc" is today's bc
     assert os.listdir(os.path.join(root, "A", "maze2d-umaze-dc-s0")) == []     # cleared for a fresh start
     longer = dict(grid["maze2d-umaze-qdc-s0"], steps=50_000)
     assert ex.state(root, "A", longer) == ("partial", 20_000)
