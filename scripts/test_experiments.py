@@ -295,3 +295,29 @@ def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkey
         rows = {o["run"]: o["score"] for o in csv.DictReader(f)}
     assert rows == {"maze2d-umaze-qdc-s2": "54.0", "maze2d-umaze-qt-s1": "44.9"}
     assert sorted(os.listdir(tmp_path / "results")) == ["A-final.csv", "A-final.csv.lock"]   # no temporary left
+
+
+def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
+    """scripts/report.py: qdc scores 10 and 20 at step 2000 (seeds 0 and 1), so `scores A` gives
+    15.0 ± 5.0 (std 7.071, over √2); the old grids' "dc" shows as bc ("dc"). Only the text between a
+    marker line and `<!-- end generated -->` changes, a marker quoted inside a sentence is left alone,
+    and a second rewrite changes nothing. A dataset table keeps the row of a file no longer on disk."""
+    import report
+    os.makedirs(tmp_path / "results")
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "batch_size", "origin"]
+    rows = [dict(grid="A", run=f"maze2d-umaze-{m}-s{s}", label=m, method=m, env="maze2d-umaze", seed=s, step=2000,
+                 score=v, batch_size=64, origin="rebuilt") for m, s, v in (("qdc", 0, 10.0), ("qdc", 1, 20.0),
+                                                                          ("dc", 0, 30.0))]
+    ex.write_rows(str(tmp_path / "results" / "A.csv"), fields, rows)
+    doc = ("Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\nstale\n"
+           "<!-- end generated -->\nmiddle\n<!-- generated: curve A by=seed -->\n<!-- end generated -->\nend\n")
+    new = report.rewrite(doc)
+    assert new.startswith("Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\n")
+    assert "stale" not in new and "\nmiddle\n" in new and new.endswith("<!-- end generated -->\nend\n")
+    assert "| qdc | maze2d-umaze (rebuilt) | 2000 | 64 | 10.0 (s0), 20.0 (s1) | 15.0 ± 5.0 |" in new
+    assert '| bc ("dc") | maze2d-umaze (rebuilt) | 2000 | 64 | 30.0 (s0) | 30.0 |' in new
+    assert "| qdc s1 | 20.0 |" in new
+    assert report.rewrite(new) == new
+    old = "| maze2d-umaze | 1,000,000 | 12,494 | 6.4 ± 13.4 | 12.96 / 213.30 | 23.85 / 161.86 | rebuilt, 2026-12-17 |"
+    table = report.data_table("maze2d", [], old=old)
+    assert old in table.splitlines() and "| maze2d-large | not built here | | | | | |" in table.splitlines()

@@ -1,0 +1,307 @@
+"""The tables of the READMEs, generated: from results/*.csv, and from the datasets built on disk.
+
+    python scripts/report.py                 # rewrite the result blocks of README.md and results/README.md
+    python scripts/report.py --check         # exit 1 where a block is out of date (writes nothing)
+    python scripts/report.py data [FILE ...] # data/README.md's tables, from built data/*.hdf5 files
+    python scripts/report.py show "scores A" # print one block
+
+A block is the text between a line `<!-- generated: NAME -->` and the next `<!-- end generated -->`;
+NAME says what goes there (BLOCKS below), e.g. `scores A` (grid A's scores at its last step) or
+`curve A seed=0 labels=qdc,dc-select` (scores against steps). Text outside the blocks is never touched.
+The data tables read the hdf5 files themselves; a dataset whose file is not on disk keeps the row
+an earlier build wrote, or says it has not been built.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import glob
+import io
+import json
+import math
+import os
+import re
+import sys
+import time
+from collections import defaultdict
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+sys.path.insert(0, REPO)
+import experiments as ex  # noqa: E402
+
+DOCS = [os.path.join(REPO, "README.md"), os.path.join(REPO, "results", "README.md")]
+DATA_DOC = os.path.join(REPO, "data", "README.md")
+BLOCK = re.compile(r"^(<!-- generated: ([^\n]+?) -->\n)(.*?)^(<!-- end generated -->)$", re.S | re.M)
+# Grids run before grid M named today's bc preset "dc" (QDC's recipe without the critic, one target).
+OLD_DC = ("A", "A-final", "A-b256", "A-b256-final", "B", "B-final", "B-probe", "qt-code")
+
+
+def rows_of(grid):
+    path = os.path.join(ex.RESULTS, f"{grid}.csv")
+    return list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+
+
+def shown(grid, label):
+    return "bc (\"dc\")" if label == "dc" and grid in OLD_DC else label
+
+
+def fmt(v, digits=1):
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def pm(values):
+    m, se = ex.mean_se(values)
+    return fmt(m) if math.isnan(se) else f"{m:.1f} ± {se:.1f}"
+
+
+ORDER = ("qdc", "qt", "dc", "bc", "dc-select")
+
+
+def rank(label):
+    """Index in ORDER of the method that `label` is, or is a variant of (the longest match: dc-select, not dc)."""
+    hits = [m for m in ORDER if label == m or label.startswith(m + "-")]
+    return ORDER.index(max(hits, key=len)) if hits else len(ORDER)
+
+
+def labels_in(rows):
+    """The labels of `rows`: the methods in ORDER, each followed by its variants (qdc-eta1, ...)."""
+    seen = list(dict.fromkeys(o["label"] for o in rows))
+    return sorted(seen, key=lambda l: (rank(l), l not in ORDER, seen.index(l)))
+
+
+# ---- blocks from results/*.csv -------------------------------------------------------------------
+def verdicts(final=False):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        ex.verdicts(final)
+    return out.getvalue().rstrip("\n") + (
+        "\n\nIn these grids `dc` is today's `bc` preset (QDC's recipe without the critic, one target); "
+        "DC as its authors train it is `--method dc`, first run in grid M.")
+
+
+def scores(grid):
+    """Each label's score at its last step: per seed, and mean ± s.e. over seeds."""
+    rows = rows_of(grid)
+    if not rows:
+        return f"results/{grid}.csv does not exist yet."
+    final = "episodes" in rows[0]
+    out = [f"| run | data | step | {'episodes' if final else 'batch'} | score per seed | mean ± s.e. |",
+           "|---|---|---|---|---|---|"]
+    for env in dict.fromkeys(o["env"] for o in rows):
+        for label in labels_in([o for o in rows if o["env"] == env]):
+            by, step = ex.scores_at(rows, env, label)
+            o = next(o for o in rows if o["env"] == env and o["label"] == label)
+            seeds = ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by))
+            how = o["episodes"] if final else o.get("batch_size") or "?"
+            out.append(f"| {shown(grid, label)} | {env} ({o.get('origin') or '?'}) | {step} | {how} | {seeds} | "
+                       f"{pm(list(by.values()))} |")
+    return "\n".join(out)
+
+
+def curve(grid, seed=None, labels=None, by_seed=False):
+    """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
+    seed's scores (`seed`), or a row for each seed (`by_seed`)."""
+    rows = [o for o in rows_of(grid) if seed is None or int(o["seed"]) == int(seed)]
+    if not rows:
+        return f"results/{grid}.csv has no rows" + (f" at seed {seed}." if seed is not None else " yet.")
+    steps = sorted({int(o["step"]) for o in rows})
+    head = f"seed {seed}" if seed is not None else "run, seed" if by_seed else "mean over seeds"
+    out = [f"| {head} | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |", "|---" * (len(steps) + 1) + "|"]
+    many_envs = len({o["env"] for o in rows}) > 1
+    for env in dict.fromkeys(o["env"] for o in rows):
+        envrows = [o for o in rows if o["env"] == env]
+        for label in labels or labels_in(envrows):
+            mine = [o for o in envrows if o["label"] == label]
+            groups = [(f" s{s}", [o for o in mine if int(o["seed"]) == s])
+                      for s in sorted({int(o["seed"]) for o in mine})] if by_seed else [("", mine)]
+            for tag, group in groups:
+                at = defaultdict(list)
+                for o in group:
+                    at[int(o["step"])].append(float(o["score"]))
+                if not at:
+                    continue
+                n = max(len(v) for v in at.values())
+                cells = ["" if s not in at else fmt(sum(at[s]) / len(at[s]))
+                         + (f" ({len(at[s])})" if len(at[s]) < n else "") for s in steps]
+                name = shown(grid, label) + tag + (f", {env}" if many_envs else "")
+                if seed is None and not by_seed:
+                    name += f" ({n} seed{'s' * (n > 1)})"
+                out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def goal(grid):
+    """Maze2D re-evaluations: when the ball arrives (mean steps to the goal) and how much of the rest it
+    stays (the mean return over the mean steps left after arrival: the sparse reward pays 1 a step there)."""
+    rows = rows_of(grid)
+    if not rows:
+        return f"results/{grid}.csv does not exist yet."
+    seeds = sorted({int(o["seed"]) for o in rows})
+    out = ["| run | " + " | ".join(f"seed {s}: arrives after | stays | reach" for s in seeds) + " |",
+           "|---" * (1 + 3 * len(seeds)) + "|"]
+    for label in labels_in(rows):
+        cells = []
+        for s in seeds:
+            o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s), None)
+            if o is None or o.get("steps_to_goal") in ("", None):
+                cells += ["", "", ""]
+                continue
+            t, n = float(o["steps_to_goal"]), float(o["length"])
+            cells += [fmt(t), f"{100 * float(o['return']) / (n - t):.0f} %", f"{100 * float(o['success_rate']):.0f} %"]
+        out.append(f"| {shown(grid, label)} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def qt_official():
+    rows = rows_of("qt-official")
+    if not rows:
+        return "results/qt-official.csv does not exist."
+    steps = sorted({int(o["step"]) for o in rows})
+    out = ["| QT's own code | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |", "|---" * (len(steps) + 1) + "|"]
+    for seed in sorted({int(o["seed"]) for o in rows}):
+        by = {int(o["step"]): float(o["score"]) for o in rows if int(o["seed"]) == seed}
+        out.append(f"| seed {seed} | " + " | ".join(fmt(by.get(s)) for s in steps) + " |")
+    return "\n".join(out)
+
+
+def render(name):
+    """The text of the block called `name`: a kind, then a grid and key=value options."""
+    kind, *args = name.split()
+    opts = dict(a.split("=", 1) for a in args if "=" in a)
+    pos = [a for a in args if "=" not in a]
+    if kind == "verdicts":
+        return verdicts(final="--final" in pos)
+    if kind == "scores":
+        return scores(pos[0])
+    if kind == "curve":
+        return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
+                     opts.get("by") == "seed")
+    if kind == "goal":
+        return goal(pos[0])
+    if kind == "qt-official":
+        return qt_official()
+    raise ValueError(f"unknown block {name!r}")
+
+
+def rewrite(text, render=render):
+    """`text` with every block's body replaced by render(its name)."""
+    return BLOCK.sub(lambda m: m.group(1) + render(m.group(2).strip()).rstrip("\n") + "\n" + m.group(4), text)
+
+
+# ---- data/README.md: tables of the built datasets --------------------------------------------------
+def dataset_row(path):
+    """(name, family, cells) of one built or downloaded hdf5 file."""
+    import h5py
+    import numpy as np
+    import data
+    with h5py.File(path, "r") as f:
+        a = dict(f.attrs)
+        r, term = f["rewards"][:], f["terminals"][:].astype(bool)
+        tout = f["timeouts"][:].astype(bool) if "timeouts" in f else np.zeros_like(term)
+    name = str(a.get("dataset") or a.get("name") or data.canonical(os.path.basename(path).replace("-rebuilt", "")))
+    i = data.info(name)
+    ends = np.flatnonzero(term | tout)
+    rets = np.array([s.sum() for s in np.split(r, ends + 1) if len(s)])
+    built = time.strftime("%Y-%m-%d", time.gmtime(os.path.getmtime(path)))
+    origin = str(a.get("source", "d4rl"))
+    if i.family == "maze2d":
+        lo, hi = float(a.get("ref_min_score", i.ref_min)), float(a.get("ref_max_score", i.ref_max))
+        cells = [f"{len(r):,}", f"{len(rets):,}", f"{rets.mean():.1f} ± {rets.std():.1f}",
+                 f"{lo:.2f} / {hi:.2f}", f"{i.ref_min:.2f} / {i.ref_max:.2f}", f"{origin}, {built}"]
+    else:
+        from data.locomotion import D4RL_SIZES
+        env, _, kind = name.partition("-")
+        d4rl = D4RL_SIZES[kind][env] if kind == "medium-replay" else D4RL_SIZES[kind]
+        norm = 100 * (rets - i.ref_min) / (i.ref_max - i.ref_min)
+        cells = [f"{len(r):,}", f"{len(rets):,}", f"{rets.mean():.0f} ± {rets.std():.0f}",
+                 f"{norm.mean():.1f} ± {norm.std():.1f}", f"{d4rl:,}", f"{origin}, {built}"]
+    return name, i.family, cells
+
+
+DATA_HEAD = {
+    "maze2d": ["| dataset | transitions | segments | return per segment, mean ± s.d. | REF_MIN / REF_MAX of the file "
+               "| D4RL's REF_MIN / REF_MAX | source, built |", "|---|---|---|---|---|---|---|"],
+    "locomotion": ["| dataset | transitions | episodes | return, mean ± s.d. | normalized with D4RL's constants "
+                   "| D4RL's transitions | source, built |", "|---|---|---|---|---|---|---|"],
+}
+
+
+def data_table(family, paths, old=""):
+    """Markdown table of one family's datasets, a row for each name of the registry: from the file in
+    `paths` if there is one, else the row `old` holds for it, else 'not built'."""
+    import data
+    found = {}
+    for p in paths:
+        try:
+            name, fam, cells = dataset_row(p)
+        except (KeyError, ValueError, OSError):
+            continue                       # not a dataset of the registry
+        if fam == family:
+            found[name] = cells
+    kept = {line.split("|")[1].strip(): line for line in old.splitlines() if line.startswith("| ")}
+    width = len(DATA_HEAD[family][0].split("|")) - 3
+    out = list(DATA_HEAD[family])
+    for name in (n for n, i in data.TABLE.items() if i.family == family):
+        if name in found:
+            out.append(f"| {name} | " + " | ".join(found[name]) + " |")
+        elif name in kept and "not built" not in kept[name] and kept[name].count("|") == width + 2:
+            out.append(kept[name])
+        else:
+            out.append(f"| {name} | not built here" + " |" * width)
+    return "\n".join(out)
+
+
+def policies():
+    """The behaviour policies' chosen checkpoints (data/policies/<env>/chosen.json)."""
+    out = ["| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
+           "|---|---|---|---|"]
+    for p in sorted(glob.glob(os.path.join(REPO, "data", "policies", "*", "chosen.json"))):
+        c = json.load(open(p))
+        out.append(f"| {c['env_id']} | {c['medium_step'] // 1000}k, {c['medium_return']:.0f} | "
+                   f"{c['expert_step'] // 1000}k, {c['expert_return']:.0f} | {c['last_step'] // 1000}k |")
+    return "\n".join(out)
+
+
+def data_doc(paths):
+    text = open(DATA_DOC).read()
+
+    def one(name):
+        kind, *rest = name.split()
+        if kind == "policies":
+            return policies()
+        old = next((m.group(3) for m in BLOCK.finditer(text) if m.group(2).strip() == name), "")
+        return data_table(rest[0], paths, old)
+    return rewrite(text, one)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("action", nargs="?", default="results", choices=("results", "data", "show"))
+    ap.add_argument("args", nargs="*", help="data: hdf5 files (default: data/*.hdf5); show: a block's name")
+    ap.add_argument("--check", action="store_true", help="only report which files are out of date")
+    a = ap.parse_args(argv)
+    if a.action == "show":
+        print(render(" ".join(a.args)))
+        return 0
+    if a.action == "data":
+        paths = a.args or sorted(glob.glob(os.path.join(REPO, "data", "*.hdf5")))
+        todo = {DATA_DOC: data_doc(paths)}
+    else:
+        todo = {p: rewrite(open(p).read()) for p in DOCS if os.path.isfile(p)}
+    stale = [p for p, new in todo.items() if open(p).read() != new]
+    for p in stale:
+        if a.check:
+            print(f"{os.path.relpath(p, REPO)} is out of date: run python scripts/report.py {a.action}")
+        else:
+            with open(p + ".tmp", "w") as f:
+                f.write(todo[p])
+            os.replace(p + ".tmp", p)
+            print(f"rewrote {os.path.relpath(p, REPO)}")
+    return 1 if a.check and stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
