@@ -1,0 +1,557 @@
+"""Peer baselines: a peer library's own algorithms (d3rlpy 2.8.1: DecisionTransformer, TD3PlusBC,
+IQL, each with d3rlpy's default settings) trained on this project's datasets and evaluated with this
+project's eval env, eval seeds and score normalization. Rows go to results/peers.csv.
+
+    python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
+    python scripts/peers.py run-all            # the planned set, one run after another
+    python scripts/peers.py run-all --dry-run  # what it would run, and what is already in the CSV
+
+Process layout. d3rlpy pins gymnasium 1.0.0, the project needs 1.4, so they live apart:
+  * this file, run by the project's python, resolves the dataset (data.resolve), makes the eval
+    envs (Source.make_env), scores returns (Source.ref_min / ref_max) and writes the CSV;
+  * it spawns the same file under a venv of its own (made from scripts/peers-requirements.txt on
+    first use, default ~/.cache/qdc-peers-venv) as a worker: `peers.py worker`. The worker reads the
+    HDF5 file, builds d3rlpy's MDPDataset(observations, actions, rewards, terminals, timeouts) and
+    trains with algo.fit(...); its per-step callback stops training at each evaluation step and
+    serves actions over a pipe until the parent says the evaluation is over;
+  * the pipe (two os.pipe()s, multiprocessing Connection framing) carries a JSON header and, where
+    there is one, a raw float32 array: the parent sends the observations of the live episodes (and,
+    for DT, each one's last reward and whether it is its first step), the worker answers greedy
+    actions: algo.predict for TD3+BC / IQL, one d3rlpy StatefulTransformerWrapper per episode for DT
+    (as_stateful_wrapper(target_return), d3rlpy's default identity action sampler).
+Evaluation, the project's rule: at training seed s, every evaluation runs episodes i = 0..E-1 (E = 10)
+from env.reset(seed=10000 + 1000*s + i), all in lockstep, greedy; score = 100 (R - ref_min) /
+(ref_max - ref_min), mean and standard error over the E episodes.
+DT's target return: the top inference target of QT's table (qdc.py ENV_SETTINGS): maze2d 300,
+hopper 3600, halfcheetah 12000, walker2d 5000, in raw reward units (d3rlpy's DT has no reward scaler
+by default); --dt-target NUMBER or --dt-target best (the dataset's best episode return) override it.
+
+Cost, measured on this project's 2-core CPU machine while its grid ran on both cores (one thread):
+TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same; DT with d3rlpy's
+defaults (default encoder: embed 256, 3 layers, context 20, batch 64; ~50 GFLOP an update) ~6 s a
+step, and ~45 ms an action per episode at evaluation: 20k DT steps do not fit on such a machine
+(`run-all --algos td3bc,iql` leaves DT out).
+
+Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
+again; a run that has all its rows is skipped; one that has some is trained again from its start
+(d3rlpy.seed(seed), one CPU thread) but only up to its last missing evaluation, evaluating only the
+missing steps. The CSV is rewritten under a lock via a temp file and os.replace, so two peers.py
+processes, or a rerun, lose no rows.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import fcntl
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+CSV_PATH = os.path.join(REPO, "results", "peers.csv")
+REQUIREMENTS = os.path.join(HERE, "peers-requirements.txt")
+VENV = os.path.expanduser("~/.cache/qdc-peers-venv")
+LOG_DIR = os.path.expanduser("~/qdc-runs/peers")
+LIBRARY = "d3rlpy 2.8.1"
+D3RLPY_VERSION = "2.8.1"
+
+# algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults)
+ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig"}
+# DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
+DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
+EPISODES = 10
+
+
+def eval_seed(seed: int, i: int) -> int:
+    """The env seed of episode i of every evaluation of a run at training seed `seed`."""
+    return 10000 + 1000 * seed + i
+
+
+# The planned set: (env, algo, seed, steps, eval_every), in the order run-all runs it.
+PLAN = ([("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
+        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")])
+
+# The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
+FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
+          "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
+          "eta", "mixer", "K", "batch_size", "lr_period", "qt_code", "steps", "data", "origin",
+          "episodes", "target_return", "train_s", "eval_s", "library", "notes"]
+
+
+# ---------------------------------------------------------------------------------------------
+# names, steps, checks
+# ---------------------------------------------------------------------------------------------
+def run_name(env: str, algo: str, seed: int) -> str:
+    return f"{env}-d3rlpy-{algo}-s{seed}"
+
+
+def label(algo: str) -> str:
+    return f"d3rlpy-{algo}"
+
+
+def eval_steps(steps: int, every: int) -> list[int]:
+    """Every `every` steps, and at the end."""
+    return sorted(set(range(every, steps + 1, every)) | {steps})
+
+
+def check_args(algo: str, seed: int, steps: int, every: int, episodes: int, dt_target) -> None:
+    """ValueError for bad input, before anything is built or trained."""
+    if algo not in ALGOS:
+        raise ValueError(f"--algo {algo!r}: use one of {', '.join(ALGOS)}")
+    if seed < 0:
+        raise ValueError(f"--seed {seed}: must be >= 0")
+    if steps < 1:
+        raise ValueError(f"--steps {steps}: must be >= 1")
+    if every < 1:
+        raise ValueError(f"--eval-every {every}: must be >= 1")
+    if not 1 <= episodes <= 1000:
+        raise ValueError(f"--episodes {episodes}: must be in 1..1000 (env seeds 10000 + 1000*seed + i)")
+    if dt_target is not None and dt_target != "best":
+        try:
+            float(dt_target)
+        except ValueError:
+            raise ValueError(f"--dt-target {dt_target!r}: a number, or 'best'") from None
+
+
+def dt_target_for(env: str, dt_target, best_return: float | None = None):
+    """(target return, where it comes from) for DT on `env`; None where no rule gives one."""
+    if dt_target == "best":
+        return (None if best_return is None else float(best_return)), "dataset's best episode return"
+    if dt_target is not None:
+        return float(dt_target), "--dt-target"
+    prefix = env.split("-")[0]
+    if prefix in DT_TARGETS:
+        return DT_TARGETS[prefix], "QT's table target"
+    return None, "none"
+
+
+# ---------------------------------------------------------------------------------------------
+# the CSV
+# ---------------------------------------------------------------------------------------------
+def read_rows(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _key(row: dict):
+    return row["run"], int(row["step"])
+
+
+def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
+    """old's rows with new's added; a new row replaces the old one of the same (run, step).
+    Sorted by env, label, seed, step."""
+    by = {_key(r): r for r in old}
+    for r in new:
+        by[_key(r)] = r
+
+    def order(r):
+        try:
+            seed = int(r.get("seed", 0))
+        except ValueError:
+            seed = 0
+        return r.get("env", ""), r.get("label", ""), seed, r["run"], int(r["step"])
+    return sorted(by.values(), key=order)
+
+
+def write_rows_atomic(path: str, rows: list[dict]) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".peers-", suffix=".csv.tmp", dir=d)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=FIELDS, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r.get(k) is None else r.get(k, "")) for k in FIELDS})
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def locked(path: str):
+    """An exclusive lock for `path`, held in a lock file outside the repository."""
+    h = hashlib.sha1(os.path.abspath(path).encode()).hexdigest()[:12]
+    with open(os.path.join(tempfile.gettempdir(), f"qdc-peers-{h}.lock"), "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def add_rows(path: str, new: list[dict]) -> None:
+    with locked(path):
+        write_rows_atomic(path, merge_rows(read_rows(path), new))
+
+
+def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
+    """Steps of `run` already in the CSV with the same total steps and episodes per evaluation."""
+    out = set()
+    for r in read_rows(path):
+        if r["run"] == run and str(r.get("steps")) == str(steps) and str(r.get("episodes")) == str(episodes) \
+                and r.get("score", "") != "":
+            out.add(int(r["step"]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the venv
+# ---------------------------------------------------------------------------------------------
+def venv_python(venv: str) -> str:
+    return os.path.join(venv, "bin", "python")
+
+
+def ensure_venv(venv: str, requirements: str = REQUIREMENTS) -> str:
+    """venv's python, after making the venv from `requirements` if it is missing or was made from
+    another version of the file: torch's pin first (so that nothing pulls an unpinned torch), then
+    the whole file."""
+    with open(requirements, "rb") as f:
+        text = f.read()
+    want = hashlib.sha256(text).hexdigest()
+    py, stamp = venv_python(venv), os.path.join(venv, ".peers-requirements.sha256")
+    os.makedirs(os.path.dirname(os.path.abspath(venv)), exist_ok=True)
+    with locked(venv):
+        if os.path.exists(py) and os.path.exists(stamp) and open(stamp).read().strip() == want:
+            return py
+        print(f"peers: making the d3rlpy venv {venv} from {requirements}", flush=True)
+        if not os.path.exists(py):
+            subprocess.run([sys.executable, "-m", "venv", venv], check=True)
+        pins = [ln.split("#")[0].strip() for ln in text.decode().splitlines()]
+        torch_pin = [p for p in pins if p.lower().startswith("torch==")]
+        if not torch_pin:
+            raise RuntimeError(f"{requirements}: no torch==VERSION line")
+        subprocess.run([py, "-m", "pip", "install", torch_pin[0]], check=True)
+        subprocess.run([py, "-m", "pip", "install", "-r", requirements], check=True)
+        subprocess.run([py, "-c", f"import d3rlpy, torch; assert d3rlpy.__version__ == '{D3RLPY_VERSION}', "
+                        "d3rlpy.__version__"], check=True)
+        with open(stamp, "w") as f:
+            f.write(want + "\n")
+    return py
+
+
+# ---------------------------------------------------------------------------------------------
+# the pipe: a JSON header, then (when the header says so) one raw float32 array
+# ---------------------------------------------------------------------------------------------
+def send(conn, header: dict, arr=None) -> None:
+    if arr is not None:
+        header = dict(header, shape=list(arr.shape))
+    conn.send_bytes(json.dumps(header).encode())
+    if arr is not None:
+        conn.send_bytes(arr.astype("float32").tobytes())
+
+
+def recv(conn):
+    header = json.loads(conn.recv_bytes().decode())
+    arr = None
+    if "shape" in header:
+        import numpy as np
+        arr = np.frombuffer(conn.recv_bytes(), dtype=np.float32).reshape(header["shape"]).copy()
+    return header, arr
+
+
+# ---------------------------------------------------------------------------------------------
+# the worker (runs under the venv's python)
+# ---------------------------------------------------------------------------------------------
+def worker(spec: dict, fd_in: int, fd_out: int) -> None:
+    from multiprocessing.connection import Connection
+    import h5py
+    import numpy as np
+    import torch
+    import d3rlpy
+    from d3rlpy.logging import NoopAdapterFactory
+
+    torch.set_num_threads(1)
+    cin, cout = Connection(fd_in, writable=False), Connection(fd_out, readable=False)
+    with h5py.File(spec["data"], "r") as f:
+        n = f["observations"].shape[0]
+        arrays = dict(observations=f["observations"][()].astype(np.float32).reshape(n, -1),
+                      actions=f["actions"][()].astype(np.float32).reshape(n, -1),
+                      rewards=f["rewards"][()].astype(np.float32).reshape(n),
+                      terminals=f["terminals"][()].astype(np.float32).reshape(n),
+                      timeouts=(f["timeouts"][()] if "timeouts" in f else np.zeros(n)).astype(np.float32).reshape(n))
+    d3rlpy.seed(spec["seed"])
+    dataset = d3rlpy.dataset.MDPDataset(**arrays)
+    returns = [float(ep.compute_return()) for ep in dataset.episodes]
+    in_episodes = sum(int(ep.size()) for ep in dataset.episodes)
+    config = getattr(d3rlpy.algos, spec["config_class"])()
+    algo = config.create(device=False)
+    is_dt = spec["algo"] == "dt"
+    evals, last = set(spec["eval_steps"]), max(spec["eval_steps"])
+    fields = json.loads(config.serialize())
+    send(cout, dict(type="hello", d3rlpy=d3rlpy.__version__, torch=torch.__version__, config=fields,
+                    n_rows=int(n), n_episodes=len(returns), rows_in_episodes=in_episodes,
+                    best_return=max(returns), mean_return=float(np.mean(returns))))
+    h, _ = recv(cin)   # the parent's go, with DT's target return (it may depend on best_return)
+    target = h.get("target_return")
+    clock = dict(train=0.0, since=time.time())
+
+    def serve(a):
+        wrappers = {}
+        while True:
+            h, obs = recv(cin)
+            if h["type"] == "end_eval":
+                return
+            if h["type"] != "act":
+                raise RuntimeError(f"worker: unexpected message {h['type']!r}")
+            if is_dt:
+                out = []
+                for j, (i, first, r) in enumerate(zip(h["ids"], h["first"], h["rewards"])):
+                    if first:
+                        wrappers[i] = a.as_stateful_wrapper(target_return=target)
+                    out.append(np.asarray(wrappers[i].predict(obs[j], float(r)), np.float32))
+                acts = np.stack(out)
+            else:
+                acts = np.asarray(a.predict(obs), np.float32)
+            send(cout, dict(type="actions"), acts)
+
+    parent = os.getppid()
+
+    def callback(a, epoch, step):
+        if step % 100 == 0 and os.getppid() != parent:
+            raise SystemExit("worker: the parent peers.py has gone; stopping")
+        if step not in evals:
+            return
+        clock["train"] += time.time() - clock["since"]
+        send(cout, dict(type="eval", step=step, train_s=clock["train"]))
+        serve(a)
+        clock["since"] = time.time()
+
+    algo.fit(dataset, n_steps=last, n_steps_per_epoch=last, experiment_name=spec["run"], with_timestamp=False,
+             logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
+    send(cout, dict(type="done", train_s=clock["train"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# the parent (project side): evaluation and rows
+# ---------------------------------------------------------------------------------------------
+def evaluate(to_w, from_w, source, seed: int, episodes: int) -> dict:
+    """`episodes` greedy episodes in lockstep, actions from the worker; the project's metrics."""
+    import numpy as np
+    envs = [source.make_env() for _ in range(episodes)]
+    obs = np.stack([np.asarray(env.reset(seed=eval_seed(seed, i))[0], np.float32)
+                    for i, env in enumerate(envs)])
+    E = episodes
+    rew, first = np.zeros(E), np.ones(E, bool)
+    returns, lengths, active = np.zeros(E), np.zeros(E, int), np.ones(E, bool)
+    reached, success_seen = np.full(E, -1), False
+    while active.any():
+        live = np.flatnonzero(active)
+        send(to_w, dict(type="act", ids=live.tolist(), first=first[live].tolist(), rewards=rew[live].tolist()),
+             obs[live])
+        h, acts = recv(from_w)
+        if h["type"] != "actions" or acts.shape[0] != len(live):
+            raise RuntimeError(f"worker answered {h} to an act message for {len(live)} episodes")
+        for j, i in enumerate(live):
+            o, r, term, trunc, info = envs[i].step(acts[j])
+            obs[i], rew[i] = np.asarray(o, np.float32), float(r)
+            returns[i] += r
+            lengths[i] += 1
+            active[i] = not (term or trunc)
+            if "success" in info:
+                success_seen = True
+                if info["success"] and reached[i] < 0:
+                    reached[i] = lengths[i]
+        first[live] = False
+    send(to_w, dict(type="end_eval"))
+    for env in envs:
+        env.close()
+    se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0
+    out = dict(return_mean=float(returns.mean()), return_se=se(returns), length=float(lengths.mean()))
+    if success_seen:
+        out.update(success_rate=float((reached >= 0).mean()),
+                   steps_to_goal=float(reached[reached >= 0].mean()) if (reached >= 0).any() else "")
+    norm = 100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)
+    out.update(score=float(norm.mean()), score_se=se(norm))
+    return out
+
+
+def make_row(source, algo, seed, step, steps, episodes, res, hello, target, target_why, train_s, eval_s) -> dict:
+    cfg = hello["config"]
+    notes = (f"{ALGOS[algo]}() defaults (d3rlpy {hello['d3rlpy']}, torch {hello['torch']}, cpu, 1 thread); "
+             f"MDPDataset(observations, actions, rewards, terminals, timeouts): {hello['n_episodes']} episodes, "
+             f"{hello['rows_in_episodes']}/{hello['n_rows']} rows (a trailing unfinished episode is dropped); "
+             f"eval: {episodes} greedy episodes, env seeds 10000+1000*{seed}+i")
+    if algo == "dt":
+        notes += (f"; DT target return {target:g} ({target_why}; raw reward units, no reward scaler) via "
+                  f"as_stateful_wrapper, identity action sampler; dataset best return {hello['best_return']:g}")
+    return {"grid": "peers", "run": run_name(source.name, algo, seed), "label": label(algo), "method": label(algo),
+            "env": source.name, "seed": seed, "step": step, "score": res["score"], "score_se": res["score_se"],
+            "return": res["return_mean"], "success_rate": res.get("success_rate", ""), "length": res["length"],
+            "steps_to_goal": res.get("steps_to_goal", ""),
+            "alpha": cfg.get("alpha", "") if algo == "td3bc" else "",
+            "mixer": "attention" if algo == "dt" else "", "K": cfg.get("context_size", "") if algo == "dt" else "",
+            "batch_size": cfg.get("batch_size", ""), "steps": steps, "data": source.describe(),
+            "origin": source.origin, "episodes": episodes, "target_return": target if algo == "dt" else "",
+            "train_s": round(train_s, 1), "eval_s": round(eval_s, 1), "library": LIBRARY, "notes": notes}
+
+
+def resolve_source(env: str):
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+    import data
+    try:
+        data.canonical(env)
+    except ValueError as e:
+        raise ValueError(f"--env: {e}") from None
+    src = data.resolve(env)
+    if src.env_id is None or src.ref_min is None or src.ref_max is None:
+        raise ValueError(f"--env {env}: {src.describe()}: needs an eval env and reference scores")
+    return src
+
+
+def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: int = EPISODES,
+            csv_path: str = CSV_PATH, venv: str = VENV, log_dir: str = LOG_DIR, dt_target=None) -> None:
+    check_args(algo, seed, steps, every, episodes, dt_target)
+    target, why = dt_target_for(env, dt_target)
+    if algo == "dt" and target is None and dt_target != "best":
+        raise ValueError(f"--algo dt on {env}: no target return in QT's table for it; give --dt-target")
+    src = resolve_source(env)
+    name = run_name(src.name, algo, seed)
+    planned = eval_steps(steps, every)
+    have = done_steps(csv_path, name, steps, episodes)
+    needed = [s for s in planned if s not in have]
+    if not needed:
+        print(f"peers: {name}: all {len(planned)} evaluations are in {csv_path}; nothing to do", flush=True)
+        return
+    py = ensure_venv(venv)
+    os.makedirs(log_dir, exist_ok=True)
+    log_path = os.path.join(log_dir, f"{name}.log")
+    spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed)
+    t0 = time.time()
+    print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults), evaluating at {needed}"
+          + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
+    from multiprocessing.connection import Connection
+    r1, w1 = os.pipe()
+    r2, w2 = os.pipe()
+    with open(log_path, "a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
+        log.flush()
+        environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
+                                 "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ, cwd=log_dir)
+    os.close(r1)
+    os.close(w2)
+    to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
+    finished = False
+    try:
+        hello, _ = recv(from_w)
+        if algo == "dt" and dt_target == "best":
+            target = hello["best_return"]
+        with open(log_path, "a") as log:
+            log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
+                      f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
+        send(to_w, dict(type="go", target_return=target))
+        while True:
+            h, _ = recv(from_w)
+            if h["type"] == "done":
+                break
+            if h["type"] != "eval":
+                raise RuntimeError(f"worker sent {h['type']!r}")
+            t = time.time()
+            res = evaluate(to_w, from_w, src, seed, episodes)
+            eval_s = time.time() - t
+            row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
+            add_rows(csv_path, [row])
+            msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
+                   f"{res['return_mean']:.1f}, length {res['length']:.0f}"
+                   + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
+                   + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
+            print(msg, flush=True)
+            with open(log_path, "a") as log:
+                log.write(msg + "\n")
+        finished = True
+    except (EOFError, BrokenPipeError) as e:
+        proc.wait()
+        tail = open(log_path).read()[-3000:]
+        raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
+                           f"its log {log_path} ends:\n{tail}") from None
+    finally:
+        to_w.close()
+        from_w.close()
+        if proc.poll() is None and not finished:
+            proc.kill()     # this side failed: the worker would wait on the pipe for ever
+            proc.wait()
+    rc = proc.wait()
+    if rc != 0:
+        raise RuntimeError(f"{name}: worker exit {rc}; see {log_path}")
+    msg = f"peers: {name}: done in {time.time() - t0:.0f}s wall"
+    print(msg, flush=True)
+    with open(log_path, "a") as log:
+        log.write(msg + "\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--csv", default=CSV_PATH, help="rows go here (default results/peers.csv)")
+    common.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
+    common.add_argument("--log-dir", default=LOG_DIR, help="worker logs, one per run")
+    common.add_argument("--episodes", type=int, default=EPISODES, help="episodes per evaluation (default 10)")
+    r = sub.add_parser("run", parents=[common], help="one run")
+    r.add_argument("--env", required=True, help="dataset name, e.g. maze2d-medium, hopper-medium-replay")
+    r.add_argument("--algo", required=True, choices=sorted(ALGOS))
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--steps", type=int, default=20000)
+    r.add_argument("--eval-every", type=int, default=4000)
+    r.add_argument("--dt-target", default=None, help="DT's target return: a number or 'best' (default: QT's table)")
+    a = sub.add_parser("run-all", parents=[common], help="the planned set, one run at a time")
+    a.add_argument("--dry-run", action="store_true", help="list the runs and what the CSV already has")
+    a.add_argument("--algos", default=",".join(ALGOS), help="only these algos of the plan, comma separated "
+                   "(default: all; on 2 busy CPU cores DT's defaults cost seconds a step)")
+    w = sub.add_parser("worker", help=argparse.SUPPRESS)
+    w.add_argument("--fd-in", type=int, required=True)
+    w.add_argument("--fd-out", type=int, required=True)
+    w.add_argument("--spec", required=True)
+    args = p.parse_args(argv)
+    if args.cmd == "worker":
+        worker(json.loads(args.spec), args.fd_in, args.fd_out)
+        return 0
+    try:
+        if args.cmd == "run":
+            check_args(args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target)
+            run_one(args.env, args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.csv,
+                    args.venv, args.log_dir, args.dt_target)
+        else:
+            if args.episodes < 1:
+                raise ValueError(f"--episodes {args.episodes}: must be >= 1")
+            algos = [x for x in args.algos.split(",") if x]
+            bad = [x for x in algos if x not in ALGOS]
+            if bad or not algos:
+                raise ValueError(f"--algos {args.algos!r}: use some of {', '.join(ALGOS)}")
+            for env, algo, seed, steps, every in PLAN:
+                if algo not in algos:
+                    continue
+                name = run_name(env, algo, seed)
+                have = done_steps(args.csv, name, steps, args.episodes)
+                todo = [s for s in eval_steps(steps, every) if s not in have]
+                if args.dry_run:
+                    print(f"{name}: {steps} steps, eval every {every}: "
+                          + (f"to evaluate {todo}" if todo else "done"))
+                    continue
+                run_one(env, algo, seed, steps, every, args.episodes, args.csv, args.venv, args.log_dir)
+    except ValueError as e:
+        p.error(str(e))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Fast checks of scripts/peers.py that need neither its venv nor the network nor a dataset."""
+import csv
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import peers  # noqa: E402
+
+
+def row(run, step, score, **kw):
+    return dict(grid="peers", run=run, label="d3rlpy-td3bc", env="maze2d-medium", seed=0, step=step,
+                score=score, steps=20000, episodes=10, **kw)
+
+
+def test_eval_steps_and_seeds():
+    assert peers.eval_steps(20000, 4000) == [4000, 8000, 12000, 16000, 20000]
+    assert peers.eval_steps(300, 200) == [200, 300]
+    assert peers.eval_steps(300, 4000) == [300]
+    assert [peers.eval_seed(1, i) for i in (0, 9)] == [11000, 11009]
+
+
+def test_merge_replaces_same_run_and_step_and_keeps_the_rest():
+    old = [row("a", 2000, 1.0), row("a", 4000, 2.0), row("b", 2000, 3.0)]
+    out = peers.merge_rows(old, [row("a", 4000, 9.0), row("a", 6000, 4.0)])
+    assert [(r["run"], int(r["step"]), r["score"]) for r in out] == \
+        [("a", 2000, 1.0), ("a", 4000, 9.0), ("a", 6000, 4.0), ("b", 2000, 3.0)]
+
+
+def test_add_rows_is_atomic_and_done_steps(tmp_path):
+    path = str(tmp_path / "peers.csv")
+    peers.add_rows(path, [row("a", 2000, 1.0)])
+    peers.add_rows(path, [row("a", 4000, 2.0), row("a", 2000, 1.5)])
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == peers.FIELDS
+    assert [(r["step"], r["score"]) for r in rows] == [("2000", "1.5"), ("4000", "2.0")]
+    assert peers.done_steps(path, "a", 20000, 10) == {2000, 4000}
+    assert peers.done_steps(path, "a", 300, 10) == set()      # another length of run: not the same rows
+    assert peers.done_steps(path, "a", 20000, 2) == set()
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("args, what", [
+    (("sac", 0, 100, 50, 10, None), "--algo"), (("dt", -1, 100, 50, 10, None), "--seed"),
+    (("dt", 0, 0, 50, 10, None), "--steps"), (("dt", 0, 100, 0, 10, None), "--eval-every"),
+    (("dt", 0, 100, 50, 0, None), "--episodes"), (("dt", 0, 100, 50, 10, "high"), "--dt-target")])
+def test_bad_arguments_are_refused(args, what):
+    with pytest.raises(ValueError, match=what):
+        peers.check_args(*args)
+
+
+def test_dt_targets():
+    assert peers.dt_target_for("maze2d-medium", None) == (300.0, "QT's table target")
+    assert peers.dt_target_for("hopper-medium-replay", None)[0] == 3600.0
+    assert peers.dt_target_for("hopper-medium-replay", "1234")[0] == 1234.0
+    assert peers.dt_target_for("pen-human", None)[0] is None
+
+
+def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        peers.main(["run", "--env", "maze2d-medium", "--algo", "td3bc", "--steps", "-5",
+                    "--csv", str(tmp_path / "x.csv"), "--venv", str(tmp_path / "venv")])
+    assert "--steps" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "venv") and not os.path.exists(tmp_path / "x.csv")
+
+
+def test_plan_is_the_issues_set():
+    assert len(peers.PLAN) == 10
+    assert peers.PLAN[0][0] == "maze2d-medium"
+    assert {(e, a) for e, a, *_ in peers.PLAN} == {
+        ("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
+        ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
