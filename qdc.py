@@ -1,42 +1,34 @@
-"""QDC: Q-value Regularized Decision ConvFormer, the full algorithm in one file.
+"""QDC: Q-value Regularized Decision ConvFormer, the whole algorithm and its run in one file.
 
-Paper: Yan, Ruan, Cai, Han, Li, Zhang, "Q-value Regularized Decision ConvFormer
-for Offline Reinforcement Learning". QDC trains a Decision ConvFormer (DC) actor
-on (return-to-go, state, action) windows with a behaviour-cloning loss plus a
-Q-value term from twin critics learned with n-step targets, the training
-framework of QT (Hu et al. 2024); at inference it scores actions proposed for
-several candidate returns-to-go and keeps the one the critic values most.
+Paper: Yan, Ruan, Cai, Han, Li, Zhang, "Q-value Regularized Decision ConvFormer for Offline
+Reinforcement Learning". A Decision ConvFormer (DC) actor is trained on (return-to-go, state, action)
+windows with a behaviour-cloning loss plus a Q-value term from twin critics learned with n-step
+targets, the framework of QT (Hu et al. 2024). At inference it proposes actions for several candidate
+returns-to-go and keeps the one the critic values most.
 
 Map from the paper to this file, in order:
   §2.1 Eq. (1)      returns_to_go, Dataset (K-step windows)
   §3.2 Eq. (3)-(4)  ConvFormer.embed            token order R̂_t, s_t, a_t
-  §3.2 Eq. (5)      CausalConvMixer             per-type causal depthwise conv
-                    CausalSelfAttention         QT's mixer instead (--mixer attention: QT's method)
-  §3.2 Eq. (6)      Block                        LN → mixer → +, LN → MLP → +
-  §3.1 Eq. (2)      bc_loss                      masked action MSE (L_DC)
+  §3.2 Eq. (5)      CausalConvMixer             (CausalSelfAttention: QT's mixer, --method qt)
+  §3.2 Eq. (6)      Block
+  §3.1 Eq. (2)      bc_loss
   §3.3              TwinQ, polyak_update, ema_update
-  §3.3 Eq. (7)-(8)  nstep_targets, critic_loss, QDC.critic_targets (terminals: Q(s_t, a_t) = r_t)
-  §3.3 Eq. (9)-(10) q_alpha, actor_loss
-  §3.3 (inference)  candidate_rtgs, select_actions   batched candidate-RTG scoring
-  §3.3 (training)   QDC.train_step               critic_update, actor_update, update_targets
-  §4-5              evaluate, build, train, main    (plumbing: scripts/run_io.py; speed: scripts/bench.py)
+  §3.3 Eq. (7)-(8)  nstep_targets, critic_loss, QDC.critic_targets
+  §3.3 Eq. (9)-(10) q_alpha, actor_loss, QDC.actor_update
+  §3.3 (inference)  candidate_rtgs, select_actions, rollout, score
+  §4                check_config, setup_run, train, main, cli   (run folder, --resume, --eval-only)
 
-Run:   python qdc.py --env maze2d-umaze --steps 1000
-       python qdc.py --env hopper-medium --steps 100000 --eval-every 5000
-       python qdc.py --env maze2d-umaze --mixer attention   # QT: the same framework, attention
+Run:   python qdc.py --env hopper-medium --steps 1000
+       python qdc.py --env maze2d-umaze --method qt            # the same framework with attention
+       python qdc.py --resume runs/<run>                       # continue a stopped run
        python qdc.py --eval-only runs/<run>/checkpoint.pt
-       python qdc.py --bench                 # speed table + one JSON line
 Test:  pytest -q
-Datasets come from data/ (real D4RL or Minari files when present, otherwise
-rebuilt locally by D4RL's recipes); see README.md.
+Data come from data/: real D4RL or Minari files when present, otherwise rebuilt by D4RL's recipes
+(rebuilt data are not D4RL's; every score line says which was used).
 """
 from __future__ import annotations
 
-import copy
-import math
-import os
-import sys
-import time
+import argparse, copy, csv, dataclasses, json, math, os, signal, sys, time  # noqa: E401
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,114 +36,107 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
-CKPT_FORMAT = "qdc-checkpoint-2"   # 2: two nn.Sequential critics, the mixer recorded
+import data
+
+CKPT_FORMAT = "qdc-checkpoint-3"
 
 
 # ============================================================================
-# Configuration: one dataclass; its help strings become --help
+# Configuration: one dataclass, its help strings the --help; None = from the tables below
 # ============================================================================
-def opt(default, help):
-    return field(default=default, metadata={"help": help})
+def opt(default, help, type=None):
+    return field(default=default, metadata={"help": help, "type": type})
 
 
 @dataclass
 class Config:
-    method: str = opt("qdc", "qdc | qt | dc | bc | dc-select: presets of the options below (METHODS); "
-                             "options given explicitly override them")
+    method: str = opt("qdc", "qdc | qt | dc | bc | dc-select: a preset of the options below (METHODS)")
     env: str = opt("maze2d-umaze", "dataset name, e.g. hopper-medium, maze2d-umaze-dense, pen-human (see data/)")
     dataset: str = opt("", "train on any D4RL-layout HDF5 file instead of a named dataset")
     eval_env: str = opt("", "with --dataset: gymnasium id of the eval env, or 'none'")
     download: bool = opt(False, "fetch the official D4RL file when it is not on disk (needs network)")
     steps: int = opt(100_000, "gradient steps (QT: about 100k)")
-    seed: int = opt(0, "seed of training; every evaluation's episode i starts from seed 10000 + 1000·seed + i")
+    seed: int = opt(0, "training seed; episode i of every evaluation starts from env seed 10000 + 1000·seed + i")
     batch_size: int = opt(64, "windows per step (DC: 64; QT: 256)")
-    K: int = opt(0, "context length in timesteps; 0 = per-dataset table (QT: 20, halfcheetah-medium* 5)")
-    embed_dim: int = opt(128, "hidden size d (DC gym default 128; QT 256)")
-    n_layers: int = opt(3, "ConvFormer blocks N (DC default 3; QT uses 4 attention layers)")
-    conv_window: int = opt(6, "token-mixer window L (DC default 6)")
-    mixer: str = opt("conv", "token mixer: conv (DC's, so QDC) or attention (QT's causal self-attention, so QT)")
-    n_heads: int = opt(4, "attention heads with --mixer attention (QT: 4)")
+    K: int | None = opt(None, "context length in timesteps (default: DATASET_SETTINGS, QT's)", int)
+    embed_dim: int = opt(128, "hidden size d (DC: 128; QT: 256)")
+    n_layers: int = opt(3, "blocks N (DC: 3; QT: 4)")
+    conv_window: int = opt(6, "token-mixer window L (DC: 6)")
+    mixer: str = opt("conv", "token mixer: conv (DC's, so QDC) or attention (QT's)")
+    n_heads: int = opt(4, "heads of the attention mixer (QT: 4)")
     dropout: float = opt(0.1, "dropout on embeddings and MLP outputs (DC, QT: 0.1)")
-    lr: float = opt(3e-4, "actor learning rate (QT: 3e-4)")
+    init: str = opt("torch", "actor init: torch (PyTorch's) or dc (DC's: GPT-2's in the blocks, Conv1d's in the mixer)")
+    lr: float = opt(3e-4, "actor learning rate (QT: 3e-4; DC: 1e-4)")
     critic_lr: float = opt(3e-4, "critic learning rate (QT: 3e-4)")
     weight_decay: float = opt(1e-4, "actor AdamW weight decay (DC, QT: 1e-4)")
-    lr_schedule: str = opt("cosine", "cosine (QT: over --lr-period) or warmup (DC: linear warmup over "
-                                     "--warmup-steps, then constant)")
-    lr_period: int = opt(0, "steps of the cosine LR period T; 0 = per-dataset table (QT: 500k, 100k on some)")
-    warmup_steps: int = opt(10_000, "steps of the linear LR warmup of --lr-schedule warmup (DC: 10k)")
-    init: str = opt("torch", "actor init: torch (PyTorch's defaults) or dc (DC code: N(0, 0.02) weights and zero "
-                             "biases for the blocks' linear layers, PyTorch's Conv1d default for the mixer)")
-    eta: float = opt(-1.0, "η of Eq. (10); < 0 = per-dataset table; 0 = pure behaviour cloning")
-    grad_clip: float = opt(-1.0, "gradient-norm clip for actor and critic; < 0 = per-dataset table")
+    lr_schedule: str = opt("cosine", "cosine (QT's, period --lr-period) or warmup (DC's: linear, then constant)")
+    lr_period: int | None = opt(None, "steps of the cosine period T (default: DATASET_SETTINGS)", int)
+    warmup_steps: int = opt(10_000, "steps of the linear warmup (DC: 10k)")
+    eta: float | None = opt(None, "η of Eq. (10) (default: DATASET_SETTINGS); 0 = behaviour cloning", float)
+    grad_clip: float | None = opt(None, "gradient-norm clip, actor and critic (default: DATASET_SETTINGS; 0 off)", float)
     gamma: float = opt(0.99, "discount γ of Eq. (8)")
     tau: float = opt(0.005, "Polyak rate of the target critics")
     ema_decay: float = opt(0.995, "EMA decay of the target policy π_θ'")
     ema_every: int = opt(5, "update π_θ' every this many steps (QT: 5)")
     ema_start: int = opt(1000, "before this step π_θ' is a plain copy of the actor")
-    rtg_scale: float = opt(0.0, "R̂ divisor; 0 = per-env table (QT: 1000 gym, 10 maze2d, 100 door)")
-    targets: str = opt("", "comma-separated target returns for inference; empty = per-env table")
-    n_candidates: int = opt(50, "candidate RTG rows scored per env step (QT: 50)")
-    rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units, QT: 0.1)")
+    rtg_scale: float | None = opt(None, "R̂ divisor (default: ENV_SETTINGS; QT: 1000 gym, 10 maze2d)", float)
+    targets: tuple | None = opt(None, "comma-separated target returns for inference (default: ENV_SETTINGS)",
+                                lambda s: tuple(float(t) for t in s.split(",")))
+    n_candidates: int = opt(50, "candidate R̂ rows scored per env step (QT: 50)")
+    rtg_noise: float = opt(0.1, "std of the noise on noisy candidates' current R̂ (scaled units; QT: 0.1)")
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
-    eval_actor: str = opt("target", "the actor evaluation acts with: target (π_θ', the EMA actor the critic's "
-                                    "targets use) or online (QT code: the actor being trained, without dropout)")
-    critic: bool = opt(True, "train the twin critics (off: plain DC, with η = 0 and one target return)")
-    qt_code: str = opt("", "QT code's ways of training that the paper does not write, to switch on "
-                           "(comma-separated names of QT_CODE, or all); empty = the paper's equations")
-    holdout: float = opt(0.02, "fraction of trajectories kept out of training; the critic's TD error on "
-                               "a fixed set of their windows is logged as td_heldout (0 = train on all)")
+    eval_actor: str = opt("target", "the actor evaluation acts with: target (π_θ') or online (without dropout)")
+    critic: bool = opt(True, "train the twin critics (off: behaviour cloning on one target return)")
+    holdout: float = opt(0.0, "fraction of trajectories kept out of training; the critic's TD error on "
+                              "their windows is logged as td_heldout (the paper: 0)")
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
-    eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep")
-    log_every: int = opt(100, "progress line and CSV row every this many steps")
-    checkpoint_minutes: float = opt(10.0, "also save a checkpoint at the first logged step after this many "
-                                          "minutes, so a run killed without warning loses at most that (0 = off)")
-    device: str = opt("auto", "auto, cpu or cuda")
+    eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep (at most 1000)")
+    log_every: int = opt(100, "progress line and log.csv row every this many steps")
+    device: str = opt("auto", "auto, cpu, cuda or cuda:N")
     bf16: bool = opt(False, "bfloat16 autocast for the forward passes (CUDA or recent CPUs)")
     compile: bool = opt(False, "torch.compile the actor and critics")
     out_dir: str = opt("runs", "runs are written to OUT_DIR/<env>-<method>-s<seed>-<time>/")
-    run_name: str = opt("", "name of the run folder (default: <env>-<method>-s<seed>-<time>)")
+    run_name: str = opt("", "name of the run folder instead")
 
 
-# The methods the paper compares, as presets over the options above.
+BC = {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False}
 METHODS = {
-    "qdc": {},                            # conv mixer, table η, candidate R̂s scored by the critic
-    "qt": {"mixer": "attention"},         # the same framework with QT's attention mixer
-    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): behaviour cloning on one target R̂,
-    # lr 1e-4 (readme-gym.md line 29; experiment.py line 222's 1e-3 is only the default), AdamW with
-    # weight decay 1e-4 (experiment.py 223; utils.py 96), a linear warmup over 10k steps, then constant
-    # (experiment.py 224; utils.py 101-103), gradient-norm clip 0.25 (training/dc_trainer.py 23), GPT-2's
-    # init in the blocks, Conv1d's default in the mixer (models/decision_convformer.py 123-133, 49-52),
-    # and evaluation of the online model in eval mode (training/trainer.py 43-46).
-    # Batch 64, 3 layers, embed 128, window 6, dropout 0.1, K 20: DC's defaults (experiment.py 213-234), ours too.
-    "dc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False, "lr": 1e-4,
-           "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000, "grad_clip": 0.25,
-           "init": "dc", "eval_actor": "online"},
-    # QDC's recipe with no critic and one target R̂: the clean ablation of the Q term.
-    "bc": {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False},
-    "dc-select": {"eta": 0.0},            # bc's actor; the critic trained only to choose among candidates
+    "qdc": {},                          # conv mixer, η from the table, candidates scored by the critic
+    "qt": {"mixer": "attention"},       # the same framework with QT's attention mixer
+    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): lr 1e-4 (readme-gym.md line 29;
+    # experiment.py 222's 1e-3 is the default), AdamW wd 1e-4 (experiment.py 223, utils.py 96), a 10k-step
+    # linear warmup, then constant (experiment.py 224, utils.py 101-103), clip 0.25 (training/dc_trainer.py
+    # 23), GPT-2's init in the blocks and Conv1d's in the mixer (models/decision_convformer.py 49-52,
+    # 123-133), the online model at evaluation (training/trainer.py 43-46). Batch 64, 3 layers, width 128,
+    # window 6, dropout 0.1, K 20: DC's defaults (experiment.py 213-234) and this file's.
+    "dc": BC | {"lr": 1e-4, "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000,
+                "grad_clip": 0.25, "init": "dc", "eval_actor": "online"},
+    "bc": BC,                           # QDC's recipe without the critic: the ablation of the Q term
+    "dc-select": {"eta": 0.0},          # bc's actor; the critic trained only to choose among candidates
 }
-# DC's K and width where its repository states them for a dataset: hopper-medium's command in
-# readme-gym.md line 29 (--K 8 --embed_dim 256). Elsewhere DC's defaults above.
-DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}
+DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}   # DC's readme-gym.md line 29
 
-
-# The ways QT's code (ql_trainer.py, ql_DT.py) trains differently from the paper's equations.
-# --qt-code turns them on, one by one or all, so a run can measure what each changes
-# (scripts/experiments.py, grid qt-code). Off, this file follows the paper.
-QT_CODE = {
-    "q-norm": "the Q term from a random head Q_j(s, π), over the other head's E|Q(s, π)| (Eq. 10: E|Q(s, a)|)",
-    "state-loss": "a next-state prediction MSE, from the action tokens, added to the actor's loss",
-    "init": "GPT-2 initialization of the blocks' linear layers: weights N(0, 0.02), biases 0",
-    "adam-l2": "the actor's optimizer Adam with the weight decay as L2 (DC code: AdamW)",
-    "target-policy": "π_θ' keeps its initial weights before ema_start, and its dropout on",
+# QT's per-dataset settings (run.sh): (η, grad clip, K, cosine period T). QT steps CosineAnnealingLR once
+# per 1000 steps and stops near 100k (51k on Maze2D): its LR ends near 0.9x, 0.5x on umaze and medium.
+T_QT = 500_000
+DATASET_SETTINGS = {
+    "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5),
+    "halfcheetah-medium-expert": (0.4, 15, 20, 100_000), "hopper-medium": (1.0, 9, 20),
+    "hopper-medium-expert": (1.0, 9, 20), "hopper-medium-replay": (3.0, 9, 20), "walker2d-medium": (2.0, 5, 20),
+    "walker2d-medium-replay": (2.0, 5, 20), "walker2d-medium-expert": (2.0, 5, 20),
+    "pen-human": (0.1, 9, 20), "pen-cloned": (0.1, 9, 20), "hammer-human": (0.1, 5, 20),
+    "hammer-cloned": (0.01, 9, 20), "door-human": (0.005, 9, 20), "door-cloned": (0.001, 9, 20),
+    "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20), "maze2d-umaze": (5.0, 20, 20, 100_000),
+    "maze2d-umaze-dense": (3.0, 5, 20), "maze2d-medium": (5.0, 9, 20, 100_000),
+    "maze2d-medium-dense": (5.0, 9, 20, 100_000), "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20),
 }
-
-
-def qt_code(cfg: Config) -> set:
-    """The names in --qt-code ('all' = every one)."""
-    names = {n.strip() for n in cfg.qt_code.split(",") if n.strip()}
-    return set(QT_CODE) if "all" in names else names
+ENV_SETTINGS = {   # QT's R̂ scale and inference target returns, by the dataset name's first word
+    "hopper": (1000.0, (3600, 1800)), "halfcheetah": (1000.0, (12000, 9000, 6000)),
+    "walker2d": (1000.0, (5000, 4000, 2500)), "pen": (1000.0, (12000, 6000)),
+    "hammer": (1000.0, (12000, 6000, 3000)), "door": (100.0, (2000, 1000, 500)),
+    "maze2d": (10.0, (300, 200, 150, 100, 50, 20)),
+}
+DEFAULT_SETTINGS = (1.0, 9, 20)  # datasets outside QT's table (e.g. *-expert, files)
 
 
 def method_config(method: str, **options) -> Config:
@@ -162,53 +147,20 @@ def method_config(method: str, **options) -> Config:
     return Config(**(preset | {"method": method} | options))
 
 
-# Per-dataset settings of QT's code (run.sh): (η, grad clip, K, cosine period T in steps).
-# QT steps CosineAnnealingLR(T_max = max_iters) once per iteration of 1000 steps and
-# early-stops near 100k steps (51k on Maze2D), so on most datasets its LR ends near
-# 0.9x the start, 0.5x on maze2d-umaze/-medium, and 0 on halfcheetah-medium-expert.
-T_QT = 500_000
-DATASET_SETTINGS = {
-    "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5),
-    "halfcheetah-medium-expert": (0.4, 15, 20, 100_000),
-    "hopper-medium": (1.0, 9, 20), "hopper-medium-expert": (1.0, 9, 20),
-    "hopper-medium-replay": (3.0, 9, 20),
-    "walker2d-medium": (2.0, 5, 20), "walker2d-medium-replay": (2.0, 5, 20),
-    "walker2d-medium-expert": (2.0, 5, 20),
-    "pen-human": (0.1, 9, 20), "pen-cloned": (0.1, 9, 20),
-    "hammer-human": (0.1, 5, 20), "hammer-cloned": (0.01, 9, 20),
-    "door-human": (0.005, 9, 20), "door-cloned": (0.001, 9, 20),
-    "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20),
-    "maze2d-umaze": (5.0, 20, 20, 100_000), "maze2d-umaze-dense": (3.0, 5, 20),
-    "maze2d-medium": (5.0, 9, 20, 100_000), "maze2d-medium-dense": (5.0, 9, 20, 100_000),
-    "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20),
-}
-# Per-env R̂ scale and inference target returns of QT's code, by name prefix.
-ENV_SETTINGS = {
-    "hopper": (1000.0, (3600, 1800)), "halfcheetah": (1000.0, (12000, 9000, 6000)),
-    "walker2d": (1000.0, (5000, 4000, 2500)), "pen": (1000.0, (12000, 6000)),
-    "hammer": (1000.0, (12000, 6000, 3000)), "door": (100.0, (2000, 1000, 500)),
-    "maze2d": (10.0, (300, 200, 150, 100, 50, 20)),
-}
-DEFAULT_SETTINGS = (1.0, 9, 20)  # datasets outside QT's table (e.g. *-expert, files)
-
-
-def dataset_settings(cfg: Config, name: str, max_return: float) -> dict:
-    """Fill the per-dataset fields left at their 'from the table' value."""
+def resolve(cfg: Config, name: str, max_return: float) -> Config:
+    """cfg with every field left at None filled from the tables for dataset `name`."""
     eta, clip, K, period = (DATASET_SETTINGS.get(name, DEFAULT_SETTINGS) + (T_QT,))[:4]
-    prefix = name.split("-")[0]
-    # A file outside the table: target the best return in the data, scaled to about 1.
-    scale, targets = ENV_SETTINGS.get(prefix, (max(1.0, abs(max_return)), (max_return,)))
-    if cfg.targets:
-        targets = tuple(float(t) for t in cfg.targets.split(","))
-    if not cfg.critic:   # nothing scores candidates: DC conditions on one target, the first (highest)
-        targets = targets[:1]
-    return dict(eta=cfg.eta if cfg.eta >= 0 else eta, grad_clip=cfg.grad_clip if cfg.grad_clip >= 0 else clip,
-                K=cfg.K or K, lr_period=cfg.lr_period or period, rtg_scale=cfg.rtg_scale or scale,
-                targets=tuple(float(t) for t in targets))
+    # a file outside the tables targets the best return in the data, scaled to about 1
+    scale, targets = ENV_SETTINGS.get(name.split("-")[0], (max(1.0, abs(max_return)), (max_return,)))
+    targets = tuple(float(t) for t in (cfg.targets or targets))[:None if cfg.critic else 1]  # no critic: one
+    pick = lambda given, table: table if given is None else given
+    return dataclasses.replace(cfg, eta=pick(cfg.eta, eta), grad_clip=pick(cfg.grad_clip, clip), K=pick(cfg.K, K),
+                               lr_period=pick(cfg.lr_period, period), rtg_scale=pick(cfg.rtg_scale, scale),
+                               targets=targets)
 
 
 # ============================================================================
-# §2.1 Eq. (1), §3.2 Eq. (3): data, returns-to-go, K-step windows
+# §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows
 # ============================================================================
 def returns_to_go(rewards) -> np.ndarray:
     """Eq. (1): R̂_t = Σ_{t'=t}^{T} r_t', undiscounted, for one trajectory.
@@ -222,16 +174,11 @@ def returns_to_go(rewards) -> np.ndarray:
 class Dataset:
     """Trajectories split at terminals | timeouts, stored flat on the device.
 
-    A window is drawn by picking one transition uniformly at random: that picks
-    trajectory j with probability len_j / N and a start uniform in [0, len_j-1],
-    QT's rule (QT's last commit draws hopper-medium* starts from [0, len-K-1] only,
-    so those windows are always full and never reach an episode's last row; not
-    followed here). The window covers start … min(start+K, end)-1 and is left-padded
-    to K steps, so its last real step t is always position K-1. `terminal` says
-    whether s_t is a terminal row (the episode ended there, not by a timeout).
-
-    `holdout` keeps floor(holdout · n_traj) trajectories out of training, the same ones for
-    every seed and method; `heldout_windows` draws a fixed set of windows from them.
+    A window starts at a transition drawn uniformly: trajectory j with probability len_j / N, a start
+    uniform in [0, len_j - 1] (QT's rule; QT's last commit draws hopper-medium* starts in [0, len-K-1]).
+    It covers start … min(start+K, end)-1, left-padded to K steps, so its last real step t is always
+    position K-1. `terminal`: s_t is a terminal row (the episode ended there, not by a timeout).
+    `holdout` keeps floor(holdout · n_traj) trajectories out of training, the same for every seed.
     """
 
     def __init__(self, arrays: dict, device="cpu", holdout: float = 0.0):
@@ -288,15 +235,11 @@ class Dataset:
 # §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away)
 # ============================================================================
 class CausalConvMixer(nn.Module):
-    """Eq. (5) token mixer: a causal depthwise convolution of window L over the
-    interleaved sequence, with a separate filter (and bias) for R̂, s and a tokens.
-
-    Output at position p (token type k = p mod 3) is
+    """Eq. (5) token mixer: a causal depthwise convolution of window L over the interleaved sequence,
+    with a separate filter (and bias) for R̂, s and a tokens. At position p, of token type k = p mod 3,
         y[p, c] = b[k, c] + Σ_{l=0}^{L-1} w[k, c, l] · x[p-L+1+l, c],   x[<0] = 0,
-    so s_t sees a_{t-2}, R̂_{t-1}, s_{t-1}, a_{t-1}, R̂_t, s_t for L = 6.
-    DC code: runs all three filters over every position and keeps one in three;
-    here each position is computed once, as a sum of L shifted copies.
-    """
+    so s_t sees a_{t-2}, R̂_{t-1}, s_{t-1}, a_{t-1}, R̂_t, s_t for L = 6. Each position is computed once,
+    as a sum of L shifted copies (DC's code runs all three filters everywhere and keeps one in three)."""
 
     def __init__(self, d: int, window: int):
         super().__init__()
@@ -305,12 +248,12 @@ class CausalConvMixer(nn.Module):
         self.bias = nn.Parameter(torch.zeros(3, d))
 
     def forward(self, x, token_mask=None):                # x [B, T, d], T = 3k tokens from an R̂ token
-        # Padded tokens are zeroed before mixing, so a window padded on the left gives its
-        # real tokens the outputs they would have with nothing before them. DC code: no mask.
+        # Padded tokens are zeroed first, so a left-padded window gives its real tokens the outputs
+        # they would have with nothing before them. DC's code: no mask (padded actions are -10).
         if token_mask is not None:
             x = x * token_mask
         T, L = x.shape[1], self.window
-        types = torch.arange(T, device=x.device) % 3                       # 0 R̂, 1 s, 2 a
+        types = torch.arange(T, device=x.device) % 3                     # 0 R̂, 1 s, 2 a
         w, xp = self.weight[types], F.pad(x, (0, 0, L - 1, 0))           # [T, d, L]; zeros before the start
         y = self.bias[types] + xp[:, :T] * w[..., 0]
         for l in range(1, L):                                           # L taps, not a loop over samples
@@ -319,10 +262,9 @@ class CausalConvMixer(nn.Module):
 
 
 class CausalSelfAttention(nn.Module):
-    """QT's token mixer (GPT-2): causal multi-head self-attention over the 3K tokens, dropout on
-    the attention weights and the output. Padded keys are hidden, as QT's attention mask does
-    (a padded query sees itself only, so no row is empty). No positional embedding but the
-    timestep embedding, as in QT and DT."""
+    """QT's token mixer (GPT-2's): causal multi-head self-attention over the 3K tokens, dropout on the
+    attention weights and the output. Padded keys are hidden, as QT's mask does (a padded query sees
+    itself only, so no row is empty). No positional embedding but the timestep's."""
 
     def __init__(self, d: int, n_heads: int, dropout: float):
         super().__init__()
@@ -359,11 +301,10 @@ class Block(nn.Module):
 
 
 class ConvFormer(nn.Module):
-    """The actor π_θ: (R̂, s, a) windows → actions at the state tokens. mixer="attention"
-    makes it QT's transformer; everything else is shared."""
+    """The actor π_θ: (R̂, s, a) windows → actions at the state tokens; mixer="attention": QT's transformer."""
 
     def __init__(self, state_dim, act_dim, max_ep_len, d=128, n_layers=3, window=6, dropout=0.1, K=20,
-                 mixer="conv", n_heads=4, state_head=False, init="torch"):
+                 mixer="conv", n_heads=4, init="torch"):
         super().__init__()
         self.state_dim, self.act_dim, self.max_ep_len, self.mixer = state_dim, act_dim, max_ep_len, mixer
         self.embed_rtg, self.embed_state = nn.Linear(1, d), nn.Linear(state_dim, d)
@@ -372,21 +313,15 @@ class ConvFormer(nn.Module):
         self.blocks = nn.ModuleList(Block(d, window, dropout, mixer, n_heads) for _ in range(n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, act_dim)
-        if init in ("gpt2", "dc"):   # GPT-2's init inside the blocks (embeddings and heads keep PyTorch's)
+        if init == "dc":   # DC's: GPT-2's init in the blocks; embeddings and head keep PyTorch's
+            bound = 1 / math.sqrt(window)                  # nn.Conv1d's default U(±1/√fan_in), fan_in = L
             for m in self.blocks.modules():
                 if isinstance(m, nn.Linear):
-                    nn.init.normal_(m.weight, 0.0, 0.02)
-                    nn.init.zeros_(m.bias)
-                elif isinstance(m, CausalConvMixer) and init == "dc":   # DC code: nn.Conv1d's default,
-                    bound = 1 / math.sqrt(window)                      # U(±1/√fan_in), fan_in = L (depthwise)
-                    nn.init.uniform_(m.weight, -bound, bound)
-                    nn.init.uniform_(m.bias, -bound, bound)
-        # QT code predicts s_{i+1} from the a_i token and trains it beside the actions (--qt-code state-loss)
-        self.predict_state = nn.Linear(d, state_dim) if state_head else None
+                    nn.init.normal_(m.weight, 0.0, 0.02), nn.init.zeros_(m.bias)
+                elif isinstance(m, CausalConvMixer):
+                    nn.init.uniform_(m.weight, -bound, bound), nn.init.uniform_(m.bias, -bound, bound)
         self.receptive_field = n_layers * (window - 1) + 1  # tokens the last output can see (conv)
-        # Timesteps of context inference needs: 3k-1 tokens up to s_t must cover the field, and
-        # never more than the K steps training windows hold. Attention sees the whole window.
-        # Feeding only these (â_t, inference) makes a default-size step 1.24x (bench --devices).
+        # Timesteps inference feeds: the 3k-1 tokens up to s_t cover the field, never more than K.
         self.context_needed = min(K, math.ceil((self.receptive_field + 1) / 3)) if mixer == "conv" else K
 
     def embed(self, rtg, states, actions, timesteps):
@@ -397,60 +332,39 @@ class ConvFormer(nn.Module):
                               self.embed_action(actions) + time], dim=2)         # [B, K, 3, d]
         return self.embed_ln(tokens.reshape(B, 3 * K, -1))
 
-    def forward(self, rtg, states, actions, timesteps, mask, last_only=False, next_states=False):
-        """Actions π(τ)_i at every state token: [B, K, act_dim]; last_only: the one at s_t, [B, act_dim].
-        mask [B, K]: 1 = real step. next_states: also the predicted s_{i+1} [B, K, state_dim] (QT code).
-
-        The final a_t token of the 3K sequence cannot reach s_t through the causal
-        mixer, so the paper's 3K-1 tokens and these 3K give the same actions. Only
-        state tokens feed the head, so the last block runs its FFN on them alone
-        (1.17x a default-size step on one thread: scripts/bench.py --devices).
-        """
+    def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
+        """Actions π(τ)_i at every state token [B, K, act] (last_only: at s_t, [B, act]); mask [B, K].
+        The final a_t token cannot reach s_t through the causal mixer, so these 3K tokens give the
+        paper's 3K-1 tokens' actions. Only state tokens feed the head: the last FFN runs on them alone."""
         token_mask = mask.repeat_interleave(3, dim=1)[..., None]                 # [B, 3K, 1]
         x = self.drop(self.embed(rtg, states, actions, timesteps))              # [B, 3K, d]
-        keep = None if next_states else slice(1, None, 3)
         for i, block in enumerate(self.blocks):
-            x = block(x, token_mask, keep=keep if i == len(self.blocks) - 1 else None)
-        if next_states:
-            h = self.ln_f(x)
-            return torch.tanh(self.head(h[:, 1::3])), self.predict_state(h[:, 2::3])
+            x = block(x, token_mask, keep=slice(1, None, 3) if i == len(self.blocks) - 1 else None)
         a = torch.tanh(self.head(self.ln_f(x)))                                 # [B, K, act]
         return a[:, -1] if last_only else a
 
 
 # ============================================================================
-# §3.1 Eq. (2): behaviour-cloning loss L_DC
+# §3.1 Eq. (2): the behaviour-cloning loss L_DC
 # ============================================================================
 def masked_mean(x, mask) -> torch.Tensor:
-    """Mean of x over the entries where mask = 1 (real steps; mask broadcasts over x's leading dims)."""
+    """Mean of x over the entries where mask = 1 (mask broadcasts over x's leading dims)."""
     return (x * mask).sum() / mask.sum().clamp(min=1)
 
 
 def bc_loss(pred, target, mask) -> torch.Tensor:
-    """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions.
-
-    The paper's 1/K becomes 1 / (number of real steps) on padded windows; the mean
-    over action dimensions follows DC and QT, whose η values this file uses.
-    QT code adds a next-state prediction loss (weight 1) to this; Eq. (2) has none
-    (--qt-code state-loss: next_state_loss).
-    """
-    se = ((pred - target) ** 2).mean(-1)                                   # [B, K]
-    return masked_mean(se, mask)
-
-
-def next_state_loss(s_pred, states, mask) -> torch.Tensor:
-    """QT code's auxiliary loss: mean of (s_{i+1} - ŝ_{i+1})² over the real steps i < K-1 and state dims."""
-    return masked_mean(((s_pred[:, :-1] - states[:, 1:]) ** 2).mean(-1), mask[:, :-1])
+    """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions. The paper's 1/K becomes
+    1 / (real steps) on padded windows; the mean over action dimensions follows DC and QT, whose η values
+    this file uses. (QT's code adds a next-state prediction loss; Eq. (2) has none.)"""
+    return masked_mean(((pred - target) ** 2).mean(-1), mask)
 
 
 # ============================================================================
-# §3.3: twin critics, their targets, the target policy
+# §3.3: twin critics and the target networks
 # ============================================================================
 class TwinQ(nn.Module):
-    """Q_φ1, Q_φ2 on (normalized s, a), applied per timestep; QT's MLP, one for each:
-    Linear(s+a, h) → Mish → Linear(h, h) → Mish → Linear(h, h) → Mish → Linear(h, 1).
-    (Batching the two into one bmm per layer was measured: no faster, so it is not done.)
-    """
+    """Q_φ1, Q_φ2 on (normalized s, a), applied per timestep; QT's MLP, one each:
+    Linear(s+a, h) → Mish → Linear(h, h) → Mish → Linear(h, h) → Mish → Linear(h, 1)."""
 
     def __init__(self, state_dim, act_dim, hidden=256):
         super().__init__()
@@ -459,7 +373,7 @@ class TwinQ(nn.Module):
         self.q1, self.q2 = mlp(), mlp()
 
     def forward(self, states, actions, heads: int = 2):
-        """[..., s], [..., a] → [heads, ...]: Q1 and Q2 (heads=1: Q1 alone) for every leading index."""
+        """[..., s], [..., a] → [heads, ...]: Q1 and Q2 (heads=1: Q1 alone) at every leading index."""
         x = torch.cat([states, actions], -1)
         return torch.stack([q(x)[..., 0] for q in (self.q1, self.q2)[:heads]])
 
@@ -472,7 +386,7 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float):
 
 @torch.no_grad()
 def ema_update(target: nn.Module, online: nn.Module, decay: float):
-    """θ' ← decay · θ' + (1 - decay) · θ (the same rule as Polyak, with τ = 1 - decay)."""
+    """θ' ← decay · θ' + (1 - decay) · θ (Polyak with τ = 1 - decay)."""
     polyak_update(target, online, 1.0 - decay)
 
 
@@ -480,16 +394,12 @@ def ema_update(target: nn.Module, online: nn.Module, decay: float):
 # §3.3 Eq. (7)-(8): n-step targets and the critic loss
 # ============================================================================
 def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
-    """Eq. (8) for every position m of a window whose last step is t = K-1:
+    """Eq. (8) at every position m of a window whose last step is t = K-1:
         Q̂_m = Σ_{j=m}^{t-1} γ^{j-m} r_j + γ^{t-m} · V_t,   m = 0 … t   (Q̂_t = V_t)
-    rewards [B, K], v_t [B] → [B, K]. V_t is Eq. (8)'s bootstrap min_i Q'_i(s_t, â_t)
-    while the episode goes on. At a terminal s_t the episode ends after a_t, so
-    Q(s_t, a_t) is exactly r_t: the caller passes V_t = r_t, which makes
-    Q̂_m = Σ_{j=m}^{t} γ^{j-m} r_j, Eq. (8) with its bootstrap replaced by the known
-    value (nothing comes after a terminal). QT code instead multiplies the bootstrap
-    by (1 - done_t) and zeroes r_t, so a terminal step's reward is never learned.
-    One matmul with the upper-triangular matrix G[m, j] = γ^{j-m}, j ≤ t-1.
-    """
+    rewards [B, K], v_t [B] → [B, K]. V_t is the bootstrap min_i Q'_i(s_t, â_t) while the episode goes
+    on; at a terminal s_t nothing follows a_t, so Q(s_t, a_t) = r_t and the caller passes V_t = r_t
+    (QT's code zeroes the bootstrap and r_t there, so it never learns r_t).
+    One matmul with the upper-triangular G[m, j] = γ^{j-m}, j ≤ t-1."""
     K = rewards.shape[1]
     m = torch.arange(K, device=rewards.device, dtype=torch.float32)
     power = m[None, :-1] - m[:, None]                                     # [m, j] = j - m, j < t
@@ -498,9 +408,8 @@ def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
 
 
 def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
-    """Eq. (7): Σ_i mean over real positions m ≤ t-1 of (Q̂_m - Q_φi(s_m, a_m))².
-    q [2, B, K], q_hat [B, K], mask [B, K], terminal [B]. Position t is trained only
-    where s_t is terminal (toward r_t); elsewhere Q̂_t would be its own bootstrap."""
+    """Eq. (7): Σ_i mean over real positions m ≤ t-1 of (Q̂_m - Q_φi(s_m, a_m))². q [2, B, K], q_hat
+    [B, K], mask [B, K], terminal [B]. Position t is trained only where s_t is terminal (toward r_t)."""
     m = torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)
     return masked_mean((q - q_hat[None]) ** 2, m)             # a sum over the two heads of their means
 
@@ -509,46 +418,38 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
 # §3.3 Eq. (9)-(10): the α-normalized combined actor loss
 # ============================================================================
 def q_alpha(eta: float, q, mask=None) -> torch.Tensor:
-    """Eq. (10): α = η / E|Q_φ(s, a)|, with no gradient through α (TD3+BC's normalization).
-    With a mask, the mean runs over the entries where mask = 1."""
+    """Eq. (10): α = η / E|Q_φ(s, a)|, no gradient through α (TD3+BC's normalization); with a mask,
+    the mean runs over the entries where mask = 1."""
     a = q.detach().abs()
-    mean = a.mean() if mask is None else masked_mean(a, mask)
-    return eta / mean.clamp(min=1e-6)
+    return eta / (a.mean() if mask is None else masked_mean(a, mask)).clamp(min=1e-6)
 
 
 def actor_loss(pred, batch, q_pi, alpha):
     """Eq. (9): L(θ) = L_DC(θ) - α · E_{s_i ∈ τ} Q_φ(s_i, π(τ)_i), both over real steps.
-    q_pi [B, K] = Q_φ1(s_i, π(τ)_i). QT code picks Q1 or Q2 at random each step;
-    the paper writes one Q_φ, so this uses Q_φ1."""
-    mask = batch["mask"]
-    l_dc = bc_loss(pred, batch["actions"], mask)
-    l_q = -alpha * masked_mean(q_pi, mask)
+    q_pi [B, K] = Q_φ1(s_i, π(τ)_i): the paper writes one Q_φ (QT's code picks Q1 or Q2 at random)."""
+    l_dc = bc_loss(pred, batch["actions"], batch["mask"])
+    l_q = -alpha * masked_mean(q_pi, batch["mask"])
     return l_dc + l_q, l_dc, l_q
 
 
 class QDC:
-    """The actor, twin critics, their targets and optimizers, and one training step."""
+    """The actor, twin critics, their targets and optimizers, and one training step (cfg resolved)."""
+    NETS = ("actor", "critic", "actor_target", "critic_target")
 
-    def __init__(self, cfg: Config, s: dict, state_dim, act_dim, max_ep_len, device):
-        self.cfg, self.s, self.device = cfg, s, device
-        self.qt = qt_code(cfg)
-        self.actor = ConvFormer(state_dim, act_dim, max_ep_len, cfg.embed_dim, cfg.n_layers, cfg.conv_window,
-                                cfg.dropout, s["K"], cfg.mixer, cfg.n_heads, state_head="state-loss" in self.qt,
-                                init="gpt2" if "init" in self.qt else cfg.init).to(device)
+    def __init__(self, cfg: Config, state_dim, act_dim, max_ep_len, device):
+        self.cfg, self.device = cfg, device
+        self.actor = self.make_actor(state_dim, act_dim, max_ep_len).to(device)
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
-        # DC code: AdamW; QT code: Adam with L2 weight decay. QT's cosine schedule over
-        # T = lr_period steps, which does not depend on --steps (so a resumed run can be
-        # extended without changing the LR it already used); QT steps it every 1000 steps.
-        # foreach: the same arithmetic as the per-parameter loop (bit-identical), 6 % faster a step on one thread
-        adam = torch.optim.Adam if "adam-l2" in self.qt else torch.optim.AdamW
-        self.actor_opt = adam(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay,
+                                           foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, foreach=True)
-        T, W = s.get("lr_period", T_QT), cfg.warmup_steps
+        # QT's cosine over T = lr_period steps whatever --steps is (a run can be extended; QT's code steps
+        # it every 1000 steps), or DC's LambdaLR(min((t+1)/warmup, 1)).
+        T, W = cfg.lr_period, cfg.warmup_steps
         cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
-        warmup = lambda step: min((step + 1) / W, 1.0)           # DC: LambdaLR min((t+1)/warmup, 1)
-        factor = warmup if cfg.lr_schedule == "warmup" else cosine
+        factor = (lambda step: min((step + 1) / W, 1.0)) if cfg.lr_schedule == "warmup" else cosine
         self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
         self.critic_sched = torch.optim.lr_scheduler.LambdaLR(self.critic_opt, factor)
         self.step_count = 0
@@ -557,22 +458,25 @@ class QDC:
         if cfg.compile:
             self.actor_fwd, self.critic_fwd = torch.compile(self.actor), torch.compile(self.critic)
 
+    def make_actor(self, state_dim, act_dim, max_ep_len) -> ConvFormer:
+        c = self.cfg
+        return ConvFormer(state_dim, act_dim, max_ep_len, c.embed_dim, c.n_layers, c.conv_window, c.dropout, c.K,
+                          c.mixer, c.n_heads, c.init)
+
     @torch.no_grad()
     def critic_targets(self, b: dict) -> torch.Tensor:
-        """Eq. (8): Q̂ [B, K] for every window position, in fp32 (also under --bf16)."""
+        """Eq. (8): Q̂ [B, K] at every window position, in fp32 (also under --bf16)."""
         k = -self.actor.context_needed   # â_t at the last state needs only the receptive field
-        self.actor_target.train("target-policy" in self.qt)    # QT code: dropout on in π_θ'
         with self.autocast:
             a_hat = self.actor_target(b["rtg"][:, k:], b["states"][:, k:], b["actions"][:, k:],
                                       b["timesteps"][:, k:], b["mask"][:, k:], last_only=True)
-        self.actor_target.eval()                                # evaluation acts with it
         q_next = self.critic_target(b["states"][:, -1], a_hat.float()).min(0).values             # [B]
         v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)    # terminal: Q(s_t, a_t) = r_t
         return nstep_targets(b["rewards"], v_t, self.cfg.gamma)
 
     @torch.no_grad()
     def td_error(self, b: dict) -> torch.Tensor:
-        """Eq. (7)'s loss on windows without a gradient step: the TD error on held-out data."""
+        """Eq. (7)'s loss without a step: the TD error on held-out windows."""
         with self.autocast:
             q = self.critic_fwd(b["states"], b["actions"]).float()
         return critic_loss(q, self.critic_targets(b), b["mask"], b["terminal"])
@@ -581,8 +485,8 @@ class QDC:
         """One clipped gradient step of `module` on `loss` (gradients into module only)."""
         opt.zero_grad(set_to_none=True)
         loss.backward(inputs=list(module.parameters()))
-        if self.s["grad_clip"] > 0:
-            nn.utils.clip_grad_norm_(module.parameters(), self.s["grad_clip"])
+        if self.cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(module.parameters(), self.cfg.grad_clip)
         opt.step()
 
     def critic_update(self, b: dict):
@@ -595,40 +499,29 @@ class QDC:
         return loss, q.detach()
 
     def actor_update(self, b: dict, q):
-        """Eq. (9)-(10) with the online critic. q [2, B, K]: the critics at the data's actions.
+        """Eq. (9)-(10) with the online critic; q [2, B, K]: the critics at the data's actions.
         Returns (L_DC, L_Q, α, mean Q1(s, π(τ)) over real steps)."""
         with self.autocast:
-            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"],
-                                  next_states="state-loss" in self.qt)
-        pred, s_pred = pred if isinstance(pred, tuple) else (pred, None)
-        if self.s["eta"] > 0 and "q-norm" in self.qt:
-            # QT code: Q_j(s, π) of a random head j, over the other head's E|Q(s, π)|
-            with self.autocast:
-                q_both = self.critic_fwd(b["states"], pred).float()                # [2, B, K]
-            j = int(torch.randint(2, ()))      # the CPU generator: no device sync; saved with the run
-            alpha, q_pi = q_alpha(self.s["eta"], q_both[1 - j], b["mask"]), q_both[j]
-        elif self.s["eta"] > 0:
-            # Eq. (10) averages |Q_φ(s, a)| over the window's (s, a) pairs: the data's actions,
-            # already evaluated in critic_update. QT and TD3+BC code use |Q| at the policy's actions.
-            alpha = q_alpha(self.s["eta"], q[0], b["mask"])      # masked mean: no host sync
+            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+        if self.cfg.eta > 0:
+            # Eq. (10)'s E|Q_φ(s, a)| runs over the window's (s, a) pairs, the data's actions, evaluated in
+            # critic_update already (QT's and TD3+BC's code use |Q| at the policy's actions).
+            alpha = q_alpha(self.cfg.eta, q[0], b["mask"])
             with self.autocast:
                 q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
         else:   # η = 0: α·Q is 0, so the critic's forward and backward here would be wasted
             alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
-        if s_pred is not None:
-            loss = loss + next_state_loss(s_pred.float(), b["states"], b["mask"])
         self.descend(self.actor_opt, loss, self.actor)
         return l_dc, l_q, alpha, masked_mean(q_pi.detach(), b["mask"])
 
     def update_targets(self):
-        """Q_φ' by Polyak every step; π_θ' a copy before ema_start, then an EMA every ema_every steps."""
+        """Q_φ' by Polyak every step; π_θ' a copy before ema_start (QT's code: its initial weights),
+        then an EMA every ema_every steps."""
         if self.cfg.critic:
             polyak_update(self.critic_target, self.critic, self.cfg.tau)
         if self.step_count < self.cfg.ema_start:
-            # QT code never syncs π_θ' before step 1000 (it stays at the initial weights).
-            if "target-policy" not in self.qt:
-                polyak_update(self.actor_target, self.actor, 1.0)
+            polyak_update(self.actor_target, self.actor, 1.0)
         elif self.step_count % self.cfg.ema_every == 0:
             ema_update(self.actor_target, self.actor, self.cfg.ema_decay)
 
@@ -636,7 +529,7 @@ class QDC:
         """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
         Returns detached loss tensors; nothing here waits for the device."""
         zero = torch.zeros((), device=b["mask"].device)
-        l_critic, q = self.critic_update(b) if self.cfg.critic else (zero, None)   # DC: no critic at all
+        l_critic, q = self.critic_update(b) if self.cfg.critic else (zero, None)   # bc, dc: no critic at all
         l_dc, l_q, alpha, q_pi = self.actor_update(b, q)
         self.actor_sched.step()
         if self.cfg.critic:
@@ -644,13 +537,11 @@ class QDC:
         self.step_count += 1
         self.update_targets()
         q_data = zero if q is None else masked_mean(q[0], b["mask"])
-        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha,
-                    q_mean=q_data, q_pi=q_pi)
+        return dict(critic=l_critic.detach(), bc=l_dc.detach(), q=l_q.detach(), alpha=alpha, q_mean=q_data, q_pi=q_pi)
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k).state_dict() for k in
-                ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt",
-                 "actor_sched", "critic_sched")} | {"step_count": self.step_count}
+        keys = self.NETS + ("actor_opt", "critic_opt", "actor_sched", "critic_sched")
+        return {k: getattr(self, k).state_dict() for k in keys} | {"step_count": self.step_count}
 
     def load_state_dict(self, sd: dict):
         for k, v in sd.items():
@@ -665,15 +556,11 @@ class QDC:
 # ============================================================================
 @torch.no_grad()
 def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True):
-    """Score every candidate's action with min(Q1', Q2')(s_t, â) and keep the best.
-
-    ctx holds the shared history of E envs: states [E, k, s], actions [E, k, a],
-    timesteps [E, k], mask [E, k]; cand_rtg [E, C, k] is each candidate's R̂ history.
-    All E·C rows go through the actor in ONE forward pass. With crop, only the last
-    `actor.context_needed` steps are fed: the receptive field N·(L-1)+1 tokens.
-    QT code samples a row from softmax(Q); the paper selects the highest Q.
-    Returns (actions [E, a], chosen candidate index [E], Q of all candidates [E, C]).
-    """
+    """Score every candidate's action with min(Q1', Q2')(s_t, â) and keep the best (QT's code samples a
+    row from softmax(Q); the paper takes the highest). ctx: the shared history of E envs, states [E, k, s],
+    actions [E, k, a], timesteps [E, k], mask [E, k]; cand_rtg [E, C, k]: each candidate's R̂ history.
+    All E·C rows go through the actor in ONE forward pass, with crop only the last context_needed steps.
+    Returns (actions [E, a], chosen candidate [E], Q of all candidates [E, C])."""
     E, C, k = cand_rtg.shape
     if crop:
         k = min(k, actor.context_needed)
@@ -688,55 +575,50 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True)
     return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
 
 
-def candidate_rtgs(base_hist, q_estimate, cfg_noise: float, n_candidates: int, gen) -> torch.Tensor:
-    """Build [E, C, k] candidate R̂ histories from the base targets' histories [E, T, k].
-
-    Rows 0..T-1: the base targets. Then noisy copies cycling through the targets,
-    whose current R̂ gets N(0, noise²). If q_estimate [E] is given, the last row's
-    current R̂ is that critic-derived estimate. QT code also fills rows with
-    N(0, 1) histories; those are left out here.
-    """
+def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, gen) -> torch.Tensor:
+    """[E, C, k] candidate R̂ histories from the base targets' [E, T, k]: rows 0..T-1 the targets, then
+    noisy copies cycling through them, whose current R̂ gets N(0, noise_std²); with q_estimate [E], the
+    last row's current R̂ is that critic-derived estimate. (QT's code also adds N(0, 1) histories.)"""
     E, T, k = base_hist.shape
     C = max(n_candidates, T)
-    rows = torch.arange(C, device=base_hist.device) % T
-    cand = base_hist[:, rows].clone()                                       # [E, C, k]
-    noise = torch.randn(E, C - T, generator=gen, device=gen.device).to(cand.device) * cfg_noise
-    cand[:, T:, -1] += noise
+    cand = base_hist[:, torch.arange(C, device=base_hist.device) % T].clone()           # [E, C, k]
+    cand[:, T:, -1] += torch.randn(E, C - T, generator=gen, device=gen.device).to(cand.device) * noise_std
     if q_estimate is not None and C > T:
         cand[:, -1, -1] = q_estimate
     return cand
 
 
-def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: Config) -> dict:
-    """Run `episodes` episodes in lockstep; all their candidates share one forward pass per env step.
+def eval_seed(seed: int) -> int:
+    """Env seed of episode 0 of every evaluation of a training seed (episode i: + i): the same start
+    states at every step and for every method, none shared between training seeds."""
+    return 10_000 + 1_000 * seed
 
-    Each base target R̂ starts at target / scale and is decremented by r / scale
-    after every step (Eq. 1 run forwards). Returns raw and normalized scores,
-    mean ± standard error over episodes, which base target each chosen candidate came
-    from (fractions; "critic" for the critic's row) and, where the env reports
-    `success` (Maze2D), the fraction of episodes that reach the goal and their mean
-    steps to it. Acts with π_θ' (the EMA actor the critic's targets use); QT code
-    acts with the online actor in eval mode (--eval-actor online).
-    """
+
+@torch.no_grad()
+def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool = False) -> dict:
+    """`episodes` episodes in lockstep, every candidate of every env in one forward pass per step.
+
+    Each base target R̂ starts at target / scale and drops by r / scale after each step (Eq. 1 run
+    forwards). Acts with π_θ' (QT's code: the online actor in eval mode, cfg.eval_actor online).
+    Returns per-episode returns, lengths, the step each first reported success (-1 never; None when the
+    env reports none), the picks per base target and of the critic's row, and with `record` the paths."""
+    cfg, dev, critic_t = agent.cfg, agent.device, agent.critic_target          # Q_φ'
     actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target
-    critic_t, dev, was_training = agent.critic_target, agent.device, actor.training   # Q_φ'
+    was_training = actor.training
     actor.eval()
-    envs = [source.make_env() for _ in range(episodes)]
+    envs = [make_env() for _ in range(episodes)]
     mean, std = (torch.as_tensor(x, device=dev, dtype=torch.float32) for x in stats)
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
     E, k = episodes, actor.context_needed
-    shift = lambda x, new: torch.cat([x[:, 1:], new[:, None]], 1)         # drop oldest step, append newest
-    hist = dict(states=torch.zeros(E, k, actor.state_dim, device=dev),
-                actions=torch.zeros(E, k, actor.act_dim, device=dev),
-                timesteps=torch.zeros(E, k, dtype=torch.long, device=dev), mask=torch.zeros(E, k, device=dev))
-    cur = (torch.tensor(s["targets"], device=dev) / s["rtg_scale"]).expand(E, -1).clone()  # [E, T]
-    base = torch.zeros(E, k, cur.shape[1], device=dev)                                   # R̂ history
-    gen = torch.Generator().manual_seed(seed)
-    returns, lengths, active = np.zeros(E), np.zeros(E, int), np.ones(E, bool)
-    reached, success_seen = np.full(E, -1), False                  # step at which each episode hit the goal
+    shift = lambda x, new: torch.cat([x[:, 1:], new[:, None]], 1)         # drop the oldest step, append
+    hist = dict(states=torch.zeros(E, k, actor.state_dim, device=dev), actions=torch.zeros(E, k, actor.act_dim,
+                device=dev), timesteps=torch.zeros(E, k, dtype=torch.long, device=dev), mask=torch.zeros(E, k, device=dev))
+    cur = (torch.tensor(cfg.targets, device=dev) / cfg.rtg_scale).expand(E, -1).clone()  # [E, T]
     T = cur.shape[1]
-    chosen = np.zeros(T + 1)                                       # picks per base target, then the critic row
-    q_est, t = None, 0
+    base = torch.zeros(E, k, T, device=dev)                                               # R̂ history
+    gen = torch.Generator().manual_seed(seed)
+    returns, lengths, active, reached = np.zeros(E), np.zeros(E, int), np.ones(E, bool), np.full(E, -1)
+    chosen, paths, q_est, t, success_seen = np.zeros(T + 1), [[o.copy()] for o in obs], None, 0, False
     while active.any():
         hist["states"] = shift(hist["states"], (torch.as_tensor(obs, device=dev) - mean) / std)
         hist["actions"] = shift(hist["actions"], torch.zeros(E, actor.act_dim, device=dev))  # a_t slot
@@ -744,8 +626,7 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
         hist["mask"] = shift(hist["mask"], torch.ones(E, device=dev))
         base = shift(base, cur)
         critic_row = q_est is not None and cfg.critic_rtg and t > 0 and cfg.n_candidates > T
-        cand = candidate_rtgs(base.transpose(1, 2), q_est if critic_row else None,
-                              cfg.rtg_noise, cfg.n_candidates, gen)
+        cand = candidate_rtgs(base.transpose(1, 2), q_est if critic_row else None, cfg.rtg_noise, cfg.n_candidates, gen)
         live_np = np.flatnonzero(active)
         live = torch.as_tensor(live_np, device=dev)
         with agent.autocast:
@@ -755,162 +636,430 @@ def evaluate(agent: QDC, source, s: dict, stats, episodes: int, seed: int, cfg: 
         np.add.at(chosen, np.where(critic_row & (best == cand.shape[1] - 1), T, best % T), 1)
         for j, i in enumerate(live_np):
             obs[i], r[i], term, trunc, info = envs[i].step(act_np[j])
-            returns[i] += r[i]
-            lengths[i] += 1
-            active[i] = not (term or trunc)
-            if "success" in info:
-                success_seen = True
-                if info["success"] and reached[i] < 0:
-                    reached[i] = lengths[i]
+            returns[i], lengths[i], active[i] = returns[i] + r[i], lengths[i] + 1, not (term or trunc)
+            success_seen |= "success" in info
+            if info.get("success") and reached[i] < 0:
+                reached[i] = lengths[i]
+            if record:
+                paths[i].append(obs[i].copy())
         r_t = torch.as_tensor(r, device=dev, dtype=torch.float32)
-        cur = cur - r_t[:, None] / s["rtg_scale"]
+        cur = cur - r_t[:, None] / cfg.rtg_scale
         if cfg.critic_rtg:
-            # Q(s_t, a_t) ≈ r_t + γ·V(s_{t+1}), so Q - r_t estimates the return still to come.
-            # Q is discounted and R̂ is not: a rough, critic-derived candidate. QT code: Q - r_t / scale,
-            # raw Q less a scaled reward (and it scores one at t = 0 too, from the zero padding).
+            # Q(s_t, a_t) ≈ r_t + γ·V(s_{t+1}), so Q - r_t estimates the return still to come: rough, as Q is
+            # discounted and R̂ is not. QT's code: Q - r_t / scale, with Q unscaled, also at t = 0.
             q_sa = critic_t(hist["states"][:, -1], hist["actions"][:, -1]).min(0).values
-            q_est = (q_sa - r_t) / s["rtg_scale"]
+            q_est = (q_sa - r_t) / cfg.rtg_scale
         t += 1
     for env in envs:
         env.close()
-    se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0   # standard error of the mean
     actor.train(was_training)                  # the online actor goes back to training, dropout on
-    out = dict(return_mean=float(returns.mean()), return_se=se(returns), length_mean=float(lengths.mean()),
-               episodes=E, chosen={**{f"{g:g}": float(c) for g, c in zip(s["targets"], chosen[:T] / chosen.sum())},
-                                   "critic": float(chosen[T] / chosen.sum())})
-    if success_seen:
-        out.update(success_rate=float((reached >= 0).mean()),
+    return dict(returns=returns, lengths=lengths, reached=reached if success_seen else None, chosen=chosen,
+                paths=[np.stack(p) for p in paths] if record else None)
+
+
+def score(out: dict, source, targets) -> dict:
+    """A rollout's summary: mean ± standard error over episodes of the return and, where the source has
+    reference scores, of the normalized score 100·(R - ref_min)/(ref_max - ref_min); where the env reports
+    success (Maze2D), the share of episodes reaching the goal and their mean steps to it; the shares of
+    the chosen candidates by base target (and the critic's row)."""
+    returns, E, T, reached = out["returns"], len(out["returns"]), len(targets), out["reached"]
+    se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0
+    shares = out["chosen"] / out["chosen"].sum()
+    res = dict(return_mean=float(returns.mean()), return_se=se(returns), length_mean=float(out["lengths"].mean()),
+               episodes=E, chosen={**{f"{g:g}": float(c) for g, c in zip(targets, shares[:T])}, "critic": float(shares[T])})
+    if reached is not None:
+        res.update(success_rate=float((reached >= 0).mean()),
                    steps_to_goal=float(reached[reached >= 0].mean()) if (reached >= 0).any() else None)
     if source.ref_min is not None and source.ref_max is not None:
         norm = 100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)
-        out.update(score=float(norm.mean()), score_se=se(norm))
-    return out
+        res.update(score=float(norm.mean()), score_se=se(norm))
+    return res
+
+
+def evaluate(agent: QDC, source, stats, episodes: int, seed: int) -> dict:
+    return score(rollout(agent, source.make_env, stats, episodes, seed), source, agent.cfg.targets)
 
 
 # ============================================================================
-# §4-5: training and the run (its plumbing — option checks, run folders, checkpoints, logs,
-# --eval-only — is in scripts/run_io.py)
+# §4: the run: option checks, run folder, training loop, checkpoints, --resume, --eval-only
 # ============================================================================
-def plumbing():
-    """scripts/run_io.py, the run plumbing, imported on first use."""
-    if os.path.join(ROOT, "scripts") not in sys.path:
-        sys.path.insert(0, os.path.join(ROOT, "scripts"))
-    import run_io
-    return run_io
+def check_config(cfg: Config):
+    """Every option is checked before anything is built: one line per problem, naming the fix."""
+    bad = [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer" for k in ("steps", "batch_size",
+           "log_every", "embed_dim", "n_layers", "conv_window", "n_candidates", "ema_every", "warmup_steps")
+           if getattr(cfg, k) < 1]
+    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more" for k in ("eval_every", "eval_episodes",
+            "ema_start", "eta", "grad_clip", "weight_decay", "rtg_noise") if (getattr(cfg, k) or 0) < 0]
+    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be > 0" for k in ("lr", "critic_lr", "rtg_scale",
+            "lr_period") if getattr(cfg, k) is not None and getattr(cfg, k) <= 0]
+    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)!r}: use {' or '.join(ok)}" for k, ok in (("method", METHODS),
+            ("mixer", ("conv", "attention")), ("lr_schedule", ("cosine", "warmup")), ("init", ("torch", "dc")),
+            ("eval_actor", ("target", "online"))) if getattr(cfg, k) not in ok]
+    bad += [f"--{k} {v}: must lie in {span}" for k, v, span, ok in (
+        ("gamma", cfg.gamma, "(0, 1]", 0 < cfg.gamma <= 1), ("tau", cfg.tau, "(0, 1]", 0 < cfg.tau <= 1),
+        ("ema-decay", cfg.ema_decay, "[0, 1)", 0 <= cfg.ema_decay < 1), ("dropout", cfg.dropout, "[0, 1)", 0 <= cfg.dropout < 1),
+        ("holdout", cfg.holdout, "[0, 0.5] (a fraction of the trajectories)", 0 <= cfg.holdout <= 0.5)) if not ok]
+    if cfg.K is not None and cfg.K < 2:
+        bad.append(f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2")
+    if cfg.eval_episodes > 1000:
+        bad.append(f"--eval-episodes {cfg.eval_episodes}: at most 1000 (seed s's episodes would reach seed s + 1's)")
+    if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
+        bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
+    if not cfg.critic and ((cfg.eta or 0) != 0 or cfg.n_candidates != 1 or cfg.critic_rtg):
+        bad.append("--no-critic leaves nothing to compute the Q term or score candidates: it needs --eta 0, "
+                   "--n-candidates 1 and --no-critic-rtg (or --method dc or bc)")
+    if cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
+        bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
+    if bad:
+        raise ValueError("invalid options:\n  " + "\n  ".join(bad))
 
 
-def build(cfg: Config, source, device):
-    """Dataset, per-dataset settings and agent for a config."""
-    import data
+def pick_device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name} was asked for but torch sees no CUDA device; use --device cpu")
+    return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
+
+
+def write_atomic(path: str, write):
+    """write(tmp) writes beside `path`, then the file replaces it: no reader sees half a file."""
+    data.remove_stale_tmp(path)                 # what a killed writer left
+    tmp = f"{path}.tmp-{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_json(path: str, obj):
+    write_atomic(path, lambda tmp: json.dump(obj, open(tmp, "w"), indent=2))
+
+
+def config_from(d: dict, cls=None) -> Config:
+    """A Config from a saved dict (a checkpoint's or config.json's)."""
+    c = (cls or Config)(**{k: v for k, v in d.items() if k in (cls or Config).__dataclass_fields__})
+    return c if c.targets is None else dataclasses.replace(c, targets=tuple(c.targets))
+
+
+def ckpt_path_of(path: str) -> str:
+    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+
+
+def load_checkpoint(path: str) -> dict:
+    if not os.path.isfile(path := ckpt_path_of(path)):
+        raise FileNotFoundError(f"no checkpoint at {path}; pass a run folder holding checkpoint.pt, or the file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path} is not a readable qdc checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint (written by another program or version)")
+    return ckpt
+
+
+def saved_config(run_dir: str) -> dict:
+    """A run folder's config: its checkpoint's, else its config.json (killed before its first checkpoint)."""
+    if os.path.isfile(ckpt_path_of(run_dir)):
+        return load_checkpoint(run_dir)["config"]
+    if not os.path.isfile(path := os.path.join(run_dir, "config.json")):
+        raise FileNotFoundError(f"nothing to resume in {run_dir}: no checkpoint.pt, no config.json")
+    return json.load(open(path))
+
+
+def build(cfg: Config, source, device, agent_cls=None):
+    """Dataset, resolved config and agent; the training R̂ divided by the scale."""
     arrays = data.load_d4rl(source.path)
-    reach = float(np.abs(arrays["actions"]).max())
-    if reach > 1 + 1e-4:
+    if (reach := float(np.abs(arrays["actions"]).max())) > 1 + 1e-4:
         raise ValueError(f"{source.path}: actions reach {reach:.4g} but the actor's tanh head outputs [-1, 1]; "
                          "rescale the file's actions (and the env's) into [-1, 1]")
     ds = Dataset(arrays, device=device, holdout=cfg.holdout)
-    s = dataset_settings(cfg, source.name, float(ds.traj_returns.max()))
-    ds.rtg = ds.rtg / s["rtg_scale"]
-    agent = QDC(cfg, s, ds.state_dim, ds.act_dim, max(ds.max_len, 1000), device)
-    return ds, s, agent
+    cfg = resolve(cfg, source.name, float(ds.traj_returns.max()))
+    ds.rtg = ds.rtg / cfg.rtg_scale
+    return ds, cfg, (agent_cls or QDC)(cfg, ds.state_dim, ds.act_dim, max(ds.max_len, 1000), device)
 
 
-def train(run) -> int | None:
-    """The training loop. A checkpoint is saved before every evaluation and after it, and every
-    cfg.checkpoint_minutes at a logged step (a kill -9 loses at most that); Ctrl-C / SIGTERM finish
-    the step, save and return its number. The checkpoint before an evaluation holds its row's loss
-    sums (`pending`): a run that dies in that evaluation resumes by making it and writing the row."""
-    cfg, stop = run.cfg, plumbing().StopRequests()   # Ctrl-C / SIGTERM: stop after this step
-    sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
-    t_ckpt = t_log
-    held = run.ds.heldout_windows(512, run.s["K"]) if cfg.critic else None   # the same windows all run
-    busy = lambda: time.time() - t_log - (run.eval_seconds - ev_s)   # training seconds since the last row
+def new_run_dir(cfg: Config) -> str:
+    """A fresh run folder: a --run-name that holds a run is refused; default names never collide."""
+    if cfg.run_name:
+        if os.path.isdir(path := os.path.join(cfg.out_dir, cfg.run_name)) and os.listdir(path):
+            raise ValueError(f"{path} already holds a run; choose another --run-name, or continue it with "
+                             f"--resume {path}")
+        return os.makedirs(path, exist_ok=True) or path
+    stem = os.path.join(cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}-"
+                                     f"{time.strftime('%Y%m%d-%H%M%S')}")
+    for path in [stem] + [f"{stem}-{i}" for i in range(2, 1000)]:
+        try:
+            return os.makedirs(path) or path          # fails if it exists: two runs in one second differ
+        except FileExistsError:
+            continue
+    raise ValueError(f"no free run folder named {stem}-N; pass --run-name")
 
-    def write_row(step, ev, sums, n_sum, seconds):
-        losses = {k: float(v) / n_sum for k, v in sums.items()}    # the only device sync
+
+class StopRequests(list):
+    """`with StopRequests() as stop:` Ctrl-C and SIGTERM append their time (training stops after its step);
+    a second signal over 2 s later raises KeyboardInterrupt (one within 2 s is a driver passing it on)."""
+
+    def request(self, signum, frame):
+        if self and time.time() - self[0] > 2:
+            raise KeyboardInterrupt
+        if not self:
+            self.append(time.time())
+            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
+
+    def __enter__(self):
+        try:
+            self.handlers = {sig: signal.signal(sig, self.request) for sig in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:   # not the main thread: no signal handling
+            self.handlers = {}
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.handlers.items():
+            signal.signal(sig, h)
+
+
+EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate", eval_length=
+                    "length_mean", eval_steps_to_goal="steps_to_goal", eval_chosen="chosen", eval_score_se="score_se",
+                    eval_seconds="seconds")   # log.csv column <- key of the evaluation's result
+LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", *EVAL_COLUMNS]
+
+
+def write_log(path: str, rows: list):
+    def write(tmp):
+        with open(tmp, "w", newline="") as f:
+            csv.DictWriter(f, LOG_FIELDS).writeheader(), csv.DictWriter(f, LOG_FIELDS).writerows(rows)
+    write_atomic(path, write)
+
+
+@dataclass
+class Run:
+    """One training run: data, agent, folder, the losses summed since the last row, the evaluations."""
+    cfg: Config
+    source: object
+    ds: Dataset
+    agent: QDC
+    gen: torch.Generator
+    run_dir: str
+    start: int = 0
+    best: dict | None = None
+    last_eval: dict | None = None
+    eval_seconds: float = 0.0
+    sums: dict = field(default_factory=dict)
+    n_sum: int = 0
+    t_row: float = 0.0         # when the last row was written, and eval_seconds then
+    eval_at_row: float = 0.0
+
+    def can_eval(self) -> bool:
+        return self.source.env_id is not None and self.cfg.eval_episodes > 0
+
+    def checkpoint(self, step: int, **extra):
+        payload = dict(format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step,
+                       agent=self.agent.state_dict(), state_mean=torch.as_tensor(self.ds.state_mean),
+                       state_std=torch.as_tensor(self.ds.state_std), max_ep_len=self.agent.actor.max_ep_len,
+                       source=dataclasses.asdict(self.source), best=self.best or {}, last_eval=self.last_eval or {},
+                       rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())) | extra
+        write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), lambda tmp: torch.save(payload, tmp))
+
+    def evaluate(self, step: int) -> dict:
+        t0 = time.time()
+        ev = evaluate(self.agent, self.source, (self.ds.state_mean, self.ds.state_std), self.cfg.eval_episodes,
+                      eval_seed(self.cfg.seed))
+        self.eval_seconds += time.time() - t0
+        self.last_eval = dict(ev, step=step, seconds=round(time.time() - t0, 1))
+        key = "score" if "score" in ev else "return_mean"
+        if self.best is None or ev[key] > self.best[key]:
+            self.best = dict(self.last_eval)
+        return self.last_eval
+
+    def write_row(self, step: int, ev: dict | None, held=None, sums=None, n_sum=None, seconds=None):
+        """A progress line and a log.csv row: the mean losses since the last row (or of the sums given),
+        and this step's evaluation, if any. The sums start again."""
+        sums, n_sum = (self.sums, self.n_sum) if sums is None else (sums, n_sum)
+        losses = {k: float(v) / n_sum for k, v in sums.items()}          # the only device sync
         if held is not None:
-            losses["td_heldout"] = float(run.agent.td_error(held))
-        run.log(step, losses, n_sum / max(seconds, 1e-9), ev)
+            losses["td_heldout"] = float(self.agent.td_error(held))
+        busy = time.time() - self.t_row - (self.eval_seconds - self.eval_at_row) if seconds is None else seconds
+        sps, e = n_sum / max(busy, 1e-9), self.last_eval
+        print(f"step {step:>7}/{self.cfg.steps} | " + " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic",
+              "td_heldout") if k in losses) + f" | {sps:6.1f} steps/s" + ("" if e is None else f" | eval@{e['step']} "
+              + (f"{e['score']:.1f}±{e['score_se']:.1f}" if "score" in e else f"R {e['return_mean']:.1f}")), flush=True)
+        ev = {c: "" if (ev or {}).get(k) is None else ev[k] for c, k in EVAL_COLUMNS.items()}
+        ev["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in (ev["eval_chosen"] or {}).items())
+        with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
+            csv.DictWriter(f, LOG_FIELDS).writerow(dict(losses, step=step, steps_per_s=round(sps, 2), **ev))
+        self.sums, self.n_sum, self.t_row, self.eval_at_row = {}, 0, time.time(), self.eval_seconds
 
-    with stop:
-        if run.pending:   # the run stopped between this step's checkpoint and its row: write the row
-            p = run.pending
-            write_row(run.start, run.evaluate(run.start) if p["evaluate"] else None, p["sums"], p["n_sum"],
-                      p["seconds"])
+
+RESUMABLE = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name", "download"}
+
+
+def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> Run:
+    """Check everything, load the data, build the agent and open the run folder, or continue the run in
+    `resume` from its checkpoint (from step 0 if it was killed before its first)."""
+    check_config(cfg)
+    device = pick_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    if resume:
+        ckpt = ckpt or (load_checkpoint(resume) if os.path.isfile(ckpt_path_of(resume)) else None)
+        saved = ckpt["config"] if ckpt else saved_config(resume)
+        diff = sorted(k for k, v in saved.items() if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v)
+                      and not (k == "targets" and tuple(v) == tuple(cfg.targets)))
+        if diff:
+            raise ValueError(f"the run in {resume} was trained with another config: " + ", ".join(
+                f"{k}={saved[k]!r} (given {getattr(cfg, k)!r})" for k in diff) + "; resume it as it was or start anew")
+        if ckpt and cfg.steps < ckpt["step"]:
+            raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten it")
+        cfg = config_from(saved | {k: getattr(cfg, k) for k in RESUMABLE}, type(cfg))
+    source = data.open_source(cfg.env, cfg.dataset, cfg.eval_env, cfg.download)
+    if ckpt and (ckpt["source"]["name"], ckpt["source"]["origin"]) != (source.name, source.origin):
+        raise ValueError(f"the run in {resume} was trained on {ckpt['source']['name']} ({ckpt['source']['origin']} "
+                         f"data) but {source.name} now resolves to {source.origin} data; restore that data")
+    ds, cfg, agent = build(cfg, source, device, agent_cls)
+    if cfg.eval_episodes > 0:
+        data.check_env(source, ds.state_dim, ds.act_dim)
+    print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories\nsettings: method {cfg.method} "
+          f"(mixer {cfg.mixer}, critic {'on' if cfg.critic else 'off'}) | eta={cfg.eta} clip={cfg.grad_clip} "
+          f"K={cfg.K} lr={cfg.lr} {cfg.lr_schedule} rtg_scale={cfg.rtg_scale} targets={cfg.targets} | device {device}")
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
+    if not ckpt:      # a new run, or one killed before its first checkpoint: from step 0
+        run = Run(cfg, source, ds, agent, gen, resume or new_run_dir(cfg))
+        write_json(os.path.join(run.run_dir, "config.json"), dataclasses.asdict(cfg))
+        write_log(os.path.join(run.run_dir, "log.csv"), [])
+        return run
+    agent.load_state_dict(ckpt["agent"])
+    gen.set_state(ckpt["rng"]["sample"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    run = Run(cfg, source, ds, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))), ckpt["step"],
+              ckpt["best"] or None, ckpt["last_eval"] or None)
+    log = os.path.join(run.run_dir, "log.csv")
+    rows = list(csv.DictReader(open(log))) if os.path.exists(log) else []
+    write_log(log, [r for r in rows if int(r["step"]) <= run.start])      # rows after the checkpoint go
+    return run
+
+
+def train(run: Run, before_eval=None, after_row=None) -> int | None:
+    """The training loop: a row every log_every steps; an evaluation every eval_every and at the end, each
+    followed by a checkpoint; Ctrl-C / SIGTERM finish the step, log, save and return its number.
+    scripts/durable.py adds before_eval(run, step, evaluate) and after_row(run, step) (not checkpointed)."""
+    cfg = run.cfg
+    held = run.ds.heldout_windows(512, cfg.K) if cfg.critic else None   # the same windows all run
+    run.t_row, run.eval_at_row = time.time(), run.eval_seconds
+    with StopRequests() as stop:
         for step in range(run.start + 1, cfg.steps + 1):
-            out = run.agent.train_step(run.ds.sample(cfg.batch_size, run.s["K"], run.gen))
-            for k, v in out.items():
-                sums[k] = sums.get(k, 0.0) + v
-            n_sum += 1
+            for k, v in run.agent.train_step(run.ds.sample(cfg.batch_size, cfg.K, run.gen)).items():
+                run.sums[k] = run.sums.get(k, 0.0) + v
+            run.n_sum += 1
             last = step == cfg.steps
-            ev = None
-            evaluate = run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
-            if evaluate or last:
-                run.checkpoint(step, pending=dict(sums={k: float(v) for k, v in sums.items()}, n_sum=n_sum,
-                                                  seconds=busy(), evaluate=evaluate))
-                ev = run.evaluate(step) if evaluate else None
-            if step % cfg.log_every == 0 or last or ev or stop:
-                write_row(step, ev, sums, n_sum, busy())
-                sums, n_sum, t_log, ev_s = {}, 0, time.time(), run.eval_seconds
-                # at a logged step, so a resumed run's log rows average the same steps
-                due = cfg.checkpoint_minutes > 0 and t_log - t_ckpt >= 60 * cfg.checkpoint_minutes
-                if ev or stop or due:
+            evaluate = run.can_eval() and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
+            if (evaluate or last) and before_eval:
+                before_eval(run, step, evaluate)
+            if evaluate or last or stop or step % cfg.log_every == 0:
+                run.write_row(step, run.evaluate(step) if evaluate else None, held)
+                if evaluate or last or stop:
                     run.checkpoint(step)
-                    t_ckpt = t_log
+                elif after_row:
+                    after_row(run, step)
             if stop:
                 return step
     return None
 
 
-def main(cfg: Config, resume: str = "") -> dict:
-    """Train QDC on cfg.env (or cfg.dataset), evaluating as it goes; returns the summary.
+def finish(run: Run, train_seconds: float) -> dict:
+    """summary.json and the closing line."""
+    cfg, final, src = run.cfg, run.last_eval if run.can_eval() else {}, run.source
+    summary = dict(method=cfg.method, env=src.name, source=src.describe(), origin=src.origin, seed=cfg.seed,
+                   steps=cfg.steps, train_seconds=round(train_seconds, 1), steps_per_s=round((cfg.steps - run.start)
+                   / max(train_seconds, 1e-9), 2), final=final, best=run.best, config=dataclasses.asdict(cfg),
+                   run_dir=run.run_dir)
+    write_json(os.path.join(run.run_dir, "summary.json"), summary)
+    what = "without evaluation" if not final else f"({final['episodes']} episodes, mean ± s.e.): " + (
+        f"normalized score {final['score']:.1f} ± {final['score_se']:.1f} | return {final['return_mean']:.1f}"
+        if "score" in final else f"return {final['return_mean']:.1f}")
+    print(f"finished {cfg.steps} steps {what} | data: {src.origin} | run: {run.run_dir}")
+    return summary
 
-    Writes RUN_DIR/log.csv, summary.json and checkpoint.pt. resume=RUN_DIR continues a
-    run from its checkpoint (same config but for run_io.RESUMABLE_FIELDS) with identical losses.
-    """
-    io = plumbing()
-    run = io.setup_run(cfg, resume)
-    t0 = time.time()
-    stopped = train(run)
-    if stopped is not None:
+
+def main(cfg: Config, resume: str = "", agent_cls=None) -> dict:
+    """Train on cfg.env (or cfg.dataset), evaluating as it goes; returns the summary. Writes RUN_DIR/
+    config.json, log.csv, checkpoint.pt, summary.json; resume=RUN_DIR continues a run with identical losses."""
+    run = setup_run(cfg, resume, agent_cls)
+    t0, ev0 = time.time(), run.eval_seconds
+    if (stopped := train(run)) is not None:
         print(f"stopped at step {stopped}; continue with:  python qdc.py --resume {run.run_dir}")
         return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
-    return io.finish(run, time.time() - t0 - run.eval_seconds)
+    return finish(run, time.time() - t0 - (run.eval_seconds - ev0))
 
 
-# ============================================================================
-# Command line
-# ============================================================================
-def parse_args(argv=None):
-    """The CLI is generated from Config: one flag per field (scripts/run_io.py)."""
-    return plumbing().parse_args(argv)
+INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets", "eval_actor")   # --eval-only may change
 
 
-def cli(argv=None):
-    given, extra = parse_args(argv)
-    io = plumbing()
+def load_agent(path: str, device="auto", inference: dict | None = None, agent_cls=None, ckpt=None):
+    """A checkpoint's agent, ready to act, with `inference` (INFERENCE_FIELDS) overriding its options:
+    (checkpoint, agent, source, state stats)."""
+    ckpt = ckpt or load_checkpoint(path)
+    if bad := sorted(set(inference or {}) - set(INFERENCE_FIELDS)):
+        raise ValueError(f"--eval-only can change only {', '.join(INFERENCE_FIELDS)}, not {', '.join(bad)}")
+    cfg, sd = dataclasses.replace(config_from(ckpt["config"]), **(inference or {})), ckpt["agent"]["actor"]
+    agent = (agent_cls or QDC)(cfg, sd["embed_state.weight"].shape[1], sd["embed_action.weight"].shape[1],
+                               ckpt["max_ep_len"], pick_device(device))
+    try:
+        agent.load_state_dict({k: ckpt["agent"][k] for k in QDC.NETS})
+    except RuntimeError as e:
+        raise ValueError(f"{path}: weights do not fit the config stored with them ({e})") from None
+    if (source := data.Source(**ckpt["source"])).env_id is None:
+        raise ValueError(f"{path}: its dataset {source.name} has no evaluation env")
+    return ckpt, agent, source, (ckpt["state_mean"].numpy(), ckpt["state_std"].numpy())
+
+
+def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto", inference=None,
+                        **load) -> dict:
+    """--eval-only: one JSON line; by default from the run's own start states, replaying its evaluation."""
+    ckpt, agent, source, stats = load_agent(path, device, inference, **load)
+    seed = eval_seed(agent.cfg.seed) if seed is None else seed
+    out = evaluate(agent, source, stats, episodes, seed)
+    print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed,
+                          inference={k: getattr(agent.cfg, k) for k in INFERENCE_FIELDS}, **out)))
+    return out
+
+
+def parse_args(argv=None, cls=Config):
+    """The CLI: one flag per Config field, its help the field's. Returns (options given, run actions)."""
+    p = argparse.ArgumentParser(description="Train and evaluate QDC (Q-value Regularized Decision ConvFormer).")
+    for f in dataclasses.fields(cls):
+        flag, d = "--" + f.name.replace("_", "-"), f.default
+        p.add_argument(flag, default=argparse.SUPPRESS, help=f.metadata["help"] + ("" if d is None else f" ({d!r})"),
+                       **(dict(action=argparse.BooleanOptionalAction) if isinstance(d, bool) else
+                          dict(type=f.metadata["type"] or type(d))))
+    p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue the run in this folder")
+    p.add_argument("--eval-only", default="", metavar="CKPT", help="evaluate a checkpoint and exit (it may change "
+                   + ", ".join("--" + k.replace("_", "-") for k in INFERENCE_FIELDS) + "; --seed other start states)")
+    args = vars(p.parse_args(argv))
+    return args, {k: args.pop(k) for k in ("resume", "eval_only")}
+
+
+def cli(argv=None, cls=Config, agent_cls=None):
+    given, extra = parse_args(argv, cls)
     if extra["eval_only"]:
         rest = {k: v for k, v in given.items() if k not in ("eval_episodes", "device", "seed")}
-        return io.evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10), given.get("seed"),
-                                      given.get("device", "auto"), inference=rest)
-    if extra["bench"]:   # the benchmark lives beside the algorithm, in scripts/bench.py
-        from bench import bench
-        return bench(Config(**given))
-    if extra["resume"]:  # start from the checkpoint's config; flags given on the command line override it
-        saved = io.load_checkpoint(io.ckpt_path_of(extra["resume"]))["config"]
-        cfg = Config(**({k: v for k, v in saved.items() if k in Config.__dataclass_fields__} | given))
+        return evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10), given.get("seed"),
+                                   given.get("device", "auto"), inference=rest, agent_cls=agent_cls)
+    if extra["resume"]:  # the run's config; flags given on the command line override it
+        cfg = config_from(saved_config(extra["resume"]) | given, cls)
     else:                # the method's preset, then the flags given
-        cfg = method_config(given.pop("method", "qdc"), **given)
-    import data
+        method = given.pop("method", "qdc")
+        cfg = cls(**(dataclasses.asdict(method_config(method, **{k: v for k, v in given.items()
+                                                                 if k in Config.__dataclass_fields__})) | given))
     if not cfg.dataset:
         cfg.env = data.canonical(cfg.env)       # unknown names fail here, with the closest matches
-    return main(cfg, resume=extra["resume"])
+    return main(cfg, resume=extra["resume"], agent_cls=agent_cls)
 
 
-if __name__ == "__main__":
-    sys.modules.setdefault("qdc", sys.modules[__name__])   # run_io's `import qdc` is this module
+def run_cli(**kw):
+    """`python qdc.py ...`: an error is one line; a stopped run exits 130 and resumes with --resume."""
     try:
-        result = cli()
+        result = cli(**kw)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         sys.exit(f"error: {e}")
     if isinstance(result, dict) and result.get("interrupted"):
-        sys.exit(130)   # the shell's code for a run stopped by a signal; it resumes with --resume
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    run_cli()

@@ -1,8 +1,9 @@
-"""QDC's executable specification: each equation of the paper on a case small
-enough to work out by hand, in the paper's order, then the properties the
-algorithm must have, the data checks, and a smoke run.
+"""QDC's executable specification: each equation of the paper on a case small enough to work out
+by hand, in the paper's order; the wiring of a training step; what evaluation feeds the actor; the
+properties the algorithm must have; and one smoke run per mixer. The run's plumbing (CLI, run
+folders, checkpoints, resume) is checked in test_run.py.
 
-Run: pytest -q
+Run: pytest -q test_qdc.py
 """
 import dataclasses
 import math
@@ -17,8 +18,6 @@ import torch.nn as nn
 
 import data
 import qdc
-
-run_io = qdc.plumbing()   # scripts/run_io.py: option checks, run folders, checkpoints
 
 if "OMP_NUM_THREADS" not in os.environ:   # OMP_NUM_THREADS=1 when other work shares the cores
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
@@ -439,8 +438,8 @@ def test_critic_learns_that_a_terminal_ends_the_episode():
                           timeouts=np.zeros(n, bool)))
     torch.manual_seed(0)
     cfg = qdc.Config(dropout=0.0, embed_dim=16, n_layers=1, conv_window=2, critic_lr=1e-3)
-    agent = qdc.QDC(cfg, dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,)), n, 1, 50,
-                    torch.device("cpu"))
+    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT)
+    agent = qdc.QDC(cfg, n, 1, 50, torch.device("cpu"))
     g = torch.Generator().manual_seed(0)
     for _ in range(400):
         agent.critic_update(ds.sample(32, 4, g))
@@ -507,10 +506,10 @@ def test_twin_critics_are_two_independent_mlps():
 # Training properties
 # --------------------------------------------------------------------------
 def make_agent(eta, seed=0, critic_seed=None, **kw):
-    cfg = qdc.Config(**(dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3) | kw))
-    s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=cfg.lr_period or qdc.T_QT)
+    cfg = qdc.Config(**(dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, eta=eta, grad_clip=9.0,
+                             K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT) | kw))
     torch.manual_seed(seed)
-    agent = qdc.QDC(cfg, s, 2, 1, 50, torch.device("cpu"))
+    agent = qdc.QDC(cfg, 2, 1, 50, torch.device("cpu"))
     if critic_seed is not None:
         torch.manual_seed(critic_seed)
         agent.critic.load_state_dict(qdc.TwinQ(2, 1).state_dict())
@@ -534,9 +533,9 @@ def test_eta_zero_is_pure_behaviour_cloning():
     for _ in range(29):
         last = agent.train_step(b)["bc"].item()
     assert last < first / 2, (first, last)
-    # --eta 0 is kept as 0, not replaced by the table's η (5 for maze2d-umaze); -1 means the table
-    assert qdc.dataset_settings(qdc.Config(eta=0.0), "maze2d-umaze", 0.0)["eta"] == 0.0
-    assert qdc.dataset_settings(qdc.Config(eta=-1.0), "maze2d-umaze", 0.0)["eta"] == 5.0
+    # --eta 0 is kept as 0, not replaced by the table's η (5 for maze2d-umaze); None means the table
+    assert qdc.resolve(qdc.Config(eta=0.0), "maze2d-umaze", 0.0).eta == 0.0
+    assert qdc.resolve(qdc.Config(), "maze2d-umaze", 0.0).eta == 5.0
 
 
 def test_gradient_norm_clipping_applies_to_actor_and_critic():
@@ -546,7 +545,7 @@ def test_gradient_norm_clipping_applies_to_actor_and_critic():
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     for clip, small in ((1e-12, True), (0.0, False)):
         agent = make_agent(1.0, lr=1e-3, critic_lr=1e-3)
-        agent.s["grad_clip"] = clip
+        agent.cfg = dataclasses.replace(agent.cfg, grad_clip=clip)
         before = {k: params(getattr(agent, k)) for k in ("actor", "critic")}
         agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
         for k in ("actor", "critic"):
@@ -561,16 +560,16 @@ def test_methods_are_presets_that_explicit_options_override():
     assert qdc.method_config("qt").mixer == "attention" and qdc.method_config("qdc").mixer == "conv"
     bc = qdc.method_config("bc")
     assert (bc.eta, bc.critic, bc.n_candidates, bc.critic_rtg) == (0.0, False, 1, False)
-    assert (bc.lr, bc.lr_schedule, bc.grad_clip, bc.init, bc.eval_actor) == (3e-4, "cosine", -1.0, "torch", "target")
+    assert (bc.lr, bc.lr_schedule, bc.grad_clip, bc.init, bc.eval_actor) == (3e-4, "cosine", None, "torch", "target")
     assert qdc.method_config("dc-select").eta == 0.0 and qdc.method_config("dc-select").critic
     assert qdc.method_config("qt", n_heads=2).n_heads == 2
     with pytest.raises(ValueError, match="--no-critic leaves nothing"):
-        run_io.check_config(qdc.method_config("dc", eta=1.0))
+        qdc.check_config(qdc.method_config("dc", eta=1.0))
     with pytest.raises(ValueError, match="--method 'td3'"):
         qdc.method_config("td3")
     # bc and dc condition on one target return: the first (highest) of the table
-    assert qdc.dataset_settings(bc, "maze2d-umaze", 0.0)["targets"] == (300.0,)
-    assert qdc.dataset_settings(qdc.method_config("dc"), "maze2d-umaze", 0.0)["targets"] == (300.0,)
+    assert qdc.resolve(bc, "maze2d-umaze", 0.0).targets == (300.0,)
+    assert qdc.resolve(qdc.method_config("dc"), "maze2d-umaze", 0.0).targets == (300.0,)
 
 
 def test_dc_is_trained_with_dc_repositorys_recipe():
@@ -582,13 +581,14 @@ def test_dc_is_trained_with_dc_repositorys_recipe():
     assert (dc.lr, dc.weight_decay, dc.lr_schedule, dc.warmup_steps, dc.grad_clip) == (1e-4, 1e-4, "warmup", 10_000, 0.25)
     assert (dc.init, dc.eval_actor, dc.batch_size, dc.n_layers, dc.embed_dim) == ("dc", "online", 64, 3, 128)
     assert (dc.conv_window, dc.dropout, dc.mixer) == (6, 0.1, "conv")
-    s = qdc.dataset_settings(dc, "maze2d-medium", 0.0)
-    assert (s["K"], s["grad_clip"], s["eta"]) == (20, 0.25, 0.0)
+    s = qdc.resolve(dc, "maze2d-medium", 0.0)
+    assert (s.K, s.grad_clip, s.eta) == (20, 0.25, 0.0)
     hop = qdc.method_config("dc", env="hopper-medium")
-    assert (hop.K, hop.embed_dim) == (8, 256) and qdc.dataset_settings(hop, "hopper-medium", 0.0)["K"] == 8
+    assert (hop.K, hop.embed_dim) == (8, 256) and qdc.resolve(hop, "hopper-medium", 0.0).K == 8
     assert qdc.method_config("dc", env="hopper-medium", K=20).K == 20
-    assert qdc.method_config("bc", env="hopper-medium").K == 0          # bc keeps the K table (20)
-    run_io.check_config(dc)
+    assert qdc.method_config("bc", env="hopper-medium").K is None and \
+        qdc.resolve(qdc.method_config("bc", env="hopper-medium"), "hopper-medium", 0.0).K == 20   # bc keeps the table
+    qdc.check_config(dc)
 
 
 def test_dc_learning_rate_warms_up_linearly_then_stays():
@@ -628,7 +628,7 @@ def test_dc_trains_no_critic_at_all():
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     cfg = qdc.method_config("dc", steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3)
     torch.manual_seed(0)
-    agent = qdc.QDC(cfg, qdc.dataset_settings(cfg, "maze2d-umaze", 0.0) | {"K": 4}, 2, 1, 50, torch.device("cpu"))
+    agent = qdc.QDC(dataclasses.replace(qdc.resolve(cfg, "maze2d-umaze", 0.0), K=4), 2, 1, 50, torch.device("cpu"))
     before = {k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor")}
     out = agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
     assert (out["critic"].item(), out["q"].item(), out["alpha"].item()) == (0.0, 0.0, 0.0)
@@ -646,7 +646,7 @@ def test_dc_select_trains_the_same_actor_as_bc():
     for method in ("bc", "dc-select", "qdc"):
         cfg = qdc.method_config(method, steps=10, dropout=0.1, embed_dim=16, n_layers=2, conv_window=3, ema_start=2)
         torch.manual_seed(0)
-        agent = qdc.QDC(cfg, qdc.dataset_settings(cfg, "maze2d-umaze", 0.0) | {"K": 4}, 2, 1, 50,
+        agent = qdc.QDC(dataclasses.replace(qdc.resolve(cfg, "maze2d-umaze", 0.0), K=4), 2, 1, 50,
                         torch.device("cpu"))
         g = torch.Generator().manual_seed(0)
         for _ in range(4):
@@ -767,113 +767,6 @@ def test_training_lr_follows_qts_cosine_period():
             assert math.isclose(agent.critic_opt.param_groups[0]["lr"], 2e-3 * want, abs_tol=1e-12), n
 
 
-# --------------------------------------------------------------------------
-# --qt-code: QT code's ways of training, each off by default (the paper)
-# --------------------------------------------------------------------------
-def test_qt_code_names_parse_and_unknown_ones_are_refused():
-    assert qdc.qt_code(qdc.Config()) == set()
-    assert qdc.qt_code(qdc.Config(qt_code="all")) == set(qdc.QT_CODE) == {
-        "q-norm", "state-loss", "init", "adam-l2", "target-policy"}
-    assert qdc.qt_code(qdc.Config(qt_code=" init, adam-l2 ")) == {"init", "adam-l2"}
-    run_io.check_config(qdc.Config(qt_code="all"))
-    with pytest.raises(ValueError, match="--qt-code 'init,adam'.*unknown adam; use all or"):
-        run_io.check_config(qdc.Config(qt_code="init,adam"))
-
-
-def test_qt_q_norm_takes_one_head_over_the_other_heads_mean_abs_q_at_pi():
-    """Online Q1 ≡ 2, Q2 ≡ -4 at every (s, a); η = 3. QT code: head j at π over the other's E|Q(s, π)|:
-    j = 1: α = 3/4, L_Q = -¾·2 = -1.5;  j = 2: α = 3/2, L_Q = -1.5·(-4) = 6.
-    (Eq. 10 at the data's Q1 ≡ 2 gives α = 1.5 and L_Q = -3 every time.) The head is drawn
-    from torch's generator: over 40 steps both heads come up."""
-    b = window_batch([[1.0, 2, 4, 8]], [False])
-    agent = make_agent(3.0, qt_code="q-norm")
-    constant_critic(agent.critic, 2.0, -4.0)
-    q = torch.full((2, 1, 4), 2.0)          # the data's Q: unused by this form
-    seen = set()
-    torch.manual_seed(0)
-    for _ in range(40):
-        constant_critic(agent.critic, 2.0, -4.0)
-        _, l_q, alpha, q_pi = agent.actor_update(b, q)
-        seen.add((alpha.item(), l_q.item(), q_pi.item()))
-    assert seen == {(0.75, -1.5, 2.0), (1.5, 6.0, -4.0)}
-
-
-def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
-    """next_state_loss, K = 3, one state dim, mask (0, 1, 1): only i = 1 has a real s_{i+1}:
-    (ŝ_2 - s_2)² = (2 - 3)² = 1 (the padded i = 0 and the last i = 2 are left out; s_1 = 0 in
-    the place of s_2 would give 4)."""
-    s_pred = torch.tensor([[[100.0], [2.0], [-50.0]]])
-    states = torch.tensor([[[7.0], [0.0], [3.0]]])
-    assert qdc.next_state_loss(s_pred, states, torch.tensor([[0.0, 1, 1]])).item() == 1.0
-    # The prediction at step i comes from the a_i token: it sees s_i, a_i, not s_{i+1}
-    torch.manual_seed(0)
-    net = qdc.ConvFormer(2, 1, 50, d=16, n_layers=2, window=3, dropout=0.0, K=4, state_head=True)
-    b = window_batch([[1.0, 2, 4, 8]], [False])
-    args = lambda st, ac: (b["rtg"], st, ac, b["timesteps"], b["mask"])
-    a, s_next = net(*args(b["states"], b["actions"]), next_states=True)
-    assert a.shape == (1, 4, 1) and s_next.shape == (1, 4, 2)
-    assert torch.equal(a, net(*args(b["states"], b["actions"])))       # the actions are unchanged by it
-    st, ac = b["states"].clone(), b["actions"].clone()
-    st[:, 2] += 1.0
-    assert torch.equal(net(*args(st, ac), next_states=True)[1][:, :2], s_next[:, :2])
-    ac[:, 1] += 1.0
-    assert not torch.equal(net(*args(b["states"], ac), next_states=True)[1][:, 1], s_next[:, 1])
-    # and the actor's step trains the state head only with state-loss on
-    for on in (False, True):
-        agent = make_agent(1.0, qt_code="state-loss" if on else "")
-        assert (agent.actor.predict_state is not None) == on
-        if on:
-            w = agent.actor.predict_state.weight.clone()
-            agent.actor_update(b, agent.critic(b["states"], b["actions"]).detach())
-            assert not torch.equal(w, agent.actor.predict_state.weight)
-
-
-def test_qt_init_is_gpt2s_inside_the_blocks_only():
-    """init: every Linear in the blocks N(0, 0.02) with zero bias; embeddings and head as PyTorch's."""
-    torch.manual_seed(0)
-    plain = qdc.ConvFormer(3, 2, 50, d=64, n_layers=2, mixer="attention")
-    torch.manual_seed(0)
-    gpt2 = qdc.ConvFormer(3, 2, 50, d=64, n_layers=2, mixer="attention", init="gpt2")
-    for name in ("embed_state", "embed_time", "head"):
-        assert torch.equal(getattr(plain, name).weight, getattr(gpt2, name).weight), name
-    lin = [m for m in gpt2.blocks.modules() if isinstance(m, nn.Linear)]
-    assert len(lin) == 2 * 4                       # qkv, proj, two FFN layers per block
-    w = torch.cat([m.weight.flatten() for m in lin])
-    assert abs(w.std().item() - 0.02) < 0.001 and abs(w.mean().item()) < 0.001
-    assert all(not m.bias.any() for m in lin)
-    assert any(m.bias.any() for m in plain.blocks.modules() if isinstance(m, nn.Linear))
-
-
-@pytest.mark.parametrize("code", ["", "adam-l2"])
-def test_qt_adam_l2_decays_through_the_gradient_and_adamw_beside_it(code):
-    """One step with zero loss gradient, lr 0.1, decay 0.5, from θ = 2. AdamW (DC): θ·(1 - lr·λ) = 1.9.
-    Adam with L2 (QT): the gradient is λθ = 1, and Adam's first step is lr·sign(g): θ = 1.9 too,
-    so θ = -3 tells them apart: AdamW -3·0.95 = -2.85, Adam-L2 -3 + 0.1 = -2.9."""
-    agent = make_agent(1.0, qt_code=code, lr=0.1, weight_decay=0.5)
-    p = agent.actor.head.bias
-    with torch.no_grad():
-        p.fill_(-3.0)
-    for q in agent.actor.parameters():
-        q.grad = torch.zeros_like(q)
-    agent.actor_opt.step()
-    assert math.isclose(p.item(), -2.9 if code else -2.85, rel_tol=1e-5)
-
-
-def test_qt_target_policy_keeps_its_initial_weights_and_dropout():
-    """target-policy: before ema_start π_θ' stays as built (not a copy of the actor) and its
-    dropout is on in the critic's target (two calls differ), off for evaluation afterwards."""
-    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
-    b = window_batch([[1.0, 2, 4, 8]], [False])
-    for on in (False, True):
-        agent = make_agent(1.0, qt_code="target-policy" if on else "", ema_start=3, dropout=0.5)
-        start = params(agent.actor_target)
-        g = torch.Generator().manual_seed(0)
-        agent.train_step(ds.sample(8, 4, g)), agent.train_step(ds.sample(8, 4, g))
-        assert torch.equal(params(agent.actor_target), start if on else params(agent.actor))
-        assert torch.equal(agent.critic_targets(b), agent.critic_targets(b)) != on
-        assert not agent.actor_target.training
-
-
 def test_the_target_policy_is_built_without_dropout_even_where_no_critic_uses_it():
     """π_θ' is built in eval mode. DC has no critic, so nothing in training sets π_θ''s mode:
     after two steps at dropout 0.5 it still gives one action twice; the online actor, in
@@ -898,20 +791,8 @@ def test_build_divides_training_rtg_by_the_scale(tmp_path):
         for k, v in tiny_arrays([1.0, 2.0, 3.0], ends=[2]).items():
             f[k] = v
     cfg = qdc.Config(rtg_scale=4.0, embed_dim=16, n_layers=1)
-    ds, s, agent = qdc.build(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
-    assert s["rtg_scale"] == 4.0 and ds.rtg.tolist() == [1.5, 1.25, 0.75]
-
-
-def test_actions_outside_the_tanh_range_are_refused(tmp_path):
-    import types
-    p = tmp_path / "d.hdf5"
-    arrays = tiny_arrays([1.0, 2.0, 3.0], ends=[2])
-    arrays["actions"] = arrays["actions"] * 10                      # 0, 1, 2
-    with h5py.File(p, "w") as f:
-        for k, v in arrays.items():
-            f[k] = v
-    with pytest.raises(ValueError, match=r"actions reach 2 .*into \[-1, 1\]"):
-        qdc.build(qdc.Config(), types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+    ds, cfg, agent = qdc.build(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+    assert cfg.rtg_scale == 4.0 and ds.rtg.tolist() == [1.5, 1.25, 0.75]
 
 
 # --------------------------------------------------------------------------
@@ -1058,17 +939,17 @@ def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     for who in ("target", "online"):
         cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False, eval_actor=who)
-        s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
-        agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+        cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
+        agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
         agent.actor, agent.actor_target = RecordingActor(), RecordingActor()
         modes = []
         agent.actor.register_forward_hook(lambda m, i, o: modes.append(m.training))
-        qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+        qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
         used, unused = (agent.actor, agent.actor_target) if who == "online" else (agent.actor_target, agent.actor)
         assert len(used.seen) == 3 and not unused.seen
         assert agent.actor.training and modes == ([False] * 3 if who == "online" else [])
     with pytest.raises(ValueError, match="--eval-actor 'ema'"):
-        run_io.check_config(qdc.Config(eval_actor="ema"))
+        qdc.check_config(qdc.Config(eval_actor="ema"))
 
 
 def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
@@ -1079,10 +960,10 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     import types
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False)
-    s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
-    agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
+    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
     agent.actor_target = RecordingActor()
-    out = qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+    out = qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
     assert out["return_mean"] == 1 + 3 + 5
     # the env reports success from its 2nd step on; every pick (ties: the first row) is target 10's
     assert (out["success_rate"], out["steps_to_goal"], out["chosen"]) == (1.0, 2.0, {"10": 1.0, "critic": 0.0})
@@ -1101,11 +982,11 @@ def test_critic_candidate_is_q_minus_the_reward_just_received():
     import types
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=True)
-    s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,))
-    agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
+    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
+    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
     agent.actor_target = RecordingActor()
     constant_critic(agent.critic_target, 7.0, 9.0)
-    qdc.evaluate(agent, source, s, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0, cfg=cfg)
+    qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
     assert [round(r[-1, -1].item(), 5) for r, *_ in agent.actor_target.seen[1:]] == [1.2, 0.8]
 
 
@@ -1115,79 +996,16 @@ def test_evaluation_normalized_score_mean_and_standard_error():
     import types
     source = types.SimpleNamespace(make_env=SeedRewardEnv, ref_min=-2.0, ref_max=4.0)
     cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=4)
-    s = dict(eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,))
-    agent = qdc.QDC(cfg, s, 1, 1, 10, torch.device("cpu"))
-    out = qdc.evaluate(agent, source, s, (np.zeros(1), np.ones(1)), episodes=2, seed=0, cfg=cfg)
+    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,), lr_period=qdc.T_QT)
+    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    out = qdc.evaluate(agent, source, (np.zeros(1), np.ones(1)), episodes=2, seed=0)
     assert out["return_mean"] == 1.0 and out["length_mean"] == 2
     assert math.isclose(out["score"], 50.0) and math.isclose(out["score_se"], 100 / 6, rel_tol=1e-9)
 
 
 # --------------------------------------------------------------------------
-# Data: the loader and bad inputs
+# A smoke run per mixer (the run's plumbing is checked in test_run.py)
 # --------------------------------------------------------------------------
-def test_loader_reads_a_hand_written_file(tmp_path):
-    """A file with 3 transitions (terminal at row 1) loads with float32 arrays, missing
-    timeouts read as all False, and windows built from it."""
-    p = tmp_path / "d.hdf5"
-    with h5py.File(p, "w") as f:
-        f["observations"] = np.array([[0.0], [1.0], [2.0]])
-        f["actions"] = np.array([[0.5], [0.5], [-0.5]])
-        f["rewards"] = np.array([1.0, 2.0, 3.0])
-        f["terminals"] = np.array([False, True, False])
-    arr = data.load_d4rl(str(p))
-    assert arr["observations"].dtype == np.float32 and arr["timeouts"].tolist() == [False] * 3
-    assert qdc.Dataset(arr).rtg.tolist() == [3, 2, 3]
-
-
-@pytest.mark.parametrize("problem, message", [
-    ("missing_key", "missing key 'rewards'"), ("nan", "'observations' holds 1 NaN/inf value.*first at row 1"),
-    ("lengths", "key 'actions' has 2 rows, observations has 3"), ("not_h5", "not an HDF5 file")])
-def test_loader_rejects_bad_files_with_a_clear_message(tmp_path, problem, message):
-    p = tmp_path / "bad.hdf5"
-    arrays = tiny_arrays([1.0, 2.0, 3.0], ends=[2])
-    if problem == "not_h5":
-        p.write_text("not hdf5")
-    else:
-        with h5py.File(p, "w") as f:
-            for k, v in arrays.items():
-                if problem == "missing_key" and k == "rewards":
-                    continue
-                if problem == "nan" and k == "observations":
-                    v = v.copy()
-                    v[1, 0] = np.nan
-                if problem == "lengths" and k == "actions":
-                    v = v[:2]
-                f[k] = v
-    with pytest.raises(ValueError, match=message):
-        data.load_d4rl(str(p))
-
-
-def test_missing_file_and_unknown_env_name():
-    with pytest.raises(FileNotFoundError, match="no such file; check the path, or use --env NAME"):
-        data.load_d4rl("/nonexistent/x.hdf5")
-    with pytest.raises(ValueError, match="hopper-medium"):
-        data.canonical("hoper-medium")
-
-
-# --------------------------------------------------------------------------
-# Runs: the CLI, the smoke run, checkpoints
-# --------------------------------------------------------------------------
-def test_help_lists_every_config_field(capsys):
-    with pytest.raises(SystemExit):
-        qdc.parse_args(["--help"])
-    out = capsys.readouterr().out
-    for f in dataclasses.fields(qdc.Config):
-        assert "--" + f.name.replace("_", "-") in out
-
-
-@pytest.fixture(scope="module")
-def tiny_maze(tmp_path_factory):
-    """A 3000-step rebuilt maze2d-umaze-dense file (the real recipe, tiny size; dense rewards
-    make every return a distinct real number)."""
-    from data import maze2d
-    path = str(tmp_path_factory.mktemp("maze") / "maze2d-umaze-dense-rebuilt.hdf5")
-    maze2d.build("maze2d-umaze-dense", path, n_steps=3000, seed=0, progress=False, ref_episodes=2)
-    return path
 
 
 def tiny_config(tmp_path, path, **kw):
@@ -1215,260 +1033,26 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert float(last["eval_seconds"]) > 0  # how long that evaluation took
     assert float(last["eval_length"]) == out["final"]["length_mean"] > 0   # the episodes' mean length
     shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from
-    assert set(shares) == {f"{g:g}" for g in out["settings"]["targets"]} | {"critic"}
+    assert set(shares) == {f"{g:g}" for g in out["config"]["targets"]} | {"critic"}
     assert sum(map(float, shares.values())) == pytest.approx(1, abs=0.01)
-    # --eval-only on the checkpoint uses the final evaluation's seed (seed + 10000 + step): it replays it
-    again = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1)
+    # --eval-only on the checkpoint uses the run's evaluation seed (10000 + 1000·seed): it replays it
+    again = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
     # ... and may change the inference rule: one target, no critic row, so every pick is that target
-    dc_rule = run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1,
-                                         inference=dict(n_candidates=1, critic_rtg=False, targets="77"))
+    dc_rule = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1,
+                                         inference=dict(n_candidates=1, critic_rtg=False, targets=(77.0,)))
     assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
-    with pytest.raises(ValueError, match="only the inference options"):
-        run_io.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, inference=dict(lr=1.0))
-
-
-def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
-    """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
-    (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
-    the checkpoint, as a kill -9 would leave, is dropped). Run C: 20 steps, finished,
-    then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
-    logged loss of B and C equals A's. Resuming with another config, or from a checkpoint
-    older than one of the options, is refused."""
-    import signal
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 20:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    stopped = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
-    assert stopped["interrupted"] and stopped["step"] == 20
-    with open(tmp_path / "b" / "log.csv", "a") as f:      # a row logged after the checkpoint (then kill -9)
-        f.write("25,9,9,9,9,9,9,9,,,,\n")
-    with pytest.raises(ValueError, match="another config"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
-    with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
-                 resume=str(tmp_path / "b"))
-    old = tmp_path / "old"                 # a checkpoint written before --holdout existed
-    old.mkdir()
-    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
-    del ckpt["config"]["holdout"]
-    torch.save(ckpt, old / "checkpoint.pt")
-    with pytest.raises(ValueError, match="predates the option.s. --holdout"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0), resume=str(old))
-    del ckpt["config"]["qt_code"]          # and one from before --qt-code: resumes as the code before it
-    ckpt["config"]["holdout"] = 0.02
-    torch.save(ckpt, old / "checkpoint.pt")
-    with pytest.raises(ValueError, match="predates the option.s. --qt-code"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0, qt_code="init"), resume=str(old))
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", eval_episodes=0), resume=str(old))
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
-    # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
-    with pytest.raises(ValueError, match="cannot shorten"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10), resume=str(tmp_path / "c"))
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c"))
-    a, b, c = ((tmp_path / r / "log.csv").read_text().splitlines() for r in "abc")
-    losses = lambda rows: [r.split(",")[:6] for r in rows]       # step, critic, bc, q, alpha, q_mean
-    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
-
-
-def qdc_cli(*args, timeout=120):
-    """Run `python qdc.py ARGS` as a user would; returns (exit code, stdout, stderr)."""
-    import subprocess
-    import sys
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, os.path.join(HERE, "qdc.py"), *args], capture_output=True, text=True,
-                       timeout=timeout, env=env, cwd=HERE)
-    return p.returncode, p.stdout, p.stderr
-
-
-def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
-    """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
-    code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--holdout", "0.7", "--checkpoint-minutes", "-1", "--device", "foo",
-                             "--eval-episodes", "1001", "--lr-schedule", "step", "--init", "xavier",
-                             "--out-dir", str(tmp_path / "runs"))
-    assert code == 1 and "Traceback" not in err
-    for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
-                 "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--holdout 0.7: must lie in [0, 0.5]", "--checkpoint-minutes -1.0: must be 0 or more",
-                 "--device 'foo': use auto, cpu, cuda or cuda:N", "--eval-episodes 1001: at most 1000",
-                 "--lr-schedule 'step': use cosine (QT) or warmup (DC)", "--init 'xavier': use torch or dc"):
-        assert line in err, line
-    assert not (tmp_path / "runs").exists()
+    with pytest.raises(ValueError, match="can change only"):
+        qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, inference=dict(lr=1.0))
 
 
 def test_every_evaluation_of_a_run_starts_from_the_same_states():
     """Episode i of every evaluation of seed s starts from env seed 10000 + 1000·s + i: the same at
     every step (a curve moves with the policy, not with its start states), the same for every method at
     one seed, and no two training seeds share one (up to the 1000 episodes check_config allows)."""
-    at = lambda seed, step, **kw: run_io.eval_seed(qdc.method_config("qdc", seed=seed, **kw), step)
-    assert at(0, 2000) == at(0, 20_000) == 10_000 and at(2, 4000) == 12_000
-    assert at(1, 2000) == run_io.eval_seed(qdc.method_config("dc", seed=1), 8000)
-    firsts = {at(s, 0) + i for s in range(3) for i in range(1000)}
+    assert qdc.eval_seed(0) == 10_000 and qdc.eval_seed(2) == 12_000
+    firsts = {qdc.eval_seed(s) + i for s in range(3) for i in range(1000)}
     assert len(firsts) == 3000
-
-
-def test_an_eval_env_that_does_not_fit_the_data_is_refused_before_training(tmp_path, tiny_maze):
-    """A plain file (4-d maze observations, 2-d actions) with --eval-env Hopper-v5 (11, 3), or with
-    a misspelt id, fails before the first step and writes no run folder."""
-    import shutil
-    plain = str(tmp_path / "my-maze.hdf5")
-    shutil.copy(tiny_maze, plain)
-    with pytest.raises(ValueError, match="observations of size 11 and actions of size 3, the data 4 and 2"):
-        qdc.main(tiny_config(tmp_path / "runs", plain, eval_env="Hopper-v5"))
-    with pytest.raises(ValueError, match="cannot build the eval env 'Hoper-v5'"):
-        qdc.main(tiny_config(tmp_path / "runs", plain, eval_env="Hoper-v5"))
-    assert not (tmp_path / "runs").exists()
-
-
-def test_an_official_d4rl_file_keeps_its_reference_scores_and_settings(tmp_path, tiny_maze):
-    """A file named as D4RL names maze2d-umaze-dense is that dataset, with or without --eval-env:
-    D4RL's REF_MIN 68.537689, QT's η = 3 and clip 5 for it. Another env for it is refused."""
-    import shutil
-    official = str(tmp_path / "maze2d-umaze-dense-v1.hdf5")
-    shutil.copy(tiny_maze, official)
-    for eval_env in ("", "PointMaze_UMazeDense-v3", "none"):
-        src = run_io.open_source(qdc.Config(dataset=official, eval_env=eval_env))
-        s = qdc.dataset_settings(qdc.Config(), src.name, 0.0)
-        assert (src.name, src.origin, src.ref_min, s["eta"], s["grad_clip"]) == \
-            ("maze2d-umaze-dense", "d4rl", 68.537689, 3.0, 5), eval_env
-        assert src.env_id == (None if eval_env == "none" else "PointMaze_UMazeDense-v3")
-    with pytest.raises(ValueError, match="drop --eval-env Hopper-v5"):
-        run_io.open_source(qdc.Config(dataset=official, eval_env="Hopper-v5"))
-
-
-def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, monkeypatch, capsys):
-    """A run without evaluation still prints its folder. A second run named like an existing one
-    is refused with the fix; two runs with default names started in the same second get two folders."""
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
-    assert f"without evaluation | data: rebuilt | run: {tmp_path / 'x'}" in capsys.readouterr().out
-    with pytest.raises(ValueError, match=r"already holds a run; choose another --run-name, or continue"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
-    monkeypatch.setattr(qdc.time, "strftime", lambda *a: "20260101-000000")
-    one = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
-    two = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
-    assert one != two and os.path.basename(two) == os.path.basename(one) + "-2"
-
-
-def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
-    """The checkpoint is written before the final evaluation: when that evaluation fails, the
-    run resumes at its last step, evaluates, and logs the final score in log.csv and in the
-    last progress line. A checkpoint written before checkpoints held their pending row resumes so too."""
-    real = qdc.evaluate
-
-    def broken(*a, **k):
-        raise RuntimeError("the eval env crashed")
-
-    monkeypatch.setattr(qdc, "evaluate", broken)
-    with pytest.raises(RuntimeError, match="crashed"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=20))
-    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] == 20
-    monkeypatch.setattr(qdc, "evaluate", real)
-    capsys.readouterr()
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=20), resume=str(tmp_path / "r"))
-    printed = capsys.readouterr().out
-    last = [r for r in printed.splitlines() if r.startswith("step")][-1]
-    assert f"eval@20 {out['final']['score']:.1f}" in last
-    rows = list(__import__("csv").DictReader(open(tmp_path / "r" / "log.csv")))
-    assert rows[-1]["step"] == "20" and float(rows[-1]["eval_score"]) == pytest.approx(out["final"]["score"])
-    # a checkpoint from before `pending` existed (no loss sums for the row): the last step is still evaluated
-    monkeypatch.setattr(qdc, "evaluate", broken)
-    with pytest.raises(RuntimeError, match="crashed"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", steps=20))
-    ckpt = torch.load(tmp_path / "old" / "checkpoint.pt", weights_only=True)
-    del ckpt["pending"]
-    torch.save(ckpt, tmp_path / "old" / "checkpoint.pt")
-    monkeypatch.setattr(qdc, "evaluate", real)
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="old", steps=20), resume=str(tmp_path / "old"))
-    assert out["final"]["step"] == 20 and math.isfinite(out["final"]["score"])
-
-
-def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_path, tiny_maze, monkeypatch):
-    """20 steps, a row every 5, an evaluation at 10 and 20. Run b dies during the evaluation at 10
-    (after the checkpoint saved before it); run c dies after writing step 10's row but before the
-    checkpoint after it. Each resumes by evaluating at 10 and writing that row once: both logs then
-    equal uninterrupted run a's in every loss and score, with a positive steps/s in the restored row."""
-    import csv
-    conf = lambda name: tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
-    qdc.main(conf("a"))
-    real_eval, real_ckpt = qdc.evaluate, run_io.Run.checkpoint
-
-    def dies(*a, **k):
-        raise RuntimeError("the eval env crashed")
-
-    monkeypatch.setattr(qdc, "evaluate", dies)
-    with pytest.raises(RuntimeError, match="crashed"):
-        qdc.main(conf("b"))
-    monkeypatch.setattr(qdc, "evaluate", real_eval)
-
-    def killed_after_the_row(self, step, pending=None):
-        if step == 10 and pending is None:
-            raise RuntimeError("killed")
-        real_ckpt(self, step, pending)
-
-    monkeypatch.setattr(run_io.Run, "checkpoint", killed_after_the_row)
-    with pytest.raises(RuntimeError, match="killed"):
-        qdc.main(conf("c"))
-    monkeypatch.setattr(run_io.Run, "checkpoint", real_ckpt)
-    assert [r.split(",")[0] for r in (tmp_path / "c" / "log.csv").read_text().splitlines()] == ["step", "5", "10"]
-    for name in "bc":
-        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["step"] == 10
-        qdc.main(conf(name), resume=str(tmp_path / name))
-    a, b, c = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "abc")
-    same = lambda rows: [{k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")} for r in rows]
-    assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
-    assert same(a) == same(b) == same(c)
-    assert all(0 < float(rows[1]["steps_per_s"]) < 1e5 for rows in (b, c))   # measured before it died
-
-
-def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
-    """A run killed without warning (kill -9, a machine stopped) keeps the work of its last timed
-    checkpoint. qdc.py's clock here advances one minute per training step; 9 steps, no evaluation,
-    --checkpoint-minutes 3. A row every step: checkpoints at 3, 6 (3 minutes after 3) and the last, 9.
-    A row every 2 steps: the timer is checked only at logged steps (2, 4, 6, 8), so 4 and 8 (a
-    timed checkpoint between rows would make a resumed row average fewer steps), and 9.
-    Timer off (0): only the last."""
-    import types
-    run_io = qdc.plumbing()
-    saved, clock = [], [0.0]
-    real_ckpt, real_step = run_io.Run.checkpoint, qdc.QDC.train_step
-    monkeypatch.setattr(run_io.Run, "checkpoint",
-                        lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)))
-    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
-    monkeypatch.setattr(qdc, "time", types.SimpleNamespace(time=lambda: clock[0]))
-    for minutes, every, expected in ((3.0, 1, [3, 6, 9]), (3.0, 2, [4, 8, 9]), (0.0, 1, [9])):
-        saved.clear()
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name=f"t{minutes:g}-{every}", steps=9, log_every=every,
-                             eval_episodes=0, checkpoint_minutes=minutes))
-        assert sorted(set(saved)) == expected, (minutes, every)
-
-
-def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):
-    """SIGINT during training: the step finishes, a checkpoint is saved, the exit status is 130."""
-    import signal
-    import subprocess
-    import sys
-    args = [sys.executable, os.path.join(HERE, "qdc.py"), "--dataset", tiny_maze, "--steps", "100000",
-            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--eval-episodes", "0",
-            "--log-every", "1", "--out-dir", str(tmp_path), "--run-name", "r"]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))
-    for line in p.stdout:
-        if line.startswith("step"):
-            p.send_signal(signal.SIGINT)
-            break
-    rest, _ = p.communicate(timeout=120)
-    assert p.returncode == 130 and f"--resume {tmp_path / 'r'}" in rest
-    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
 
 
 def test_bf16_losses_match_fp32_within_two_percent():
@@ -1510,13 +1094,6 @@ def test_bf16_candidate_scores_and_targets_are_fp32():
     q_hat = agent.critic_targets(window_batch([[0.0, 0, 0, 0]], [False]))
     assert q_hat.dtype == torch.float32 and math.isclose(q_hat[0, -1].item(), 300.3, rel_tol=1e-6)
     assert math.isclose(q_hat[0, 0].item(), 300.3 / 8, rel_tol=1e-6)
-
-
-def test_checkpoint_from_another_program_is_refused(tmp_path):
-    p = tmp_path / "x.pt"
-    torch.save({"weights": torch.zeros(1)}, p)
-    with pytest.raises(ValueError, match="not a qdc-checkpoint"):
-        run_io.load_checkpoint(str(p))
 
 
 def test_walkthrough_cites_only_names_that_exist():

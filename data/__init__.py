@@ -27,6 +27,8 @@ import difflib
 import importlib
 import os
 import re
+import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -542,3 +544,46 @@ def from_path(path: str, env_id: str | None = None) -> Source:
 
 __all__ = ["NAMES", "TABLE", "DatasetInfo", "Source", "canonical", "info", "resolve", "from_path",
            "validate_h5", "load_d4rl", "minari_root", "d4rl_download_dir", "DATA_DIR", "D4RL_BASE_URL"]
+
+
+def open_source(env: str, dataset: str = "", eval_env: str = "", download: bool = False) -> Source:
+    """The data of a run and its eval env: a named dataset (`env`, through resolve), or any file by path
+    (`dataset`). A file with an official D4RL (or rebuilt) name keeps that dataset's reference scores and
+    settings; `eval_env` then may only say 'none' (no evaluation). A plain file is evaluated in `eval_env`."""
+    if not dataset:
+        if eval_env:
+            raise ValueError("--eval-env is for --dataset FILE; a named --env brings its own eval env")
+        return resolve(env, download=download)
+    source = resolve(dataset)
+    if source.origin == "file":
+        return from_path(dataset, eval_env or None)
+    if eval_env.lower() == "none":
+        return dataclasses.replace(source, env_id=None)
+    if eval_env and eval_env != source.env_id:
+        raise ValueError(f"{dataset} is the {source.origin} file of {source.name}, evaluated in "
+                         f"{source.env_id} against its reference scores; drop --eval-env {eval_env} "
+                         "(or rename the file to train on it as a plain file)")
+    return source
+
+
+def check_env(source: Source, state_dim: int, act_dim: int) -> None:
+    """Build the eval env once before training: a wrong id or size fails now, not after the run."""
+    try:
+        env = source.make_env()
+    except Exception as e:
+        raise ValueError(f"cannot build the eval env {source.env_id!r} ({type(e).__name__}: {e}); give a "
+                         "gymnasium id with --eval-env, or --eval-env none to train without evaluation") from None
+    if env is None:
+        return
+    sizes = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
+    env.close()
+    if sizes != (state_dim, act_dim):
+        raise ValueError(f"the eval env {source.env_id} has observations of size {sizes[0]} and actions of size "
+                         f"{sizes[1]}, the data {state_dim} and {act_dim}; pass the env the data came "
+                         "from with --eval-env (or --eval-env none)")
+
+
+def remove_stale_tmp(path: str) -> list:
+    """Leftover temporary copies of `path` from killed writers (see data/_io.py), removed."""
+    from data._io import remove_stale_tmp as remove
+    return remove(path)

@@ -6,7 +6,7 @@ file under the final name. A writer killed with kill -9 does leave its
 temporary file, <path>.tmp-<PID>; remove_stale_tmp(path), called at the start
 of every such write, deletes those whose process is gone.
 
-This module imports no torch (scripts/run_io.py's save_checkpoint uses remove_stale_tmp too).
+This module imports no torch (qdc.py's checkpoint writes use remove_stale_tmp too).
 """
 from __future__ import annotations
 

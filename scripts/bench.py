@@ -1,4 +1,4 @@
-"""QDC speed benchmark: `python qdc.py --bench [--bf16] [--device cuda]` or `python scripts/bench.py`;
+"""QDC speed benchmark: `python scripts/bench.py [--bf16] [--device cuda]`;
 `python scripts/bench.py --devices` measures what each speed device of qdc.py buys.
 
 Measures in one process, and prints as a table and then one JSON line: full training
@@ -18,11 +18,17 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from qdc import QDC, Config, Dataset, evaluate  # noqa: E402
-from run_io import pick_device  # noqa: E402
+import qdc  # noqa: E402
+from qdc import QDC, Config, Dataset, evaluate, pick_device  # noqa: E402
 
 QT_SECONDS_PER_STEP = 3.5   # QT's official code, batch 256, K 20, embed 256, 4 layers, this 2-core machine
 QT_EVAL_STEPS_PER_S = 7.0   # QT's official evaluation, one episode, 50 candidates (shared notes)
+
+
+def resolved(cfg: Config) -> Config:
+    """cfg with what the dataset tables would fill in set as for a HalfCheetah-shaped dataset (η 1, clip 9)."""
+    return dataclasses.replace(cfg, eta=1.0 if cfg.eta is None else cfg.eta, grad_clip=cfg.grad_clip or 9.0,
+                               rtg_scale=1000.0, targets=cfg.targets or (3600.0,), lr_period=qdc.T_QT)
 
 
 def bench(cfg: Config, seconds: float = 20.0) -> dict:
@@ -64,9 +70,8 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
               for mixer in ("conv", "attention")]
     for tag, threads, over in cases:
         torch.set_num_threads(threads)
-        c = dataclasses.replace(cfg, **({"K": cfg.K or 20} | over))
-        s = dict(eta=1.0, grad_clip=9.0, K=c.K, rtg_scale=1000.0, targets=(3600.0,))
-        agent = QDC(c, s, S, A, 1000, dev)
+        c = resolved(dataclasses.replace(cfg, **({"K": cfg.K or 20} | over)))
+        agent = QDC(c, S, A, 1000, dev)
         g = torch.Generator(device=dev).manual_seed(0)
         step = lambda: agent.train_step(ds.sample(c.batch_size, c.K, g))
         with FlopCounterMode(display=False) as fc:
@@ -92,10 +97,10 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
         src = data.from_path(path, "HalfCheetah-v5")
         import gymnasium as gym
         src.make_env = lambda: gym.make("HalfCheetah-v5", max_episode_steps=200)
-        s = dict(eta=1.0, grad_clip=9.0, K=20, rtg_scale=1000.0, targets=(3600.0, 1800.0))
-        agent = QDC(dataclasses.replace(cfg, n_candidates=50), s, S, A, 1000, dev)
+        agent = QDC(resolved(dataclasses.replace(cfg, n_candidates=50, K=cfg.K or 20, targets=(3600.0, 1800.0))),
+                    S, A, 1000, dev)
         t0 = time.perf_counter()
-        ev = evaluate(agent, src, s, (ds.state_mean, ds.state_std), 10, 0, agent.cfg)
+        ev = evaluate(agent, src, (ds.state_mean, ds.state_std), 10, 0)
         eval_sps = ev["length_mean"] * 10 / (time.perf_counter() - t0)
         env, steps, t0 = src.make_env(), 0, time.perf_counter()
         env.reset(seed=0)
@@ -123,7 +128,6 @@ def bench(cfg: Config, seconds: float = 20.0) -> dict:
 def devices(cfg: Config, reps: int = 8) -> dict:
     """What each speed device of qdc.py buys: steps/s with all on over steps/s with one switched
     off, steps of the variants interleaved in this one process (so machine drift cancels)."""
-    import qdc
     rng = np.random.default_rng(0)
     n, S, A = 100_000, 17, 6
     ds = Dataset(dict(observations=rng.standard_normal((n, S), dtype=np.float32),
@@ -137,12 +141,11 @@ def devices(cfg: Config, reps: int = 8) -> dict:
         return x if keep is None else x[:, keep]
 
     variants = {"all on": {}, "receptive-field crop off": {}, "state-token FFN off": dict(block=ffn_all_tokens)}
-    c = dataclasses.replace(cfg, K=cfg.K or 20)
-    s = dict(eta=1.0, grad_clip=9.0, K=c.K, rtg_scale=1000.0, targets=(3600.0,))
+    c = resolved(dataclasses.replace(cfg, K=cfg.K or 20))
     agents, g = {}, torch.Generator().manual_seed(0)
     for k in variants:
         torch.manual_seed(0)
-        agents[k] = QDC(c, s, S, A, 1000, pick_device(c.device))
+        agents[k] = QDC(c, S, A, 1000, pick_device(c.device))
     for m in (agents["receptive-field crop off"].actor, agents["receptive-field crop off"].actor_target):
         m.context_needed = c.K                               # â_t (and inference) from the whole window
     batches = [ds.sample(c.batch_size, c.K, g) for _ in range(5)]
@@ -164,7 +167,6 @@ def devices(cfg: Config, reps: int = 8) -> dict:
 
 
 if __name__ == "__main__":
-    import qdc
     args = [a for a in sys.argv[1:] if a != "--devices"]
     given, _ = qdc.parse_args(args)
     devices(Config(**given)) if "--devices" in sys.argv else bench(Config(**given))

@@ -30,7 +30,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import qdc  # noqa: E402
+import durable  # noqa: E402
 
 
 def discounted_tails(rewards, gamma: float) -> np.ndarray:
@@ -104,11 +106,11 @@ def main(argv=None):
     ap.add_argument("--min-tail", type=int, default=200)
     ap.add_argument("--seed", type=int, default=None, help="default: the run's own evaluation seed at that step")
     a = ap.parse_args(argv)
-    io = qdc.plumbing()
-    ckpt, cfg, s, agent, source, (mean, std) = io.load_agent(a.checkpoint, "cpu")
-    seed = io.eval_seed(cfg, ckpt["step"]) if a.seed is None else a.seed
+    ckpt, agent, source, (mean, std) = qdc.load_agent(a.checkpoint, "cpu", ckpt=durable.load(a.checkpoint))
+    cfg = agent.cfg
+    seed = qdc.eval_seed(cfg.seed) if a.seed is None else a.seed
     rec = RecordingSource(source)
-    ev = qdc.evaluate(agent, rec, s, (mean, std), a.episodes, seed, cfg)
+    ev = qdc.evaluate(agent, rec, (mean, std), a.episodes, seed)
     g0 = [discounted_tails(np.asarray(env.rewards), cfg.gamma)[0] for env in rec.envs]
     out = dict(checkpoint=a.checkpoint, step=ckpt["step"], method=cfg.method, env=source.name, seed=seed,
                episodes=a.episodes, score=ev.get("score"), return_mean=ev["return_mean"],

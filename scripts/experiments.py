@@ -82,7 +82,7 @@ GRIDS = {
           for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000, named="dc" if m == "bc" else None)],
     # M, stitching where behaviour cloning fails (Table 2: DT 8.2 / 2.3, QDC 172.8 / 238.5): rebuilt
     # maze2d-medium, then maze2d-large; qdc (QT's η), dc (DC's own recipe), bc (qdc without the critic),
-    # seed-major; then qdc at η = 1 and qt on both. Evaluation start states fixed per seed (run_io.eval_seed);
+    # seed-major; then qdc at η = 1 and qt on both. Evaluation start states fixed per seed (qdc.eval_seed);
     # no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its attention is slowest).
     "M": [r for maze in ("medium", "large") for seed in (0, 1, 2) for m in ("qdc", "dc", "bc")
           for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)]
@@ -149,7 +149,9 @@ def read_log(d):
 
 def command(root, grid, r):
     d = run_dir(root, grid, r)
-    args = [sys.executable, os.path.join(REPO, "qdc.py")]
+    # qdc.py's loop with timed checkpoints and pending rows; QT code's switches through their subclass
+    script = "qt_code.py" if r["options"].get("qt_code") else "durable.py"
+    args = [sys.executable, os.path.join(REPO, "scripts", script)]
     kind, _ = state(root, grid, r)
     if kind == "partial":
         return args + ["--resume", d, "--steps", str(r["steps"])]
@@ -338,12 +340,12 @@ def collect(root, grid, entries):
             import data
             try:
                 ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
-                summary = dict(settings=ckpt["settings"], config=ckpt["config"], origin=ckpt["source"]["origin"],
+                summary = dict(settings=ckpt.get("settings", {}), config=ckpt["config"], origin=ckpt["source"]["origin"],
                                source=data.Source(**ckpt["source"]).describe())   # as its summary.json will say
             except Exception as e:   # being replaced right now, or not a qdc checkpoint: settings unknown
                 print(f"{d}: settings not read from its checkpoint ({type(e).__name__})")
-        settings = summary.get("settings", {})
         config = summary.get("config", {})
+        settings = summary.get("settings") or config     # one resolved config; older runs: a settings dict
         for row in read_log(d):
             if row.get("eval_score") in ("", None):
                 continue
@@ -442,8 +444,9 @@ FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episod
 
 
 def eval_only(checkpoint, episodes, seed) -> dict:
-    """`qdc.py --eval-only` in a one-thread process; its JSON line."""
-    p = subprocess.run([sys.executable, os.path.join(REPO, "qdc.py"), "--eval-only", checkpoint, "--eval-episodes",
+    """`--eval-only` (through scripts/durable.py, which reads older checkpoints too) in a one-thread
+    process; its JSON line."""
+    p = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "durable.py"), "--eval-only", checkpoint, "--eval-episodes",
                         str(episodes), "--seed", str(seed)], capture_output=True, text=True, cwd=REPO,
                        env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))
     lines = [line for line in p.stdout.splitlines() if line.startswith("{")]

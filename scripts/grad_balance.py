@@ -14,11 +14,13 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import data  # noqa: E402
 import qdc  # noqa: E402
+import durable  # noqa: E402
 
 
-def balance(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
+def balance(agent, ds, cfg, batch_size: int, batches: int, seed: int):
     """Per batch, |∇ Q term| / |∇ L_DC| and their cosine, on the actor's weights (dropout on, as in
     training; the online critic). Same seed, same batches and dropout draws."""
     torch.manual_seed(seed)                    # the dropout draws
@@ -26,9 +28,9 @@ def balance(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
     flat = lambda gs: torch.cat([g.flatten() for g in gs if g is not None])
     ratios, cosines = [], []
     for _ in range(batches):
-        b = ds.sample(batch_size, s["K"], gen)
+        b = ds.sample(batch_size, cfg.K, gen)
         pred = agent.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
-        alpha = qdc.q_alpha(s["eta"], agent.critic(b["states"], b["actions"])[0], b["mask"])
+        alpha = qdc.q_alpha(cfg.eta, agent.critic(b["states"], b["actions"])[0], b["mask"])
         _, l_dc, l_q = qdc.actor_loss(pred, b, agent.critic(b["states"], pred, heads=1)[0], alpha)
         g_dc = flat(torch.autograd.grad(l_dc, params, retain_graph=True, allow_unused=True))
         g_q = flat(torch.autograd.grad(l_q, params, allow_unused=True))
@@ -43,14 +45,14 @@ def saturated(actions, mask, at: float = 0.99) -> float:
     return float((actions[keep].abs() > at).float().mean())
 
 
-def saturation(agent, ds, s: dict, batch_size: int, batches: int, seed: int):
+def saturation(agent, ds, cfg, batch_size: int, batches: int, seed: int):
     """(π_θ' in eval mode, the data): saturated() over the same batches."""
     gen, actor, was = torch.Generator().manual_seed(seed), agent.actor_target, agent.actor_target.training
     actor.eval()
     pol, dat = [], []
     with torch.no_grad():
         for _ in range(batches):
-            b = ds.sample(batch_size, s["K"], gen)
+            b = ds.sample(batch_size, cfg.K, gen)
             pred = actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
             pol.append(saturated(pred, b["mask"]))
             dat.append(saturated(b["actions"], b["mask"]))
@@ -64,18 +66,16 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args(argv)
-    io = qdc.plumbing()
-    ckpt = io.load_checkpoint(io.ckpt_path_of(a.checkpoint))
-    cfg = qdc.Config(**{k: v for k, v in ckpt["config"].items() if k in qdc.Config.__dataclass_fields__})
-    ds, s, agent = qdc.build(cfg, data.Source(**ckpt["source"]), torch.device("cpu"))
+    ckpt = durable.load(a.checkpoint)
+    ds, cfg, agent = qdc.build(qdc.config_from(ckpt["config"]), data.Source(**ckpt["source"]), torch.device("cpu"))
     agent.load_state_dict(ckpt["agent"])
-    pol, dat = saturation(agent, ds, s, cfg.batch_size, a.batches, a.seed)
+    pol, dat = saturation(agent, ds, cfg, cfg.batch_size, a.batches, a.seed)
     print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): action components at |a| > 0.99 on the data's "
           f"windows: π_θ' {100 * pol:.1f} %, the data {100 * dat:.1f} %")
-    if s["eta"] <= 0:
+    if cfg.eta <= 0:
         print("η = 0: the actor has no Q term to balance")
         return
-    ratios, cosines = balance(agent, ds, s, cfg.batch_size, a.batches, a.seed)
+    ratios, cosines = balance(agent, ds, cfg, cfg.batch_size, a.batches, a.seed)
     n = len(ratios)
     print(f"|∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
           f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches")

@@ -26,11 +26,11 @@ def test_doubling_eta_doubles_the_gradient_ratio_and_keeps_the_cosine():
                           timeouts=np.zeros(n, bool)))
     out = {}
     for eta in (1.0, 2.0):
-        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=3)
-        s = dict(eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT)
+        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=3, eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0,
+                         targets=(5.0,), lr_period=qdc.T_QT)
         torch.manual_seed(0)
-        agent = qdc.QDC(cfg, s, 2, 1, 50, torch.device("cpu"))
-        out[eta] = grad_balance.balance(agent, ds, s, batch_size=8, batches=3, seed=1)
+        agent = qdc.QDC(cfg, 2, 1, 50, torch.device("cpu"))
+        out[eta] = grad_balance.balance(agent, ds, cfg, batch_size=8, batches=3, seed=1)
     (r1, c1), (r2, c2) = out[1.0], out[2.0]
     assert len(r1) == 3 and all(r > 0 for r in r1) and any(abs(r - 1) > 1e-3 for r in r1)
     assert r2 == pytest.approx([2 * r for r in r1], rel=1e-5)

@@ -320,4 +320,4 @@ def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
     assert report.rewrite(new) == new
     old = "| maze2d-umaze | 1,000,000 | 12,494 | 6.4 ± 13.4 | 12.96 / 213.30 | 23.85 / 161.86 | rebuilt, 2026-12-17 |"
     table = report.data_table("maze2d", [], old=old)
-    assert old in table.splitlines() and "| maze2d-large | not built here | | | | | |" in table.splitlines()
+    assert old in table.splitlines() and "| maze2d-large | not built when this table was made | | | | | |" in table.splitlines()

@@ -1,0 +1,107 @@
+"""scripts/durable.py: the grid's runs lose at most --checkpoint-minutes of training to a kill, and a run
+killed during an evaluation resumes with that evaluation's row, as if it had never stopped."""
+import csv
+import os
+import sys
+import types
+
+import pytest
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
+import durable  # noqa: E402
+import qdc  # noqa: E402
+
+
+def args(tiny_maze, tmp_path, name, **kw):
+    base = dict(dataset=tiny_maze, steps=20, batch_size=8, K=5, embed_dim=32, n_layers=1, eval_every=10,
+                eval_episodes=1, log_every=5, n_candidates=8, out_dir=str(tmp_path), run_name=name)
+    return [f"--{k.replace('_', '-')}={v}" for k, v in (base | kw).items()]
+
+
+def rows(path):
+    return [{k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")}
+            for r in csv.DictReader(open(os.path.join(path, "log.csv")))]
+
+
+def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_path, tiny_maze, monkeypatch):
+    """20 steps, a row every 5, evaluations at 10 and 20. Run b dies during the evaluation at 10 (after
+    the checkpoint saved before it); run c dies after writing step 10's row but before the checkpoint
+    after it. Each resumes at step 10 without training again: it evaluates, writes that row once, and
+    both logs then equal uninterrupted run a's in every loss and score (a positive steps/s in the row)."""
+    durable.main(args(tiny_maze, tmp_path, "a"))
+    real_eval, real_ckpt, real_step = qdc.evaluate, qdc.Run.checkpoint, qdc.QDC.train_step
+
+    def dies(*a, **k):
+        raise RuntimeError("the eval env crashed")
+
+    monkeypatch.setattr(qdc, "evaluate", dies)
+    with pytest.raises(RuntimeError, match="crashed"):
+        durable.main(args(tiny_maze, tmp_path, "b"))
+    monkeypatch.setattr(qdc, "evaluate", real_eval)
+
+    def killed_after_the_row(self, step, **extra):
+        if step == 10 and not extra:
+            raise RuntimeError("killed")
+        real_ckpt(self, step, **extra)
+
+    monkeypatch.setattr(qdc.Run, "checkpoint", killed_after_the_row)
+    with pytest.raises(RuntimeError, match="killed"):
+        durable.main(args(tiny_maze, tmp_path, "c"))
+    monkeypatch.setattr(qdc.Run, "checkpoint", real_ckpt)
+    assert [r["step"] for r in rows(tmp_path / "c")] == ["5", "10"]
+    steps = []
+    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (steps.append(self.step_count), real_step(self, b))[1])
+    for name in "bc":
+        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]["evaluate"]
+        durable.main(["--resume", str(tmp_path / name)])
+    assert steps == list(range(10, 20)) * 2                    # steps 11-20, twice: nothing trained again
+    a, b, c = (rows(tmp_path / r) for r in "abc")
+    assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
+    assert a == b == c
+    for name in "bc":
+        restored = list(csv.DictReader(open(tmp_path / name / "log.csv")))[1]
+        assert 0 < float(restored["steps_per_s"]) < 1e5          # measured before it died
+
+
+def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
+    """A run killed without warning keeps the work of its last timed checkpoint. The clock here advances
+    one minute per training step; 9 steps, no evaluation, --checkpoint-minutes 3. A row every step:
+    checkpoints at 3, 6 and the last, 9. A row every 2 steps: the timer is read only at logged steps
+    (2, 4, 6, 8), so 4 and 8 (a checkpoint between rows would make a resumed row average fewer steps),
+    and 9. Timer off (0): only the last."""
+    saved, clock = [], [0.0]
+    real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
+    monkeypatch.setattr(qdc.Run, "checkpoint", lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)))
+    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
+    monkeypatch.setattr(durable, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    for minutes, every, expected in ((3.0, 1, [3, 6, 9]), (3.0, 2, [4, 8, 9]), (0.0, 1, [9])):
+        saved.clear()
+        durable.main(args(tiny_maze, tmp_path, f"t{minutes:g}-{every}", steps=9, log_every=every, eval_episodes=0)
+                     + ["--checkpoint-minutes", str(minutes)])
+        assert sorted(set(saved)) == expected, (minutes, every)
+    with pytest.raises(ValueError, match="--checkpoint-minutes -1.0: must be 0 or more"):
+        durable.main(["--checkpoint-minutes", "-1"])
+
+
+def test_a_checkpoint_of_the_previous_format_resumes_with_the_same_losses(tmp_path, tiny_maze):
+    """qdc-checkpoint-2 kept η, clip, K, the period, scale and targets in a `settings` dict beside a config
+    that said "from the table" (η -1, K 0, ...). Such a checkpoint (made here from a new one at step 10)
+    resumes to step 20 with the losses and scores of a run that never stopped."""
+    durable.main(args(tiny_maze, tmp_path, "a"))
+    durable.main(args(tiny_maze, tmp_path, "old", steps=10))
+    path = tmp_path / "old" / "checkpoint.pt"
+    ckpt = torch.load(path, weights_only=True)
+    c = ckpt["config"]
+    ckpt["settings"] = dict(eta=c["eta"], grad_clip=c["grad_clip"], K=c["K"], lr_period=c["lr_period"],
+                            rtg_scale=c["rtg_scale"], targets=list(c["targets"]))
+    ckpt["config"] = c | dict(eta=-1.0, grad_clip=-1.0, K=0, lr_period=0, rtg_scale=0.0, targets="", qt_code="",
+                              checkpoint_minutes=10.0)
+    ckpt["format"] = "qdc-checkpoint-2"
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match="not a qdc-checkpoint-3"):
+        qdc.load_checkpoint(str(path))
+    durable.main(["--resume", str(tmp_path / "old"), "--steps", "20"])
+    assert rows(tmp_path / "a") == rows(tmp_path / "old")
