@@ -1,21 +1,23 @@
-"""Mutation check of QDC's test suite: does test_qdc.py notice plausible bugs in qdc.py?
+"""Mutation check of QDC's test suites: do the tests notice plausible bugs in the code?
 
-MUTANTS below lists one-line bugs, each a small record: a name, the exact text
-to find in qdc.py (`old`, which must occur there exactly once), its replacement
-(`new`) and a note on the bug it models. For each mutant the script builds a
-temporary copy of the repository with that one edit applied to qdc.py and runs
+MUTANTS below lists one-line bugs, each a small record: a name, the file it mutates (`file`: qdc.py by
+default; scripts/durable.py, scripts/qt_code.py, scripts/experiments.py, data/__init__.py), the exact
+text to find there (`old`, which must occur in that file exactly once), its replacement (`new`), a
+note on the bug it models, and the test file that must catch it (`tests`: test_qdc.py by default for
+the equations, the model, the losses, the agent's wiring, inference and what evaluation feeds the
+actor; test_run.py for qdc.py's run plumbing; scripts/test_durable.py, scripts/test_qt_code.py,
+scripts/test_experiments.py for those scripts). For each mutant the script builds a temporary copy
+of the repository with that one edit applied and runs
 
-    python -m pytest -x -q -p no:cacheprovider test_qdc.py
+    python -m pytest -x -q -p no:cacheprovider TESTS
 
-in it (a mutant of the experiment driver runs scripts/test_experiments.py instead:
-its `tests` field). A failing (or timed-out) suite KILLS the mutant; a passing one lets it
-SURVIVE. A surviving mutant is a missing test, unless its note explains why the
-mutant is equivalent (behaves exactly like the original code).
+in it. A failing (or timed-out) suite KILLS the mutant; a passing one lets it SURVIVE. A surviving
+mutant is a missing test, unless its note explains why the mutant is equivalent (behaves exactly
+like the original code).
 
-A mutant whose `old` text occurs zero or several times in qdc.py, or whose
-mutated file no longer compiles, is STALE: the code changed under the list and
-the entry needs updating. Stale mutants are counted separately and make the
-script exit 1; survivors are reported but do not change the exit status.
+A mutant whose `old` text occurs zero or several times in its file, or whose mutated file no longer
+compiles, is STALE: the code changed under the list and the entry needs updating. Stale mutants are
+counted separately and make the script exit 1; survivors are reported but do not change the exit status.
 
 Run (from the repository root):
 
@@ -25,10 +27,12 @@ Run (from the repository root):
     python scripts/mutants.py --timeout 300     # seconds per mutant (default 600)
     python scripts/mutants.py --only qt_init_skipped -k qt_   # against a subset of the tests only
 
-Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it;
-a conftest.py written into each temporary copy re-applies that thread count after
-test_qdc.py is imported (the module itself asks torch for up to 2 threads).
-The unmutated copy runs first, as a baseline: if it fails, nothing else runs.
+Each temporary copy holds COPIED (test_qdc.py, which test_run.py and scripts/test_qt_code.py import
+from, test_run.py, walkthrough.md), data/ and scripts/ from one snapshot (scripts/*.py copied, the
+rest linked), and a conftest.py: the repository's own (the tiny_maze fixture) with a hook appended
+that re-applies OMP_NUM_THREADS after test_qdc.py is imported (the module itself asks torch for up
+to 2 threads). Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it.
+The unmutated copy runs first, as a baseline, once per test file: if one fails, nothing else runs.
 """
 from __future__ import annotations
 
@@ -47,17 +51,22 @@ from typing import NamedTuple
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TARGET = "qdc.py"
-COPIED = ("test_qdc.py", "walkthrough.md")      # small files the tests read: copied into every work dir
-SNAPSHOT_DIRS = ("data", "scripts")             # packages/folders: one snapshot, symlinked from every work dir
+COPIED = ("test_qdc.py", "test_run.py", "walkthrough.md")   # small files the tests read: copied into every work dir
+CONFTEST_SRC = "conftest.py"                    # the repository's fixtures (tiny_maze); CONFTEST is appended to it
+SNAPSHOT_DIRS = ("data", "scripts")             # packages/folders: one snapshot, linked from every work dir
+COPIED_IN_DIRS = {"scripts": ".py"}             # their files ending so are copied, not linked (see make_workdir)
 PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider"]       # + the mutant's test file
 CONFTEST = '''\
-import os
+
+
+# ---- added by scripts/mutants.py ----
+import os as _os
 
 
 def pytest_collection_finish(session):
     # test_qdc.py calls torch.set_num_threads(2) at import; keep the thread count the caller asked for.
     import torch
-    torch.set_num_threads(max(1, int(os.environ.get("OMP_NUM_THREADS", "1") or 1)))
+    torch.set_num_threads(max(1, int(_os.environ.get("OMP_NUM_THREADS", "1") or 1)))
 '''
 
 
@@ -66,8 +75,8 @@ class Mutant(NamedTuple):
     old: str
     new: str
     note: str
-    file: str = TARGET      # qdc.py, or the run plumbing in scripts/run_io.py, or the driver
-    tests: str = "test_qdc.py"   # the test file that must catch it
+    file: str = TARGET      # qdc.py, scripts/durable.py, scripts/qt_code.py, the driver (or data/__init__.py)
+    tests: str = "test_qdc.py"   # the test file that must catch it (test_run.py, scripts/test_*.py)
 
 
 M = Mutant
@@ -180,14 +189,14 @@ MUTANTS = [
     M("crop_ceil_rf_over_3", "math.ceil((self.receptive_field + 1) / 3)", "math.ceil(self.receptive_field / 3)",
       "receptive-field crop one token short: ceil(rf/3) steps give 3k-1 < rf tokens when rf = 0 mod 3 "
       "(e.g. N=1, L=6 or N=3, L=3); the same number of steps otherwise"),
-    M("head_reads_rtg_tokens", "keep = None if next_states else slice(1, None, 3)", "keep = None if next_states else slice(0, None, 3)",
+    M("head_reads_rtg_tokens", "keep=slice(1, None, 3) if i == len(self.blocks) - 1", "keep=slice(0, None, 3) if i == len(self.blocks) - 1",
       "the head reads the R̂ tokens instead of the state tokens"),
     # ---- §3.1 Eq. (2): L_DC -------------------------------------------------------------------
-    M("bc_no_mask", "return masked_mean(se, mask)", "return se.mean()",
+    M("bc_no_mask", "return masked_mean(((pred - target) ** 2).mean(-1), mask)", "return ((pred - target) ** 2).mean(-1).mean()",
       "bc_loss forgets the mask: padded steps count in the behaviour-cloning loss"),
     M("masked_mean_counts_padding", "return (x * mask).sum() / mask.sum().clamp(min=1)",
       "return (x * mask).sum() / mask.numel()", "masked means divide by every position, padding included"),
-    M("bc_sum_over_dims", "se = ((pred - target) ** 2).mean(-1)", "se = ((pred - target) ** 2).sum(-1)",
+    M("bc_sum_over_dims", "((pred - target) ** 2).mean(-1), mask)", "((pred - target) ** 2).sum(-1), mask)",
       "bc_loss sums over action dimensions instead of averaging (η values assume the mean)"),
     # ---- §3.3: twin critics, targets ---------------------------------------------------------
     M("critic_mish_on_output", "nn.Mish(), nn.Linear(hidden, 1))", "nn.Mish(), nn.Linear(hidden, 1), nn.Mish())",
@@ -245,11 +254,11 @@ MUTANTS = [
     M("critic_loss_mask_shifted", "torch.cat([mask[:, :-1], terminal", "torch.cat([mask[:, 1:], terminal",
       "the critic loss mask is shifted by one: the last padded position is trained"),
     # ---- §3.3 Eq. (9)-(10): α and the actor loss ---------------------------------------------
-    M("alpha_eta_times_mean", "return eta / mean.clamp(min=1e-6)", "return eta * mean.clamp(min=1e-6)",
+    M("alpha_eta_times_mean", "return eta / (a.mean()", "return eta * (a.mean()",
       "α = η·mean|Q| instead of η / mean|Q|"),
     M("alpha_mask_ignored", "else masked_mean(a, mask)", "else a.mean()",
       "q_alpha's masked mean sums padded entries too"),
-    M("alpha_no_mask_in_step", 'alpha = q_alpha(self.s["eta"], q[0], b["mask"])', 'alpha = q_alpha(self.s["eta"], q[0])',
+    M("alpha_no_mask_in_step", 'alpha = q_alpha(self.cfg.eta, q[0], b["mask"])', 'alpha = q_alpha(self.cfg.eta, q[0])',
       "the training step computes α without the mask: padded positions count in mean|Q|"),
     M("alpha_with_gradient", "a = q.detach().abs()", "a = q.abs()",
       "α is not detached: gradient flows through the normalization"),
@@ -264,23 +273,25 @@ MUTANTS = [
       "Q1 and Q2 swapped: the actor's Q term and heads=1 read Q2"),
     M("actor_q_sign", "l_q = -alpha *", "l_q = alpha *",
       "the actor minimizes Q instead of maximizing it"),
-    M("actor_q_no_mask", "l_q = -alpha * masked_mean(q_pi, mask)", "l_q = -alpha * q_pi.mean()",
+    M("actor_q_no_mask", 'l_q = -alpha * masked_mean(q_pi, batch["mask"])', "l_q = -alpha * q_pi.mean()",
       "the actor's Q term sums padded steps too"),
     M("bc_term_detached", "actor_loss(pred.float(), b, q_pi, alpha)", "actor_loss(pred.float().detach(), b, q_pi, alpha)",
       "the behaviour-cloning term carries no gradient: the actor learns from Q alone"),
     # ---- optimization -------------------------------------------------------------------------
     M("no_zero_grad", "opt.zero_grad(set_to_none=True)", "pass",
       "zero_grad missing: gradients accumulate over steps (actor and critic)"),
-    M("no_grad_clip", 'nn.utils.clip_grad_norm_(module.parameters(), self.s["grad_clip"])', "pass",
+    M("no_grad_clip", "nn.utils.clip_grad_norm_(module.parameters(), self.cfg.grad_clip)", "pass",
       "gradient-norm clipping never applied (actor and critic)"),
     M("actor_sched_not_stepped", "self.actor_sched.step()", "pass",
       "the actor's LR schedule is never stepped"),
     M("critic_sched_not_stepped", "self.critic_sched.step()", "pass",
       "the critic's LR schedule is never stepped"),
-    M("lr_period_from_steps", 'T = s.get("lr_period", T_QT)', "T = max(1, cfg.steps)",
+    M("lr_period_from_steps", "T, W = cfg.lr_period, cfg.warmup_steps", "T, W = max(1, cfg.steps), cfg.warmup_steps",
       "cosine period taken from --steps instead of the per-dataset table (extending a run changes its LR)"),
-    M("eta_zero_means_table", "eta=cfg.eta if cfg.eta >= 0 else eta", "eta=cfg.eta if cfg.eta > 0 else eta",
-      "--eta 0 (pure behaviour cloning) is replaced by the table's η"),
+    M("eta_zero_means_table", "pick = lambda given, table: table if given is None else given",
+      "pick = lambda given, table: table if not given else given",
+      "resolve() takes a 0 for 'not given': --eta 0 (pure behaviour cloning) and --grad-clip 0 are replaced "
+      "by the table's values"),
     # ---- §3.3 inference ---------------------------------------------------------------------
     M("select_argmin", "best = q.argmax(1)", "best = q.argmin(1)",
       "inference keeps the candidate the critic values least"),
@@ -292,16 +303,18 @@ MUTANTS = [
       "candidates scored at the oldest state of the context instead of s_t"),
     M("select_crop_one_short", "k = min(k, actor.context_needed)", "k = min(k, actor.context_needed - 1)",
       "inference crops the history one step shorter than the receptive field"),
-    M("candidate_noise_whole_history", "cand[:, T:, -1] += noise", "cand[:, T:] += noise[..., None]",
+    M("candidate_noise_whole_history",
+      "cand[:, T:, -1] += torch.randn(E, C - T, generator=gen, device=gen.device).to(cand.device) * noise_std",
+      "cand[:, T:] += (torch.randn(E, C - T, generator=gen, device=gen.device).to(cand.device) * noise_std)[..., None]",
       "noise added to the noisy candidates' whole R̂ history, not only the current R̂"),
     M("candidate_critic_row_added", "cand[:, -1, -1] = q_estimate", "cand[:, -1, -1] += q_estimate",
       "the critic's estimate is added to a noisy R̂ instead of replacing it"),
-    M("eval_rtg_added", 'cur = cur - r_t[:, None] / s["rtg_scale"]', 'cur = cur + r_t[:, None] / s["rtg_scale"]',
+    M("eval_rtg_added", "cur = cur - r_t[:, None] / cfg.rtg_scale", "cur = cur + r_t[:, None] / cfg.rtg_scale",
       "inference R̂ increased by r/scale after a step instead of decreased"),
-    M("eval_rtg_unscaled", 'cur = cur - r_t[:, None] / s["rtg_scale"]', "cur = cur - r_t[:, None]",
+    M("eval_rtg_unscaled", "cur = cur - r_t[:, None] / cfg.rtg_scale", "cur = cur - r_t[:, None]",
       "inference R̂ decremented by the unscaled reward"),
-    M("eval_target_unscaled", '(torch.tensor(s["targets"], device=dev) / s["rtg_scale"])',
-      '(torch.tensor(s["targets"], device=dev))',
+    M("eval_target_unscaled", "(torch.tensor(cfg.targets, device=dev) / cfg.rtg_scale)",
+      "(torch.tensor(cfg.targets, device=dev))",
       "inference starts from the unscaled target return"),
     M("eval_no_state_norm", "(torch.as_tensor(obs, device=dev) - mean) / std", "torch.as_tensor(obs, device=dev)",
       "evaluation skips state normalization"),
@@ -313,111 +326,176 @@ MUTANTS = [
       "evaluation feeds timestep 0 at every step"),
     M("eval_history_reversed", "torch.cat([x[:, 1:], new[:, None]], 1)", "torch.cat([new[:, None], x[:, :-1]], 1)",
       "evaluation history shifted the wrong way: the newest step lands first"),
-    M("eval_q_est_keeps_reward", 'q_est = (q_sa - r_t) / s["rtg_scale"]', 'q_est = q_sa / s["rtg_scale"]',
+    M("eval_q_est_keeps_reward", "q_est = (q_sa - r_t) / cfg.rtg_scale", "q_est = q_sa / cfg.rtg_scale",
       "the critic-derived candidate forgets to subtract the reward just received"),
     M("eval_se_population_std", "x.std(ddof=1)", "x.std()",
       "standard error from the population std (ddof 0) instead of the sample std"),
     M("eval_score_ignores_ref_min", "100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)",
       "100 * returns / source.ref_max",
       "normalized score ignores REF_MIN (right only when REF_MIN = 0)"),
-    # ---- the run ---------------------------------------------------------------------------
-    M("build_rtg_unscaled", 'ds.rtg = ds.rtg / s["rtg_scale"]', "ds.rtg = ds.rtg",
+    # ---- the run (qdc.py §4), caught by test_run.py unless said -----------------------------
+    M("build_rtg_unscaled", "ds.rtg = ds.rtg / cfg.rtg_scale", "ds.rtg = ds.rtg",
       "build() does not divide the training R̂ by the scale (inference still does)"),
-    # ---- the run plumbing (scripts/run_io.py) -----------------------------------------------
     M("resume_sample_rng_lost", 'gen.set_state(ckpt["rng"]["sample"])', "pass",
-      "a resumed run does not restore the window sampler's RNG", "scripts/run_io.py"),
+      "a resumed run does not restore the window sampler's RNG", tests="test_run.py"),
     M("resume_torch_rng_lost", 'torch.set_rng_state(ckpt["rng"]["torch"])', "pass",
-      "a resumed run does not restore torch's RNG (dropout draws differ)", "scripts/run_io.py"),
-    M("resume_steps_can_shorten", 'if cfg.steps < ckpt["step"]:', "if False:",
-      "--resume with a smaller --steps is accepted", "scripts/run_io.py"),
-    M("resume_new_options_unchecked", "        if unknown:   # options added", "        if False:   # options added",
-      "a checkpoint older than an option resumes with that option's default, which it was not trained with",
-      "scripts/run_io.py"),
+      "a resumed run does not restore torch's RNG (dropout draws differ)", tests="test_run.py"),
+    M("resume_steps_can_shorten", 'if ckpt and cfg.steps < ckpt["step"]:', "if False:",
+      "--resume with a smaller --steps is accepted", tests="test_run.py"),
     M("resume_config_unchecked", "        if diff:\n", "        if False:\n",
-      "a checkpoint trained with another config is resumed", "scripts/run_io.py"),
-    M("run_folder_overwritten", "if os.path.isdir(path) and os.listdir(path):", "if False:",
-      "a --run-name that already holds a run is reused", "scripts/run_io.py"),
-    M("default_names_collide", "os.makedirs(path)         # fails if it exists", "os.makedirs(path, exist_ok=True)  #",
-      "two runs started in the same second share a folder", "scripts/run_io.py"),
-    M("eval_env_size_unchecked", "if sizes != (ds.state_dim, ds.act_dim):", "if False:",
-      "an eval env whose sizes do not fit the data is not refused before training", "scripts/run_io.py"),
+      "a run trained with another config is resumed", tests="test_run.py"),
+    M("run_folder_overwritten", "if os.path.isdir(path := os.path.join(cfg.out_dir, cfg.run_name)) and os.listdir(path):",
+      "if (path := os.path.join(cfg.out_dir, cfg.run_name)) and False:",
+      "a --run-name that already holds a run is reused", tests="test_run.py"),
+    M("default_names_collide", "return os.makedirs(path) or path", "return os.makedirs(path, exist_ok=True) or path",
+      "two runs started in the same second share a folder", tests="test_run.py"),
+    M("eval_env_size_unchecked", "    if cfg.eval_episodes > 0:\n        data.check_env(",
+      "    if False:\n        data.check_env(",
+      "the eval env is not built and sized against the data before training (the check itself, "
+      "data.check_env, lives in data/__init__.py now)", tests="test_run.py"),
     M("option_check_skipped", "    check_config(cfg)\n", "    pass\n",
-      "options are not checked before the run starts", "scripts/run_io.py"),
+      "options are not checked before the run starts", tests="test_run.py"),
     M("official_file_settings_dropped", 'if source.origin == "file":', "if True:",
-      "an officially named D4RL file given with --dataset loses its reference scores and settings",
-      "scripts/run_io.py"),
-    M("final_eval_retry_skipped", 'if run.can_eval and (run.last_eval or {}).get("step") != cfg.steps:',
-      "if False:", "a resumed run whose final evaluation failed never evaluates", "scripts/run_io.py"),
-    M("log_rows_after_ckpt_kept", 'if int(r["step"]) < run.start + (run.pending is None)]', "]",
-      "a resumed run keeps log rows written after its checkpoint", "scripts/run_io.py"),
-    M("pending_row_kept_twice", "run.start + (run.pending is None)]", "run.start + 1]",
+      "an officially named D4RL file given with --dataset loses its reference scores and settings "
+      "(data.open_source, moved from run_io.py to data/__init__.py)", "data/__init__.py", "test_run.py"),
+    M("log_rows_after_ckpt_kept", '[r for r in rows if int(r["step"]) <= run.start]', "rows",
+      "a resumed run keeps log rows written after its checkpoint", tests="test_run.py"),
+    M("eval_only_inference_ignored", 'dataclasses.replace(config_from(ckpt["config"]), **(inference or {}))',
+      'config_from(ckpt["config"])',
+      "--eval-only ignores the inference options it was given (its test is test_qdc.py's smoke run)"),
+    M("eval_only_seed_not_replayed", "seed = eval_seed(agent.cfg.seed) if seed is None else seed",
+      'seed = eval_seed(ckpt["step"]) if seed is None else seed',
+      "--eval-only's default start states are not the run's own: the step taken for the seed (the "
+      "smoke run in test_qdc.py replays its final evaluation)"),
+    # ---- scripts/durable.py: pending rows, timed checkpoints, the previous checkpoint format ---
+    M("pending_row_kept_twice", 'qdc.write_log(log, [r for r in csv.DictReader(open(log)) if int(r["step"]) < run.start])',
+      'qdc.write_log(log, [r for r in csv.DictReader(open(log)) if int(r["step"]) <= run.start])',
       "a run killed after its evaluation's row, before the checkpoint after it, writes that row twice",
-      "scripts/run_io.py"),
-    M("pending_not_saved", "pending=pending or {}, rng=", "pending={}, rng=",
+      "scripts/durable.py", "scripts/test_durable.py"),
+    M("pending_not_saved", "run.checkpoint(step, pending=dict(sums=", "run.checkpoint(step, unused=dict(sums=",
       "the checkpoint before an evaluation forgets its row: a run that dies in that evaluation skips it",
-      "scripts/run_io.py"),
-    M("pending_not_loaded", 'pending=ckpt.get("pending") or None)', ")",
-      "a resumed run ignores the row its checkpoint left pending", "scripts/run_io.py"),
-    M("pending_ignored", "        if run.pending:", "        if False:",
-      "a run that died during an evaluation resumes past it: that step's evaluation and row are lost"),
-    M("pending_eval_skipped", 'run.evaluate(run.start) if p["evaluate"] else None', "None",
-      "the pending row is written without its evaluation"),
-    M("pending_sums_dropped", "sums={k: float(v) for k, v in sums.items()}, n_sum=n_sum,", "sums={}, n_sum=n_sum,",
-      "the pending row is written without its losses"),
-    M("pending_seconds_zero", "seconds=busy(), evaluate=",
-      "seconds=0.0, evaluate=", "the pending row's steps/s is 1e9 times its step count"),
-    M("eval_only_inference_ignored", "    cfg = dataclasses.replace(cfg, **inference)\n", "    pass\n",
-      "--eval-only ignores the inference options it was given", "scripts/run_io.py"),
-    M("eval_only_seed_not_replayed", 'seed = eval_seed(cfg, ckpt["step"]) if seed is None else seed',
-      "seed = 10_000 if seed is None else seed",
-      "--eval-only's default seed is not the run's own for that step", "scripts/run_io.py"),
-    M("ckpt_timer_in_seconds", "t_log - t_ckpt >= 60 * cfg.checkpoint_minutes", "t_log - t_ckpt >= cfg.checkpoint_minutes",
-      "--checkpoint-minutes read as seconds: a checkpoint at nearly every logged step"),
-    M("ckpt_timer_not_reset", "                    t_ckpt = t_log\n", "                    pass\n",
-      "after the first timed checkpoint, one at every logged step"),
-    M("ckpt_timer_off_ignored", "due = cfg.checkpoint_minutes > 0 and", "due = cfg.checkpoint_minutes >= 0 and",
-      "--checkpoint-minutes 0 does not turn the timer off"),
-    M("ckpt_timer_strict", "t_log - t_ckpt >= 60", "t_log - t_ckpt > 60",
-      "the timer waits a logged step longer than its period"),
-    # ---- --qt-code: QT code's ways of training, each off by default -------------------------
-    M("qt_code_all_is_nothing", 'return set(QT_CODE) if "all" in names else names', "return names",
-      "--qt-code all switches nothing on"),
-    M("qt_qnorm_ignored", 'if self.s["eta"] > 0 and "q-norm" in self.qt:', "if False:",
-      "--qt-code q-norm trains with Eq. (10)'s form all the same"),
-    M("qt_qnorm_same_head", 'q_alpha(self.s["eta"], q_both[1 - j], b["mask"]), q_both[j]',
-      'q_alpha(self.s["eta"], q_both[j], b["mask"]), q_both[j]',
-      "QT's Q term normalized by its own head's |Q(s, π)| instead of the other head's"),
+      "scripts/durable.py", "scripts/test_durable.py"),
+    M("pending_ignored", '    if ckpt and ckpt.get("pending"):', "    if False:",
+      "a run that died during an evaluation resumes past it: that step's evaluation and row are lost",
+      "scripts/durable.py", "scripts/test_durable.py"),
+    M("pending_eval_skipped", 'run.evaluate(run.start) if pending["evaluate"] else None', "None",
+      "the pending row is written without its evaluation", "scripts/durable.py", "scripts/test_durable.py"),
+    M("pending_sums_dropped", "sums={k: float(v) for k, v in run.sums.items()}, n_sum=run.n_sum,",
+      "sums={}, n_sum=run.n_sum,", "the pending row is written without its losses",
+      "scripts/durable.py", "scripts/test_durable.py"),
+    M("pending_seconds_zero", "seconds=busy, evaluate=evaluate", "seconds=0.0, evaluate=evaluate",
+      "the pending row's steps/s is 1e9 times its step count", "scripts/durable.py", "scripts/test_durable.py"),
+    M("ckpt_timer_in_seconds", "time.time() - self.t_ckpt >= 60 * self.minutes",
+      "time.time() - self.t_ckpt >= self.minutes",
+      "--checkpoint-minutes read as seconds: a checkpoint at nearly every logged step",
+      "scripts/durable.py", "scripts/test_durable.py"),
+    M("ckpt_timer_not_reset", "            run.checkpoint(step)\n            self.t_ckpt = time.time()",
+      "            run.checkpoint(step)\n            pass",
+      "after the first timed checkpoint, one at every logged step", "scripts/durable.py", "scripts/test_durable.py"),
+    M("ckpt_timer_off_ignored", "if self.minutes > 0 and", "if self.minutes >= 0 and",
+      "--checkpoint-minutes 0 does not turn the timer off", "scripts/durable.py", "scripts/test_durable.py"),
+    M("ckpt_timer_strict", "time.time() - self.t_ckpt >= 60", "time.time() - self.t_ckpt > 60",
+      "the timer waits a logged step longer than its period", "scripts/durable.py", "scripts/test_durable.py"),
+    # ---- scripts/qt_code.py: QT code's ways of training, each off by default ------------------
+    M("qt_code_all_is_nothing", 'return set(QT_CODE) if "all" in given else given', "return given",
+      "--qt-code all switches nothing on", "scripts/qt_code.py", "scripts/test_qt_code.py"),
+    M("qt_qnorm_ignored", 'if self.cfg.eta > 0 and "q-norm" in self.qt:', "if False:",
+      "--qt-code q-norm trains with Eq. (10)'s form all the same", "scripts/qt_code.py", "scripts/test_qt_code.py"),
+    M("qt_qnorm_same_head", 'qdc.q_alpha(self.cfg.eta, q_both[1 - j], b["mask"]), q_both[j]',
+      'qdc.q_alpha(self.cfg.eta, q_both[j], b["mask"]), q_both[j]',
+      "QT's Q term normalized by its own head's |Q(s, π)| instead of the other head's",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
     M("qt_qnorm_fixed_head", "j = int(torch.randint(2, ()))", "j = 0",
-      "QT's Q term always from Q1 (QT draws the head at random)"),
+      "QT's Q term always from Q1 (QT draws the head at random)", "scripts/qt_code.py", "scripts/test_qt_code.py"),
     M("qt_state_loss_current_state", "(s_pred[:, :-1] - states[:, 1:])", "(s_pred[:, :-1] - states[:, :-1])",
-      "the state head is trained toward s_i, which its token already holds, not s_{i+1}"),
+      "the state head is trained toward s_i, which its token already holds, not s_{i+1}",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
     M("qt_state_loss_last_step", "mask[:, :-1])\n", "mask[:, 1:])\n",
-      "the next-state loss counts a padded step and leaves out a real one"),
+      "the next-state loss counts a padded step and leaves out a real one", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
     M("qt_state_loss_not_added", "loss = loss + next_state_loss(s_pred.float(), b[\"states\"], b[\"mask\"])",
-      "loss = loss", "--qt-code state-loss builds the head but never trains it"),
+      "loss = loss", "--qt-code state-loss builds the head but never trains it", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
     M("qt_state_head_on_state_token", "self.predict_state(h[:, 2::3])", "self.predict_state(h[:, 1::3])",
-      "s_{i+1} predicted from the s_i token (QT: from the a_i token, which has seen a_i)"),
+      "s_{i+1} predicted from the s_i token (QT: from the a_i token, which has seen a_i)", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
     M("qt_state_path_actions_from_rtg_tokens", "torch.tanh(self.head(h[:, 1::3]))", "torch.tanh(self.head(h[:, 0::3]))",
-      "with the state head on, the actions are read from the R̂ tokens"),
-    M("qt_init_skipped", 'if init == "gpt2":', "if False:", "--qt-code init keeps PyTorch's init"),
-    M("qt_init_bias_kept", "nn.init.zeros_(m.bias)", "pass", "GPT-2 init leaves the biases as PyTorch drew them"),
-    M("qt_adam_l2_ignored", 'adam = torch.optim.Adam if "adam-l2" in self.qt else torch.optim.AdamW',
-      "adam = torch.optim.AdamW", "--qt-code adam-l2 keeps AdamW"),
-    M("qt_target_synced", 'if "target-policy" not in self.qt:', "if True:",
-      "--qt-code target-policy still copies the actor into π_θ' before ema_start"),
+      "with the state head on, the actions are read from the R̂ tokens", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
+    M("qt_init_skipped", "        if gpt2:", "        if False:", "--qt-code init keeps PyTorch's init",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
+    M("qt_init_bias_kept", "nn.init.zeros_(m.bias)", "pass", "GPT-2 init leaves the biases as PyTorch drew them",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
+    M("qt_adam_l2_ignored", 'if "adam-l2" in self.qt:', "if False:", "--qt-code adam-l2 keeps AdamW",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
+    M("qt_target_synced", 'if "target-policy" in self.qt and self.step_count < self.cfg.ema_start:', "if False:",
+      "--qt-code target-policy still copies the actor into π_θ' before ema_start", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
     M("qt_target_dropout_off", 'self.actor_target.train("target-policy" in self.qt)', "self.actor_target.train(False)",
-      "--qt-code target-policy leaves π_θ's dropout off in the critic's target"),
-    M("qt_target_left_training", "self.actor_target.eval()                                # evaluation acts with it",
-      "pass", "π_θ' is left with dropout on after a target, so evaluation acts with dropout"),
+      "--qt-code target-policy leaves π_θ's dropout off in the critic's target", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
+    M("qt_target_left_training", "            self.actor_target.eval()", "            pass",
+      "π_θ' is left with dropout on after a target, so evaluation acts with dropout", "scripts/qt_code.py",
+      "scripts/test_qt_code.py"),
     M("eval_actor_ignored", 'actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target',
       "actor = agent.actor_target", "--eval-actor online still acts with π_θ'"),
-    M("eval_online_with_dropout", "actor.training   # Q_φ'\n    actor.eval()\n", "actor.training   # Q_φ'\n",
+    M("eval_online_with_dropout", "was_training = actor.training\n    actor.eval()\n", "was_training = actor.training\n",
       "the online actor acts with its dropout on"),
     M("eval_online_left_in_eval", "    actor.train(was_training)", "    pass",
       "after an evaluation with it, the online actor trains on with its dropout off"),
-    M("added_option_checkpoint_resumes_changed", "if k not in ADDED_OPTIONS or getattr(cfg, k) != ADDED_OPTIONS[k])",
-      "if k not in ADDED_OPTIONS)", "a checkpoint from before --qt-code resumes with --qt-code given, training "
-      "differently from how it began", "scripts/run_io.py"),
+    # ---- new in qdc.py: DC's own recipe (--method dc), resolve(), eval seeds, rollout/score ----
+    M("dc_lr", '"dc": BC | {"lr": 1e-4,', '"dc": BC | {"lr": 3e-4,',
+      "--method dc trains at QT's lr 3e-4, not DC's 1e-4"),
+    M("dc_warmup_steps", '"warmup_steps": 10_000,', '"warmup_steps": 1_000,',
+      "--method dc warms up over 1k steps, not DC's 10k"),
+    M("dc_clip_from_table", '"grad_clip": 0.25, "init": "dc"', '"init": "dc"',
+      "--method dc clips at the table's norm (e.g. 9), not DC's 0.25"),
+    M("dc_init_torch", '"init": "dc", "eval_actor"', '"init": "torch", "eval_actor"',
+      "--method dc keeps PyTorch's init, not DC's"),
+    M("dc_eval_actor_target", '"eval_actor": "online"}', '"eval_actor": "target"}',
+      "--method dc acts with π_θ' (an EMA DC never has), not with its online model"),
+    M("warmup_factor_t", "min((step + 1) / W, 1.0)", "min(step / W, 1.0)",
+      "the warmup's first step trains at LR 0 (DC's LambdaLR: (t+1)/W)"),
+    M("dc_init_bound", "bound = 1 / math.sqrt(window)", "bound = 1 / math.sqrt(3 * window)",
+      "DC init's mixer bound counts the three filters' taps as the fan-in (Conv1d's is L for a depthwise filter)"),
+    M("dc_init_mixer_bias_zero", "nn.init.uniform_(m.bias, -bound, bound)", "nn.init.zeros_(m.bias)",
+      "DC init leaves the mixer's biases at 0 (Conv1d draws them U(±1/√L))"),
+    M("resolve_targets_not_truncated", "[:None if cfg.critic else 1]", "[:None]",
+      "without the critic, every target return is a candidate though nothing can choose among them"),
+    M("resolve_given_targets_ignored", "(cfg.targets or targets)", "(targets)",
+      "--targets is replaced by the table's target returns"),
+    M("eval_seed_ignores_seed", "return 10_000 + 1_000 * seed", "return 10_000",
+      "every training seed evaluates from the same start states"),
+    M("eval_seed_from_step", "eval_seed(self.cfg.seed))\n", "eval_seed(self.cfg.seed) + step)\n",
+      "each evaluation of a run starts from other states (grids A and B's rule): --eval-only no longer replays it"),
+    M("score_se_over_n", "x.std(ddof=1) / math.sqrt(E)", "x.std(ddof=1) / E",
+      "standard error divides the std by n instead of √n"),
+    M("score_steps_to_goal_counts_failures", "steps_to_goal=float(reached[reached >= 0].mean())",
+      "steps_to_goal=float(reached.mean())",
+      "steps to the goal averaged over all episodes, the failures' -1 included"),
+    M("score_success_without_success_info", "reached=reached if success_seen else None", "reached=reached",
+      "an env that reports no success (locomotion) gets a success rate of 0 in every row"),
+    M("config_json_not_written", '        write_json(os.path.join(run.run_dir, "config.json"), dataclasses.asdict(cfg))\n',
+      "        pass\n", "a new run's folder has no config.json: a run killed before its first checkpoint "
+      "cannot be resumed", tests="test_run.py"),
+    M("resume_from_config_keeps_old_rows", '        write_log(os.path.join(run.run_dir, "log.csv"), [])\n',
+      '        write_log(os.path.join(run.run_dir, "log.csv"), []) if not resume else None\n',
+      "a run resumed from config.json (killed before its first checkpoint) starts at step 0 but keeps "
+      "the rows of its first try", tests="test_run.py"),
+    M("pending_row_made_again", "        run.checkpoint(run.start)          # the row is written", "        pass  #",
+      "after writing a pending row, no checkpoint says so: a run killed again before its next checkpoint "
+      "makes that evaluation a second time", "scripts/durable.py", "scripts/test_durable.py"),
+    M("upgrade_targets_not_folded", ", rtg_scale=s[\"rtg_scale\"],\n             targets=tuple(s[\"targets\"]))",
+      ", rtg_scale=s[\"rtg_scale\"])",
+      "an old checkpoint's target returns are not folded into its config: it resumes and evaluates with the "
+      "table's, not with the --targets it was trained with", "scripts/durable.py", "scripts/test_durable.py"),
+    M("upgrade_dc_not_renamed", 'if "lr_schedule" not in c and c["method"] == "dc":', "if False:",
+      "an old 'dc' checkpoint (today's bc) resumes labelled dc, DC's own recipe", "scripts/durable.py",
+      "scripts/test_durable.py"),
+    M("qt_adam_l2_lr_not_scheduled", "            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(\n",
+      "            self.unused_sched = torch.optim.lr_scheduler.LambdaLR(\n",
+      "with adam-l2 the LR schedule keeps stepping the discarded AdamW: Adam trains at a constant LR",
+      "scripts/qt_code.py", "scripts/test_qt_code.py"),
     # ---- the experiment driver (scripts/experiments.py), caught by scripts/test_experiments.py ----
     M("committed_runs_dropped", "    out += kept\n", "    pass\n",
       "collect on a new machine drops the committed rows of runs whose folders are gone",
@@ -480,7 +558,7 @@ def make_snapshot(root: str):
         if os.path.isdir(os.path.join(REPO, d)):
             shutil.copytree(os.path.join(REPO, d), os.path.join(snap, d), ignore=ignore,
                             copy_function=snapshot_copy, symlinks=True)
-    for f in COPIED:
+    for f in COPIED + (CONFTEST_SRC,):
         shutil.copy2(os.path.join(REPO, f), os.path.join(snap, f))
     return snap
 
@@ -494,18 +572,28 @@ def make_workdir(root: str, snap: str, tag: str, sources: dict) -> str:
     for d in SNAPSHOT_DIRS:
         if not os.path.isdir(os.path.join(snap, d)):
             continue
-        if any(path.startswith(d + "/") for path in sources):      # a folder holding a mutated file
+        copied = COPIED_IN_DIRS.get(d)
+        if copied or any(path.startswith(d + "/") for path in sources):      # a folder holding a mutated file
+            # A real folder: scripts/test_*.py put their own folder and its parent first on sys.path, so a
+            # test file linked into the snapshot (were a link resolved) would import the unmutated code.
             os.makedirs(os.path.join(work, d))
             for name in os.listdir(os.path.join(snap, d)):
-                if f"{d}/{name}" not in sources:
-                    os.symlink(os.path.join(snap, d, name), os.path.join(work, d, name))
+                if f"{d}/{name}" in sources:
+                    continue
+                src, dst = os.path.join(snap, d, name), os.path.join(work, d, name)
+                if copied and name.endswith(copied) and os.path.isfile(src):
+                    shutil.copy2(src, dst)
+                else:
+                    os.symlink(src, dst)
         else:
             os.symlink(os.path.join(snap, d), os.path.join(work, d))
     for path, text in sources.items():
         with open(os.path.join(work, path), "w") as f:
             f.write(text)
+    with open(os.path.join(snap, CONFTEST_SRC)) as f:
+        fixtures = f.read()
     with open(os.path.join(work, "conftest.py"), "w") as f:
-        f.write(CONFTEST)
+        f.write(fixtures + CONFTEST)
     return work
 
 
@@ -559,7 +647,7 @@ def first_failure(rc: int | None, out: str) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="Mutation check of test_qdc.py against one-line bugs in qdc.py.")
+    p = argparse.ArgumentParser(description="Mutation check of the test suites against one-line bugs in the code.")
     p.add_argument("-j", type=int, default=1, metavar="N", help="parallel pytest processes (default 1)")
     p.add_argument("--only", default="", metavar="NAME[,NAME]", help="run only these mutants")
     p.add_argument("--list", action="store_true", help="print the mutants and whether each applies, then exit")
@@ -661,7 +749,7 @@ def main(argv=None) -> int:
         for m in survived:
             print(f"  {m.name}: {m.note}")
     if stale_list:
-        print(f"stale (the list needs updating for the current {TARGET}):")
+        print("stale (the list needs updating for the current code):")
         for m in stale_list:
             print(f"  {m.name}: {stale[m.name]}")
     return 1 if stale_list else 0
