@@ -838,7 +838,6 @@ class Run:
     gen: torch.Generator
     run_dir: str
     start: int = 0
-    best: dict | None = None
     last_eval: dict | None = None
     eval_seconds: float = 0.0
     sums: dict = field(default_factory=dict)
@@ -853,7 +852,7 @@ class Run:
         payload = dict(format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step,
                        agent=self.agent.state_dict(), state_mean=torch.as_tensor(self.ds.state_mean),
                        state_std=torch.as_tensor(self.ds.state_std), max_ep_len=self.agent.actor.max_ep_len,
-                       source=dataclasses.asdict(self.source), best=self.best or {}, last_eval=self.last_eval or {},
+                       source=dataclasses.asdict(self.source), last_eval=self.last_eval or {},
                        rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())) | extra
         write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), lambda tmp: torch.save(payload, tmp))
 
@@ -863,9 +862,6 @@ class Run:
                       eval_seed(self.cfg.seed))
         self.eval_seconds += time.time() - t0
         self.last_eval = dict(ev, step=step, seconds=round(time.time() - t0, 1))
-        key = "score" if "score" in ev else "return_mean"
-        if self.best is None or ev[key] > self.best[key]:
-            self.best = dict(self.last_eval)
         return self.last_eval
 
     def write_row(self, step: int, ev: dict | None, held=None, sums=None, n_sum=None, seconds=None):
@@ -927,7 +923,7 @@ def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None =
     gen.set_state(ckpt["rng"]["sample"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     run = Run(cfg, source, ds, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))), ckpt["step"],
-              ckpt["best"] or None, ckpt["last_eval"] or None)
+              ckpt["last_eval"] or None)
     log = os.path.join(run.run_dir, "log.csv")
     rows = list(csv.DictReader(open(log))) if os.path.exists(log) else []
     write_log(log, [r for r in rows if int(r["step"]) <= run.start])      # rows after the checkpoint go
@@ -966,7 +962,7 @@ def finish(run: Run, train_seconds: float) -> dict:
     cfg, final, src = run.cfg, run.last_eval if run.can_eval() else {}, run.source
     summary = dict(method=cfg.method, env=src.name, source=src.describe(), origin=src.origin, seed=cfg.seed,
                    steps=cfg.steps, train_seconds=round(train_seconds, 1), steps_per_s=round((cfg.steps - run.start)
-                   / max(train_seconds, 1e-9), 2), final=final, best=run.best, config=dataclasses.asdict(cfg),
+                   / max(train_seconds, 1e-9), 2), final=final, config=dataclasses.asdict(cfg),
                    run_dir=run.run_dir)
     write_json(os.path.join(run.run_dir, "summary.json"), summary)
     what = "without evaluation" if not final else f"({final['episodes']} episodes, mean ± s.e.): " + (

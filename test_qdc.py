@@ -430,18 +430,18 @@ def test_eq7_critic_loss_skips_last_step_and_padding():
 def test_critic_learns_that_a_terminal_ends_the_episode():
     """A 30-step chain (one-hot states, reward 1 per step, terminal at the end), γ = 0.99.
     The true Q at the terminal row is its reward, 1.0; one step before it, 1 + 0.99·1 = 1.99.
-    Bootstrapping through the terminal would never train Q(s_29) at all. After 400 critic
-    steps both are within 0.1 of their true values."""
+    Bootstrapping through the terminal would never train Q(s_29) at all. After 150 critic
+    steps (lr 3e-3) both are within 0.1 of their true values."""
     n = 30
     ds = qdc.Dataset(dict(observations=np.eye(n, dtype=np.float32), actions=np.zeros((n, 1), np.float32),
                           rewards=np.ones(n, np.float32), terminals=np.arange(n) == n - 1,
                           timeouts=np.zeros(n, bool)))
     torch.manual_seed(0)
-    cfg = qdc.Config(dropout=0.0, embed_dim=16, n_layers=1, conv_window=2, critic_lr=1e-3)
+    cfg = qdc.Config(dropout=0.0, embed_dim=16, n_layers=1, conv_window=2, critic_lr=3e-3)
     cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT)
     agent = qdc.QDC(cfg, n, 1, 50, torch.device("cpu"))
     g = torch.Generator().manual_seed(0)
-    for _ in range(400):
+    for _ in range(150):
         agent.critic_update(ds.sample(32, 4, g))
         agent.update_targets()
     q = agent.critic(ds.states, ds.actions).min(0).values
@@ -1035,65 +1035,6 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from
     assert set(shares) == {f"{g:g}" for g in out["config"]["targets"]} | {"critic"}
     assert sum(map(float, shares.values())) == pytest.approx(1, abs=0.01)
-    # --eval-only on the checkpoint uses the run's evaluation seed (10000 + 1000·seed): it replays it
-    again = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1)
-    assert again["return_mean"] == out["final"]["return_mean"] > 0
-    # ... and may change the inference rule: one target, no critic row, so every pick is that target
-    dc_rule = qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1,
-                                         inference=dict(n_candidates=1, critic_rtg=False, targets=(77.0,)))
-    assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
-    with pytest.raises(ValueError, match="can change only"):
-        qdc.evaluate_checkpoint(str(run / "checkpoint.pt"), episodes=1, inference=dict(lr=1.0))
-
-
-def test_every_evaluation_of_a_run_starts_from_the_same_states():
-    """Episode i of every evaluation of seed s starts from env seed 10000 + 1000·s + i: the same at
-    every step (a curve moves with the policy, not with its start states), the same for every method at
-    one seed, and no two training seeds share one (up to the 1000 episodes check_config allows)."""
-    assert qdc.eval_seed(0) == 10_000 and qdc.eval_seed(2) == 12_000
-    firsts = {qdc.eval_seed(s) + i for s in range(3) for i in range(1000)}
-    assert len(firsts) == 3000
-
-
-def test_bf16_losses_match_fp32_within_two_percent():
-    """One training step on the same tiny batch from the same weights, with and without bf16
-    autocast: the BC and critic losses agree within 2 % (bf16 keeps 8 bits of mantissa)."""
-    ds = qdc.Dataset(tiny_arrays(list(range(24)), ends=[11, 23]))
-    out = {}
-    for bf16 in (False, True):
-        agent = make_agent(1.0, bf16=bf16)
-        out[bf16] = agent.train_step(ds.sample(16, 4, torch.Generator().manual_seed(0)))
-    for key in ("bc", "critic"):
-        assert math.isclose(out[True][key].item(), out[False][key].item(), rel_tol=0.02), key
-
-
-def test_bf16_candidate_scores_and_targets_are_fp32():
-    """Under bf16 autocast, Q values near 300 are spaced 2.0 apart. Candidates R̂ = (0.2, 0.55)
-    propose tanh(R̂) = (0.197, 0.501); Q(s, a) = 300 + a: in bf16 both round to 300 and tie, in
-    fp32 the second wins (300.501). The Eq. (8) target of a bf16 agent keeps V_t = min(300.3, 301)
-    = 300.3 exactly (bf16 would give 300)."""
-    class LinearCritic(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.lin = nn.Linear(1, 2)
-            with torch.no_grad():
-                self.lin.weight.fill_(1.0), self.lin.bias.copy_(torch.tensor([300.0, 301.0]))
-
-        def forward(self, s, a):
-            return self.lin(a).movedim(-1, 0)
-
-    ctx = dict(states=torch.zeros(1, 1, 1), actions=torch.zeros(1, 1, 1),
-               timesteps=torch.zeros(1, 1, dtype=torch.long), mask=torch.ones(1, 1))
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        a = torch.tanh(torch.tensor([[0.2], [0.55]]))
-        assert LinearCritic()(None, a)[0].tolist() == [300.0, 300.0]          # bf16 ties them
-        _, best, q = qdc.select_actions(RtgActor(), LinearCritic(), ctx, torch.tensor([[[0.2], [0.55]]]))
-    assert best.tolist() == [1] and q.dtype == torch.float32
-    agent = make_agent(1.0, bf16=True, gamma=0.5)
-    constant_critic(agent.critic_target, 300.3, 301.0)
-    q_hat = agent.critic_targets(window_batch([[0.0, 0, 0, 0]], [False]))
-    assert q_hat.dtype == torch.float32 and math.isclose(q_hat[0, -1].item(), 300.3, rel_tol=1e-6)
-    assert math.isclose(q_hat[0, 0].item(), 300.3 / 8, rel_tol=1e-6)
 
 
 def test_walkthrough_cites_only_names_that_exist():
@@ -1103,3 +1044,66 @@ def test_walkthrough_cites_only_names_that_exist():
     missing = sorted(n for n in names if not hasattr(qdc, n))
     assert not missing, f"walkthrough.md cites {missing}, which qdc.py does not define"
 
+
+
+def test_resolve_keeps_given_options_and_fills_the_rest_from_the_tables():
+    """maze2d-umaze in QT's tables: η 5, clip 20, K 20, period 100k, scale 10, targets (300, 200, 150, 100,
+    50, 20). Given --targets 7,3 and --K 4 are kept (the targets as floats); without the critic only the
+    first target is kept. A file outside the tables whose best return is 250: the default settings
+    (η 1, clip 9, K 20, QT's period) and scale 250, target 250."""
+    r = qdc.resolve(qdc.Config(), "maze2d-umaze", 0.0)
+    assert (r.eta, r.grad_clip, r.K, r.lr_period, r.rtg_scale) == (5.0, 20, 20, 100_000, 10.0)
+    assert r.targets == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
+    given = qdc.resolve(qdc.Config(targets=(7, 3), K=4), "maze2d-umaze", 0.0)
+    assert given.targets == (7.0, 3.0) and all(type(t) is float for t in given.targets) and given.K == 4
+    assert qdc.resolve(qdc.method_config("bc", targets=(7.0, 3.0)), "maze2d-umaze", 0.0).targets == (7.0,)
+    f = qdc.resolve(qdc.Config(), "my-file", 250.0)
+    assert (f.eta, f.grad_clip, f.K, f.lr_period, f.rtg_scale, f.targets) == (1.0, 9, 20, qdc.T_QT, 250.0, (250.0,))
+
+
+class HalfSuccessEnv:
+    """Three-step episodes, reward 1 per step; from an even seed the env reports success from its
+    2nd step on, from an odd seed never."""
+    import gymnasium as _gym
+    observation_space = _gym.spaces.Box(-1, 1, (1,))
+    action_space = _gym.spaces.Box(-1, 1, (1,))
+
+    def reset(self, seed=None):
+        self.t, self.wins = 0, seed % 2 == 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(1, np.float32), 1.0, False, self.t == 3, {"success": self.wins and self.t >= 2}
+
+    def close(self):
+        pass
+
+
+def test_rollout_records_success_only_where_the_env_reports_it_and_score_summarizes_it():
+    """rollout: episodes seeded 0 and 1 of HalfSuccessEnv reach the goal at step 2 and never: reached
+    (2, -1); SeedRewardEnv reports no success, so reached is None (no success rate, not a rate of 0).
+    score, by hand: returns (1, 3, 5, 7), reached (2, -1, 4, -1), picks (6, 2, 4) over targets (10, 5)
+    and the critic's row, REF (1, 9):
+      return mean 4, s.e. std(1, 3, 5, 7)/√4 = 2.5820/2 = 1.2910;  success 2/4 = 0.5;  steps to goal
+      (2 + 4)/2 = 3 (the failures' -1 left out);  shares 6/12, 2/12, 4/12;  normalized (0, 25, 50, 75):
+      mean 37.5, s.e. 32.275/2 = 16.137. Without success (reached None) score has no success keys."""
+    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=4)
+    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,), lr_period=qdc.T_QT)
+    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    stats = (np.zeros(1), np.ones(1))
+    out = qdc.rollout(agent, HalfSuccessEnv, stats, episodes=2, seed=0)
+    assert out["reached"].tolist() == [2, -1] and out["returns"].tolist() == [3.0, 3.0]
+    out = qdc.rollout(agent, SeedRewardEnv, stats, episodes=2, seed=0)
+    assert out["reached"] is None and out["returns"].tolist() == [0.0, 2.0]
+    import types
+    out = dict(returns=np.array([1.0, 3.0, 5.0, 7.0]), lengths=np.array([3, 3, 3, 3]), reached=np.array([2, -1, 4, -1]),
+               chosen=np.array([6.0, 2.0, 4.0]))
+    res = qdc.score(out, types.SimpleNamespace(ref_min=1.0, ref_max=9.0), (10.0, 5.0))
+    assert (res["return_mean"], res["length_mean"], res["episodes"]) == (4.0, 3.0, 4)
+    assert res["return_se"] == pytest.approx(1.2910, abs=1e-4)
+    assert (res["success_rate"], res["steps_to_goal"]) == (0.5, 3.0)
+    assert res["chosen"] == pytest.approx({"10": 0.5, "5": 1 / 6, "critic": 1 / 3})
+    assert res["score"] == 37.5 and res["score_se"] == pytest.approx(16.137, abs=1e-3)
+    res = qdc.score(dict(out, reached=None), types.SimpleNamespace(ref_min=None, ref_max=None), (10.0, 5.0))
+    assert not {"success_rate", "steps_to_goal", "score", "score_se"} & set(res)

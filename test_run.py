@@ -260,6 +260,7 @@ def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze)
                        cwd=tmp_path, env=env, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "finished 4 steps (1 episodes" in p.stdout and "data: rebuilt" in p.stdout
+    assert "Adroit" not in p.stderr          # gymnasium-robotics' import notice about Adroit v1 rewards
     assert {"config.json", "log.csv", "checkpoint.pt", "summary.json"} <= set(os.listdir(tmp_path / "runs" / "r"))
 
 
@@ -293,3 +294,17 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, 
     assert len(a) == 10 and same(a) == same(b)
     with pytest.raises(FileNotFoundError, match="no checkpoint.pt, no config.json"):
         qdc.cli(["--resume", str(tmp_path)])
+
+
+def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference_rule(tmp_path, tiny_maze):
+    """--eval-only on a checkpoint starts from the run's own evaluation states (10000 + 1000·seed), so it
+    replays the final evaluation's return; it may change the inference rule (one target, no critic row:
+    every pick is that target), and nothing else."""
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=4, log_every=2))
+    ckpt = str(tmp_path / "r" / "checkpoint.pt")
+    again = qdc.evaluate_checkpoint(ckpt, episodes=1)
+    assert again["return_mean"] == out["final"]["return_mean"] > 0
+    dc_rule = qdc.evaluate_checkpoint(ckpt, episodes=1, inference=dict(n_candidates=1, critic_rtg=False, targets=(77.0,)))
+    assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
+    with pytest.raises(ValueError, match="can change only"):
+        qdc.evaluate_checkpoint(ckpt, episodes=1, inference=dict(lr=1.0))

@@ -104,3 +104,18 @@ def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
         if os.path.exists(tmp):
             os.remove(tmp)
     return path
+
+
+def import_robotics():
+    """gymnasium_robotics, imported without the notice it prints to stderr on import about the Adroit
+    v1 envs' rewards (gymnasium-robotics PR 220): it printed on every run, Maze2D and hopper included.
+    Only that one notice is dropped; any other stays."""
+    try:
+        from farama_notifications import notifications
+        for version, text in list(notifications.get("gymnasium_robotics", {}).items()):
+            if "Adroit" in text and "reward functions were updated" in text:
+                del notifications["gymnasium_robotics"][version]
+    except ImportError:
+        pass
+    import gymnasium_robotics
+    return gymnasium_robotics

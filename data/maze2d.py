@@ -64,15 +64,14 @@ import time
 from dataclasses import dataclass
 
 import gymnasium as gym
-import gymnasium_robotics
 import mujoco
 import numpy as np
 
 if __package__ in (None, ""):  # run as a script: make `data` importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data._io import write_d4rl  # noqa: E402
+from data._io import import_robotics, write_d4rl  # noqa: E402
 
-gym.register_envs(gymnasium_robotics)
+gym.register_envs(import_robotics())
 
 OFFSET = 0.2  # D4RL qpos (r, c) lies 0.2 past the centre of cell (r, c) on both axes (see 1.)
 SOLVE_RADIUS = 0.1  # D4RL WaypointController solve_thresh

@@ -319,8 +319,8 @@ def _read_minari(f, meta: dict, dataset_dir: str, bad):
 def _ensure_registered(env_id: str) -> None:
     if env_id not in gym.registry:
         try:
-            import gymnasium_robotics
-            gym.register_envs(gymnasium_robotics)
+            from data._io import import_robotics
+            gym.register_envs(import_robotics())
         except ImportError:
             pass
 

@@ -1,5 +1,6 @@
 """QDC speed benchmark: `python scripts/bench.py [--bf16] [--device cuda]`;
-`python scripts/bench.py --devices` measures what each speed device of qdc.py buys.
+`python scripts/bench.py --devices` measures what each speed device of qdc.py buys;
+`python scripts/bench.py --suite` times test_qdc.py against 40 default-size training steps.
 
 Measures in one process, and prints as a table and then one JSON line: full training
 steps/s at the default sizes (1 and 2 threads, conv = QDC and attention = QT) and at QT's
@@ -166,7 +167,39 @@ def devices(cfg: Config, reps: int = 8) -> dict:
     return out
 
 
+def suite(steps: int = 40) -> dict:
+    """The spec's time against training's, in one run on one thread: `pytest test_qdc.py` over `steps`
+    default-size training steps (batch 64, K 20, d 128, 3 blocks, a maze2d-umaze-shaped state), each in a
+    fresh process. The goal: test_qdc.py at most twice as long as 40 steps."""
+    import subprocess
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    code = ("import sys, time; sys.path.insert(0, '.'); sys.path.insert(0, 'scripts'); import bench, qdc, torch; "
+            "import numpy as np; rng = np.random.default_rng(0); n = 100_000; "
+            "ds = qdc.Dataset(dict(observations=rng.standard_normal((n, 4), dtype=np.float32), "
+            "actions=rng.uniform(-1, 1, (n, 2)).astype(np.float32), rewards=rng.random(n, dtype=np.float32), "
+            "terminals=np.zeros(n, bool), timeouts=np.arange(n) % 300 == 299)); "
+            "cfg = bench.resolved(qdc.Config(K=20, eta=5.0)); torch.manual_seed(0); "
+            "agent = qdc.QDC(cfg, 4, 2, 1000, torch.device('cpu')); g = torch.Generator().manual_seed(0); "
+            f"agent.train_step(ds.sample(64, 20, g)); t0 = time.perf_counter(); "
+            f"[agent.train_step(ds.sample(64, 20, g)) for _ in range({steps})]; print(time.perf_counter() - t0)")
+    train = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                                 cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))).stdout.split()[-1])
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_qdc.py"],
+                       capture_output=True, text=True, env=env, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    spec = time.perf_counter() - t0
+    res = dict(train_seconds=train, train_steps=steps, spec_seconds=spec, ratio=spec / train,
+               spec_result=p.stdout.strip().splitlines()[-1] if p.stdout.strip() else p.stderr[-200:])
+    print(f"{steps} default-size training steps: {train:.1f} s; pytest test_qdc.py: {spec:.1f} s "
+          f"({res['spec_result']}); ratio {res['ratio']:.2f} (goal: at most 2), one thread each")
+    print(json.dumps(res))
+    return res
+
+
 if __name__ == "__main__":
+    if "--suite" in sys.argv:
+        suite()
+        sys.exit()
     args = [a for a in sys.argv[1:] if a != "--devices"]
     given, _ = qdc.parse_args(args)
     devices(Config(**given)) if "--devices" in sys.argv else bench(Config(**given))

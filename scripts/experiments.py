@@ -487,7 +487,15 @@ CLAIMS = [
     ("A", "maze2d-umaze", "qdc-eta1", ">", "dc-select", "not the paper's claim, its η sweep: QDC with η = 1 (QT's table "
      "gives 5) beats the same actor trained without the Q term"),
     ("B", "hopper-medium-replay", "qdc", "≈", "dc", "locomotion with terminals: QDC ≈ DC (Table 1: QDC 99.6 ± 0.6, DC 94.2)"),
-]
+] + [row for maze, dt, qt, qdc in (("medium", "8.2", "172.0", "172.8"), ("large", "2.3", "240.1", "238.5")) for row in (
+    ("M", f"maze2d-{maze}", "qdc", ">", "dc", f"stitching where behaviour cloning fails: QDC far above DC's sequence model "
+     f"(Table 2, maze2d-{maze}: QDC {qdc}, DT {dt}; DC not reported there); dc as DC's repository trains it"),
+    ("M", f"maze2d-{maze}", "qdc", ">", "bc", f"the Q term itself: QDC above the same actor and recipe without the critic "
+     f"(maze2d-{maze})"),
+    ("M", f"maze2d-{maze}", "qdc", ">", "qt", f"the convolution beats attention under the Q term (Table 2, maze2d-{maze}: "
+     f"QDC {qdc}, QT {qt})"),
+    ("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt", f"QDC above a peer's Decision Transformer, d3rlpy's own code and "
+     f"defaults (Table 2, maze2d-{maze}: DT {dt})", "peers"))]
 
 
 def scores_at(rows, env, label, step=None):
@@ -518,9 +526,10 @@ def verdicts(final_evals=False):
     (or goes the other way); within it, the claim is not shown at this budget. final_evals: from
     results/<grid>-final.csv (`final`) instead of the runs' own evaluations."""
     print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
-    for grid, env, a, rel, b, paper in CLAIMS:
-        path = os.path.join(RESULTS, f"{grid}-final.csv" if final_evals else f"{grid}.csv")
-        rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+    for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
+        read = lambda g: list(csv.DictReader(open(p))) if os.path.isfile(
+            p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
+        rows = read(grid) + (read(other[0]) if other else [])
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
             missing = a if not sa else b
@@ -546,9 +555,71 @@ def verdicts(final_evals=False):
               + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
 
 
+def maze_svg(maze, panels, path):
+    """The maze's walls and goal, and each panel's evaluation paths (xy in PointMaze's frame: cell (r, c)
+    centred at (c + 0.5 - W/2, H/2 - r - 0.5)), the panels side by side. panels: [(title, [xy [T, 2]])]."""
+    H, W = maze.shape
+    S, pad = 36, 30                                  # pixels per cell, margin
+    pw = W * S + 2 * pad
+    X = lambda x, i: i * pw + pad + (x + W / 2) * S
+    Y = lambda y: pad + 20 + (H / 2 - y) * S
+    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
+               "#17becf"]
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{pw * len(panels)}" height="{H * S + 2 * pad + 20}" '
+           'font-family="sans-serif" font-size="11">', f'<rect width="100%" height="100%" fill="white"/>']
+    gx, gy = maze.eval_goal
+    for i, (title, paths) in enumerate(panels):
+        out.append(f'<text x="{i * pw + pad}" y="{pad}">{title}</text>')
+        for r, row in enumerate(maze.rows):
+            for c, ch in enumerate(row):
+                if ch == "#":
+                    out.append(f'<rect x="{i * pw + pad + c * S}" y="{pad + 20 + r * S}" width="{S}" height="{S}" '
+                               'fill="#888"/>')
+        out.append(f'<circle cx="{X(gx, i):.1f}" cy="{Y(gy):.1f}" r="{0.5 * S:.1f}" fill="#2ca02c" opacity="0.25"/>')
+        for j, xy in enumerate(paths):
+            c = colours[j % len(colours)]
+            pts = " ".join(f"{X(x, i):.1f},{Y(y):.1f}" for x, y in xy)
+            out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-width="1.2" opacity="0.8"/>')
+            out.append(f'<circle cx="{X(xy[0][0], i):.1f}" cy="{Y(xy[0][1]):.1f}" r="3" fill="{c}"/>')
+    out.append("</svg>")
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(out) + "\n")
+    os.replace(path + ".tmp", path)
+
+
+def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
+    """results/<grid>-paths-<maze>.svg: the evaluation paths of `labels`' last checkpoints at `seed`, on
+    the run's own evaluation start states, for each Maze2D dataset of the grid."""
+    import torch
+    sys.path.insert(0, REPO)
+    sys.path.insert(0, os.path.join(REPO, "scripts"))
+    import durable
+    import qdc
+    from data import maze2d
+    torch.set_num_threads(1)
+    for env in sorted({r["env"] for r in entries if r["env"].startswith("maze2d")}):
+        panels = []
+        for label in labels:
+            r = next((r for r in entries if r["env"] == env and r["label"] == label and r["seed"] == seed), None)
+            ckpt_path = r and os.path.join(run_dir(root, grid, r), "checkpoint.pt")
+            if not r or not os.path.isfile(ckpt_path):
+                print(f"{env} {label} seed {seed}: no checkpoint here; its panel is left out")
+                continue
+            ckpt, agent, source, stats = qdc.load_agent(ckpt_path, "cpu", ckpt=durable.load(ckpt_path))
+            out = qdc.rollout(agent, source.make_env, stats, r["eval_episodes"], qdc.eval_seed(seed), record=True)
+            ev = qdc.score(out, source, agent.cfg.targets)
+            reach = "" if ev.get("success_rate") is None else f", {100 * ev['success_rate']:.0f} % reach the goal"
+            panels.append((f"{label}, step {ckpt['step']}, seed {seed}: score {ev.get('score', float('nan')):.1f}"
+                           f"{reach} ({source.origin} data)", [p[:, :2] for p in out["paths"]]))
+        if panels:
+            target = os.path.join(RESULTS, f"{grid}-paths-{env}.svg")
+            maze_svg(maze2d.parse_name(env)[0], panels, target)
+            print(f"{target}: {', '.join(t for t, _ in panels)}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final"))
+    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths"))
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
@@ -559,6 +630,8 @@ def main(argv=None):
     entries = [r for r in GRIDS[a.grid] if not a.only or any(k in r["name"] for k in a.only.split(","))]
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
         verdicts(a.final)
+    elif a.action == "paths":
+        paths(a.root, a.grid, entries)
     elif a.action == "final":
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":

@@ -321,3 +321,23 @@ def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
     old = "| maze2d-umaze | 1,000,000 | 12,494 | 6.4 ± 13.4 | 12.96 / 213.30 | 23.85 / 161.86 | rebuilt, 2026-12-17 |"
     table = report.data_table("maze2d", [], old=old)
     assert old in table.splitlines() and "| maze2d-large | not built when this table was made | | | | | |" in table.splitlines()
+
+
+def test_maze_picture_draws_walls_goal_and_each_path_in_pointmazes_frame(tmp_path):
+    """maze2d-medium is 8 × 8 cells with 38 walls ('#'); at 36 px a cell and a 30 px margin (+20 for the
+    title), PointMaze's origin (the maze's centre) is pixel (30 + 4·36, 50 + 4·36) = (174, 194) in the
+    first panel and 8·36 + 60 = 348 px further right in the second; y points up, so (1, 1) is at (210, 158). Each
+    path is a polyline from a marked start; the goal is a disc of the sparse reward's radius 0.5 (18 px)."""
+    import re
+    import numpy as np
+    from data import maze2d
+    maze = maze2d.parse_name("maze2d-medium")[0]
+    out = str(tmp_path / "m.svg")
+    ex.maze_svg(maze, [("qdc", [np.array([[0.0, 0.0], [1.0, 1.0]])] * 3), ("dc", [np.array([[0.0, 0.0]])])], out)
+    text = open(out).read()
+    assert text.count('fill="#888"') == 2 * 38 == 2 * sum(row.count("#") for row in maze.rows)
+    assert text.count("<polyline") == 4
+    assert '<polyline points="174.0,194.0 210.0,158.0"' in text and '<polyline points="522.0,194.0"' in text
+    gx, gy = maze.eval_goal
+    goal = re.findall(r'<circle cx="([\d.]+)" cy="([\d.]+)" r="18.0"', text)
+    assert goal[0] == (f"{174 + 36 * gx:.1f}", f"{194 - 36 * gy:.1f}") and len(goal) == 2
