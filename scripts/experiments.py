@@ -64,6 +64,9 @@ GRIDS = {
                   for m in ("qdc", "dc", "dc-select", "qt")), [])
     + sum((runs("qdc", "maze2d-umaze", (0,), 51_000, 5_000, tag=f"-eta{eta:g}", eta=eta, batch_size=256,
                 device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
+    # M's maze2d-medium at QT's budget on one GPU (scripts/gpu_grid.sh): qdc and dc, batch 256, 51k steps, bf16.
+    "M-gpu": sum((runs(m, "maze2d-medium", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True,
+                       holdout=0.0) for m in ("qdc", "dc")), []),
     # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
     # Issue 9's probe of QT's training code: QDC at seed 0 for 4k steps with QT code's ways of training

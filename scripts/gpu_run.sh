@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # A full-length QDC run on one GPU: 100k steps, evaluation every 10k, then the speed benchmark.
 # Usage: bash scripts/gpu_run.sh [ENV] [OUT_DIR]     (ENV defaults to maze2d-umaze)
-# Prints the wall time, the final and best normalized scores, and writes everything under OUT_DIR.
+# Prints the wall time and the final normalized score, and writes everything under OUT_DIR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ENV=${1:-maze2d-umaze}
@@ -15,9 +15,9 @@ end=$(date +%s)
 python3 - "$OUT/$ENV-gpu/summary.json" $((end - start)) <<'PY'
 import json, sys
 s = json.load(open(sys.argv[1]))
-f, b = s["final"], s["best"]
+f = s["final"]
 print(f"{s['env']} ({s['origin']} data): {s['steps']} steps in {sys.argv[2]} s wall "
       f"({s['steps_per_s']} steps/s training); final score {f.get('score', float('nan')):.1f} ± "
-      f"{f.get('score_se', float('nan')):.1f}, best {b.get('score', float('nan')):.1f} at step {b.get('step')}")
+      f"{f.get('score_se', float('nan')):.1f}")
 PY
-python3 qdc.py --bench --device cuda --bf16 | tee "$OUT/bench-cuda.txt"
+python3 scripts/bench.py --device cuda --bf16 | tee "$OUT/bench-cuda.txt"
