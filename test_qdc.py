@@ -1107,3 +1107,53 @@ def test_rollout_records_success_only_where_the_env_reports_it_and_score_summari
     assert res["score"] == 37.5 and res["score_se"] == pytest.approx(16.137, abs=1e-3)
     res = qdc.score(dict(out, reached=None), types.SimpleNamespace(ref_min=None, ref_max=None), (10.0, 5.0))
     assert not {"success_rate", "steps_to_goal", "score", "score_se"} & set(res)
+
+
+def test_every_evaluation_of_a_run_starts_from_the_same_states():
+    """Episode i of every evaluation of seed s starts from env seed 10000 + 1000·s + i: the same at
+    every step (a curve moves with the policy, not with its start states), the same for every method at
+    one seed, and no two training seeds share one (up to the 1000 episodes check_config allows)."""
+    assert qdc.eval_seed(0) == 10_000 and qdc.eval_seed(2) == 12_000
+    firsts = {qdc.eval_seed(s) + i for s in range(3) for i in range(1000)}
+    assert len(firsts) == 3000
+
+
+def test_bf16_losses_match_fp32_within_two_percent():
+    """One training step on the same tiny batch from the same weights, with and without bf16
+    autocast: the BC and critic losses agree within 2 % (bf16 keeps 8 bits of mantissa)."""
+    ds = qdc.Dataset(tiny_arrays(list(range(24)), ends=[11, 23]))
+    out = {}
+    for bf16 in (False, True):
+        agent = make_agent(1.0, bf16=bf16)
+        out[bf16] = agent.train_step(ds.sample(16, 4, torch.Generator().manual_seed(0)))
+    for key in ("bc", "critic"):
+        assert math.isclose(out[True][key].item(), out[False][key].item(), rel_tol=0.02), key
+
+
+def test_bf16_candidate_scores_and_targets_are_fp32():
+    """Under bf16 autocast, Q values near 300 are spaced 2.0 apart. Candidates R̂ = (0.2, 0.55)
+    propose tanh(R̂) = (0.197, 0.501); Q(s, a) = 300 + a: in bf16 both round to 300 and tie, in
+    fp32 the second wins (300.501). The Eq. (8) target of a bf16 agent keeps V_t = min(300.3, 301)
+    = 300.3 exactly (bf16 would give 300)."""
+    class LinearCritic(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(1, 2)
+            with torch.no_grad():
+                self.lin.weight.fill_(1.0), self.lin.bias.copy_(torch.tensor([300.0, 301.0]))
+
+        def forward(self, s, a):
+            return self.lin(a).movedim(-1, 0)
+
+    ctx = dict(states=torch.zeros(1, 1, 1), actions=torch.zeros(1, 1, 1),
+               timesteps=torch.zeros(1, 1, dtype=torch.long), mask=torch.ones(1, 1))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a = torch.tanh(torch.tensor([[0.2], [0.55]]))
+        assert LinearCritic()(None, a)[0].tolist() == [300.0, 300.0]          # bf16 ties them
+        _, best, q = qdc.select_actions(RtgActor(), LinearCritic(), ctx, torch.tensor([[[0.2], [0.55]]]))
+    assert best.tolist() == [1] and q.dtype == torch.float32
+    agent = make_agent(1.0, bf16=True, gamma=0.5)
+    constant_critic(agent.critic_target, 300.3, 301.0)
+    q_hat = agent.critic_targets(window_batch([[0.0, 0, 0, 0]], [False]))
+    assert q_hat.dtype == torch.float32 and math.isclose(q_hat[0, -1].item(), 300.3, rel_tol=1e-6)
+    assert math.isclose(q_hat[0, 0].item(), 300.3 / 8, rel_tol=1e-6)

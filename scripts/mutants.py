@@ -362,11 +362,11 @@ MUTANTS = [
       "a resumed run keeps log rows written after its checkpoint", tests="test_run.py"),
     M("eval_only_inference_ignored", 'dataclasses.replace(config_from(ckpt["config"]), **(inference or {}))',
       'config_from(ckpt["config"])',
-      "--eval-only ignores the inference options it was given (its test is test_qdc.py's smoke run)"),
+      "--eval-only ignores the inference options it was given", tests="test_run.py"),
     M("eval_only_seed_not_replayed", "seed = eval_seed(agent.cfg.seed) if seed is None else seed",
       'seed = eval_seed(ckpt["step"]) if seed is None else seed',
-      "--eval-only's default start states are not the run's own: the step taken for the seed (the "
-      "smoke run in test_qdc.py replays its final evaluation)"),
+      "--eval-only's default start states are not the run's own: the step taken for the seed",
+      tests="test_run.py"),
     # ---- scripts/durable.py: pending rows, timed checkpoints, the previous checkpoint format ---
     M("pending_row_kept_twice", 'qdc.write_log(log, [r for r in csv.DictReader(open(log)) if int(r["step"]) < run.start])',
       'qdc.write_log(log, [r for r in csv.DictReader(open(log)) if int(r["step"]) <= run.start])',

@@ -105,3 +105,52 @@ def test_a_checkpoint_of_the_previous_format_resumes_with_the_same_losses(tmp_pa
         qdc.load_checkpoint(str(path))
     durable.main(["--resume", str(tmp_path / "old"), "--steps", "20"])
     assert rows(tmp_path / "a") == rows(tmp_path / "old")
+
+
+def test_a_pending_row_once_written_is_not_made_again(tmp_path, tiny_maze, monkeypatch):
+    """Run b dies during its evaluation at step 10. Its resume makes that evaluation, writes the row,
+    saves a checkpoint that no longer holds a pending row, and is killed before its next step. Resumed
+    again, it evaluates only at step 20 (not at 10 a second time) and its log holds each row once."""
+    real_eval, real_train = qdc.evaluate, qdc.train
+
+    def dies(*a, **k):
+        raise RuntimeError("the eval env crashed")
+
+    monkeypatch.setattr(qdc, "evaluate", dies)
+    with pytest.raises(RuntimeError, match="crashed"):
+        durable.main(args(tiny_maze, tmp_path, "b"))
+    monkeypatch.setattr(qdc, "evaluate", real_eval)
+    monkeypatch.setattr(qdc, "train", lambda *a, **k: dies())
+    with pytest.raises(RuntimeError, match="crashed"):
+        durable.main(["--resume", str(tmp_path / "b")])
+    monkeypatch.setattr(qdc, "train", real_train)
+    assert not torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True).get("pending")
+    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1]["eval_score"] != ""
+    evaluated, real_run_eval = [], qdc.Run.evaluate
+    monkeypatch.setattr(qdc.Run, "evaluate", lambda self, step: (evaluated.append(step), real_run_eval(self, step))[1])
+    durable.main(["--resume", str(tmp_path / "b")])
+    assert evaluated == [20] and [r["step"] for r in rows(tmp_path / "b")] == ["5", "10", "15", "20"]
+
+
+def test_upgrade_folds_the_old_settings_into_the_config():
+    """qdc-checkpoint-2 kept η, clip, K, the period, scale and targets in `settings`, the config saying
+    "from the table" (η -1, K 0, ...). upgrade() writes them into the config (targets a tuple), drops
+    checkpoint_minutes and an empty qt_code, and renames "dc" written before DC's own recipe (no
+    lr_schedule in its config: today's bc) to bc; one with lr_schedule stays dc. A checkpoint trained
+    with --qt-code is refused; one of today's format is returned as it is."""
+    settings = dict(eta=5.0, grad_clip=20, K=20, lr_period=100_000, rtg_scale=10.0, targets=[300.0, 20.0])
+    config = dict(method="dc", eta=-1.0, grad_clip=-1.0, K=0, lr_period=0, rtg_scale=0.0, targets="", qt_code="",
+                  checkpoint_minutes=10.0, lr=3e-4)
+    old = dict(format="qdc-checkpoint-2", step=7, settings=settings, config=config)
+    new = durable.upgrade(old)
+    c = new["config"]
+    assert new["format"] == qdc.CKPT_FORMAT and new["step"] == 7 and old["config"]["method"] == "dc"
+    assert (c["eta"], c["grad_clip"], c["K"], c["lr_period"], c["rtg_scale"], c["targets"]) == \
+        (5.0, 20, 20, 100_000, 10.0, (300.0, 20.0))
+    assert c["method"] == "bc" and "qt_code" not in c and "checkpoint_minutes" not in c
+    assert qdc.config_from(c).targets == (300.0, 20.0)
+    assert durable.upgrade(dict(old, config=config | {"lr_schedule": "warmup"}))["config"]["method"] == "dc"
+    with pytest.raises(ValueError, match="trained with --qt-code"):
+        durable.upgrade(dict(old, config=config | {"qt_code": "init"}))
+    today = dict(format=qdc.CKPT_FORMAT, config=dict(method="dc"))
+    assert durable.upgrade(today) is today

@@ -125,3 +125,16 @@ def test_qt_target_policy_keeps_its_initial_weights_and_dropout():
         assert torch.equal(agent.critic_targets(b), agent.critic_targets(b)) != on
         assert not agent.actor_target.training
 
+
+
+@pytest.mark.parametrize("code", ["", "adam-l2"])
+def test_qt_adam_l2s_optimizer_follows_the_cosine_schedule(code):
+    """adam-l2 replaces the actor's optimizer; the LR schedule must step the new one: with lr 1e-3 and
+    period T = 8, after 4 steps the actor trains at lr·½(1 + cos(π·4/8)) = 0.5e-3, as AdamW does."""
+    ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
+    agent = make_agent(1.0, qt_code=code, lr=1e-3, lr_period=8)
+    assert isinstance(agent.actor_opt, torch.optim.AdamW) == (not code)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        agent.train_step(ds.sample(8, 4, g))
+    assert math.isclose(agent.actor_opt.param_groups[0]["lr"], 0.5e-3, rel_tol=1e-9)
