@@ -78,8 +78,8 @@ def verdicts(final=False):
     with contextlib.redirect_stdout(out):
         ex.verdicts(final)
     return out.getvalue().rstrip("\n") + (
-        "\n\nIn these grids `dc` is today's `bc` preset (QDC's recipe without the critic, one target); "
-        "DC as its authors train it is `--method dc`, first run in grid M.")
+        "\n\nIn grids A and B, `dc` is today's `bc` preset (QDC's recipe without the critic, one target); "
+        "from grid M on, `dc` is DC as its authors' repository trains it.")
 
 
 def scores(grid):
@@ -250,7 +250,7 @@ def data_table(family, paths, old=""):
         elif name in kept and "not built" not in kept[name] and kept[name].count("|") == width + 2:
             out.append(kept[name])
         else:
-            out.append(f"| {name} | not built here" + " |" * width)
+            out.append(f"| {name} | not built when this table was made" + " |" * width)
     return "\n".join(out)
 
 
