@@ -493,8 +493,8 @@ MUTANTS = [
     M("upgrade_dc_not_renamed", 'if "lr_schedule" not in c and c["method"] == "dc":', "if False:",
       "an old 'dc' checkpoint (today's bc) resumes labelled dc, DC's own recipe", "scripts/durable.py",
       "scripts/test_durable.py"),
-    M("qt_adam_l2_lr_not_scheduled", "            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(\n",
-      "            self.unused_sched = torch.optim.lr_scheduler.LambdaLR(\n",
+    M("qt_adam_l2_lr_not_scheduled", "            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)",
+      "            self.unused_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)",
       "with adam-l2 the LR schedule keeps stepping the discarded AdamW: Adam trains at a constant LR",
       "scripts/qt_code.py", "scripts/test_qt_code.py"),
     # ---- the experiment driver (scripts/experiments.py), caught by scripts/test_experiments.py ----

@@ -8,7 +8,6 @@ equations; this file measures what each of QT's departures (QT's ql_trainer.py, 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import sys
 
@@ -78,11 +77,10 @@ class QTCodeQDC(qdc.QDC):
         self.qt = names(getattr(cfg, "qt_code", ""))
         super().__init__(cfg, state_dim, act_dim, max_ep_len, device)
         if "adam-l2" in self.qt:   # QT's code: Adam, its weight decay an L2 term in the gradient
-            T = cfg.lr_period
+            factor = self.actor_sched.lr_lambdas[0]                 # the schedule qdc.QDC chose (cosine or warmup)
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay,
                                               foreach=True)
-            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(
-                self.actor_opt, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T)))
+            self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
 
     def make_actor(self, state_dim, act_dim, max_ep_len):
         c = self.cfg

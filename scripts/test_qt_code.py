@@ -138,3 +138,11 @@ def test_qt_adam_l2s_optimizer_follows_the_cosine_schedule(code):
     for _ in range(4):
         agent.train_step(ds.sample(8, 4, g))
     assert math.isclose(agent.actor_opt.param_groups[0]["lr"], 0.5e-3, rel_tol=1e-9)
+
+
+def test_qt_adam_l2_keeps_the_schedule_the_config_asks_for():
+    """adam-l2 swaps the optimizer, not the schedule: with DC's warmup over 4 steps and lr 1e-4, the
+    first step trains at 1e-4 · 1/4 (the cosine would give 1e-4)."""
+    agent = make_agent(1.0, qt_code="adam-l2", lr=1e-4, lr_schedule="warmup", warmup_steps=4)
+    assert isinstance(agent.actor_opt, torch.optim.Adam) and not isinstance(agent.actor_opt, torch.optim.AdamW)
+    assert agent.actor_opt.param_groups[0]["lr"] == pytest.approx(0.25e-4, rel=1e-12)
