@@ -729,7 +729,10 @@ def write_atomic(path: str, write):
 
 
 def write_json(path: str, obj):
-    write_atomic(path, lambda tmp: json.dump(obj, open(tmp, "w"), indent=2))
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2)
+    write_atomic(path, write)
 
 
 def config_from(d: dict, cls=None) -> Config:
@@ -824,7 +827,9 @@ LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldou
 def write_log(path: str, rows: list):
     def write(tmp):
         with open(tmp, "w", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writeheader(), csv.DictWriter(f, LOG_FIELDS).writerows(rows)
+            w = csv.DictWriter(f, LOG_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
     write_atomic(path, write)
 
 
