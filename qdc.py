@@ -6,29 +6,19 @@ windows with a behaviour-cloning loss plus a Q-value term from twin critics lear
 targets, the framework of QT (Hu et al. 2024). At inference it proposes actions for several candidate
 returns-to-go and keeps the one the critic values most.
 
-Map from the paper to this file, in order:
-  §2.1 Eq. (1)      returns_to_go, Dataset (K-step windows)
-  §3.2 Eq. (3)-(4)  ConvFormer.embed            token order R̂_t, s_t, a_t
-  §3.2 Eq. (5)      CausalConvMixer             (CausalSelfAttention: QT's mixer, --method qt)
-  §3.2 Eq. (6)      Block
-  §3.1 Eq. (2)      bc_loss
-  §3.3              TwinQ, polyak_update, ema_update
-  §3.3 Eq. (7)-(8)  nstep_targets, critic_loss, QDC.critic_targets
-  §3.3 Eq. (9)-(10) q_alpha, actor_loss, QDC.actor_update
-  §3.3 (inference)  candidate_rtgs, select_actions, rollout, score
-  §4                check_config, setup_run, train, main, cli   (run folder, --resume, --eval-only)
+The paper, in this file's order: §2.1 Eq. (1) returns_to_go, Dataset · §3.2 Eq. (3)-(6) ConvFormer.embed,
+CausalConvMixer, Block (QT's CausalSelfAttention: --method qt) · §3.1 Eq. (2) bc_loss · §3.3 Eq. (7)-(8)
+TwinQ, nstep_targets, critic_loss, QDC.critic_targets · Eq. (9)-(10) q_alpha, actor_loss, QDC.actor_update ·
+inference: candidate_rtgs, select_actions, rollout, score · the run: setup_run, train, main, cli.
 
-Run:   python qdc.py --env hopper-medium --steps 1000
-       python qdc.py --env maze2d-umaze --method qt            # the same framework with attention
-       python qdc.py --resume runs/<run>                       # continue a stopped run
-       python qdc.py --eval-only runs/<run>/checkpoint.pt
-Test:  pytest -q
+    python qdc.py --env hopper-medium --steps 1000      # --method qt | dc | bc | dc-select; --help
+    python qdc.py --resume runs/<run>                   # python qdc.py --eval-only runs/<run>/checkpoint.pt
 Data come from data/: real D4RL or Minari files when present, otherwise rebuilt by D4RL's recipes
 (rebuilt data are not D4RL's; every score line says which was used).
 """
 from __future__ import annotations
 
-import argparse, copy, csv, dataclasses, json, math, os, signal, sys, time  # noqa: E401
+import argparse, contextlib, copy, csv, dataclasses, json, math, os, pathlib, re, signal, sys, threading, time  # noqa
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,12 +31,9 @@ import data
 CKPT_FORMAT = "qdc-checkpoint-3"
 
 
-# ============================================================================
-# Configuration: one dataclass, its help strings the --help; None = from the tables below
-# ============================================================================
+# ── Configuration: one dataclass, its help strings the --help; None = from the tables below ──────────────
 def opt(default, help, type=None):
     return field(default=default, metadata={"help": help, "type": type})
-
 
 @dataclass
 class Config:
@@ -87,28 +74,23 @@ class Config:
     critic_rtg: bool = opt(True, "add one candidate whose current R̂ is estimated by the critic")
     eval_actor: str = opt("target", "the actor evaluation acts with: target (π_θ') or online (without dropout)")
     critic: bool = opt(True, "train the twin critics (off: behaviour cloning on one target return)")
-    holdout: float = opt(0.0, "fraction of trajectories kept out of training; the critic's TD error on "
-                              "their windows is logged as td_heldout (the paper: 0)")
     eval_every: int = opt(5000, "evaluate every this many steps (0 = only at the end)")
     eval_episodes: int = opt(10, "episodes per evaluation, run in lockstep (at most 1000)")
     log_every: int = opt(100, "progress line and log.csv row every this many steps")
     device: str = opt("auto", "auto, cpu, cuda or cuda:N")
     bf16: bool = opt(False, "bfloat16 autocast for the forward passes (CUDA or recent CPUs)")
-    compile: bool = opt(False, "torch.compile the actor and critics")
     out_dir: str = opt("runs", "runs are written to OUT_DIR/<env>-<method>-s<seed>-<time>/")
     run_name: str = opt("", "name of the run folder instead")
-
 
 BC = {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False}
 METHODS = {
     "qdc": {},                          # conv mixer, η from the table, candidates scored by the critic
     "qt": {"mixer": "attention"},       # the same framework with QT's attention mixer
-    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): lr 1e-4 (readme-gym.md line 29;
-    # experiment.py 222's 1e-3 is the default), AdamW wd 1e-4 (experiment.py 223, utils.py 96), a 10k-step
-    # linear warmup, then constant (experiment.py 224, utils.py 101-103), clip 0.25 (training/dc_trainer.py
-    # 23), GPT-2's init in the blocks and Conv1d's in the mixer (models/decision_convformer.py 49-52,
-    # 123-133), the online model at evaluation (training/trainer.py 43-46). Batch 64, 3 layers, width 128,
-    # window 6, dropout 0.1, K 20: DC's defaults (experiment.py 213-234) and this file's.
+    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): lr 1e-4 (readme-gym.md 29; experiment.py
+    # 222's 1e-3 is the default), AdamW wd 1e-4 (experiment.py 223, utils.py 96), 10k-step linear warmup, then
+    # constant (experiment.py 224, utils.py 101-103), clip 0.25 (training/dc_trainer.py 23), GPT-2's init in the
+    # blocks, Conv1d's in the mixer (models/decision_convformer.py 49-52, 123-133), the online model at evaluation
+    # (training/trainer.py 43-46). Batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20: experiment.py 213-234.
     "dc": BC | {"lr": 1e-4, "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000,
                 "grad_clip": 0.25, "init": "dc", "eval_actor": "online"},
     "bc": BC,                           # QDC's recipe without the critic: the ablation of the Q term
@@ -120,32 +102,26 @@ DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}   # DC's readme-gym.
 # per 1000 steps and stops near 100k (51k on Maze2D): its LR ends near 0.9x, 0.5x on umaze and medium.
 T_QT = 500_000
 DATASET_SETTINGS = {
-    "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5),
-    "halfcheetah-medium-expert": (0.4, 15, 20, 100_000), "hopper-medium": (1.0, 9, 20),
-    "hopper-medium-expert": (1.0, 9, 20), "hopper-medium-replay": (3.0, 9, 20), "walker2d-medium": (2.0, 5, 20),
-    "walker2d-medium-replay": (2.0, 5, 20), "walker2d-medium-expert": (2.0, 5, 20),
-    "pen-human": (0.1, 9, 20), "pen-cloned": (0.1, 9, 20), "hammer-human": (0.1, 5, 20),
-    "hammer-cloned": (0.01, 9, 20), "door-human": (0.005, 9, 20), "door-cloned": (0.001, 9, 20),
-    "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20), "maze2d-umaze": (5.0, 20, 20, 100_000),
-    "maze2d-umaze-dense": (3.0, 5, 20), "maze2d-medium": (5.0, 9, 20, 100_000),
-    "maze2d-medium-dense": (5.0, 9, 20, 100_000), "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20),
-}
+    "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5), "hopper-medium": (1.0, 9, 20),
+    "halfcheetah-medium-expert": (0.4, 15, 20, 100_000), "hopper-medium-expert": (1.0, 9, 20),
+    "hopper-medium-replay": (3.0, 9, 20), "walker2d-medium": (2.0, 5, 20), "walker2d-medium-replay": (2.0, 5, 20),
+    "walker2d-medium-expert": (2.0, 5, 20), "pen-human": (0.1, 9, 20), "pen-cloned": (0.1, 9, 20),
+    "hammer-human": (0.1, 5, 20), "hammer-cloned": (0.01, 9, 20), "door-human": (0.005, 9, 20),
+    "door-cloned": (0.001, 9, 20), "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20),
+    "maze2d-umaze": (5.0, 20, 20, 100_000), "maze2d-umaze-dense": (3.0, 5, 20), "maze2d-medium": (5.0, 9, 20, 100_000),
+    "maze2d-medium-dense": (5.0, 9, 20, 100_000), "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20)}
 ENV_SETTINGS = {   # QT's R̂ scale and inference target returns, by the dataset name's first word
     "hopper": (1000.0, (3600, 1800)), "halfcheetah": (1000.0, (12000, 9000, 6000)),
-    "walker2d": (1000.0, (5000, 4000, 2500)), "pen": (1000.0, (12000, 6000)),
-    "hammer": (1000.0, (12000, 6000, 3000)), "door": (100.0, (2000, 1000, 500)),
-    "maze2d": (10.0, (300, 200, 150, 100, 50, 20)),
-}
+    "walker2d": (1000.0, (5000, 4000, 2500)), "pen": (1000.0, (12000, 6000)), "hammer": (1000.0, (12000, 6000, 3000)),
+    "door": (100.0, (2000, 1000, 500)), "maze2d": (10.0, (300, 200, 150, 100, 50, 20))}
 DEFAULT_SETTINGS = (1.0, 9, 20)  # datasets outside QT's table (e.g. *-expert, files)
 
-
-def method_config(method: str, **options) -> Config:
+def method_config(method: str, cls=Config, **options) -> Config:
     """The Config of a method's preset, with `options` given explicitly on top."""
     if method not in METHODS:
         raise ValueError(f"--method {method!r}: use one of {', '.join(METHODS)}")
     preset = METHODS[method] | (DC_DATASETS.get(options.get("env", ""), {}) if method == "dc" else {})
-    return Config(**(preset | {"method": method} | options))
-
+    return cls(**(preset | {"method": method} | options))
 
 def resolve(cfg: Config, name: str, max_return: float) -> Config:
     """cfg with every field left at None filled from the tables for dataset `name`."""
@@ -155,21 +131,14 @@ def resolve(cfg: Config, name: str, max_return: float) -> Config:
     targets = tuple(float(t) for t in (cfg.targets or targets))[:None if cfg.critic else 1]  # no critic: one
     pick = lambda given, table: table if given is None else given
     return dataclasses.replace(cfg, eta=pick(cfg.eta, eta), grad_clip=pick(cfg.grad_clip, clip), K=pick(cfg.K, K),
-                               lr_period=pick(cfg.lr_period, period), rtg_scale=pick(cfg.rtg_scale, scale),
-                               targets=targets)
+                               lr_period=pick(cfg.lr_period, period), rtg_scale=pick(cfg.rtg_scale, scale), targets=targets)
 
 
-# ============================================================================
-# §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows
-# ============================================================================
+# ── §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows ─────────────────────────────────────────
 def returns_to_go(rewards) -> np.ndarray:
-    """Eq. (1): R̂_t = Σ_{t'=t}^{T} r_t', undiscounted, for one trajectory.
-
-    returns_to_go([1, 2, 3]) -> [6, 5, 3]
-    """
+    """Eq. (1): R̂_t = Σ_{t'=t}^{T} r_t', undiscounted, for one trajectory: [1, 2, 3] -> [6, 5, 3]."""
     r = np.asarray(rewards, dtype=np.float64)
     return np.cumsum(r[::-1])[::-1].copy()
-
 
 class Dataset:
     """Trajectories split at terminals | timeouts, stored flat on the device.
@@ -177,13 +146,9 @@ class Dataset:
     A window starts at a transition drawn uniformly: trajectory j with probability len_j / N, a start
     uniform in [0, len_j - 1] (QT's rule; QT's last commit draws hopper-medium* starts in [0, len-K-1]).
     It covers start … min(start+K, end)-1, left-padded to K steps, so its last real step t is always
-    position K-1. `terminal`: s_t is a terminal row (the episode ended there, not by a timeout).
-    `holdout` keeps floor(holdout · n_traj) trajectories out of training, the same for every seed.
-    """
-
-    def __init__(self, arrays: dict, device="cpu", holdout: float = 0.0):
-        obs, act, rew = arrays["observations"], arrays["actions"], arrays["rewards"]
-        n = len(obs)
+    position K-1. `terminal`: s_t is a terminal row (the episode ended there, not by a timeout)."""
+    def __init__(self, arrays: dict, device="cpu"):
+        obs, act, rew, n = arrays["observations"], arrays["actions"], arrays["rewards"], len(arrays["rewards"])
         ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
         ends = np.unique(np.append(ends, n))                     # a stream may end mid-episode
         starts = np.concatenate([[0], ends[:-1]])
@@ -193,20 +158,16 @@ class Dataset:
         suffix = np.concatenate([np.cumsum(rew[::-1].astype(np.float64))[::-1], [0.0]])
         rtg = suffix[:n] - suffix[ends[traj_of]]
         self.traj_returns = rtg[starts]                          # [n_traj] undiscounted returns
-        self.state_mean = obs.mean(0).astype(np.float32)
-        self.state_std = (obs.std(0) + 1e-6).astype(np.float32)  # QT: std + 1e-6
+        self.state_mean, self.state_std = obs.mean(0).astype(np.float32), (obs.std(0) + 1e-6).astype(np.float32)
         self.n, self.n_traj, self.max_len = n, len(lengths), int(lengths.max())
         self.state_dim, self.act_dim = obs.shape[1], act.shape[1]
         t = lambda x, dt=torch.float32: torch.as_tensor(np.ascontiguousarray(x), dtype=dt, device=device)
-        self.states = t((obs - self.state_mean) / self.state_std)
-        self.actions, self.rewards = t(act), t(rew)
+        self.states, self.actions, self.rewards = t((obs - self.state_mean) / self.state_std), t(act), t(rew)
         self.rtg = t(rtg)                                        # unscaled; build() divides by the scale
         self.terminal = t(arrays["terminals"], torch.bool)       # [N] a terminal row ends its trajectory
         self.timesteps = t(np.arange(n) - starts[traj_of], torch.long)
         self.start_of, self.end_of = t(starts[traj_of], torch.long), t(ends[traj_of], torch.long)
-        held = np.random.default_rng(0).permutation(len(lengths))[:min(int(holdout * len(lengths)), len(lengths) - 1)]
-        is_held = np.isin(traj_of, held)
-        self.train_rows, self.heldout_rows = t(np.flatnonzero(~is_held), torch.long), t(np.flatnonzero(is_held), torch.long)
+        self.train_rows = torch.arange(n, device=device)         # window starts (scripts/durable.py: --holdout)
 
     def sample(self, batch_size: int, K: int, generator: torch.Generator, rows=None) -> dict:
         """Eq. (3): B windows of K steps; every tensor is [B, K, ...]; mask 1 = real step.
@@ -223,29 +184,18 @@ class Dataset:
                     rewards=self.rewards[idx] * m, rtg=self.rtg[idx] * m,
                     timesteps=self.timesteps[idx] * mask, mask=m, terminal=self.terminal[last])
 
-    def heldout_windows(self, n: int, K: int) -> dict | None:
-        """A fixed set of n windows from the held-out trajectories (None when none are held out)."""
-        if len(self.heldout_rows) == 0:
-            return None
-        gen = torch.Generator(device=self.states.device).manual_seed(0)
-        return self.sample(n, K, gen, rows=self.heldout_rows)
 
-
-# ============================================================================
-# §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away)
-# ============================================================================
+# ── §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away) ──────────────────────
 class CausalConvMixer(nn.Module):
     """Eq. (5) token mixer: a causal depthwise convolution of window L over the interleaved sequence,
     with a separate filter (and bias) for R̂, s and a tokens. At position p, of token type k = p mod 3,
         y[p, c] = b[k, c] + Σ_{l=0}^{L-1} w[k, c, l] · x[p-L+1+l, c],   x[<0] = 0,
     so s_t sees a_{t-2}, R̂_{t-1}, s_{t-1}, a_{t-1}, R̂_t, s_t for L = 6. Each position is computed once,
     as a sum of L shifted copies (DC's code runs all three filters everywhere and keeps one in three)."""
-
     def __init__(self, d: int, window: int):
         super().__init__()
-        self.window = window
+        self.window, self.bias = window, nn.Parameter(torch.zeros(3, d))
         self.weight = nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
-        self.bias = nn.Parameter(torch.zeros(3, d))
 
     def forward(self, x, token_mask=None):                # x [B, T, d], T = 3k tokens from an R̂ token
         # Padded tokens are zeroed first, so a left-padded window gives its real tokens the outputs
@@ -260,12 +210,10 @@ class CausalConvMixer(nn.Module):
             y = y + xp[:, l:l + T] * w[..., l]
         return y
 
-
 class CausalSelfAttention(nn.Module):
     """QT's token mixer (GPT-2's): causal multi-head self-attention over the 3K tokens, dropout on the
     attention weights and the output. Padded keys are hidden, as QT's mask does (a padded query sees
     itself only, so no row is empty). No positional embedding but the timestep's."""
-
     def __init__(self, d: int, n_heads: int, dropout: float):
         super().__init__()
         self.n_heads, self.p = n_heads, dropout
@@ -280,15 +228,12 @@ class CausalSelfAttention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, seen[:, None], dropout_p=self.p if self.training else 0.0)
         return self.drop(self.proj(y.transpose(1, 2).reshape(B, T, d)))
 
-
 class Block(nn.Module):
     """Eq. (6): Z = Mix(LN(τ)) + τ, then Z + FFN(LN(Z)); FFN = Linear(d,4d) → act → Linear(4d,d).
     Mix is the conv mixer with GELU in the FFN (DC), or attention with ReLU (QT's GPT-2 blocks)."""
-
     def __init__(self, d: int, window: int, dropout: float, mixer: str = "conv", n_heads: int = 4):
         super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
-        conv = mixer == "conv"
+        self.ln1, self.ln2, conv = nn.LayerNorm(d), nn.LayerNorm(d), mixer == "conv"
         self.mixer = CausalConvMixer(d, window) if conv else CausalSelfAttention(d, n_heads, dropout)
         self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU() if conv else nn.ReLU(), nn.Linear(4 * d, d),
                                  nn.Dropout(dropout))
@@ -299,10 +244,8 @@ class Block(nn.Module):
             x = x[:, keep]
         return x + self.mlp(self.ln2(x))
 
-
 class ConvFormer(nn.Module):
     """The actor π_θ: (R̂, s, a) windows → actions at the state tokens; mixer="attention": QT's transformer."""
-
     def __init__(self, state_dim, act_dim, max_ep_len, d=128, n_layers=3, window=6, dropout=0.1, K=20,
                  mixer="conv", n_heads=4, init="torch"):
         super().__init__()
@@ -311,8 +254,7 @@ class ConvFormer(nn.Module):
         self.embed_action, self.embed_time = nn.Linear(act_dim, d), nn.Embedding(max_ep_len, d)
         self.embed_ln, self.drop = nn.LayerNorm(d), nn.Dropout(dropout)
         self.blocks = nn.ModuleList(Block(d, window, dropout, mixer, n_heads) for _ in range(n_layers))
-        self.ln_f = nn.LayerNorm(d)
-        self.head = nn.Linear(d, act_dim)
+        self.ln_f, self.head = nn.LayerNorm(d), nn.Linear(d, act_dim)
         if init == "dc":   # DC's: GPT-2's init in the blocks; embeddings and head keep PyTorch's
             bound = 1 / math.sqrt(window)                  # nn.Conv1d's default U(±1/√fan_in), fan_in = L
             for m in self.blocks.modules():
@@ -344,13 +286,10 @@ class ConvFormer(nn.Module):
         return a[:, -1] if last_only else a
 
 
-# ============================================================================
-# §3.1 Eq. (2): the behaviour-cloning loss L_DC
-# ============================================================================
+# ── §3.1 Eq. (2): the behaviour-cloning loss L_DC ────────────────────────────────────────────────────────
 def masked_mean(x, mask) -> torch.Tensor:
     """Mean of x over the entries where mask = 1 (mask broadcasts over x's leading dims)."""
     return (x * mask).sum() / mask.sum().clamp(min=1)
-
 
 def bc_loss(pred, target, mask) -> torch.Tensor:
     """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions. The paper's 1/K becomes
@@ -359,13 +298,10 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
     return masked_mean(((pred - target) ** 2).mean(-1), mask)
 
 
-# ============================================================================
-# §3.3: twin critics and the target networks
-# ============================================================================
+# ── §3.3 Eq. (7)-(8): twin critics, their targets, n-step targets and the critic loss ────────────────────
 class TwinQ(nn.Module):
     """Q_φ1, Q_φ2 on (normalized s, a), applied per timestep; QT's MLP, one each:
     Linear(s+a, h) → Mish → Linear(h, h) → Mish → Linear(h, h) → Mish → Linear(h, 1)."""
-
     def __init__(self, state_dim, act_dim, hidden=256):
         super().__init__()
         mlp = lambda: nn.Sequential(nn.Linear(state_dim + act_dim, hidden), nn.Mish(), nn.Linear(hidden, hidden),
@@ -377,22 +313,11 @@ class TwinQ(nn.Module):
         x = torch.cat([states, actions], -1)
         return torch.stack([q(x)[..., 0] for q in (self.q1, self.q2)[:heads]])
 
-
 @torch.no_grad()
 def polyak_update(target: nn.Module, online: nn.Module, tau: float):
-    """φ' ← (1 - τ) φ' + τ φ for every parameter."""
+    """φ' ← (1 - τ) φ' + τ φ for every parameter (π_θ''s EMA with decay d: τ = 1 - d)."""
     torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
-
-@torch.no_grad()
-def ema_update(target: nn.Module, online: nn.Module, decay: float):
-    """θ' ← decay · θ' + (1 - decay) · θ (Polyak with τ = 1 - decay)."""
-    polyak_update(target, online, 1.0 - decay)
-
-
-# ============================================================================
-# §3.3 Eq. (7)-(8): n-step targets and the critic loss
-# ============================================================================
 def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
     """Eq. (8) at every position m of a window whose last step is t = K-1:
         Q̂_m = Σ_{j=m}^{t-1} γ^{j-m} r_j + γ^{t-m} · V_t,   m = 0 … t   (Q̂_t = V_t)
@@ -406,7 +331,6 @@ def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
     G = torch.where(power >= 0, gamma ** power.clamp(min=0), torch.zeros_like(power))   # [K, K-1]
     return rewards[:, :K - 1].float() @ G.T + v_t.float()[:, None] * gamma ** (K - 1 - m)
 
-
 def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     """Eq. (7): Σ_i mean over real positions m ≤ t-1 of (Q̂_m - Q_φi(s_m, a_m))². q [2, B, K], q_hat
     [B, K], mask [B, K], terminal [B]. Position t is trained only where s_t is terminal (toward r_t)."""
@@ -414,15 +338,12 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     return masked_mean((q - q_hat[None]) ** 2, m)             # a sum over the two heads of their means
 
 
-# ============================================================================
-# §3.3 Eq. (9)-(10): the α-normalized combined actor loss
-# ============================================================================
+# ── §3.3 Eq. (9)-(10): the α-normalized combined actor loss, and one training step ───────────────────────
 def q_alpha(eta: float, q, mask=None) -> torch.Tensor:
     """Eq. (10): α = η / E|Q_φ(s, a)|, no gradient through α (TD3+BC's normalization); with a mask,
     the mean runs over the entries where mask = 1."""
     a = q.detach().abs()
     return eta / (a.mean() if mask is None else masked_mean(a, mask)).clamp(min=1e-6)
-
 
 def actor_loss(pred, batch, q_pi, alpha):
     """Eq. (9): L(θ) = L_DC(θ) - α · E_{s_i ∈ τ} Q_φ(s_i, π(τ)_i), both over real steps.
@@ -430,7 +351,6 @@ def actor_loss(pred, batch, q_pi, alpha):
     l_dc = bc_loss(pred, batch["actions"], batch["mask"])
     l_q = -alpha * masked_mean(q_pi, batch["mask"])
     return l_dc + l_q, l_dc, l_q
-
 
 class QDC:
     """The actor, twin critics, their targets and optimizers, and one training step (cfg resolved)."""
@@ -442,23 +362,18 @@ class QDC:
         self.critic = TwinQ(state_dim, act_dim).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False).eval()  # π_θ', no dropout
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
-        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay,
-                                           foreach=True)
+        self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, foreach=True)
-        # QT's cosine over T = lr_period steps whatever --steps is (a run can be extended; QT's code steps
-        # it every 1000 steps), or DC's LambdaLR(min((t+1)/warmup, 1)).
+        # QT's cosine over T = lr_period steps whatever --steps is (QT's code steps it every 1000 steps), or DC's
+        # LambdaLR(min((t+1)/warmup, 1)).
         T, W = cfg.lr_period, cfg.warmup_steps
         cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
         factor = (lambda step: min((step + 1) / W, 1.0)) if cfg.lr_schedule == "warmup" else cosine
-        self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
-        self.critic_sched = torch.optim.lr_scheduler.LambdaLR(self.critic_opt, factor)
-        self.step_count = 0
-        self.autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-        self.actor_fwd, self.critic_fwd = self.actor, self.critic
-        if cfg.compile:
-            self.actor_fwd, self.critic_fwd = torch.compile(self.actor), torch.compile(self.critic)
+        self.actor_sched, self.critic_sched = (torch.optim.lr_scheduler.LambdaLR(o, factor) for o in
+                                               (self.actor_opt, self.critic_opt))
+        self.step_count, self.autocast = 0, torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
 
-    def make_actor(self, state_dim, act_dim, max_ep_len) -> ConvFormer:
+    def make_actor(self, state_dim, act_dim, max_ep_len) -> ConvFormer:   # scripts/qt_code.py: QT's variant
         c = self.cfg
         return ConvFormer(state_dim, act_dim, max_ep_len, c.embed_dim, c.n_layers, c.conv_window, c.dropout, c.K,
                           c.mixer, c.n_heads, c.init)
@@ -474,13 +389,6 @@ class QDC:
         v_t = torch.where(b["terminal"], b["rewards"][:, -1], q_next)    # terminal: Q(s_t, a_t) = r_t
         return nstep_targets(b["rewards"], v_t, self.cfg.gamma)
 
-    @torch.no_grad()
-    def td_error(self, b: dict) -> torch.Tensor:
-        """Eq. (7)'s loss without a step: the TD error on held-out windows."""
-        with self.autocast:
-            q = self.critic_fwd(b["states"], b["actions"]).float()
-        return critic_loss(q, self.critic_targets(b), b["mask"], b["terminal"])
-
     def descend(self, opt, loss, module):
         """One clipped gradient step of `module` on `loss` (gradients into module only)."""
         opt.zero_grad(set_to_none=True)
@@ -493,7 +401,7 @@ class QDC:
         """Eq. (7): regress Q_φ1, Q_φ2 at the data's (s_m, a_m) on Q̂_m. Returns (loss, Q [2, B, K])."""
         q_hat = self.critic_targets(b)
         with self.autocast:
-            q = self.critic_fwd(b["states"], b["actions"]).float()                            # [2, B, K]
+            q = self.critic(b["states"], b["actions"]).float()                            # [2, B, K]
         loss = critic_loss(q, q_hat, b["mask"], b["terminal"])
         self.descend(self.critic_opt, loss, self.critic)
         return loss, q.detach()
@@ -502,13 +410,13 @@ class QDC:
         """Eq. (9)-(10) with the online critic; q [2, B, K]: the critics at the data's actions.
         Returns (L_DC, L_Q, α, mean Q1(s, π(τ)) over real steps)."""
         with self.autocast:
-            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+            pred = self.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
         if self.cfg.eta > 0:
             # Eq. (10)'s E|Q_φ(s, a)| runs over the window's (s, a) pairs, the data's actions, evaluated in
             # critic_update already (QT's and TD3+BC's code use |Q| at the policy's actions).
             alpha = q_alpha(self.cfg.eta, q[0], b["mask"])
             with self.autocast:
-                q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
+                q_pi = self.critic(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
         else:   # η = 0: α·Q is 0, so the critic's forward and backward here would be wasted
             alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = actor_loss(pred.float(), b, q_pi, alpha)
@@ -516,14 +424,14 @@ class QDC:
         return l_dc, l_q, alpha, masked_mean(q_pi.detach(), b["mask"])
 
     def update_targets(self):
-        """Q_φ' by Polyak every step; π_θ' a copy before ema_start (QT's code: its initial weights),
-        then an EMA every ema_every steps."""
+        """Q_φ' by Polyak every step; π_θ' a copy before ema_start (QT's code: its initial weights), then an EMA
+        every ema_every steps."""
         if self.cfg.critic:
             polyak_update(self.critic_target, self.critic, self.cfg.tau)
         if self.step_count < self.cfg.ema_start:
             polyak_update(self.actor_target, self.actor, 1.0)
         elif self.step_count % self.cfg.ema_every == 0:
-            ema_update(self.actor_target, self.actor, self.cfg.ema_decay)
+            polyak_update(self.actor_target, self.actor, 1.0 - self.cfg.ema_decay)
 
     def train_step(self, b: dict) -> dict:
         """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
@@ -544,16 +452,12 @@ class QDC:
         return {k: getattr(self, k).state_dict() for k in keys} | {"step_count": self.step_count}
 
     def load_state_dict(self, sd: dict):
-        for k, v in sd.items():
-            if k == "step_count":
-                self.step_count = v
-            else:
-                getattr(self, k).load_state_dict(v)
+        self.step_count = sd.get("step_count", self.step_count)
+        for k in (k for k in sd if k != "step_count"):
+            getattr(self, k).load_state_dict(sd[k])
 
 
-# ============================================================================
-# §3.3 (end): inference with candidate returns-to-go
-# ============================================================================
+# ── §3.3 (end): inference with candidate returns-to-go ───────────────────────────────────────────────────
 @torch.no_grad()
 def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True):
     """Score every candidate's action with min(Q1', Q2')(s_t, â) and keep the best (QT's code samples a
@@ -565,15 +469,13 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True)
     if crop:
         k = min(k, actor.context_needed)
     rep = lambda x: x[:, None].expand(E, C, *x.shape[1:]).reshape(E * C, *x.shape[1:])
-    s, a = ctx["states"][:, -k:], ctx["actions"][:, -k:]
-    args = (cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), rep(a), rep(ctx["timesteps"][:, -k:]),
-            rep(ctx["mask"][:, -k:]))
-    pred = actor(*args, last_only=True)                                                # [E·C, act]
+    s = ctx["states"][:, -k:]
+    pred = actor(cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), *(rep(ctx[n][:, -k:]) for n in ("actions", "timesteps",
+                 "mask")), last_only=True)                                              # [E·C, act]
     with torch.autocast(pred.device.type, enabled=False):   # fp32 scores: bf16 would tie close Q's
         q = critic_target(rep(s[:, -1]).float(), pred.float()).min(0).values.reshape(E, C)
     best = q.argmax(1)
     return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
-
 
 def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, gen) -> torch.Tensor:
     """[E, C, k] candidate R̂ histories from the base targets' [E, T, k]: rows 0..T-1 the targets, then
@@ -587,26 +489,23 @@ def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, g
         cand[:, -1, -1] = q_estimate
     return cand
 
-
 def eval_seed(seed: int) -> int:
-    """Env seed of episode 0 of every evaluation of a training seed (episode i: + i): the same start
+    """Env seed of episode 0 of every evaluation of training seed `seed` (episode i: + i): the same start
     states at every step and for every method, none shared between training seeds."""
     return 10_000 + 1_000 * seed
 
-
 @torch.no_grad()
-def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool = False) -> dict:
+def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
     """`episodes` episodes in lockstep, every candidate of every env in one forward pass per step.
 
     Each base target R̂ starts at target / scale and drops by r / scale after each step (Eq. 1 run
     forwards). Acts with π_θ' (QT's code: the online actor in eval mode, cfg.eval_actor online).
     Returns per-episode returns, lengths, the step each first reported success (-1 never; None when the
-    env reports none), the picks per base target and of the critic's row, and with `record` the paths."""
+    env reports none) and the picks per base target and of the critic's row."""
     cfg, dev, critic_t = agent.cfg, agent.device, agent.critic_target          # Q_φ'
     actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target
-    was_training = actor.training
+    was_training, envs = actor.training, [make_env() for _ in range(episodes)]
     actor.eval()
-    envs = [make_env() for _ in range(episodes)]
     mean, std = (torch.as_tensor(x, device=dev, dtype=torch.float32) for x in stats)
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
     E, k = episodes, actor.context_needed
@@ -614,11 +513,10 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool 
     hist = dict(states=torch.zeros(E, k, actor.state_dim, device=dev), actions=torch.zeros(E, k, actor.act_dim,
                 device=dev), timesteps=torch.zeros(E, k, dtype=torch.long, device=dev), mask=torch.zeros(E, k, device=dev))
     cur = (torch.tensor(cfg.targets, device=dev) / cfg.rtg_scale).expand(E, -1).clone()  # [E, T]
-    T = cur.shape[1]
+    T, gen = cur.shape[1], torch.Generator().manual_seed(seed)
     base = torch.zeros(E, k, T, device=dev)                                               # R̂ history
-    gen = torch.Generator().manual_seed(seed)
     returns, lengths, active, reached = np.zeros(E), np.zeros(E, int), np.ones(E, bool), np.full(E, -1)
-    chosen, paths, q_est, t, success_seen = np.zeros(T + 1), [[o.copy()] for o in obs], None, 0, False
+    chosen, q_est, t, success_seen = np.zeros(T + 1), None, 0, False
     while active.any():
         hist["states"] = shift(hist["states"], (torch.as_tensor(obs, device=dev) - mean) / std)
         hist["actions"] = shift(hist["actions"], torch.zeros(E, actor.act_dim, device=dev))  # a_t slot
@@ -627,8 +525,7 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool 
         base = shift(base, cur)
         critic_row = q_est is not None and cfg.critic_rtg and t > 0 and cfg.n_candidates > T
         cand = candidate_rtgs(base.transpose(1, 2), q_est if critic_row else None, cfg.rtg_noise, cfg.n_candidates, gen)
-        live_np = np.flatnonzero(active)
-        live = torch.as_tensor(live_np, device=dev)
+        live = torch.as_tensor(live_np := np.flatnonzero(active), device=dev)
         with agent.autocast:
             act, best, _ = select_actions(actor, critic_t, {key: v[live] for key, v in hist.items()}, cand[live])
         hist["actions"][live, -1] = act.float()
@@ -640,8 +537,6 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool 
             success_seen |= "success" in info
             if info.get("success") and reached[i] < 0:
                 reached[i] = lengths[i]
-            if record:
-                paths[i].append(obs[i].copy())
         r_t = torch.as_tensor(r, device=dev, dtype=torch.float32)
         cur = cur - r_t[:, None] / cfg.rtg_scale
         if cfg.critic_rtg:
@@ -653,9 +548,7 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int, record: bool 
     for env in envs:
         env.close()
     actor.train(was_training)                  # the online actor goes back to training, dropout on
-    return dict(returns=returns, lengths=lengths, reached=reached if success_seen else None, chosen=chosen,
-                paths=[np.stack(p) for p in paths] if record else None)
-
+    return dict(returns=returns, lengths=lengths, reached=reached if success_seen else None, chosen=chosen)
 
 def score(out: dict, source, targets) -> dict:
     """A rollout's summary: mean ± standard error over episodes of the return and, where the source has
@@ -675,78 +568,53 @@ def score(out: dict, source, targets) -> dict:
         res.update(score=float(norm.mean()), score_se=se(norm))
     return res
 
-
 def evaluate(agent: QDC, source, stats, episodes: int, seed: int) -> dict:
     return score(rollout(agent, source.make_env, stats, episodes, seed), source, agent.cfg.targets)
 
 
-# ============================================================================
-# §4: the run: option checks, run folder, training loop, checkpoints, --resume, --eval-only
-# ============================================================================
+# ── §4: the run: option checks, run folder, training loop, checkpoints, --resume, --eval-only ────────────
 def check_config(cfg: Config):
     """Every option is checked before anything is built: one line per problem, naming the fix."""
-    bad = [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be a positive integer" for k in ("steps", "batch_size",
-           "log_every", "embed_dim", "n_layers", "conv_window", "n_candidates", "ema_every", "warmup_steps")
-           if getattr(cfg, k) < 1]
-    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be 0 or more" for k in ("eval_every", "eval_episodes",
-            "ema_start", "eta", "grad_clip", "weight_decay", "rtg_noise") if (getattr(cfg, k) or 0) < 0]
-    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)}: must be > 0" for k in ("lr", "critic_lr", "rtg_scale",
-            "lr_period") if getattr(cfg, k) is not None and getattr(cfg, k) <= 0]
-    bad += [f"--{k.replace('_', '-')} {getattr(cfg, k)!r}: use {' or '.join(ok)}" for k, ok in (("method", METHODS),
-            ("mixer", ("conv", "attention")), ("lr_schedule", ("cosine", "warmup")), ("init", ("torch", "dc")),
-            ("eval_actor", ("target", "online"))) if getattr(cfg, k) not in ok]
-    bad += [f"--{k} {v}: must lie in {span}" for k, v, span, ok in (
-        ("gamma", cfg.gamma, "(0, 1]", 0 < cfg.gamma <= 1), ("tau", cfg.tau, "(0, 1]", 0 < cfg.tau <= 1),
-        ("ema-decay", cfg.ema_decay, "[0, 1)", 0 <= cfg.ema_decay < 1), ("dropout", cfg.dropout, "[0, 1)", 0 <= cfg.dropout < 1),
-        ("holdout", cfg.holdout, "[0, 0.5] (a fraction of the trajectories)", 0 <= cfg.holdout <= 0.5)) if not ok]
-    if cfg.K is not None and cfg.K < 2:
-        bad.append(f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2")
-    if cfg.eval_episodes > 1000:
-        bad.append(f"--eval-episodes {cfg.eval_episodes}: at most 1000 (seed s's episodes would reach seed s + 1's)")
-    if not (cfg.device in ("auto", "cpu", "cuda") or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())):
-        bad.append(f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N")
-    if not cfg.critic and ((cfg.eta or 0) != 0 or cfg.n_candidates != 1 or cfg.critic_rtg):
-        bad.append("--no-critic leaves nothing to compute the Q term or score candidates: it needs --eta 0, "
-                   "--n-candidates 1 and --no-critic-rtg (or --method dc or bc)")
-    if cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads):
-        bad.append(f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")
+    v, flag = (lambda k: getattr(cfg, k)), (lambda k: f"--{k.replace('_', '-')} {getattr(cfg, k)!r}")
+    bad = [f"{flag(k)}: must be a positive integer" for k in ("steps", "batch_size", "log_every", "embed_dim",
+           "n_layers", "conv_window", "n_candidates", "ema_every", "warmup_steps") if v(k) < 1]
+    bad += [f"{flag(k)}: must be 0 or more" for k in ("eval_every", "eval_episodes", "ema_start", "eta", "grad_clip",
+            "weight_decay", "rtg_noise") if (v(k) or 0) < 0]
+    bad += [f"{flag(k)}: must be > 0" for k in ("lr", "critic_lr", "rtg_scale", "lr_period")
+            if v(k) is not None and v(k) <= 0]
+    bad += [f"{flag(k)}: use {' or '.join(ok)}" for k, ok in (("method", METHODS), ("mixer", ("conv", "attention")),
+            ("lr_schedule", ("cosine", "warmup")), ("init", ("torch", "dc")), ("eval_actor", ("target", "online")))
+            if v(k) not in ok]
+    bad += [f"{flag(k)}: must lie in {span}" for k, span, ok in (("gamma", "(0, 1]", 0 < cfg.gamma <= 1),
+            ("tau", "(0, 1]", 0 < cfg.tau <= 1), ("ema_decay", "[0, 1)", 0 <= cfg.ema_decay < 1),
+            ("dropout", "[0, 1)", 0 <= cfg.dropout < 1)) if not ok]
+    bad += [msg for wrong, msg in (
+        (cfg.K is not None and cfg.K < 2, f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2"),
+        (cfg.eval_episodes > 1000, f"--eval-episodes {cfg.eval_episodes}: at most 1000 (seed s's episodes would "
+                                   "reach seed s + 1's)"),
+        (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", cfg.device), f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N"),
+        (not cfg.critic and (bool(cfg.eta) or cfg.n_candidates != 1 or cfg.critic_rtg), "--no-critic leaves nothing to "
+         "compute the Q term or score candidates: it needs --eta 0, --n-candidates 1 and --no-critic-rtg (or --method "
+         "dc or bc)"),
+        (cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads),
+         f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")) if wrong]
     if bad:
         raise ValueError("invalid options:\n  " + "\n  ".join(bad))
-
 
 def pick_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {name} was asked for but torch sees no CUDA device; use --device cpu")
     return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
 
-
 def write_atomic(path: str, write):
     """write(tmp) writes beside `path`, then the file replaces it: no reader sees half a file."""
     data.remove_stale_tmp(path)                 # what a killed writer left
-    tmp = f"{path}.tmp-{os.getpid()}"
-    write(tmp)
+    write(tmp := f"{path}.tmp-{os.getpid()}")
     os.replace(tmp, path)
 
-
-def write_json(path: str, obj):
-    def write(tmp):
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=2)
-    write_atomic(path, write)
-
-
-def config_from(d: dict, cls=None) -> Config:
-    """A Config from a saved dict (a checkpoint's or config.json's)."""
-    c = (cls or Config)(**{k: v for k, v in d.items() if k in (cls or Config).__dataclass_fields__})
-    return c if c.targets is None else dataclasses.replace(c, targets=tuple(c.targets))
-
-
-def ckpt_path_of(path: str) -> str:
-    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
-
-
 def load_checkpoint(path: str) -> dict:
-    if not os.path.isfile(path := ckpt_path_of(path)):
+    """The checkpoint in run folder `path`, or in the file `path`."""
+    if not os.path.isfile(path := os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path):
         raise FileNotFoundError(f"no checkpoint at {path}; pass a run folder holding checkpoint.pt, or the file")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -756,15 +624,10 @@ def load_checkpoint(path: str) -> dict:
         raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint (written by another program or version)")
     return ckpt
 
-
-def saved_config(run_dir: str) -> dict:
-    """A run folder's config: its checkpoint's, else its config.json (killed before its first checkpoint)."""
-    if os.path.isfile(ckpt_path_of(run_dir)):
-        return load_checkpoint(run_dir)["config"]
-    if not os.path.isfile(path := os.path.join(run_dir, "config.json")):
-        raise FileNotFoundError(f"nothing to resume in {run_dir}: no checkpoint.pt, no config.json")
-    return json.load(open(path))
-
+def config_from(d: dict, cls=Config) -> Config:
+    """A Config from a saved dict (a checkpoint's)."""
+    c = cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+    return c if c.targets is None else dataclasses.replace(c, targets=tuple(c.targets))
 
 def build(cfg: Config, source, device, agent_cls=None):
     """Dataset, resolved config and agent; the training R̂ divided by the scale."""
@@ -772,11 +635,125 @@ def build(cfg: Config, source, device, agent_cls=None):
     if (reach := float(np.abs(arrays["actions"]).max())) > 1 + 1e-4:
         raise ValueError(f"{source.path}: actions reach {reach:.4g} but the actor's tanh head outputs [-1, 1]; "
                          "rescale the file's actions (and the env's) into [-1, 1]")
-    ds = Dataset(arrays, device=device, holdout=cfg.holdout)
+    ds = Dataset(arrays, device=device)
     cfg = resolve(cfg, source.name, float(ds.traj_returns.max()))
     ds.rtg = ds.rtg / cfg.rtg_scale
     return ds, cfg, (agent_cls or QDC)(cfg, ds.state_dim, ds.act_dim, max(ds.max_len, 1000), device)
 
+@contextlib.contextmanager
+def stop_requests():
+    """A list to which Ctrl-C and SIGTERM append their time (training stops after its step); a second
+    signal over 2 s later raises KeyboardInterrupt (one within 2 s is a driver passing it on)."""
+    def request(signum, frame):
+        if stop and time.time() - stop[0] > 2:
+            raise KeyboardInterrupt
+        if not stop:
+            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
+            stop.append(time.time())
+    stop, main_thread = [], threading.current_thread() is threading.main_thread()   # signals reach only it
+    old = {sig: signal.signal(sig, request) for sig in (signal.SIGINT, signal.SIGTERM) if main_thread}
+    try:
+        yield stop
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate", eval_length=
+                    "length_mean", eval_steps_to_goal="steps_to_goal", eval_chosen="chosen", eval_score_se="score_se",
+                    eval_seconds="seconds")   # log.csv column <- key of the evaluation's result
+
+class Run:
+    """One training run: data, agent, folder, the losses summed since the last row, the last evaluation.
+    t_row: when the last row was written, moved on by the evaluations since (steps/s counts training)."""
+    LOSSES = ("critic", "bc", "q", "alpha", "q_mean", "q_pi")     # a subclass may add its own columns
+
+    def __init__(self, cfg: Config, source, ds: Dataset, agent: QDC, gen, run_dir: str, start=0, last_eval=None):
+        self.cfg, self.source, self.ds, self.agent, self.gen, self.run_dir = cfg, source, ds, agent, gen, run_dir
+        self.start, self.last_eval, self.eval_seconds, self.sums, self.n_sum, self.t_row = start, last_eval, 0.0, {}, 0, 0.0
+        self.fields = ["step", *self.LOSSES, "steps_per_s", *EVAL_COLUMNS]
+
+    def write_log(self, rows: list):
+        """log.csv: its header, then `rows` (a resumed run keeps the rows up to its checkpoint)."""
+        def write(tmp):
+            with open(tmp, "w", newline="") as f:
+                (w := csv.DictWriter(f, self.fields)).writeheader()
+                w.writerows(rows)
+        write_atomic(os.path.join(self.run_dir, "log.csv"), write)
+
+    def checkpoint(self, step: int, **extra):
+        payload = dict(format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step,
+                       agent=self.agent.state_dict(), state_mean=torch.as_tensor(self.ds.state_mean),
+                       state_std=torch.as_tensor(self.ds.state_std), max_ep_len=self.agent.actor.max_ep_len,
+                       source=dataclasses.asdict(self.source), last_eval=self.last_eval or {},
+                       rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())) | extra
+        write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), lambda tmp: torch.save(payload, tmp))
+
+    def can_eval(self) -> bool:
+        return self.source.env_id is not None and self.cfg.eval_episodes > 0
+
+    def evaluate(self, step: int) -> dict:
+        t0 = time.time()
+        ev = evaluate(self.agent, self.source, (self.ds.state_mean, self.ds.state_std), self.cfg.eval_episodes,
+                      eval_seed(self.cfg.seed))
+        seconds = time.time() - t0
+        self.eval_seconds, self.t_row = self.eval_seconds + seconds, self.t_row + seconds
+        self.last_eval = dict(ev, step=step, seconds=round(seconds, 1))
+        return self.last_eval
+
+    def write_row(self, step: int, ev: dict | None, **extra):
+        """A progress line and a log.csv row: the mean losses since the last row, `extra` columns and this
+        step's evaluation, if any. The sums start again."""
+        losses = {k: float(v) / self.n_sum for k, v in self.sums.items()} | extra      # the only device sync
+        sps, e = self.n_sum / max(time.time() - self.t_row, 1e-9), self.last_eval
+        print(f"step {step:>7}/{self.cfg.steps} | " + " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic",
+              *extra) if k in losses) + f" | {sps:6.1f} steps/s" + ("" if e is None else f" | eval@{e['step']} "
+              + (f"{e['score']:.1f}±{e['score_se']:.1f}" if "score" in e else f"R {e['return_mean']:.1f}")), flush=True)
+        ev = {c: "" if (ev or {}).get(k) is None else ev[k] for c, k in EVAL_COLUMNS.items()}
+        ev["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in (ev["eval_chosen"] or {}).items())
+        with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
+            csv.DictWriter(f, self.fields).writerow(dict(losses, step=step, steps_per_s=round(sps, 2), **ev))
+        self.sums, self.n_sum, self.t_row = {}, 0, time.time()
+
+RESUMABLE = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name", "download"}
+
+def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None, run_cls=Run) -> Run:
+    """Check everything, load the data, build the agent, make the run folder and checkpoint step 0 (so a
+    run killed at once can be resumed); or continue the run in folder `resume` from its checkpoint."""
+    check_config(cfg)
+    device = pick_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    if resume:
+        saved = (ckpt := ckpt or load_checkpoint(resume))["config"]
+        if diff := sorted(k for k, v in saved.items() if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v)
+                          and not (k == "targets" and tuple(v) == tuple(cfg.targets))):
+            raise ValueError(f"the run in {resume} was trained with another config: " + ", ".join(
+                f"{k}={saved[k]!r} (given {getattr(cfg, k)!r})" for k in diff) + "; resume it as it was or start anew")
+        if cfg.steps < ckpt["step"]:
+            raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten it")
+        cfg = config_from(saved | {k: getattr(cfg, k) for k in RESUMABLE}, type(cfg))
+    source = data.open_source(cfg.env, cfg.dataset, cfg.eval_env, cfg.download)
+    if resume and (ckpt["source"]["name"], ckpt["source"]["origin"]) != (source.name, source.origin):
+        raise ValueError(f"the run in {resume} was trained on {ckpt['source']['name']} ({ckpt['source']['origin']} "
+                         f"data) but {source.name} now resolves to {source.origin} data; restore that data")
+    ds, cfg, agent = build(cfg, source, device, agent_cls)
+    if cfg.eval_episodes > 0:
+        data.check_env(source, ds.state_dim, ds.act_dim)
+    print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories\nsettings: method {cfg.method} "
+          f"(mixer {cfg.mixer}, critic {'on' if cfg.critic else 'off'}) | eta={cfg.eta} clip={cfg.grad_clip} "
+          f"K={cfg.K} lr={cfg.lr} {cfg.lr_schedule} rtg_scale={cfg.rtg_scale} targets={cfg.targets} | device {device}")
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
+    if not resume:
+        (run := run_cls(cfg, source, ds, agent, gen, new_run_dir(cfg))).checkpoint(0)
+        run.write_log([])
+        return run
+    agent.load_state_dict(ckpt["agent"])
+    gen.set_state(ckpt["rng"]["sample"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))   # a folder or its file
+    run = run_cls(cfg, source, ds, agent, gen, run_dir, ckpt["step"], ckpt["last_eval"] or None)
+    rows = list(csv.DictReader(open(log))) if os.path.exists(log := os.path.join(run_dir, "log.csv")) else []
+    run.write_log([r for r in rows if int(r["step"]) <= run.start])      # rows after the checkpoint go
+    return run
 
 def new_run_dir(cfg: Config) -> str:
     """A fresh run folder: a --run-name that holds a run is refused; default names never collide."""
@@ -787,280 +764,107 @@ def new_run_dir(cfg: Config) -> str:
         return os.makedirs(path, exist_ok=True) or path
     stem = os.path.join(cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}-"
                                      f"{time.strftime('%Y%m%d-%H%M%S')}")
-    for path in [stem] + [f"{stem}-{i}" for i in range(2, 1000)]:
-        try:
-            return os.makedirs(path) or path          # fails if it exists: two runs in one second differ
-        except FileExistsError:
-            continue
-    raise ValueError(f"no free run folder named {stem}-N; pass --run-name")
+    path = next(p for p in [stem] + [f"{stem}-{i}" for i in range(2, 10_000)] if not os.path.exists(p))
+    return os.makedirs(path) or path       # made meanwhile by a run beside this one: an error, not an overwrite
 
-
-class StopRequests(list):
-    """`with StopRequests() as stop:` Ctrl-C and SIGTERM append their time (training stops after its step);
-    a second signal over 2 s later raises KeyboardInterrupt (one within 2 s is a driver passing it on)."""
-
-    def request(self, signum, frame):
-        if self and time.time() - self[0] > 2:
-            raise KeyboardInterrupt
-        if not self:
-            self.append(time.time())
-            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
-
-    def __enter__(self):
-        try:
-            self.handlers = {sig: signal.signal(sig, self.request) for sig in (signal.SIGINT, signal.SIGTERM)}
-        except ValueError:   # not the main thread: no signal handling
-            self.handlers = {}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, h in self.handlers.items():
-            signal.signal(sig, h)
-
-
-EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success="success_rate", eval_length=
-                    "length_mean", eval_steps_to_goal="steps_to_goal", eval_chosen="chosen", eval_score_se="score_se",
-                    eval_seconds="seconds")   # log.csv column <- key of the evaluation's result
-LOG_FIELDS = ["step", "critic", "bc", "q", "alpha", "q_mean", "q_pi", "td_heldout", "steps_per_s", *EVAL_COLUMNS]
-
-
-def write_log(path: str, rows: list):
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, LOG_FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-    write_atomic(path, write)
-
-
-@dataclass
-class Run:
-    """One training run: data, agent, folder, the losses summed since the last row, the evaluations."""
-    cfg: Config
-    source: object
-    ds: Dataset
-    agent: QDC
-    gen: torch.Generator
-    run_dir: str
-    start: int = 0
-    last_eval: dict | None = None
-    eval_seconds: float = 0.0
-    sums: dict = field(default_factory=dict)
-    n_sum: int = 0
-    t_row: float = 0.0         # when the last row was written, and eval_seconds then
-    eval_at_row: float = 0.0
-
-    def can_eval(self) -> bool:
-        return self.source.env_id is not None and self.cfg.eval_episodes > 0
-
-    def checkpoint(self, step: int, **extra):
-        payload = dict(format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step,
-                       agent=self.agent.state_dict(), state_mean=torch.as_tensor(self.ds.state_mean),
-                       state_std=torch.as_tensor(self.ds.state_std), max_ep_len=self.agent.actor.max_ep_len,
-                       source=dataclasses.asdict(self.source), last_eval=self.last_eval or {},
-                       rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())) | extra
-        write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), lambda tmp: torch.save(payload, tmp))
-
-    def evaluate(self, step: int) -> dict:
-        t0 = time.time()
-        ev = evaluate(self.agent, self.source, (self.ds.state_mean, self.ds.state_std), self.cfg.eval_episodes,
-                      eval_seed(self.cfg.seed))
-        self.eval_seconds += time.time() - t0
-        self.last_eval = dict(ev, step=step, seconds=round(time.time() - t0, 1))
-        return self.last_eval
-
-    def write_row(self, step: int, ev: dict | None, held=None, sums=None, n_sum=None, seconds=None):
-        """A progress line and a log.csv row: the mean losses since the last row (or of the sums given),
-        and this step's evaluation, if any. The sums start again."""
-        sums, n_sum = (self.sums, self.n_sum) if sums is None else (sums, n_sum)
-        losses = {k: float(v) / n_sum for k, v in sums.items()}          # the only device sync
-        if held is not None:
-            losses["td_heldout"] = float(self.agent.td_error(held))
-        busy = time.time() - self.t_row - (self.eval_seconds - self.eval_at_row) if seconds is None else seconds
-        sps, e = n_sum / max(busy, 1e-9), self.last_eval
-        print(f"step {step:>7}/{self.cfg.steps} | " + " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic",
-              "td_heldout") if k in losses) + f" | {sps:6.1f} steps/s" + ("" if e is None else f" | eval@{e['step']} "
-              + (f"{e['score']:.1f}±{e['score_se']:.1f}" if "score" in e else f"R {e['return_mean']:.1f}")), flush=True)
-        ev = {c: "" if (ev or {}).get(k) is None else ev[k] for c, k in EVAL_COLUMNS.items()}
-        ev["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in (ev["eval_chosen"] or {}).items())
-        with open(os.path.join(self.run_dir, "log.csv"), "a", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writerow(dict(losses, step=step, steps_per_s=round(sps, 2), **ev))
-        self.sums, self.n_sum, self.t_row, self.eval_at_row = {}, 0, time.time(), self.eval_seconds
-
-
-RESUMABLE = {"steps", "eval_every", "eval_episodes", "log_every", "device", "out_dir", "run_name", "download"}
-
-
-def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> Run:
-    """Check everything, load the data, build the agent and open the run folder, or continue the run in
-    `resume` from its checkpoint (from step 0 if it was killed before its first)."""
-    check_config(cfg)
-    device = pick_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    if resume:
-        ckpt = ckpt or (load_checkpoint(resume) if os.path.isfile(ckpt_path_of(resume)) else None)
-        saved = ckpt["config"] if ckpt else saved_config(resume)
-        diff = sorted(k for k, v in saved.items() if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v)
-                      and not (k == "targets" and tuple(v) == tuple(cfg.targets)))
-        if diff:
-            raise ValueError(f"the run in {resume} was trained with another config: " + ", ".join(
-                f"{k}={saved[k]!r} (given {getattr(cfg, k)!r})" for k in diff) + "; resume it as it was or start anew")
-        if ckpt and cfg.steps < ckpt["step"]:
-            raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten it")
-        cfg = config_from(saved | {k: getattr(cfg, k) for k in RESUMABLE}, type(cfg))
-    source = data.open_source(cfg.env, cfg.dataset, cfg.eval_env, cfg.download)
-    if ckpt and (ckpt["source"]["name"], ckpt["source"]["origin"]) != (source.name, source.origin):
-        raise ValueError(f"the run in {resume} was trained on {ckpt['source']['name']} ({ckpt['source']['origin']} "
-                         f"data) but {source.name} now resolves to {source.origin} data; restore that data")
-    ds, cfg, agent = build(cfg, source, device, agent_cls)
-    if cfg.eval_episodes > 0:
-        data.check_env(source, ds.state_dim, ds.act_dim)
-    print(f"data: {source.describe()} | {ds.n} transitions, {ds.n_traj} trajectories\nsettings: method {cfg.method} "
-          f"(mixer {cfg.mixer}, critic {'on' if cfg.critic else 'off'}) | eta={cfg.eta} clip={cfg.grad_clip} "
-          f"K={cfg.K} lr={cfg.lr} {cfg.lr_schedule} rtg_scale={cfg.rtg_scale} targets={cfg.targets} | device {device}")
-    gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    if not ckpt:      # a new run, or one killed before its first checkpoint: from step 0
-        run = Run(cfg, source, ds, agent, gen, resume or new_run_dir(cfg))
-        write_json(os.path.join(run.run_dir, "config.json"), dataclasses.asdict(cfg))
-        write_log(os.path.join(run.run_dir, "log.csv"), [])
-        return run
-    agent.load_state_dict(ckpt["agent"])
-    gen.set_state(ckpt["rng"]["sample"])
-    torch.set_rng_state(ckpt["rng"]["torch"])
-    run = Run(cfg, source, ds, agent, gen, os.path.dirname(os.path.abspath(ckpt_path_of(resume))), ckpt["step"],
-              ckpt["last_eval"] or None)
-    log = os.path.join(run.run_dir, "log.csv")
-    rows = list(csv.DictReader(open(log))) if os.path.exists(log) else []
-    write_log(log, [r for r in rows if int(r["step"]) <= run.start])      # rows after the checkpoint go
-    return run
-
-
-def train(run: Run, before_eval=None, after_row=None) -> int | None:
+def train(run: Run) -> int | None:
     """The training loop: a row every log_every steps; an evaluation every eval_every and at the end, each
-    followed by a checkpoint; Ctrl-C / SIGTERM finish the step, log, save and return its number.
-    scripts/durable.py adds before_eval(run, step, evaluate) and after_row(run, step) (not checkpointed)."""
-    cfg = run.cfg
-    held = run.ds.heldout_windows(512, cfg.K) if cfg.critic else None   # the same windows all run
-    run.t_row, run.eval_at_row = time.time(), run.eval_seconds
-    with StopRequests() as stop:
+    followed by a checkpoint; Ctrl-C / SIGTERM finish the step, log, save and return its number."""
+    cfg, run.t_row = run.cfg, time.time()
+    with stop_requests() as stop:
         for step in range(run.start + 1, cfg.steps + 1):
             for k, v in run.agent.train_step(run.ds.sample(cfg.batch_size, cfg.K, run.gen)).items():
                 run.sums[k] = run.sums.get(k, 0.0) + v
             run.n_sum += 1
             last = step == cfg.steps
             evaluate = run.can_eval() and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
-            if (evaluate or last) and before_eval:
-                before_eval(run, step, evaluate)
             if evaluate or last or stop or step % cfg.log_every == 0:
-                run.write_row(step, run.evaluate(step) if evaluate else None, held)
+                run.write_row(step, run.evaluate(step) if evaluate else None)
                 if evaluate or last or stop:
                     run.checkpoint(step)
-                elif after_row:
-                    after_row(run, step)
             if stop:
                 return step
     return None
 
-
 def finish(run: Run, train_seconds: float) -> dict:
-    """summary.json and the closing line."""
+    """summary.json (the run's result) and the closing line."""
     cfg, final, src = run.cfg, run.last_eval if run.can_eval() else {}, run.source
     summary = dict(method=cfg.method, env=src.name, source=src.describe(), origin=src.origin, seed=cfg.seed,
                    steps=cfg.steps, train_seconds=round(train_seconds, 1), steps_per_s=round((cfg.steps - run.start)
-                   / max(train_seconds, 1e-9), 2), final=final, config=dataclasses.asdict(cfg),
-                   run_dir=run.run_dir)
-    write_json(os.path.join(run.run_dir, "summary.json"), summary)
+                   / max(train_seconds, 1e-9), 2), final=final, config=dataclasses.asdict(cfg), run_dir=run.run_dir)
+    write_atomic(os.path.join(run.run_dir, "summary.json"), lambda tmp: pathlib.Path(tmp).write_text(json.dumps(summary)))
     what = "without evaluation" if not final else f"({final['episodes']} episodes, mean ± s.e.): " + (
         f"normalized score {final['score']:.1f} ± {final['score_se']:.1f} | return {final['return_mean']:.1f}"
         if "score" in final else f"return {final['return_mean']:.1f}")
     print(f"finished {cfg.steps} steps {what} | data: {src.origin} | run: {run.run_dir}")
     return summary
 
-
-def main(cfg: Config, resume: str = "", agent_cls=None) -> dict:
-    """Train on cfg.env (or cfg.dataset), evaluating as it goes; returns the summary. Writes RUN_DIR/
-    config.json, log.csv, checkpoint.pt, summary.json; resume=RUN_DIR continues a run with identical losses."""
-    run = setup_run(cfg, resume, agent_cls)
+def main(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> dict:
+    """Train on cfg.env (or cfg.dataset), evaluating as it goes; RUN_DIR/ gets log.csv, checkpoint.pt and at
+    the end summary.json, which is returned. resume=RUN_DIR continues a run with identical losses."""
+    run = setup_run(cfg, resume, agent_cls, ckpt)
     t0, ev0 = time.time(), run.eval_seconds
     if (stopped := train(run)) is not None:
-        print(f"stopped at step {stopped}; continue with:  python qdc.py --resume {run.run_dir}")
+        print(f"stopped at step {stopped}; continue with:  python {sys.argv[0]} --resume {run.run_dir}")
         return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
     return finish(run, time.time() - t0 - (run.eval_seconds - ev0))
 
-
 INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets", "eval_actor")   # --eval-only may change
 
-
-def load_agent(path: str, device="auto", inference: dict | None = None, agent_cls=None, ckpt=None):
-    """A checkpoint's agent, ready to act, with `inference` (INFERENCE_FIELDS) overriding its options:
+def load_agent(path: str, device="auto", agent_cls=None, ckpt=None, **inference):
+    """A checkpoint's agent, ready to act, its inference rule changed by `inference` (INFERENCE_FIELDS):
     (checkpoint, agent, source, state stats)."""
     ckpt = ckpt or load_checkpoint(path)
-    if bad := sorted(set(inference or {}) - set(INFERENCE_FIELDS)):
+    if bad := sorted(set(inference) - set(INFERENCE_FIELDS)):
         raise ValueError(f"--eval-only can change only {', '.join(INFERENCE_FIELDS)}, not {', '.join(bad)}")
-    cfg, sd = dataclasses.replace(config_from(ckpt["config"]), **(inference or {})), ckpt["agent"]["actor"]
+    cfg, sd = dataclasses.replace(config_from(ckpt["config"]), **inference), ckpt["agent"]["actor"]
     agent = (agent_cls or QDC)(cfg, sd["embed_state.weight"].shape[1], sd["embed_action.weight"].shape[1],
                                ckpt["max_ep_len"], pick_device(device))
-    try:
-        agent.load_state_dict({k: ckpt["agent"][k] for k in QDC.NETS})
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not fit the config stored with them ({e})") from None
+    agent.load_state_dict({k: ckpt["agent"][k] for k in QDC.NETS})
     if (source := data.Source(**ckpt["source"])).env_id is None:
         raise ValueError(f"{path}: its dataset {source.name} has no evaluation env")
     return ckpt, agent, source, (ckpt["state_mean"].numpy(), ckpt["state_std"].numpy())
 
-
-def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, device="auto", inference=None,
-                        **load) -> dict:
+def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, **load) -> dict:
     """--eval-only: one JSON line; by default from the run's own start states, replaying its evaluation."""
-    ckpt, agent, source, stats = load_agent(path, device, inference, **load)
-    seed = eval_seed(agent.cfg.seed) if seed is None else seed
-    out = evaluate(agent, source, stats, episodes, seed)
+    ckpt, agent, source, stats = load_agent(path, **load)
+    out = evaluate(agent, source, stats, episodes, seed := eval_seed(agent.cfg.seed) if seed is None else seed)
     print(json.dumps(dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed,
                           inference={k: getattr(agent.cfg, k) for k in INFERENCE_FIELDS}, **out)))
     return out
 
-
-def parse_args(argv=None, cls=Config):
-    """The CLI: one flag per Config field, its help the field's. Returns (options given, run actions)."""
+def parser(cls=Config) -> argparse.ArgumentParser:
+    """One flag per Config field, its help the field's; given flags only (no defaults) reach the result."""
     p = argparse.ArgumentParser(description="Train and evaluate QDC (Q-value Regularized Decision ConvFormer).")
     for f in dataclasses.fields(cls):
-        flag, d = "--" + f.name.replace("_", "-"), f.default
-        p.add_argument(flag, default=argparse.SUPPRESS, help=f.metadata["help"] + ("" if d is None else f" ({d!r})"),
-                       **(dict(action=argparse.BooleanOptionalAction) if isinstance(d, bool) else
-                          dict(type=f.metadata["type"] or type(d))))
+        p.add_argument("--" + f.name.replace("_", "-"), default=argparse.SUPPRESS, help=f.metadata["help"] + (
+            "" if f.default is None else f" ({f.default!r})"), **(dict(action=argparse.BooleanOptionalAction) if
+            isinstance(f.default, bool) else dict(type=f.metadata["type"] or type(f.default))))
     p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue the run in this folder")
     p.add_argument("--eval-only", default="", metavar="CKPT", help="evaluate a checkpoint and exit (it may change "
                    + ", ".join("--" + k.replace("_", "-") for k in INFERENCE_FIELDS) + "; --seed other start states)")
-    args = vars(p.parse_args(argv))
-    return args, {k: args.pop(k) for k in ("resume", "eval_only")}
+    return p
 
-
-def cli(argv=None, cls=Config, agent_cls=None):
-    given, extra = parse_args(argv, cls)
-    if extra["eval_only"]:
-        rest = {k: v for k, v in given.items() if k not in ("eval_episodes", "device", "seed")}
-        return evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10), given.get("seed"),
-                                   given.get("device", "auto"), inference=rest, agent_cls=agent_cls)
-    if extra["resume"]:  # the run's config; flags given on the command line override it
-        cfg = config_from(saved_config(extra["resume"]) | given, cls)
-    else:                # the method's preset, then the flags given
-        method = given.pop("method", "qdc")
-        cfg = cls(**(dataclasses.asdict(method_config(method, **{k: v for k, v in given.items()
-                                                                 if k in Config.__dataclass_fields__})) | given))
+def cli(argv=None, cls=Config, agent_cls=None, load=load_checkpoint, main=main) -> dict:
+    """`python qdc.py ...`: a new run takes the method's preset under the flags given; --resume the run's
+    saved config under them. scripts/durable.py passes its own `load` (older checkpoints too) and `main`."""
+    given = vars(parser(cls).parse_args(argv))
+    resume, path = given.pop("resume"), given.pop("eval_only")
+    if path:
+        return evaluate_checkpoint(path, given.pop("eval_episodes", 10), given.pop("seed", None), agent_cls=agent_cls,
+                                   device=given.pop("device", "auto"), ckpt=load(path), **given)
+    ckpt = load(resume) if resume else None
+    cfg = config_from(ckpt["config"] | given, cls) if ckpt else method_config(given.pop("method", "qdc"), cls, **given)
     if not cfg.dataset:
         cfg.env = data.canonical(cfg.env)       # unknown names fail here, with the closest matches
-    return main(cfg, resume=extra["resume"], agent_cls=agent_cls)
+    return main(cfg, resume, agent_cls, ckpt)
 
-
-def run_cli(**kw):
-    """`python qdc.py ...`: an error is one line; a stopped run exits 130 and resumes with --resume."""
+def run_cli(entry=None):
+    """`entry()` (default: cli()) as a command: an error is one line; a stopped run exits 130 (see --resume)."""
     try:
-        result = cli(**kw)
+        sys.exit(130 if (entry or cli)().get("interrupted") else 0)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         sys.exit(f"error: {e}")
-    if isinstance(result, dict) and result.get("interrupted"):
-        sys.exit(130)
-
 
 if __name__ == "__main__":
     run_cli()

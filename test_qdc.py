@@ -112,23 +112,6 @@ def test_eq3_trajectories_drawn_in_proportion_to_length():
     assert abs(frac - 0.75) < 0.015
 
 
-def test_heldout_trajectories_never_enter_training():
-    """Ten 3-step trajectories (episode e has state[1] = 10·e), holdout 0.2: floor(0.2·10) = 2 are
-    held out. Training windows come from the other 8 only, the held-out windows from those 2
-    only, and the held-out set is the same windows at every call. holdout 0.05 holds out
-    floor(0.5) = 0; a single trajectory is never held out (training needs one)."""
-    arrays = tiny_arrays([0.0] * 30, ends=list(range(2, 30, 3)))
-    ds = qdc.Dataset(arrays, holdout=0.2)
-    episode = lambda b: set((b["states"][:, -1, 1] * ds.state_std[1] + ds.state_mean[1]).div(10).round().long().tolist())
-    train = episode(ds.sample(2000, 1, torch.Generator().manual_seed(0)))
-    held = episode(ds.heldout_windows(300, 1))
-    assert len(train) == 8 and len(held) == 2 and train | held == set(range(10))
-    a, b = ds.heldout_windows(16, 3), ds.heldout_windows(16, 3)
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    assert qdc.Dataset(arrays, holdout=0.05).heldout_windows(4, 1) is None
-    assert qdc.Dataset(tiny_arrays([0.0] * 5, ends=[4]), holdout=0.5).heldout_windows(4, 1) is None
-
-
 # --------------------------------------------------------------------------
 # §3.2 Eq. (4)-(6): the ConvFormer
 # --------------------------------------------------------------------------
@@ -405,18 +388,6 @@ def test_eq8_bootstrap_is_the_target_critics_at_s_t_and_the_target_policys_actio
     assert torch.allclose(agent.critic_targets(b), want[:, None].expand(3, 8), atol=1e-5)
 
 
-def test_heldout_td_error_is_eq7_without_a_step():
-    """Online critics Q1 ≡ 2, Q2 ≡ 4, targets Q1' ≡ 3, Q2' ≡ 7, γ = ½, r = (1, 2, 4, 8): Q̂ = (3.375, 4.75, 5.5, ·).
-    Eq. (7) over m = 0, 1, 2: Q1 gives 1.375² + 2.75² + 3.5² = 21.703125, Q2 0.625² + 0.75² + 1.5² = 3.203125;
-    (21.703125 + 3.203125) / 3 = 8.3020833. Measuring it changes no weight."""
-    agent = make_agent(1.0, gamma=0.5)
-    constant_critic(agent.critic_target, 3.0, 7.0), constant_critic(agent.critic, 2.0, 4.0)
-    before = [p.clone() for p in agent.critic.parameters()]
-    td = agent.td_error(window_batch([[1.0, 2, 4, 8]], [False]))
-    assert td.item() == pytest.approx(24.90625 / 3, abs=1e-6)
-    assert all(torch.equal(p, q) for p, q in zip(before, agent.critic.parameters()))
-
-
 def test_eq7_critic_loss_skips_last_step_and_padding():
     """K = 3, mask (0, 1, 1): only m = 1 is trained (m = 0 is padding, m = 2 = t is excluded).
     Q1 = (9, 2, 9), Q2 = (9, 5, 9), Q̂ = (0, 3, 6): (2-3)² + (5-3)² = 1 + 4 = 5, over 1 position.
@@ -481,7 +452,7 @@ def test_polyak_and_ema_arithmetic():
     assert math.isclose(t.weight.item(), 0.005, rel_tol=1e-6)
     with torch.no_grad():
         t.weight.fill_(2.0), o.weight.fill_(4.0)
-    qdc.ema_update(t, o, 0.995)
+    qdc.polyak_update(t, o, 1 - 0.995)        # update_targets' EMA of π_θ': τ = 1 - decay
     assert math.isclose(t.weight.item(), 2.01, rel_tol=1e-6)
 
 
@@ -709,8 +680,8 @@ def test_critic_update_bootstraps_from_the_target_policy_and_the_data_actions():
                 for p in getattr(agent, perturb).parameters():
                     p.add_(0.5)
         calls = []
-        real = agent.critic_fwd
-        agent.critic_fwd = lambda s, a: calls.append(a) or real(s, a)
+        real = agent.critic.forward
+        agent.critic.forward = lambda s, a, heads=2: calls.append(a) or real(s, a, heads)
         agent.critic_update(b)
         assert len(calls) == 1 and torch.equal(calls[0], b["actions"])
         return params(agent.critic)
@@ -1019,7 +990,7 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     """30 steps on a tiny rebuilt maze, one evaluation episode, QDC (conv) and QT (attention):
     losses are finite, the run folder holds log.csv, summary.json and a checkpoint loadable with
     weights_only=True, which records the mixer."""
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke", mixer=mixer, holdout=0.1))
+    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="smoke", mixer=mixer))
     run = tmp_path / "smoke"
     assert {"log.csv", "summary.json", "checkpoint.pt"} <= set(os.listdir(run))
     assert out["origin"] == "rebuilt" and math.isfinite(out["final"]["score"])
@@ -1029,7 +1000,6 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
     last = dict(zip(rows[0].split(","), rows[-1].split(",")))
     assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])   # the final evaluation, logged
-    assert float(last["td_heldout"]) > 0    # the critic's TD error on the held-out trajectories (--holdout 0.1)
     assert float(last["eval_seconds"]) > 0  # how long that evaluation took
     assert float(last["eval_length"]) == out["final"]["length_mean"] > 0   # the episodes' mean length
     shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from

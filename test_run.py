@@ -76,7 +76,7 @@ def test_missing_file_and_unknown_env_name():
 
 def test_help_lists_every_config_field(capsys):
     with pytest.raises(SystemExit):
-        qdc.parse_args(["--help"])
+        qdc.parser().parse_args(["--help"])
     out = capsys.readouterr().out
     for f in dataclasses.fields(qdc.Config):
         assert "--" + f.name.replace("_", "-") in out
@@ -134,13 +134,13 @@ def qdc_cli(*args, timeout=120):
 def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
     """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
     code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--holdout", "0.7", "--eta", "-1", "--device", "foo",
+                             "--log-every", "0", "--eta", "-1", "--device", "foo",
                              "--eval-episodes", "1001", "--lr-schedule", "step", "--init", "xavier",
                              "--out-dir", str(tmp_path / "runs"))
     assert code == 1 and "Traceback" not in err
     for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
                  "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--holdout 0.7: must lie in [0, 0.5]", "--eta -1.0: must be 0 or more",
+                 "--eta -1.0: must be 0 or more",
                  "--device 'foo': use auto, cpu, cuda or cuda:N", "--eval-episodes 1001: at most 1000",
                  "--lr-schedule 'step': use cosine or warmup", "--init 'xavier': use torch or dc"):
         assert line in err, line
@@ -261,13 +261,14 @@ def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze)
     assert p.returncode == 0, p.stderr
     assert "finished 4 steps (1 episodes" in p.stdout and "data: rebuilt" in p.stdout
     assert "Adroit" not in p.stderr          # gymnasium-robotics' import notice about Adroit v1 rewards
-    assert {"config.json", "log.csv", "checkpoint.pt", "summary.json"} <= set(os.listdir(tmp_path / "runs" / "r"))
+    assert {"log.csv", "checkpoint.pt", "summary.json"} <= set(os.listdir(tmp_path / "runs" / "r"))
 
 
 def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, tiny_maze, monkeypatch):
-    """A run dies at step 3, long before its first checkpoint (like a kill -9 in its first seconds): its
-    folder holds config.json and the rows so far. --resume starts it again from step 0 in that folder,
-    with the saved config, and its log equals an uninterrupted run's; a new run of that name is refused."""
+    """A run dies at step 3, long before its first evaluation (like a kill -9 in its first seconds): its
+    folder holds the checkpoint made at step 0 and the rows so far. --resume starts it again from step 0
+    in that folder, with the saved config, and its log equals an uninterrupted run's; a new run of that
+    name is refused."""
     import csv
     conf = lambda name, **kw: tiny_config(tmp_path, tiny_maze, run_name=name, steps=10, log_every=1, eval_episodes=0,
                                           **kw)
@@ -283,16 +284,17 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, 
     with pytest.raises(RuntimeError, match="killed"):
         qdc.main(conf("b"))
     monkeypatch.setattr(qdc.QDC, "train_step", real_step)
-    assert sorted(os.listdir(tmp_path / "b")) == ["config.json", "log.csv"]
+    assert sorted(os.listdir(tmp_path / "b")) == ["checkpoint.pt", "log.csv"]
     with pytest.raises(ValueError, match="already holds a run"):
         qdc.main(conf("b"))
-    saved = qdc.config_from(qdc.saved_config(str(tmp_path / "b")))
-    assert (saved.K, saved.eta, saved.targets) == (5, 3.0, (300.0, 200.0, 150.0, 100.0, 50.0, 20.0))
+    saved = qdc.load_checkpoint(str(tmp_path / "b"))
+    assert saved["step"] == 0 and (saved["config"]["K"], saved["config"]["eta"]) == (5, 3.0)
+    assert tuple(saved["config"]["targets"]) == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
     qdc.cli(["--resume", str(tmp_path / "b")])                         # nothing else given: the saved config
     a, b = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "ab")
     same = lambda rows: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
     assert len(a) == 10 and same(a) == same(b)
-    with pytest.raises(FileNotFoundError, match="no checkpoint.pt, no config.json"):
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
         qdc.cli(["--resume", str(tmp_path)])
 
 
@@ -304,7 +306,7 @@ def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference
     ckpt = str(tmp_path / "r" / "checkpoint.pt")
     again = qdc.evaluate_checkpoint(ckpt, episodes=1)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
-    dc_rule = qdc.evaluate_checkpoint(ckpt, episodes=1, inference=dict(n_candidates=1, critic_rtg=False, targets=(77.0,)))
+    dc_rule = qdc.evaluate_checkpoint(ckpt, episodes=1, n_candidates=1, critic_rtg=False, targets=(77.0,))
     assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
     with pytest.raises(ValueError, match="can change only"):
-        qdc.evaluate_checkpoint(ckpt, episodes=1, inference=dict(lr=1.0))
+        qdc.evaluate_checkpoint(ckpt, episodes=1, lr=1.0)

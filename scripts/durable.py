@@ -1,17 +1,19 @@
 """qdc.py's run, made to lose as little as possible to a kill -9: what the grid driver runs.
 
-    python scripts/durable.py [qdc.py's options] [--checkpoint-minutes 10]
+    python scripts/durable.py [qdc.py's options] [--holdout 0.02] [--checkpoint-minutes 10]
     python scripts/durable.py --resume RUN_DIR            # also a run written by an older qdc.py
     python scripts/durable.py --eval-only CKPT [...]
 
-It is qdc.py's own training loop (qdc.train) with two additions, through its before_eval and
-after_row hooks:
+It is qdc.py's own training loop (qdc.train) on a subclass of its qdc.Run, with three additions:
 - timed checkpoints: after a logged row, a checkpoint when the last one is older than
   --checkpoint-minutes, so a run killed without warning loses at most that much training;
-- pending rows: the checkpoint saved just before an evaluation (and before the last step's row)
-  holds that row's loss sums. A run killed during the evaluation resumes by making it and writing
-  the row, so its log equals an uninterrupted run's; plain qdc.py would redo the steps since
-  the last evaluation instead, which gives the same rows at more cost.
+- pending rows: the checkpoint saved just before an evaluation holds that row's loss sums. A run
+  killed during the evaluation resumes by making it and writing the row, so its log equals an
+  uninterrupted run's; plain qdc.py would redo the steps since the last checkpoint instead, which
+  gives the same rows at more cost;
+- --holdout F: floor(F · n_traj) trajectories (the same for every seed) are kept out of training,
+  and the critic's TD error on 512 fixed windows of them is logged as td_heldout at every row. A
+  diagnostic of the critic (grids A, B and qt-code ran with 0.02); the paper trains on all data.
 Checkpoints of qdc.py's previous format (qdc-checkpoint-2, with a separate `settings` dict) are
 read too, so runs started by an older copy resume or evaluate here.
 """
@@ -19,14 +21,26 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import os
 import sys
 import time
 
+import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import qdc  # noqa: E402
+
+
+@dataclasses.dataclass
+class DurableConfig(qdc.Config):
+    holdout: float = qdc.opt(0.0, "fraction of trajectories kept out of training; the critic's TD error on "
+                                  "their windows is logged as td_heldout (the paper: 0)")
+
+    def __post_init__(self):
+        if not 0 <= self.holdout <= 0.5:
+            raise ValueError(f"--holdout {self.holdout}: must lie in [0, 0.5] (a fraction of the trajectories)")
 
 
 def upgrade(ckpt: dict) -> dict:
@@ -46,7 +60,7 @@ def upgrade(ckpt: dict) -> dict:
 
 def load(path: str) -> dict:
     """qdc.load_checkpoint, also for the previous format."""
-    p = qdc.ckpt_path_of(path)
+    p = os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
     if os.path.isfile(p):
         raw = torch.load(p, map_location="cpu", weights_only=True)
         if isinstance(raw, dict) and raw.get("format") == "qdc-checkpoint-2":
@@ -54,73 +68,90 @@ def load(path: str) -> dict:
     return qdc.load_checkpoint(path)
 
 
-class Durable:
-    """The two hooks: a pending row before each evaluation, a timed checkpoint after other rows."""
+def hold_out(ds: qdc.Dataset, fraction: float) -> torch.Tensor:
+    """Keep floor(fraction · n_traj) trajectories (at most all but one; the same for every seed) out of
+    ds's training rows; returns the held-out rows."""
+    starts = torch.unique(ds.start_of).cpu().numpy()
+    traj_of = np.searchsorted(starts, ds.start_of.cpu().numpy())                # [N] trajectory of each row
+    held = np.random.default_rng(0).permutation(len(starts))[:min(int(fraction * len(starts)), len(starts) - 1)]
+    is_held = np.isin(traj_of, held)
+    dev = ds.states.device
+    ds.train_rows = torch.as_tensor(np.flatnonzero(~is_held), device=dev)
+    return torch.as_tensor(np.flatnonzero(is_held), device=dev)
 
-    def __init__(self, minutes: float):
-        self.minutes, self.t_ckpt = minutes, time.time()
 
-    def before_eval(self, run: qdc.Run, step: int, evaluate: bool):
-        busy = time.time() - run.t_row - (run.eval_seconds - run.eval_at_row)
-        run.checkpoint(step, pending=dict(sums={k: float(v) for k, v in run.sums.items()}, n_sum=run.n_sum,
-                                          seconds=busy, evaluate=evaluate))
-        self.t_ckpt = time.time()          # qdc.train checkpoints again after the evaluation's row
+@torch.no_grad()
+def td_error(agent: qdc.QDC, b: dict) -> torch.Tensor:
+    """Eq. (7)'s loss without a step: the critic's TD error on windows `b`."""
+    with agent.autocast:
+        q = agent.critic(b["states"], b["actions"]).float()
+    return qdc.critic_loss(q, agent.critic_targets(b), b["mask"], b["terminal"])
 
-    def after_row(self, run: qdc.Run, step: int):
-        """At a logged step only, so a resumed run's rows average the same steps as the uninterrupted run's."""
+
+class DurableRun(qdc.Run):
+    """qdc.Run with timed checkpoints (every `minutes`, after a row), pending rows and the held-out TD error."""
+    LOSSES = qdc.Run.LOSSES + ("td_heldout",)
+    minutes = 10.0
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.t_ckpt, self.held = time.time(), None
+        if getattr(self.cfg, "holdout", 0) > 0 and len(rows := hold_out(self.ds, self.cfg.holdout)):
+            gen = torch.Generator(device=self.ds.states.device).manual_seed(0)
+            self.held = self.ds.sample(512, self.cfg.K, gen, rows=rows) if self.cfg.critic else None
+
+    def checkpoint(self, step: int, **extra):
+        super().checkpoint(step, **extra)
+        self.t_ckpt = time.time()
+
+    def evaluate(self, step: int, pending: bool = True) -> dict:
+        """The row's losses are saved first: a run killed during the evaluation resumes with this row."""
+        if pending:
+            self.checkpoint(step, pending=dict(sums={k: float(v) for k, v in self.sums.items()}, n_sum=self.n_sum,
+                                               seconds=time.time() - self.t_row))
+        return super().evaluate(step)
+
+    def write_row(self, step: int, ev: dict | None, **extra):
+        if self.held is not None:
+            extra["td_heldout"] = float(td_error(self.agent, self.held))
+        super().write_row(step, ev, **extra)
         if self.minutes > 0 and time.time() - self.t_ckpt >= 60 * self.minutes:
-            run.checkpoint(step)
-            self.t_ckpt = time.time()
+            self.checkpoint(step)
 
 
-def write_pending_row(run: qdc.Run, pending: dict):
+def write_pending_row(run: DurableRun, pending: dict):
     """The row of a run that stopped between its pre-evaluation checkpoint and that row: made now, as
     the uninterrupted run made it (a copy written before the kill is dropped first)."""
-    log = os.path.join(run.run_dir, "log.csv")
-    qdc.write_log(log, [r for r in csv.DictReader(open(log)) if int(r["step"]) < run.start])
-    held = run.ds.heldout_windows(512, run.cfg.K) if run.cfg.critic else None
-    run.write_row(run.start, run.evaluate(run.start) if pending["evaluate"] else None, held,
-                  sums=pending["sums"], n_sum=pending["n_sum"], seconds=pending["seconds"])
+    rows = list(csv.DictReader(open(log))) if os.path.exists(log := os.path.join(run.run_dir, "log.csv")) else []
+    run.write_log([r for r in rows if int(r["step"]) < run.start])
+    run.sums, run.n_sum, run.t_row = pending["sums"], pending["n_sum"], time.time() - pending["seconds"]
+    evaluates = pending.get("evaluate", True) and run.can_eval()     # older pending rows say whether they do
+    run.write_row(run.start, run.evaluate(run.start, pending=False) if evaluates else None)
+    run.checkpoint(run.start)          # the row is written: a later resume must not make it again
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(add_help=False)
-    ap.add_argument("--checkpoint-minutes", type=float, default=10.0)
-    own, rest = ap.parse_known_args(argv)
-    if own.checkpoint_minutes < 0:
-        raise ValueError(f"--checkpoint-minutes {own.checkpoint_minutes}: must be 0 or more")
-    given, extra = qdc.parse_args(rest)
-    if extra["eval_only"]:
-        inference = {k: v for k, v in given.items() if k not in ("eval_episodes", "device", "seed")}
-        return qdc.evaluate_checkpoint(extra["eval_only"], given.get("eval_episodes", 10), given.get("seed"),
-                                       given.get("device", "auto"), inference=inference, ckpt=load(extra["eval_only"]))
-    ckpt = None
-    if extra["resume"] and os.path.isfile(qdc.ckpt_path_of(extra["resume"])):
-        ckpt = load(extra["resume"])
-        cfg = qdc.config_from(ckpt["config"] | given)
-    elif extra["resume"]:
-        cfg = qdc.config_from(qdc.saved_config(extra["resume"]) | given)
-    else:
-        cfg = qdc.method_config(given.pop("method", "qdc"), **given)
-    if not cfg.dataset:
-        cfg.env = qdc.data.canonical(cfg.env)
-    run = qdc.setup_run(cfg, extra["resume"], ckpt=ckpt)
+def run_main(cfg: qdc.Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> dict:
+    """qdc.main on DurableRun, first writing a pending row."""
+    run = qdc.setup_run(cfg, resume, agent_cls, ckpt, run_cls=DurableRun)
     t0, ev0 = time.time(), run.eval_seconds
     if ckpt and ckpt.get("pending"):
         write_pending_row(run, ckpt["pending"])
-        run.checkpoint(run.start)          # the row is written: a later resume must not make it again
-    hooks = Durable(own.checkpoint_minutes)
-    stopped = qdc.train(run, hooks.before_eval, hooks.after_row)
-    if stopped is not None:
+    if (stopped := qdc.train(run)) is not None:
         print(f"stopped at step {stopped}; continue with:  python scripts/durable.py --resume {run.run_dir}")
         return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
     return qdc.finish(run, time.time() - t0 - (run.eval_seconds - ev0))
 
 
+def main(argv=None, cls=DurableConfig, agent_cls=None):
+    """qdc.py's command line on DurableRun; --checkpoint-minutes belongs to the process, not to the run."""
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--checkpoint-minutes", type=float, default=10.0)
+    own, rest = ap.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if own.checkpoint_minutes < 0:
+        raise ValueError(f"--checkpoint-minutes {own.checkpoint_minutes}: must be 0 or more")
+    DurableRun.minutes = own.checkpoint_minutes
+    return qdc.cli(rest, cls=cls, agent_cls=agent_cls, load=load, main=run_main)
+
+
 if __name__ == "__main__":
-    try:
-        result = main()
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
-        sys.exit(f"error: {e}")
-    if isinstance(result, dict) and result.get("interrupted"):
-        sys.exit(130)
+    qdc.run_cli(main)

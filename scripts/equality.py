@@ -9,8 +9,9 @@ Each method (qdc, qt, dc, bc, dc-select, and QT code's switches all on) trains -
 maze2d-umaze at seed 0 with --holdout 0.02 (so the held-out TD error is compared too), logging every 50
 steps and evaluating 2 episodes at the middle and the end, once with each copy. Every logged loss and
 evaluation must be equal to the last digit; speeds and times are not compared. A copy's own entry point
-is used for it: qdc.py, or for QT code's switches `qdc.py --qt-code all` (a copy from before
-scripts/qt_code.py) or scripts/qt_code.py. Exit 0 when all are equal.
+is used for it: qdc.py (scripts/durable.py where qdc.py has no --holdout), or for QT code's switches
+`qdc.py --qt-code all` (a copy from before scripts/qt_code.py) or scripts/qt_code.py. Exit 0 when all
+are equal.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import argparse
 import concurrent.futures
 import csv
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -31,8 +33,10 @@ def command(copy: str, method: str, steps: int, out: str) -> list:
     args = ["--env", "maze2d-umaze", "--seed", "0", "--steps", str(steps), "--holdout", "0.02",
             "--log-every", "50", "--eval-every", str(steps // 2), "--eval-episodes", "2", "--out-dir", out,
             "--run-name", method]
-    if method != "qt-code":
-        return [sys.executable, os.path.join(copy, "qdc.py"), "--method", method] + args
+    if method != "qt-code":   # a copy whose qdc.py has no --holdout keeps it in scripts/durable.py
+        own = re.search(r"^    holdout: ", open(os.path.join(copy, "qdc.py")).read(), re.M)
+        entry = os.path.join(copy, "qdc.py") if own else os.path.join(copy, "scripts", "durable.py")
+        return [sys.executable, entry, "--method", method] + args
     script = os.path.join(copy, "scripts", "qt_code.py")
     entry = [script] if os.path.isfile(script) else [os.path.join(copy, "qdc.py")]
     return [sys.executable] + entry + ["--method", "qdc", "--qt-code", "all"] + args

@@ -590,6 +590,26 @@ def maze_svg(maze, panels, path):
     os.replace(path + ".tmp", path)
 
 
+class Recorder:
+    """An env that keeps every observation it returns (reset's, then each step's)."""
+
+    def __init__(self, env):
+        self.env, self.seen = env, []
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.seen.append(obs.copy())
+        return obs, info
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        self.seen.append(obs.copy())
+        return (obs, *rest)
+
+    def close(self):
+        self.env.close()
+
+
 def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
     """results/<grid>-paths-<maze>.svg: the evaluation paths of `labels`' last checkpoints at `seed`, on
     the run's own evaluation start states, for each Maze2D dataset of the grid."""
@@ -597,6 +617,7 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
     sys.path.insert(0, REPO)
     sys.path.insert(0, os.path.join(REPO, "scripts"))
     import durable
+    import numpy as np
     import qdc
     from data import maze2d
     torch.set_num_threads(1)
@@ -609,11 +630,16 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
                 print(f"{env} {label} seed {seed}: no checkpoint here; its panel is left out")
                 continue
             ckpt, agent, source, stats = qdc.load_agent(ckpt_path, "cpu", ckpt=durable.load(ckpt_path))
-            out = qdc.rollout(agent, source.make_env, stats, r["eval_episodes"], qdc.eval_seed(seed), record=True)
+            envs = []
+
+            def recorded():   # each env's observations, the reset's first (what rollout feeds the actor)
+                envs.append(Recorder(source.make_env()))
+                return envs[-1]
+            out = qdc.rollout(agent, recorded, stats, r["eval_episodes"], qdc.eval_seed(seed))
             ev = qdc.score(out, source, agent.cfg.targets)
             reach = "" if ev.get("success_rate") is None else f", {100 * ev['success_rate']:.0f} % reach the goal"
             panels.append((f"{label}, step {ckpt['step']}, seed {seed}: score {ev.get('score', float('nan')):.1f}"
-                           f"{reach} ({source.origin} data)", [p[:, :2] for p in out["paths"]]))
+                           f"{reach} ({source.origin} data)", [np.stack(e.seen)[:, :2] for e in envs]))
         if panels:
             target = os.path.join(RESULTS, f"{grid}-paths-{env}.svg")
             maze_svg(maze2d.parse_name(env)[0], panels, target)

@@ -15,6 +15,8 @@ import torch
 import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import durable  # noqa: E402
 import qdc  # noqa: E402
 
 QT_CODE = {
@@ -33,11 +35,12 @@ def names(text: str) -> set:
 
 
 @dataclasses.dataclass
-class QTCodeConfig(qdc.Config):
+class QTCodeConfig(durable.DurableConfig):
     qt_code: str = qdc.opt("", "QT code's ways of training to switch on: all, or a comma-separated list of "
                                + ", ".join(QT_CODE))
 
     def __post_init__(self):
+        super().__post_init__()
         if unknown := names(self.qt_code) - set(QT_CODE):
             raise ValueError(f"--qt-code {self.qt_code!r}: unknown {', '.join(sorted(unknown))}; use all or a "
                              f"comma-separated list of {', '.join(QT_CODE)}")
@@ -98,19 +101,19 @@ class QTCodeQDC(qdc.QDC):
         if not self.qt & {"q-norm", "state-loss"}:
             return super().actor_update(b, q)
         with self.autocast:
-            pred = self.actor_fwd(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"],
+            pred = self.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"],
                                   next_states="state-loss" in self.qt)
         pred, s_pred = pred if isinstance(pred, tuple) else (pred, None)
         if self.cfg.eta > 0 and "q-norm" in self.qt:
             # QT's code: Q_j(s, π) of a random head j, over the other head's E|Q(s, π)|
             with self.autocast:
-                q_both = self.critic_fwd(b["states"], pred).float()                # [2, B, K]
+                q_both = self.critic(b["states"], pred).float()                # [2, B, K]
             j = int(torch.randint(2, ()))
             alpha, q_pi = qdc.q_alpha(self.cfg.eta, q_both[1 - j], b["mask"]), q_both[j]
         elif self.cfg.eta > 0:
             alpha = qdc.q_alpha(self.cfg.eta, q[0], b["mask"])
             with self.autocast:
-                q_pi = self.critic_fwd(b["states"], pred, heads=1)[0].float()
+                q_pi = self.critic(b["states"], pred, heads=1)[0].float()
         else:
             alpha, q_pi = torch.zeros((), device=pred.device), torch.zeros_like(b["mask"])
         loss, l_dc, l_q = qdc.actor_loss(pred.float(), b, q_pi, alpha)
@@ -128,4 +131,4 @@ class QTCodeQDC(qdc.QDC):
 
 
 if __name__ == "__main__":
-    qdc.run_cli(cls=QTCodeConfig, agent_cls=QTCodeQDC)
+    qdc.run_cli(lambda: durable.main(cls=QTCodeConfig, agent_cls=QTCodeQDC))

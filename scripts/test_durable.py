@@ -55,7 +55,7 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     steps = []
     monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (steps.append(self.step_count), real_step(self, b))[1])
     for name in "bc":
-        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]["evaluate"]
+        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]["n_sum"] == 5
         durable.main(["--resume", str(tmp_path / name)])
     assert steps == list(range(10, 20)) * 2                    # steps 11-20, twice: nothing trained again
     a, b, c = (rows(tmp_path / r) for r in "abc")
@@ -69,15 +69,15 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
 def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
     """A run killed without warning keeps the work of its last timed checkpoint. The clock here advances
     one minute per training step; 9 steps, no evaluation, --checkpoint-minutes 3. A row every step:
-    checkpoints at 3, 6 and the last, 9. A row every 2 steps: the timer is read only at logged steps
-    (2, 4, 6, 8), so 4 and 8 (a checkpoint between rows would make a resumed row average fewer steps),
-    and 9. Timer off (0): only the last."""
+    checkpoints at 3, 6 and the last, 9 (and qdc.py's at step 0). A row every 2 steps: the timer is read
+    only at logged steps (2, 4, 6, 8), so 4 and 8 (a checkpoint between rows would make a resumed row
+    average fewer steps), and 9. Timer off (0): only the last."""
     saved, clock = [], [0.0]
     real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
     monkeypatch.setattr(qdc.Run, "checkpoint", lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)))
     monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
     monkeypatch.setattr(durable, "time", types.SimpleNamespace(time=lambda: clock[0]))
-    for minutes, every, expected in ((3.0, 1, [3, 6, 9]), (3.0, 2, [4, 8, 9]), (0.0, 1, [9])):
+    for minutes, every, expected in ((3.0, 1, [0, 3, 6, 9]), (3.0, 2, [0, 4, 8, 9]), (0.0, 1, [0, 9])):
         saved.clear()
         durable.main(args(tiny_maze, tmp_path, f"t{minutes:g}-{every}", steps=9, log_every=every, eval_episodes=0)
                      + ["--checkpoint-minutes", str(minutes)])
@@ -154,3 +154,44 @@ def test_upgrade_folds_the_old_settings_into_the_config():
         durable.upgrade(dict(old, config=config | {"qt_code": "init"}))
     today = dict(format=qdc.CKPT_FORMAT, config=dict(method="dc"))
     assert durable.upgrade(today) is today
+
+
+# --holdout: a diagnostic of the critic, kept out of qdc.py (the paper trains on all the data)
+from test_qdc import constant_critic, make_agent, tiny_arrays, window_batch  # noqa: E402
+
+
+def test_heldout_trajectories_never_enter_training():
+    """Ten 3-step trajectories (episode e has state[1] = 10·e), holdout 0.2: floor(0.2·10) = 2 are
+    held out. Training windows come from the other 8 only, the held-out rows from those 2 only,
+    and the split is the same at every call. holdout 0.05 holds out floor(0.5) = 0; a single
+    trajectory is never held out (training needs one)."""
+    arrays = tiny_arrays([0.0] * 30, ends=list(range(2, 30, 3)))
+    ds = qdc.Dataset(arrays)
+    held_rows = durable.hold_out(ds, 0.2)
+    episode = lambda b: set((b["states"][:, -1, 1] * ds.state_std[1] + ds.state_mean[1]).div(10).round().long().tolist())
+    train = episode(ds.sample(2000, 1, torch.Generator().manual_seed(0)))
+    held = episode(ds.sample(300, 1, torch.Generator().manual_seed(0), rows=held_rows))
+    assert len(train) == 8 and len(held) == 2 and train | held == set(range(10))
+    assert torch.equal(held_rows, durable.hold_out(qdc.Dataset(arrays), 0.2))
+    assert len(durable.hold_out(qdc.Dataset(arrays), 0.05)) == 0
+    assert len(durable.hold_out(qdc.Dataset(tiny_arrays([0.0] * 5, ends=[4])), 0.5)) == 0
+
+
+def test_heldout_td_error_is_eq7_without_a_step():
+    """Online critics Q1 ≡ 2, Q2 ≡ 4, targets Q1' ≡ 3, Q2' ≡ 7, γ = ½, r = (1, 2, 4, 8): Q̂ = (3.375, 4.75, 5.5, ·).
+    Eq. (7) over m = 0, 1, 2: Q1 gives 1.375² + 2.75² + 3.5² = 21.703125, Q2 0.625² + 0.75² + 1.5² = 3.203125;
+    (21.703125 + 3.203125) / 3 = 8.3020833. Measuring it changes no weight."""
+    agent = make_agent(1.0, gamma=0.5)
+    constant_critic(agent.critic_target, 3.0, 7.0), constant_critic(agent.critic, 2.0, 4.0)
+    before = [p.clone() for p in agent.critic.parameters()]
+    td = durable.td_error(agent, window_batch([[1.0, 2, 4, 8]], [False]))
+    assert td.item() == pytest.approx(24.90625 / 3, abs=1e-6)
+    assert all(torch.equal(p, q) for p, q in zip(before, agent.critic.parameters()))
+
+
+def test_holdout_runs_log_the_heldout_td_error_and_check_the_fraction(tmp_path, tiny_maze):
+    """A durable run with --holdout 0.1 logs td_heldout > 0 at every row; --holdout 0.7 is refused."""
+    durable.main(args(tiny_maze, tmp_path, "h", holdout=0.1))
+    assert all(float(r["td_heldout"]) > 0 for r in rows(tmp_path / "h"))
+    with pytest.raises(ValueError, match=r"--holdout 0.7: must lie in \[0, 0.5\]"):
+        durable.main(args(tiny_maze, tmp_path, "h2", holdout=0.7))
