@@ -194,8 +194,8 @@ class CausalConvMixer(nn.Module):
     as a sum of L shifted copies (DC's code runs all three filters everywhere and keeps one in three)."""
     def __init__(self, d: int, window: int):
         super().__init__()
-        self.window, self.bias = window, nn.Parameter(torch.zeros(3, d))
-        self.weight = nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
+        self.window, self.weight = window, nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
+        self.bias = nn.Parameter(torch.zeros(3, d))
 
     def forward(self, x, token_mask=None):                # x [B, T, d], T = 3k tokens from an R̂ token
         # Padded tokens are zeroed first, so a left-padded window gives its real tokens the outputs
