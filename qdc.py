@@ -190,8 +190,7 @@ class CausalConvMixer(nn.Module):
     """Eq. (5) token mixer: a causal depthwise convolution of window L over the interleaved sequence,
     with a separate filter (and bias) for R̂, s and a tokens. At position p, of token type k = p mod 3,
         y[p, c] = b[k, c] + Σ_{l=0}^{L-1} w[k, c, l] · x[p-L+1+l, c],   x[<0] = 0,
-    so s_t sees a_{t-2}, R̂_{t-1}, s_{t-1}, a_{t-1}, R̂_t, s_t for L = 6. Each position is computed once,
-    as a sum of L shifted copies (DC's code runs all three filters everywhere and keeps one in three)."""
+    so s_t sees a_{t-2}, R̂_{t-1}, s_{t-1}, a_{t-1}, R̂_t, s_t for L = 6: a sum of L shifted copies."""
     def __init__(self, d: int, window: int):
         super().__init__()
         self.window, self.weight = window, nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
@@ -364,8 +363,7 @@ class QDC:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)   # Q_φ1', Q_φ2'
         self.actor_opt = torch.optim.AdamW(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), cfg.critic_lr, foreach=True)
-        # QT's cosine over T = lr_period steps whatever --steps is (QT's code steps it every 1000 steps), or DC's
-        # LambdaLR(min((t+1)/warmup, 1)).
+        # QT's cosine over T = lr_period steps whatever --steps is (QT's code: every 1000 steps), or DC's warmup
         T, W = cfg.lr_period, cfg.warmup_steps
         cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, T) / T))
         factor = (lambda step: min((step + 1) / W, 1.0)) if cfg.lr_schedule == "warmup" else cosine
@@ -412,8 +410,7 @@ class QDC:
         with self.autocast:
             pred = self.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
         if self.cfg.eta > 0:
-            # Eq. (10)'s E|Q_φ(s, a)| runs over the window's (s, a) pairs, the data's actions, evaluated in
-            # critic_update already (QT's and TD3+BC's code use |Q| at the policy's actions).
+            # Eq. (10)'s E|Q_φ(s, a)|: at the data's actions, from critic_update (QT's code: at the policy's)
             alpha = q_alpha(self.cfg.eta, q[0], b["mask"])
             with self.autocast:
                 q_pi = self.critic(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
@@ -540,8 +537,7 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
         r_t = torch.as_tensor(r, device=dev, dtype=torch.float32)
         cur = cur - r_t[:, None] / cfg.rtg_scale
         if cfg.critic_rtg:
-            # Q(s_t, a_t) ≈ r_t + γ·V(s_{t+1}), so Q - r_t estimates the return still to come: rough, as Q is
-            # discounted and R̂ is not. QT's code: Q - r_t / scale, with Q unscaled, also at t = 0.
+            # Q(s_t, a_t) ≈ r_t + γ·V(s_{t+1}): Q - r_t estimates the return to come (QT's code: Q - r_t / scale)
             q_sa = critic_t(hist["states"][:, -1], hist["actions"][:, -1]).min(0).values
             q_est = (q_sa - r_t) / cfg.rtg_scale
         t += 1
