@@ -760,8 +760,12 @@ def new_run_dir(cfg: Config) -> str:
         return os.makedirs(path, exist_ok=True) or path
     stem = os.path.join(cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}-"
                                      f"{time.strftime('%Y%m%d-%H%M%S')}")
-    path = next(p for p in [stem] + [f"{stem}-{i}" for i in range(2, 10_000)] if not os.path.exists(p))
-    return os.makedirs(path) or path       # made meanwhile by a run beside this one: an error, not an overwrite
+    for path in [stem] + [f"{stem}-{i}" for i in range(2, 1000)]:
+        try:
+            return os.makedirs(path) or path          # fails if it exists: two runs in one second differ
+        except FileExistsError:
+            continue
+    raise ValueError(f"no free run folder named {stem}-N; pass --run-name")
 
 def train(run: Run) -> int | None:
     """The training loop: a row every log_every steps; an evaluation every eval_every and at the end, each
