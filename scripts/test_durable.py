@@ -54,16 +54,17 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     assert [r["step"] for r in rows(tmp_path / "c")] == ["5", "10"]
     steps = []
     monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (steps.append(self.step_count), real_step(self, b))[1])
+    busy = {}
     for name in "bc":
-        assert torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]["n_sum"] == 5
+        busy[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]
+        assert busy[name]["n_sum"] == 5 and busy[name]["seconds"] > 0    # steps 6-10 and their training time
         durable.main(["--resume", str(tmp_path / name)])
     assert steps == list(range(10, 20)) * 2                    # steps 11-20, twice: nothing trained again
     a, b, c = (rows(tmp_path / r) for r in "abc")
     assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
     assert a == b == c
-    for name in "bc":
-        restored = list(csv.DictReader(open(tmp_path / name / "log.csv")))[1]
-        assert 0 < float(restored["steps_per_s"]) < 1e5          # measured before it died
+    restored = list(csv.DictReader(open(tmp_path / "b" / "log.csv")))[1]      # the row b made on resuming
+    assert float(restored["steps_per_s"]) == pytest.approx(5 / busy["b"]["seconds"], rel=0.5)  # timed before it died
 
 
 def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
@@ -190,8 +191,13 @@ def test_heldout_td_error_is_eq7_without_a_step():
 
 
 def test_holdout_runs_log_the_heldout_td_error_and_check_the_fraction(tmp_path, tiny_maze):
-    """A durable run with --holdout 0.1 logs td_heldout > 0 at every row; --holdout 0.7 is refused."""
+    """A durable run with --holdout 0.1 logs td_heldout > 0 at every row, measured on the same 512 held-out
+    windows for every training seed; --holdout 0.7 is refused."""
     durable.main(args(tiny_maze, tmp_path, "h", holdout=0.1))
     assert all(float(r["td_heldout"]) > 0 for r in rows(tmp_path / "h"))
+    cfg = lambda seed: durable.DurableConfig(dataset=tiny_maze, K=5, embed_dim=32, n_layers=1, eval_episodes=0,
+                                             holdout=0.2, seed=seed, out_dir=str(tmp_path), run_name=f"w{seed}")
+    r0, r1 = (qdc.setup_run(cfg(seed), run_cls=durable.DurableRun) for seed in (0, 1))
+    assert r0.held["mask"].shape == (512, 5) and all(torch.equal(r0.held[k], r1.held[k]) for k in r0.held)
     with pytest.raises(ValueError, match=r"--holdout 0.7: must lie in \[0, 0.5\]"):
         durable.main(args(tiny_maze, tmp_path, "h2", holdout=0.7))
