@@ -1,24 +1,21 @@
 """QDC: Q-value Regularized Decision ConvFormer, the whole algorithm and its run in one file.
 
-Paper: Yan, Ruan, Cai, Han, Li, Zhang, "Q-value Regularized Decision ConvFormer for Offline
-Reinforcement Learning". A Decision ConvFormer (DC) actor is trained on (return-to-go, state, action)
-windows with a behaviour-cloning loss plus a Q-value term from twin critics learned with n-step
-targets, the framework of QT (Hu et al. 2024). At inference it proposes actions for several candidate
-returns-to-go and keeps the one the critic values most.
-
-The paper, in this file's order: §2.1 Eq. (1) returns_to_go, Dataset · §3.2 Eq. (3)-(6) ConvFormer.embed,
-CausalConvMixer, Block (QT's CausalSelfAttention: --method qt) · §3.1 Eq. (2) bc_loss · §3.3 Eq. (7)-(8)
-TwinQ, nstep_targets, critic_loss, QDC.critic_targets · Eq. (9)-(10) q_alpha, actor_loss, QDC.actor_update ·
-inference: candidate_rtgs, select_actions, rollout, score · the run: setup_run, train, main, cli.
+Paper: Yan, Ruan, Cai, Han, Li, Zhang, "Q-value Regularized Decision ConvFormer for Offline Reinforcement
+Learning". A Decision ConvFormer (DC) actor learns from (return-to-go, state, action) windows by behaviour
+cloning plus a Q-value term from twin critics with n-step targets, the framework of QT (Hu et al. 2024);
+at inference it proposes actions for several candidate returns-to-go and keeps the one the critic values most.
+In the paper's order: §2.1 Eq. (1) Dataset · §3.2 Eq. (3)-(6) ConvFormer (QT's attention: --method qt) ·
+§3.1 Eq. (2) bc_loss · §3.3 Eq. (7)-(10) TwinQ, nstep_targets, critic_loss, q_alpha, actor_loss, QDC ·
+inference: candidate_rtgs, select_actions, rollout · §4 the run: setup_run, train, main, cli.
 
     python qdc.py --env hopper-medium --steps 1000      # --method qt | dc | bc | dc-select; --help
     python qdc.py --resume runs/<run>                   # python qdc.py --eval-only runs/<run>/checkpoint.pt
-Data come from data/: real D4RL or Minari files when present, otherwise rebuilt by D4RL's recipes
-(rebuilt data are not D4RL's; every score line says which was used).
+Data come from data/: D4RL or Minari files when present, else rebuilt by D4RL's recipes (not D4RL's data;
+every score line says which).
 """
 from __future__ import annotations
 
-import argparse, contextlib, copy, csv, dataclasses, json, math, os, pathlib, re, signal, sys, threading, time  # noqa
+import argparse, contextlib, copy, csv, dataclasses, io, json, math, os, pathlib, re, signal, sys, threading, time  # noqa
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +26,6 @@ import torch.nn.functional as F
 import data
 
 CKPT_FORMAT = "qdc-checkpoint-3"
-
 
 # ── Configuration: one dataclass, its help strings the --help; None = from the tables below ──────────────
 def opt(default, help, type=None):
@@ -86,11 +82,8 @@ BC = {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False}
 METHODS = {
     "qdc": {},                          # conv mixer, η from the table, candidates scored by the critic
     "qt": {"mixer": "attention"},       # the same framework with QT's attention mixer
-    # DC as its authors train it (beanie00/Decision-ConvFormer, gym/): lr 1e-4 (readme-gym.md 29; experiment.py
-    # 222's 1e-3 is the default), AdamW wd 1e-4 (experiment.py 223, utils.py 96), 10k-step linear warmup, then
-    # constant (experiment.py 224, utils.py 101-103), clip 0.25 (training/dc_trainer.py 23), GPT-2's init in the
-    # blocks, Conv1d's in the mixer (models/decision_convformer.py 49-52, 123-133), the online model at evaluation
-    # (training/trainer.py 43-46). Batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20: experiment.py 213-234.
+    # DC as its authors train it (beanie00/Decision-ConvFormer); each value's file and line: walkthrough.md,
+    # "Where QT's and DC's code differ". Batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20: DC's too.
     "dc": BC | {"lr": 1e-4, "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000,
                 "grad_clip": 0.25, "init": "dc", "eval_actor": "online"},
     "bc": BC,                           # QDC's recipe without the critic: the ablation of the Q term
@@ -98,8 +91,7 @@ METHODS = {
 }
 DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}   # DC's readme-gym.md line 29
 
-# QT's per-dataset settings (run.sh): (η, grad clip, K, cosine period T). QT steps CosineAnnealingLR once
-# per 1000 steps and stops near 100k (51k on Maze2D): its LR ends near 0.9x, 0.5x on umaze and medium.
+# QT's per-dataset settings (run.sh): (η, grad clip, K, cosine period T; how QT steps it: walkthrough.md)
 T_QT = 500_000
 DATASET_SETTINGS = {
     "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5), "hopper-medium": (1.0, 9, 20),
@@ -133,20 +125,12 @@ def resolve(cfg: Config, name: str, max_return: float) -> Config:
     return dataclasses.replace(cfg, eta=pick(cfg.eta, eta), grad_clip=pick(cfg.grad_clip, clip), K=pick(cfg.K, K),
                                lr_period=pick(cfg.lr_period, period), rtg_scale=pick(cfg.rtg_scale, scale), targets=targets)
 
-
 # ── §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows ─────────────────────────────────────────
-def returns_to_go(rewards) -> np.ndarray:
-    """Eq. (1): R̂_t = Σ_{t'=t}^{T} r_t', undiscounted, for one trajectory: [1, 2, 3] -> [6, 5, 3]."""
-    r = np.asarray(rewards, dtype=np.float64)
-    return np.cumsum(r[::-1])[::-1].copy()
-
 class Dataset:
-    """Trajectories split at terminals | timeouts, stored flat on the device.
-
-    A window starts at a transition drawn uniformly: trajectory j with probability len_j / N, a start
-    uniform in [0, len_j - 1] (QT's rule; QT's last commit draws hopper-medium* starts in [0, len-K-1]).
-    It covers start … min(start+K, end)-1, left-padded to K steps, so its last real step t is always
-    position K-1. `terminal`: s_t is a terminal row (the episode ended there, not by a timeout)."""
+    """Trajectories split at terminals | timeouts, stored flat on the device. A window starts at a row drawn
+    uniformly (trajectory j with probability len_j / N, QT's rule), covers start … min(start+K, end)-1 and is
+    left-padded to K steps, so its last real step t is always position K-1. `terminal`: s_t is a terminal
+    row (the episode ended there, not by a timeout)."""
     def __init__(self, arrays: dict, device="cpu"):
         obs, act, rew, n = arrays["observations"], arrays["actions"], arrays["rewards"], len(arrays["rewards"])
         ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
@@ -154,7 +138,7 @@ class Dataset:
         starts = np.concatenate([[0], ends[:-1]])
         lengths = ends - starts
         traj_of = np.repeat(np.arange(len(lengths)), lengths)    # [N] trajectory of each row
-        # Eq. (1) for all trajectories at once: suffix sums within each trajectory
+        # Eq. (1), R̂_t = Σ_{t'=t}^{T} r_t' undiscounted, for all trajectories at once: suffix sums within each
         suffix = np.concatenate([np.cumsum(rew[::-1].astype(np.float64))[::-1], [0.0]])
         rtg = suffix[:n] - suffix[ends[traj_of]]
         self.traj_returns = rtg[starts]                          # [n_traj] undiscounted returns
@@ -170,8 +154,8 @@ class Dataset:
         self.train_rows = torch.arange(n, device=device)         # window starts (scripts/durable.py: --holdout)
 
     def sample(self, batch_size: int, K: int, generator: torch.Generator, rows=None) -> dict:
-        """Eq. (3): B windows of K steps; every tensor is [B, K, ...]; mask 1 = real step.
-        The windows start at rows drawn uniformly from `rows` (default: the training rows)."""
+        """Eq. (3): B windows of K steps from rows drawn uniformly from `rows` (default: the training rows);
+        every tensor is [B, K, ...]; mask 1 = real step."""
         dev = self.states.device
         rows = self.train_rows if rows is None else rows
         i = rows[torch.randint(0, len(rows), (batch_size,), device=dev, generator=generator)]
@@ -183,7 +167,6 @@ class Dataset:
         return dict(states=self.states[idx] * m[..., None], actions=self.actions[idx] * m[..., None],
                     rewards=self.rewards[idx] * m, rtg=self.rtg[idx] * m,
                     timesteps=self.timesteps[idx] * mask, mask=m, terminal=self.terminal[last])
-
 
 # ── §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away) ──────────────────────
 class CausalConvMixer(nn.Module):
@@ -210,9 +193,8 @@ class CausalConvMixer(nn.Module):
         return y
 
 class CausalSelfAttention(nn.Module):
-    """QT's token mixer (GPT-2's): causal multi-head self-attention over the 3K tokens, dropout on the
-    attention weights and the output. Padded keys are hidden, as QT's mask does (a padded query sees
-    itself only, so no row is empty). No positional embedding but the timestep's."""
+    """QT's token mixer (GPT-2's): causal multi-head self-attention over the 3K tokens, dropout on the weights and
+    the output, padded keys hidden (a padded query sees itself, so no row is empty); no position but the timestep."""
     def __init__(self, d: int, n_heads: int, dropout: float):
         super().__init__()
         self.n_heads, self.p = n_heads, dropout
@@ -221,9 +203,8 @@ class CausalSelfAttention(nn.Module):
     def forward(self, x, token_mask):                               # x [B, T, d]
         B, T, d = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
-        eye = torch.eye(T, dtype=torch.bool, device=x.device)
         causal = torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
-        seen = causal & (token_mask[:, None, :, 0].bool() | eye)               # [B, T query, T key]
+        seen = causal & (token_mask[:, None, :, 0].bool() | torch.eye(T, dtype=torch.bool, device=x.device))  # [B, Tq, Tk]
         y = F.scaled_dot_product_attention(q, k, v, seen[:, None], dropout_p=self.p if self.training else 0.0)
         return self.drop(self.proj(y.transpose(1, 2).reshape(B, T, d)))
 
@@ -284,10 +265,8 @@ class ConvFormer(nn.Module):
         a = torch.tanh(self.head(self.ln_f(x)))                                 # [B, K, act]
         return a[:, -1] if last_only else a
 
-
 # ── §3.1 Eq. (2): the behaviour-cloning loss L_DC ────────────────────────────────────────────────────────
-def masked_mean(x, mask) -> torch.Tensor:
-    """Mean of x over the entries where mask = 1 (mask broadcasts over x's leading dims)."""
+def masked_mean(x, mask) -> torch.Tensor:   # mean of x where mask = 1 (mask broadcasts on the left)
     return (x * mask).sum() / mask.sum().clamp(min=1)
 
 def bc_loss(pred, target, mask) -> torch.Tensor:
@@ -295,7 +274,6 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
     1 / (real steps) on padded windows; the mean over action dimensions follows DC and QT, whose η values
     this file uses. (QT's code adds a next-state prediction loss; Eq. (2) has none.)"""
     return masked_mean(((pred - target) ** 2).mean(-1), mask)
-
 
 # ── §3.3 Eq. (7)-(8): twin critics, their targets, n-step targets and the critic loss ────────────────────
 class TwinQ(nn.Module):
@@ -322,8 +300,7 @@ def nstep_targets(rewards, v_t, gamma: float) -> torch.Tensor:
         Q̂_m = Σ_{j=m}^{t-1} γ^{j-m} r_j + γ^{t-m} · V_t,   m = 0 … t   (Q̂_t = V_t)
     rewards [B, K], v_t [B] → [B, K]. V_t is the bootstrap min_i Q'_i(s_t, â_t) while the episode goes
     on; at a terminal s_t nothing follows a_t, so Q(s_t, a_t) = r_t and the caller passes V_t = r_t
-    (QT's code zeroes the bootstrap and r_t there, so it never learns r_t).
-    One matmul with the upper-triangular G[m, j] = γ^{j-m}, j ≤ t-1."""
+    (QT's code zeroes the bootstrap and r_t there, so it never learns r_t). One matmul with G[m, j] = γ^{j-m}."""
     K = rewards.shape[1]
     m = torch.arange(K, device=rewards.device, dtype=torch.float32)
     power = m[None, :-1] - m[:, None]                                     # [m, j] = j - m, j < t
@@ -336,13 +313,10 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     m = torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)
     return masked_mean((q - q_hat[None]) ** 2, m)             # a sum over the two heads of their means
 
-
 # ── §3.3 Eq. (9)-(10): the α-normalized combined actor loss, and one training step ───────────────────────
-def q_alpha(eta: float, q, mask=None) -> torch.Tensor:
-    """Eq. (10): α = η / E|Q_φ(s, a)|, no gradient through α (TD3+BC's normalization); with a mask,
-    the mean runs over the entries where mask = 1."""
-    a = q.detach().abs()
-    return eta / (a.mean() if mask is None else masked_mean(a, mask)).clamp(min=1e-6)
+def q_alpha(eta: float, q, mask) -> torch.Tensor:
+    """Eq. (10): α = η / E|Q_φ(s, a)| over the entries where mask = 1; no gradient through α (TD3+BC's)."""
+    return eta / masked_mean(q.detach().abs(), mask).clamp(min=1e-6)
 
 def actor_loss(pred, batch, q_pi, alpha):
     """Eq. (9): L(θ) = L_DC(θ) - α · E_{s_i ∈ τ} Q_φ(s_i, π(τ)_i), both over real steps.
@@ -421,8 +395,7 @@ class QDC:
         return l_dc, l_q, alpha, masked_mean(q_pi.detach(), b["mask"])
 
     def update_targets(self):
-        """Q_φ' by Polyak every step; π_θ' a copy before ema_start (QT's code: its initial weights), then an EMA
-        every ema_every steps."""
+        """Q_φ' by Polyak every step; π_θ' a copy of the actor before ema_start (QT's code: its init), then an EMA."""
         if self.cfg.critic:
             polyak_update(self.critic_target, self.critic, self.cfg.tau)
         if self.step_count < self.cfg.ema_start:
@@ -431,8 +404,7 @@ class QDC:
             polyak_update(self.actor_target, self.actor, 1.0 - self.cfg.ema_decay)
 
     def train_step(self, b: dict) -> dict:
-        """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets.
-        Returns detached loss tensors; nothing here waits for the device."""
+        """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets; nothing waits for the device."""
         zero = torch.zeros((), device=b["mask"].device)
         l_critic, q = self.critic_update(b) if self.cfg.critic else (zero, None)   # bc, dc: no critic at all
         l_dc, l_q, alpha, q_pi = self.actor_update(b, q)
@@ -453,18 +425,16 @@ class QDC:
         for k in (k for k in sd if k != "step_count"):
             getattr(self, k).load_state_dict(sd[k])
 
-
 # ── §3.3 (end): inference with candidate returns-to-go ───────────────────────────────────────────────────
 @torch.no_grad()
-def select_actions(actor, critic_target, ctx: dict, cand_rtg, crop: bool = True):
+def select_actions(actor, critic_target, ctx: dict, cand_rtg):
     """Score every candidate's action with min(Q1', Q2')(s_t, â) and keep the best (QT's code samples a
     row from softmax(Q); the paper takes the highest). ctx: the shared history of E envs, states [E, k, s],
     actions [E, k, a], timesteps [E, k], mask [E, k]; cand_rtg [E, C, k]: each candidate's R̂ history.
-    All E·C rows go through the actor in ONE forward pass, with crop only the last context_needed steps.
+    All E·C rows go through the actor in ONE forward pass, fed only the last context_needed steps.
     Returns (actions [E, a], chosen candidate [E], Q of all candidates [E, C])."""
     E, C, k = cand_rtg.shape
-    if crop:
-        k = min(k, actor.context_needed)
+    k = min(k, actor.context_needed)
     rep = lambda x: x[:, None].expand(E, C, *x.shape[1:]).reshape(E * C, *x.shape[1:])
     s = ctx["states"][:, -k:]
     pred = actor(cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), *(rep(ctx[n][:, -k:]) for n in ("actions", "timesteps",
@@ -487,18 +457,16 @@ def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, g
     return cand
 
 def eval_seed(seed: int) -> int:
-    """Env seed of episode 0 of every evaluation of training seed `seed` (episode i: + i): the same start
-    states at every step and for every method, none shared between training seeds."""
+    """Env seed of episode 0 (episode i: + i) of every evaluation at training seed `seed`, for every method."""
     return 10_000 + 1_000 * seed
 
 @torch.no_grad()
 def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
-    """`episodes` episodes in lockstep, every candidate of every env in one forward pass per step.
-
-    Each base target R̂ starts at target / scale and drops by r / scale after each step (Eq. 1 run
-    forwards). Acts with π_θ' (QT's code: the online actor in eval mode, cfg.eval_actor online).
-    Returns per-episode returns, lengths, the step each first reported success (-1 never; None when the
-    env reports none) and the picks per base target and of the critic's row."""
+    """`episodes` episodes in lockstep, every candidate of every env in one forward pass per step. Each base
+    target R̂ starts at target / scale and drops by r / scale after each step (Eq. 1 run forwards). Acts with
+    π_θ' (QT's code: the online actor in eval mode, cfg.eval_actor online). Returns per-episode returns,
+    lengths, the step each first reported success (-1 never; None when the env reports none) and the picks
+    per base target and of the critic's row."""
     cfg, dev, critic_t = agent.cfg, agent.device, agent.critic_target          # Q_φ'
     actor = agent.actor if cfg.eval_actor == "online" else agent.actor_target
     was_training, envs = actor.training, [make_env() for _ in range(episodes)]
@@ -547,10 +515,9 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
     return dict(returns=returns, lengths=lengths, reached=reached if success_seen else None, chosen=chosen)
 
 def score(out: dict, source, targets) -> dict:
-    """A rollout's summary: mean ± standard error over episodes of the return and, where the source has
-    reference scores, of the normalized score 100·(R - ref_min)/(ref_max - ref_min); where the env reports
-    success (Maze2D), the share of episodes reaching the goal and their mean steps to it; the shares of
-    the chosen candidates by base target (and the critic's row)."""
+    """Mean ± s.e. over episodes of the return and (with reference scores) of 100·(R - ref_min)/(ref_max - ref_min);
+    where the env reports success (Maze2D) the share of episodes reaching the goal and their mean steps to it;
+    the shares of the chosen candidates by base target (and the critic's row)."""
     returns, E, T, reached = out["returns"], len(out["returns"]), len(targets), out["reached"]
     se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0
     shares = out["chosen"] / out["chosen"].sum()
@@ -566,7 +533,6 @@ def score(out: dict, source, targets) -> dict:
 
 def evaluate(agent: QDC, source, stats, episodes: int, seed: int) -> dict:
     return score(rollout(agent, source.make_env, stats, episodes, seed), source, agent.cfg.targets)
-
 
 # ── §4: the run: option checks, run folder, training loop, checkpoints, --resume, --eval-only ────────────
 def check_config(cfg: Config):
@@ -602,12 +568,6 @@ def pick_device(name: str) -> torch.device:
         raise ValueError(f"--device {name} was asked for but torch sees no CUDA device; use --device cpu")
     return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
 
-def write_atomic(path: str, write):
-    """write(tmp) writes beside `path`, then the file replaces it: no reader sees half a file."""
-    data.remove_stale_tmp(path)                 # what a killed writer left
-    write(tmp := f"{path}.tmp-{os.getpid()}")
-    os.replace(tmp, path)
-
 def load_checkpoint(path: str) -> dict:
     """The checkpoint in run folder `path`, or in the file `path`."""
     if not os.path.isfile(path := os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path):
@@ -638,14 +598,12 @@ def build(cfg: Config, source, device, agent_cls=None):
 
 @contextlib.contextmanager
 def stop_requests():
-    """A list to which Ctrl-C and SIGTERM append their time (training stops after its step); a second
-    signal over 2 s later raises KeyboardInterrupt (one within 2 s is a driver passing it on)."""
+    """A list that Ctrl-C or SIGTERM fills: training stops after its step. A second signal aborts at once."""
     def request(signum, frame):
-        if stop and time.time() - stop[0] > 2:
+        if stop:
             raise KeyboardInterrupt
-        if not stop:
-            print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
-            stop.append(time.time())
+        print("\nstopping after this step; a checkpoint will be saved (again to abort)", flush=True)
+        stop.append(signum)
     stop, main_thread = [], threading.current_thread() is threading.main_thread()   # signals reach only it
     old = {sig: signal.signal(sig, request) for sig in (signal.SIGINT, signal.SIGTERM) if main_thread}
     try:
@@ -667,14 +625,19 @@ class Run:
         self.cfg, self.source, self.ds, self.agent, self.gen, self.run_dir = cfg, source, ds, agent, gen, run_dir
         self.start, self.last_eval, self.eval_seconds, self.sums, self.n_sum, self.t_row = start, last_eval, 0.0, {}, 0, 0.0
         self.fields = ["step", *self.LOSSES, "steps_per_s", *EVAL_COLUMNS]
+        self.can_eval = source.env_id is not None and cfg.eval_episodes > 0
 
-    def write_log(self, rows: list):
-        """log.csv: its header, then `rows` (a resumed run keeps the rows up to its checkpoint)."""
-        def write(tmp):
-            with open(tmp, "w", newline="") as f:
-                (w := csv.DictWriter(f, self.fields)).writeheader()
-                w.writerows(rows)
-        write_atomic(os.path.join(self.run_dir, "log.csv"), write)
+    def write_log(self, last: int = -1):
+        """log.csv anew: its header, then the old log's rows up to step `last` (a resumed run keeps those)."""
+        log = pathlib.Path(self.run_dir, "log.csv")
+        rows = [r for r in csv.DictReader(log.read_text().splitlines()) if int(r["step"]) <= last] if log.exists() else []
+        (w := csv.DictWriter(text := io.StringIO(), self.fields)).writeheader()
+        w.writerows(rows)
+        data.write_atomic(str(log), text.getvalue())
+
+    def reopen(self, ckpt: dict):
+        """A resumed run's log: its rows up to the checkpoint (any written after it go)."""
+        self.write_log(self.start)
 
     def checkpoint(self, step: int, **extra):
         payload = dict(format=CKPT_FORMAT, config=dataclasses.asdict(self.cfg), step=step,
@@ -682,10 +645,8 @@ class Run:
                        state_std=torch.as_tensor(self.ds.state_std), max_ep_len=self.agent.actor.max_ep_len,
                        source=dataclasses.asdict(self.source), last_eval=self.last_eval or {},
                        rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state())) | extra
-        write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), lambda tmp: torch.save(payload, tmp))
-
-    def can_eval(self) -> bool:
-        return self.source.env_id is not None and self.cfg.eval_episodes > 0
+        torch.save(payload, buffer := io.BytesIO())
+        data.write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), buffer.getvalue())
 
     def evaluate(self, step: int) -> dict:
         t0 = time.time()
@@ -697,8 +658,7 @@ class Run:
         return self.last_eval
 
     def write_row(self, step: int, ev: dict | None, **extra):
-        """A progress line and a log.csv row: the mean losses since the last row, `extra` columns and this
-        step's evaluation, if any. The sums start again."""
+        """A progress line and a log.csv row: the mean losses since the last row, `extra` columns, evaluation `ev`."""
         losses = {k: float(v) / self.n_sum for k, v in self.sums.items()} | extra      # the only device sync
         sps, e = self.n_sum / max(time.time() - self.t_row, 1e-9), self.last_eval
         print(f"step {step:>7}/{self.cfg.steps} | " + " ".join(f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic",
@@ -720,8 +680,7 @@ def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None =
     torch.manual_seed(cfg.seed)
     if resume:
         saved = (ckpt := ckpt or load_checkpoint(resume))["config"]
-        if diff := sorted(k for k, v in saved.items() if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v)
-                          and not (k == "targets" and tuple(v) == tuple(cfg.targets))):
+        if diff := sorted(k for k, v in saved.items() if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v)):
             raise ValueError(f"the run in {resume} was trained with another config: " + ", ".join(
                 f"{k}={saved[k]!r} (given {getattr(cfg, k)!r})" for k in diff) + "; resume it as it was or start anew")
         if cfg.steps < ckpt["step"]:
@@ -740,31 +699,26 @@ def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None =
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
     if not resume:
         (run := run_cls(cfg, source, ds, agent, gen, new_run_dir(cfg))).checkpoint(0)
-        run.write_log([])
+        run.write_log()
         return run
     agent.load_state_dict(ckpt["agent"])
     gen.set_state(ckpt["rng"]["sample"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))   # a folder or its file
-    run = run_cls(cfg, source, ds, agent, gen, run_dir, ckpt["step"], ckpt["last_eval"] or None)
-    rows = list(csv.DictReader(open(log))) if os.path.exists(log := os.path.join(run_dir, "log.csv")) else []
-    run.write_log([r for r in rows if int(r["step"]) <= run.start])      # rows after the checkpoint go
+    (run := run_cls(cfg, source, ds, agent, gen, run_dir, ckpt["step"], ckpt["last_eval"] or None)).reopen(ckpt)
     return run
 
 def new_run_dir(cfg: Config) -> str:
     """A fresh run folder: a --run-name that holds a run is refused; default names never collide."""
     if cfg.run_name:
         if os.path.isdir(path := os.path.join(cfg.out_dir, cfg.run_name)) and os.listdir(path):
-            raise ValueError(f"{path} already holds a run; choose another --run-name, or continue it with "
-                             f"--resume {path}")
+            raise ValueError(f"{path} already holds a run; choose another --run-name, or continue it with --resume {path}")
         return os.makedirs(path, exist_ok=True) or path
     stem = os.path.join(cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}-"
                                      f"{time.strftime('%Y%m%d-%H%M%S')}")
     for path in [stem] + [f"{stem}-{i}" for i in range(2, 1000)]:
-        try:
-            return os.makedirs(path) or path          # fails if it exists: two runs in one second differ
-        except FileExistsError:
-            continue
+        with contextlib.suppress(FileExistsError):    # makedirs fails if it exists: two runs in one second differ
+            return os.makedirs(path) or path
     raise ValueError(f"no free run folder named {stem}-N; pass --run-name")
 
 def train(run: Run) -> int | None:
@@ -777,7 +731,7 @@ def train(run: Run) -> int | None:
                 run.sums[k] = run.sums.get(k, 0.0) + v
             run.n_sum += 1
             last = step == cfg.steps
-            evaluate = run.can_eval() and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
+            evaluate = run.can_eval and (last or (cfg.eval_every > 0 and step % cfg.eval_every == 0))
             if evaluate or last or stop or step % cfg.log_every == 0:
                 run.write_row(step, run.evaluate(step) if evaluate else None)
                 if evaluate or last or stop:
@@ -786,34 +740,30 @@ def train(run: Run) -> int | None:
                 return step
     return None
 
-def finish(run: Run, train_seconds: float) -> dict:
-    """summary.json (the run's result) and the closing line."""
-    cfg, final, src = run.cfg, run.last_eval if run.can_eval() else {}, run.source
+def main(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None, run_cls=Run) -> dict:
+    """Train on cfg.env (or cfg.dataset), evaluating as it goes; RUN_DIR/ gets log.csv, checkpoint.pt and at
+    the end summary.json, which is returned. resume=RUN_DIR continues a run with identical losses."""
+    run = setup_run(cfg, resume, agent_cls, ckpt, run_cls)
+    t0, ev0 = time.time(), run.eval_seconds
+    if (stopped := train(run)) is not None:
+        print(f"stopped at step {stopped}; continue with:  python {sys.argv[0]} --resume {run.run_dir}")
+        return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
+    train_seconds = time.time() - t0 - (run.eval_seconds - ev0)
+    cfg, final, src = run.cfg, run.last_eval if run.can_eval else {}, run.source
     summary = dict(method=cfg.method, env=src.name, source=src.describe(), origin=src.origin, seed=cfg.seed,
                    steps=cfg.steps, train_seconds=round(train_seconds, 1), steps_per_s=round((cfg.steps - run.start)
                    / max(train_seconds, 1e-9), 2), final=final, config=dataclasses.asdict(cfg), run_dir=run.run_dir)
-    write_atomic(os.path.join(run.run_dir, "summary.json"), lambda tmp: pathlib.Path(tmp).write_text(json.dumps(summary)))
+    data.write_atomic(os.path.join(run.run_dir, "summary.json"), json.dumps(summary))
     what = "without evaluation" if not final else f"({final['episodes']} episodes, mean ± s.e.): " + (
         f"normalized score {final['score']:.1f} ± {final['score_se']:.1f} | return {final['return_mean']:.1f}"
         if "score" in final else f"return {final['return_mean']:.1f}")
     print(f"finished {cfg.steps} steps {what} | data: {src.origin} | run: {run.run_dir}")
     return summary
 
-def main(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> dict:
-    """Train on cfg.env (or cfg.dataset), evaluating as it goes; RUN_DIR/ gets log.csv, checkpoint.pt and at
-    the end summary.json, which is returned. resume=RUN_DIR continues a run with identical losses."""
-    run = setup_run(cfg, resume, agent_cls, ckpt)
-    t0, ev0 = time.time(), run.eval_seconds
-    if (stopped := train(run)) is not None:
-        print(f"stopped at step {stopped}; continue with:  python {sys.argv[0]} --resume {run.run_dir}")
-        return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
-    return finish(run, time.time() - t0 - (run.eval_seconds - ev0))
-
 INFERENCE_FIELDS = ("n_candidates", "critic_rtg", "rtg_noise", "targets", "eval_actor")   # --eval-only may change
 
 def load_agent(path: str, device="auto", agent_cls=None, ckpt=None, **inference):
-    """A checkpoint's agent, ready to act, its inference rule changed by `inference` (INFERENCE_FIELDS):
-    (checkpoint, agent, source, state stats)."""
+    """(checkpoint, agent ready to act, source, state stats), the inference rule changed by `inference`."""
     ckpt = ckpt or load_checkpoint(path)
     if bad := sorted(set(inference) - set(INFERENCE_FIELDS)):
         raise ValueError(f"--eval-only can change only {', '.join(INFERENCE_FIELDS)}, not {', '.join(bad)}")
@@ -846,8 +796,8 @@ def parser(cls=Config) -> argparse.ArgumentParser:
     return p
 
 def cli(argv=None, cls=Config, agent_cls=None, load=load_checkpoint, main=main) -> dict:
-    """`python qdc.py ...`: a new run takes the method's preset under the flags given; --resume the run's
-    saved config under them. scripts/durable.py passes its own `load` (older checkpoints too) and `main`."""
+    """`python qdc.py ...`: a new run takes the method's preset under the flags given; --resume the run's saved
+    config under them (scripts/durable.py passes its own `load` and `main`)."""
     given = vars(parser(cls).parse_args(argv))
     resume, path = given.pop("resume"), given.pop("eval_only")
     if path:

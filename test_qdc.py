@@ -5,6 +5,7 @@ folders, checkpoints, resume) is checked in test_run.py.
 
 Run: pytest -q test_qdc.py
 """
+import copy
 import dataclasses
 import math
 import os
@@ -40,9 +41,9 @@ def tiny_arrays(rewards, ends, state_dim=2, act_dim=1, timeouts=()):
 # §2.1 Eq. (1): returns-to-go
 # --------------------------------------------------------------------------
 def test_eq1_returns_to_go_hand_computed():
-    """R̂_t = Σ_{t'≥t} r_t': rewards (1, 2, 3) → (1+2+3, 2+3, 3) = (6, 5, 3); (2, -1) → (1, -1)."""
-    assert qdc.returns_to_go([1, 2, 3]).tolist() == [6, 5, 3]
-    assert qdc.returns_to_go([2, -1]).tolist() == [1, -1]
+    """R̂_t = Σ_{t'≥t} r_t', undiscounted: rewards (1, 2, 3) → (1+2+3, 2+3, 3) = (6, 5, 3); (2, -1) → (1, -1)."""
+    assert qdc.Dataset(tiny_arrays([1, 2, 3], ends=[])).rtg.tolist() == [6, 5, 3]
+    assert qdc.Dataset(tiny_arrays([2, -1], ends=[1])).rtg.tolist() == [1, -1]
 
 
 def test_eq1_dataset_splits_at_terminals_and_timeouts():
@@ -425,7 +426,7 @@ def test_critic_learns_that_a_terminal_ends_the_episode():
 def test_eq10_alpha_normalization_without_gradient():
     """α = η / mean|Q|: η = 3, Q = (1, -3, 2) → mean|Q| = 2 → α = 1.5, and α carries no gradient."""
     q = torch.tensor([1.0, -3.0, 2.0], requires_grad=True)
-    alpha = qdc.q_alpha(3.0, q)
+    alpha = qdc.q_alpha(3.0, q, torch.ones(3))
     assert alpha.item() == 1.5 and not alpha.requires_grad
     # padded entries do not count: mask (1, 1, 0) → mean|Q| = (1 + 3)/2 = 2 → α = 1.5 again with Q_3 = 100
     q = torch.tensor([1.0, -3.0, 100.0])
@@ -819,6 +820,12 @@ def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
     assert torch.allclose(m(**w, last_only=True), full, atol=1e-5)
 
 
+def uncropped(actor, K):
+    """A copy of `actor` that select_actions feeds the whole K-step history (its crop off)."""
+    (actor := copy.deepcopy(actor)).context_needed = K
+    return actor
+
+
 @pytest.mark.parametrize("n_layers, window, steps", [(2, 3, 2), (1, 6, 3), (2, 2, 2), (4, 3, 4), (1, 2, 1)])
 def test_receptive_field_crop_gives_the_full_window_action(n_layers, window, steps):
     """N blocks of window L see N·(L-1)+1 tokens; the 3k-1 tokens up to s_t must cover them, so
@@ -832,8 +839,8 @@ def test_receptive_field_crop_gives_the_full_window_action(n_layers, window, ste
     ctx = {k: w[k] for k in ("states", "actions", "timesteps", "mask")}
     cand = torch.randn(2, 4, 8)
     critic = qdc.TwinQ(3, 2)
-    full, _, qf = qdc.select_actions(m, critic, ctx, cand, crop=False)
-    crop, _, qc = qdc.select_actions(m, critic, ctx, cand, crop=True)
+    full, _, qf = qdc.select_actions(uncropped(m, 8), critic, ctx, cand)
+    crop, _, qc = qdc.select_actions(m, critic, ctx, cand)
     assert torch.allclose(full, crop, atol=1e-5) and torch.allclose(qf, qc, atol=1e-5)
 
 
@@ -849,8 +856,8 @@ def test_context_never_exceeds_the_training_window_and_attention_sees_it_all():
     assert torch.allclose(m(**w, last_only=True), m(**w)[:, -1], atol=1e-6)
     ctx = {k: w[k] for k in ("states", "actions", "timesteps", "mask")}
     cand, critic = torch.randn(2, 4, 8), qdc.TwinQ(3, 2)
-    full, _, _ = qdc.select_actions(m, critic, ctx, cand, crop=False)
-    crop, _, _ = qdc.select_actions(m, critic, ctx, cand, crop=True)
+    full, _, _ = qdc.select_actions(uncropped(m, 8), critic, ctx, cand)
+    crop, _, _ = qdc.select_actions(m, critic, ctx, cand)
     assert torch.allclose(full, crop, atol=1e-6)
 
 

@@ -237,6 +237,19 @@ def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze
     assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
 
 
+def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
+    """The first SIGINT asks the loop to stop after its step; a second raises KeyboardInterrupt there and
+    then. Outside the block, the handlers that were there before are back."""
+    import signal
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with qdc.stop_requests() as stop:
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert stop == [signal.SIGTERM]
+            os.kill(os.getpid(), signal.SIGINT)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
 def test_checkpoint_from_another_program_is_refused(tmp_path):
     p = tmp_path / "x.pt"
     torch.save({"weights": torch.zeros(1)}, p)

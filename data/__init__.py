@@ -587,3 +587,9 @@ def remove_stale_tmp(path: str) -> list:
     """Leftover temporary copies of `path` from killed writers (see data/_io.py), removed."""
     from data._io import remove_stale_tmp as remove
     return remove(path)
+
+
+def write_atomic(path: str, content: bytes | str) -> str:
+    """`content` written to `path` at once: no reader sees half a file (see data/_io.py)."""
+    from data._io import write_atomic as write
+    return write(path, content)

@@ -6,7 +6,8 @@ file under the final name. A writer killed with kill -9 does leave its
 temporary file, <path>.tmp-<PID>; remove_stale_tmp(path), called at the start
 of every such write, deletes those whose process is gone.
 
-This module imports no torch (qdc.py's checkpoint writes use remove_stale_tmp too).
+write_atomic does the same for any other file: qdc.py's checkpoints, logs and summaries, the
+behaviour-policy trainers' weights and curves. This module imports no torch.
 """
 from __future__ import annotations
 
@@ -60,6 +61,16 @@ def remove_stale_tmp(path: str) -> list[str]:
             continue
         removed.append(tmp)
     return removed
+
+
+def write_atomic(path: str, content: bytes | str) -> str:
+    """Write `content` to a temporary file beside `path`, then move it into place; returns `path`."""
+    remove_stale_tmp(path)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(content.encode() if isinstance(content, str) else content)
+    os.replace(tmp, path)
+    return path
 
 
 def open_h5(path: str, bad) -> h5py.File:

@@ -34,7 +34,7 @@ What is done here, and what differs:
 """
 from __future__ import annotations
 
-import argparse, csv, fcntl, glob, json, os, sys, time
+import argparse, csv, fcntl, glob, io, json, os, sys, time
 
 import gymnasium as gym
 import numpy as np
@@ -43,7 +43,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from data._io import remove_stale_tmp, write_d4rl  # noqa: E402
+from data._io import write_atomic, write_d4rl  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 POLICY_DIR = os.path.join(HERE, "policies")
@@ -184,9 +184,8 @@ def evaluate(env: str, layers, episodes=10, seed=0):
 
 
 def save_actor(actor: Actor, path: str):
-    tmp = path + ".tmp"
-    torch.save({k: v.half() for k, v in actor.state_dict().items()}, tmp)
-    os.replace(tmp, path)
+    torch.save({k: v.half() for k, v in actor.state_dict().items()}, buffer := io.BytesIO())
+    write_atomic(path, buffer.getvalue())
 
 
 def append_curve(row: dict):
@@ -198,12 +197,9 @@ def append_curve(row: dict):
         if os.path.exists(CURVES):
             with open(CURVES) as f:
                 rows = [r for r in csv.DictReader(f) if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])]
-        remove_stale_tmp(CURVES)
-        tmp = CURVES + f".tmp-{os.getpid()}"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            w.writeheader(); w.writerows(rows + [row])
-        os.replace(tmp, CURVES)
+        w = csv.DictWriter(text := io.StringIO(), fieldnames=list(row))
+        w.writeheader(); w.writerows(rows + [row])
+        write_atomic(CURVES, text.getvalue())
 
 
 def curves(env: str):
@@ -225,9 +221,7 @@ def update_choice(env: str, step: int, stoch: float, det: float):
     if ch.get("expert_return") is None or stoch > ch["expert_return"]:
         ch.update(expert_step=step, expert_return=stoch, expert_det_return=det)
     ch["last_step"] = step
-    tmp = path + ".tmp"
-    json.dump(ch, open(tmp, "w"), indent=1)
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(ch, indent=1))
     for f in glob.glob(os.path.join(d, "step_*.pt")):  # keep: all up to medium (for medium-replay), the expert
         s = int(os.path.basename(f)[5:-3])
         if ch.get("medium_step") is not None and s > ch["medium_step"] and s != ch["expert_step"]:
@@ -524,12 +518,7 @@ def plot_svg(path: str = os.path.join(HERE, "behaviour_curves.svg")) -> str:
         out.append(f'<text x="{x0 + w / 2}" y="{y0 - 6}" text-anchor="middle">{ENV_IDS[env]}: sampled-action '
                    'return (grey: medium band)</text>')
     out.append("</svg>")
-    remove_stale_tmp(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write("\n".join(out) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, "\n".join(out) + "\n")
 
 
 def main(argv=None):

@@ -20,8 +20,8 @@ read too, so runs started by an older copy resume or evaluate here.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
+import functools
 import os
 import sys
 import time
@@ -118,28 +118,16 @@ class DurableRun(qdc.Run):
         if self.minutes > 0 and time.time() - self.t_ckpt >= 60 * self.minutes:
             self.checkpoint(step)
 
-
-def write_pending_row(run: DurableRun, pending: dict):
-    """The row of a run that stopped between its pre-evaluation checkpoint and that row: made now, as
-    the uninterrupted run made it (a copy written before the kill is dropped first)."""
-    rows = list(csv.DictReader(open(log))) if os.path.exists(log := os.path.join(run.run_dir, "log.csv")) else []
-    run.write_log([r for r in rows if int(r["step"]) < run.start])
-    run.sums, run.n_sum, run.t_row = pending["sums"], pending["n_sum"], time.time() - pending["seconds"]
-    evaluates = pending.get("evaluate", True) and run.can_eval()     # older pending rows say whether they do
-    run.write_row(run.start, run.evaluate(run.start, pending=False) if evaluates else None)
-    run.checkpoint(run.start)          # the row is written: a later resume must not make it again
-
-
-def run_main(cfg: qdc.Config, resume: str = "", agent_cls=None, ckpt: dict | None = None) -> dict:
-    """qdc.main on DurableRun, first writing a pending row."""
-    run = qdc.setup_run(cfg, resume, agent_cls, ckpt, run_cls=DurableRun)
-    t0, ev0 = time.time(), run.eval_seconds
-    if ckpt and ckpt.get("pending"):
-        write_pending_row(run, ckpt["pending"])
-    if (stopped := qdc.train(run)) is not None:
-        print(f"stopped at step {stopped}; continue with:  python scripts/durable.py --resume {run.run_dir}")
-        return dict(interrupted=True, step=stopped, run_dir=run.run_dir)
-    return qdc.finish(run, time.time() - t0 - (run.eval_seconds - ev0))
+    def reopen(self, ckpt: dict):
+        """A run that stopped between its pre-evaluation checkpoint and that row makes the row now, as the
+        uninterrupted run made it (a copy written before the kill is dropped first)."""
+        if not (pending := ckpt.get("pending")):
+            return super().reopen(ckpt)
+        self.write_log(self.start - 1)
+        self.sums, self.n_sum, self.t_row = pending["sums"], pending["n_sum"], time.time() - pending["seconds"]
+        evaluates = pending.get("evaluate", True) and self.can_eval     # older pending rows say whether they do
+        self.write_row(self.start, self.evaluate(self.start, pending=False) if evaluates else None)
+        self.checkpoint(self.start)          # the row is written: a later resume must not make it again
 
 
 def main(argv=None, cls=DurableConfig, agent_cls=None):
@@ -150,7 +138,7 @@ def main(argv=None, cls=DurableConfig, agent_cls=None):
     if own.checkpoint_minutes < 0:
         raise ValueError(f"--checkpoint-minutes {own.checkpoint_minutes}: must be 0 or more")
     DurableRun.minutes = own.checkpoint_minutes
-    return qdc.cli(rest, cls=cls, agent_cls=agent_cls, load=load, main=run_main)
+    return qdc.cli(rest, cls=cls, agent_cls=agent_cls, load=load, main=functools.partial(qdc.main, run_cls=DurableRun))
 
 
 if __name__ == "__main__":
