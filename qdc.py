@@ -1,22 +1,19 @@
 """QDC: Q-value Regularized Decision ConvFormer, the whole algorithm and its run in one file.
 
 Paper: Yan, Ruan, Cai, Han, Li, Zhang, "Q-value Regularized Decision ConvFormer for Offline Reinforcement
-Learning". A Decision ConvFormer (DC) actor learns from (return-to-go, state, action) windows by behaviour
-cloning plus a Q-value term from twin critics with n-step targets, the framework of QT (Hu et al. 2024);
-at inference it proposes actions for several candidate returns-to-go and keeps the one the critic values most.
+Learning". A Decision ConvFormer (DC) actor learns by behaviour cloning plus a Q term from twin critics with n-step
+targets (QT's framework, Hu et al. 2024); at inference the critic picks among its actions for candidate returns-to-go.
 In the paper's order: §2.1 Eq. (1) Dataset · §3.2 Eq. (3)-(6) ConvFormer (QT's attention: --method qt) ·
 §3.1 Eq. (2) bc_loss · §3.3 Eq. (7)-(10) TwinQ, nstep_targets, critic_loss, q_alpha, actor_loss, QDC ·
 inference: candidate_rtgs, select_actions, rollout · §4 the run: setup_run, train, main, cli.
 
     python qdc.py --env hopper-medium --steps 1000      # --method qt | dc | bc | dc-select; --help
     python qdc.py --resume runs/<run>                   # python qdc.py --eval-only runs/<run>/checkpoint.pt
-Data come from data/: D4RL or Minari files when present, else rebuilt by D4RL's recipes (not D4RL's data;
-every score line says which).
+Data: D4RL or Minari files when present, else rebuilt by data/'s recipes (not D4RL's; every score says which).
 """
 from __future__ import annotations
 
 import argparse, contextlib, copy, csv, dataclasses, io, json, math, os, pathlib, re, signal, sys, threading, time  # noqa
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -28,10 +25,9 @@ import data
 CKPT_FORMAT = "qdc-checkpoint-3"
 
 # ── Configuration: one dataclass, its help strings the --help; None = from the tables below ──────────────
-def opt(default, help, type=None):
-    return field(default=default, metadata={"help": help, "type": type})
+opt = lambda default, help, type=None: dataclasses.field(default=default, metadata={"help": help, "type": type})
 
-@dataclass
+@dataclasses.dataclass
 class Config:
     method: str = opt("qdc", "qdc | qt | dc | bc | dc-select: a preset of the options below (METHODS)")
     env: str = opt("maze2d-umaze", "dataset name, e.g. hopper-medium, maze2d-umaze-dense, pen-human (see data/)")
@@ -82,16 +78,14 @@ BC = {"eta": 0.0, "critic": False, "n_candidates": 1, "critic_rtg": False}
 METHODS = {
     "qdc": {},                          # conv mixer, η from the table, candidates scored by the critic
     "qt": {"mixer": "attention"},       # the same framework with QT's attention mixer
-    # DC as its authors train it (beanie00/Decision-ConvFormer); each value's file and line: walkthrough.md,
-    # "Where QT's and DC's code differ". Batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20: DC's too.
+    # DC as its authors train it (beanie00/Decision-ConvFormer; each value's file and line: walkthrough.md)
     "dc": BC | {"lr": 1e-4, "weight_decay": 1e-4, "lr_schedule": "warmup", "warmup_steps": 10_000,
                 "grad_clip": 0.25, "init": "dc", "eval_actor": "online"},
     "bc": BC,                           # QDC's recipe without the critic: the ablation of the Q term
-    "dc-select": {"eta": 0.0},          # bc's actor; the critic trained only to choose among candidates
-}
+    "dc-select": {"eta": 0.0}}          # bc's actor; the critic trained only to choose among candidates
 DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}   # DC's readme-gym.md line 29
 
-# QT's per-dataset settings (run.sh): (η, grad clip, K, cosine period T; how QT steps it: walkthrough.md)
+# QT's run.sh: (η, grad clip, K, cosine period T) per dataset; (R̂ scale, target returns) by the name's first word
 T_QT = 500_000
 DATASET_SETTINGS = {
     "halfcheetah-medium": (5.0, 15, 5), "halfcheetah-medium-replay": (5.0, 15, 5), "hopper-medium": (1.0, 9, 20),
@@ -102,17 +96,14 @@ DATASET_SETTINGS = {
     "door-cloned": (0.001, 9, 20), "maze2d-open": (0.01, 9, 20), "maze2d-open-dense": (0.01, 9, 20),
     "maze2d-umaze": (5.0, 20, 20, 100_000), "maze2d-umaze-dense": (3.0, 5, 20), "maze2d-medium": (5.0, 9, 20, 100_000),
     "maze2d-medium-dense": (5.0, 9, 20, 100_000), "maze2d-large": (4.0, 9, 20), "maze2d-large-dense": (4.0, 9, 20)}
-ENV_SETTINGS = {   # QT's R̂ scale and inference target returns, by the dataset name's first word
-    "hopper": (1000.0, (3600, 1800)), "halfcheetah": (1000.0, (12000, 9000, 6000)),
+ENV_SETTINGS = {"hopper": (1000.0, (3600, 1800)), "halfcheetah": (1000.0, (12000, 9000, 6000)),
     "walker2d": (1000.0, (5000, 4000, 2500)), "pen": (1000.0, (12000, 6000)), "hammer": (1000.0, (12000, 6000, 3000)),
     "door": (100.0, (2000, 1000, 500)), "maze2d": (10.0, (300, 200, 150, 100, 50, 20))}
 DEFAULT_SETTINGS = (1.0, 9, 20)  # datasets outside QT's table (e.g. *-expert, files)
 
 def method_config(method: str, cls=Config, **options) -> Config:
-    """The Config of a method's preset, with `options` given explicitly on top."""
-    if method not in METHODS:
-        raise ValueError(f"--method {method!r}: use one of {', '.join(METHODS)}")
-    preset = METHODS[method] | (DC_DATASETS.get(options.get("env", ""), {}) if method == "dc" else {})
+    """The Config of a method's preset, with `options` given explicitly on top (check_config checks `method`)."""
+    preset = METHODS.get(method, {}) | (DC_DATASETS.get(options.get("env", ""), {}) if method == "dc" else {})
     return cls(**(preset | {"method": method} | options))
 
 def resolve(cfg: Config, name: str, max_return: float) -> Config:
@@ -128,9 +119,8 @@ def resolve(cfg: Config, name: str, max_return: float) -> Config:
 # ── §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows ─────────────────────────────────────────
 class Dataset:
     """Trajectories split at terminals | timeouts, stored flat on the device. A window starts at a row drawn
-    uniformly (trajectory j with probability len_j / N, QT's rule), covers start … min(start+K, end)-1 and is
-    left-padded to K steps, so its last real step t is always position K-1. `terminal`: s_t is a terminal
-    row (the episode ended there, not by a timeout)."""
+    uniformly (QT's rule), covers start … min(start+K, end)-1, left-padded to K steps: its last real step t is
+    always position K-1. `terminal`: s_t is a terminal row (the episode ended there, not by a timeout)."""
     def __init__(self, arrays: dict, device="cpu"):
         obs, act, rew, n = arrays["observations"], arrays["actions"], arrays["rewards"], len(arrays["rewards"])
         ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
@@ -179,11 +169,8 @@ class CausalConvMixer(nn.Module):
         self.window, self.weight = window, nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
         self.bias = nn.Parameter(torch.zeros(3, d))
 
-    def forward(self, x, token_mask=None):                # x [B, T, d], T = 3k tokens from an R̂ token
-        # Padded tokens are zeroed first, so a left-padded window gives its real tokens the outputs
-        # they would have with nothing before them. DC's code: no mask (padded actions are -10).
-        if token_mask is not None:
-            x = x * token_mask
+    def forward(self, x, token_mask=1.0):                 # x [B, T, d], T = 3k tokens from an R̂ token; mask [B, T, 1]
+        x = x * token_mask    # padding zeroed: real tokens mix as if nothing came before (DC's code: no mask)
         T, L = x.shape[1], self.window
         types = torch.arange(T, device=x.device) % 3                     # 0 R̂, 1 s, 2 a
         w, xp = self.weight[types], F.pad(x, (0, 0, L - 1, 0))           # [T, d, L]; zeros before the start
@@ -277,8 +264,7 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
 
 # ── §3.3 Eq. (7)-(8): twin critics, their targets, n-step targets and the critic loss ────────────────────
 class TwinQ(nn.Module):
-    """Q_φ1, Q_φ2 on (normalized s, a), applied per timestep; QT's MLP, one each:
-    Linear(s+a, h) → Mish → Linear(h, h) → Mish → Linear(h, h) → Mish → Linear(h, 1)."""
+    """Q_φ1, Q_φ2 on (normalized s, a) at every timestep, each QT's MLP: s+a → h → h → h → 1, Mish between."""
     def __init__(self, state_dim, act_dim, hidden=256):
         super().__init__()
         mlp = lambda: nn.Sequential(nn.Linear(state_dim + act_dim, hidden), nn.Mish(), nn.Linear(hidden, hidden),
@@ -384,8 +370,7 @@ class QDC:
         with self.autocast:
             pred = self.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
         if self.cfg.eta > 0:
-            # Eq. (10)'s E|Q_φ(s, a)|: at the data's actions, from critic_update (QT's code: at the policy's)
-            alpha = q_alpha(self.cfg.eta, q[0], b["mask"])
+            alpha = q_alpha(self.cfg.eta, q[0], b["mask"])   # E|Q(s, a)| at the data's actions (QT's code: at π's)
             with self.autocast:
                 q_pi = self.critic(b["states"], pred, heads=1)[0].float()    # [B, K]: Q1 only
         else:   # η = 0: α·Q is 0, so the critic's forward and backward here would be wasted
@@ -435,12 +420,11 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg):
     Returns (actions [E, a], chosen candidate [E], Q of all candidates [E, C])."""
     E, C, k = cand_rtg.shape
     k = min(k, actor.context_needed)
-    rep = lambda x: x[:, None].expand(E, C, *x.shape[1:]).reshape(E * C, *x.shape[1:])
-    s = ctx["states"][:, -k:]
-    pred = actor(cand_rtg[:, :, -k:].reshape(E * C, k), rep(s), *(rep(ctx[n][:, -k:]) for n in ("actions", "timesteps",
+    rep = lambda x: x.repeat_interleave(C, dim=0)                                  # [E·C, ...]: each env's C times
+    pred = actor(cand_rtg[:, :, -k:].reshape(E * C, k), *(rep(ctx[n][:, -k:]) for n in ("states", "actions", "timesteps",
                  "mask")), last_only=True)                                              # [E·C, act]
     with torch.autocast(pred.device.type, enabled=False):   # fp32 scores: bf16 would tie close Q's
-        q = critic_target(rep(s[:, -1]).float(), pred.float()).min(0).values.reshape(E, C)
+        q = critic_target(rep(ctx["states"][:, -1]).float(), pred.float()).min(0).values.reshape(E, C)
     best = q.argmax(1)
     return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
 
@@ -475,25 +459,24 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
     E, k = episodes, actor.context_needed
     shift = lambda x, new: torch.cat([x[:, 1:], new[:, None]], 1)         # drop the oldest step, append
-    hist = dict(states=torch.zeros(E, k, actor.state_dim, device=dev), actions=torch.zeros(E, k, actor.act_dim,
-                device=dev), timesteps=torch.zeros(E, k, dtype=torch.long, device=dev), mask=torch.zeros(E, k, device=dev))
-    cur = (torch.tensor(cfg.targets, device=dev) / cfg.rtg_scale).expand(E, -1).clone()  # [E, T]
+    cur = (torch.tensor(cfg.targets, device=dev) / cfg.rtg_scale).expand(E, -1).clone()  # [E, T] base targets' R̂
     T, gen = cur.shape[1], torch.Generator().manual_seed(seed)
-    base = torch.zeros(E, k, T, device=dev)                                               # R̂ history
+    hist = dict(states=torch.zeros(E, k, actor.state_dim, device=dev), actions=torch.zeros(E, k, actor.act_dim, device=dev),
+                timesteps=torch.zeros(E, k, dtype=torch.long, device=dev), mask=torch.zeros(E, k, device=dev),
+                rtg=torch.zeros(E, k, T, device=dev))                     # the last k steps; rtg: the base targets'
     returns, lengths, active, reached = np.zeros(E), np.zeros(E, int), np.ones(E, bool), np.full(E, -1)
     chosen, q_est, t, success_seen = np.zeros(T + 1), None, 0, False
     while active.any():
-        hist["states"] = shift(hist["states"], (torch.as_tensor(obs, device=dev) - mean) / std)
-        hist["actions"] = shift(hist["actions"], torch.zeros(E, actor.act_dim, device=dev))  # a_t slot
-        hist["timesteps"] = shift(hist["timesteps"], torch.full((E,), t, device=dev))
-        hist["mask"] = shift(hist["mask"], torch.ones(E, device=dev))
-        base = shift(base, cur)
+        new = dict(states=(torch.as_tensor(obs, device=dev) - mean) / std, actions=torch.zeros(E, actor.act_dim,
+                   device=dev), timesteps=torch.full((E,), t, device=dev), mask=torch.ones(E, device=dev), rtg=cur)
+        hist = {key: shift(x, new[key]) for key, x in hist.items()}
         critic_row = q_est is not None and cfg.critic_rtg and t > 0 and cfg.n_candidates > T
-        cand = candidate_rtgs(base.transpose(1, 2), q_est if critic_row else None, cfg.rtg_noise, cfg.n_candidates, gen)
+        q_row = q_est if critic_row else None                             # the critic's own candidate R̂, if any
+        cand = candidate_rtgs(hist["rtg"].transpose(1, 2), q_row, cfg.rtg_noise, cfg.n_candidates, gen)
         live = torch.as_tensor(live_np := np.flatnonzero(active), device=dev)
         with agent.autocast:
             act, best, _ = select_actions(actor, critic_t, {key: v[live] for key, v in hist.items()}, cand[live])
-        hist["actions"][live, -1] = act.float()
+        hist["actions"][live, -1] = act.float()                          # a_t's slot held 0 until now
         r, act_np, best = np.zeros(E), act.float().cpu().numpy(), best.cpu().numpy()   # host copies
         np.add.at(chosen, np.where(critic_row & (best == cand.shape[1] - 1), T, best % T), 1)
         for j, i in enumerate(live_np):
@@ -538,26 +521,23 @@ def evaluate(agent: QDC, source, stats, episodes: int, seed: int) -> dict:
 def check_config(cfg: Config):
     """Every option is checked before anything is built: one line per problem, naming the fix."""
     v, flag = (lambda k: getattr(cfg, k)), (lambda k: f"--{k.replace('_', '-')} {getattr(cfg, k)!r}")
-    bad = [f"{flag(k)}: must be a positive integer" for k in ("steps", "batch_size", "log_every", "embed_dim",
-           "n_layers", "conv_window", "n_candidates", "ema_every", "warmup_steps") if v(k) < 1]
-    bad += [f"{flag(k)}: must be 0 or more" for k in ("eval_every", "eval_episodes", "ema_start", "eta", "grad_clip",
-            "weight_decay", "rtg_noise") if (v(k) or 0) < 0]
-    bad += [f"{flag(k)}: must be > 0" for k in ("lr", "critic_lr", "rtg_scale", "lr_period")
-            if v(k) is not None and v(k) <= 0]
+    rules = (("steps batch_size log_every embed_dim n_layers conv_window n_candidates ema_every warmup_steps",
+              "must be a positive integer", lambda x: x >= 1),
+             ("eval_every eval_episodes ema_start eta grad_clip weight_decay rtg_noise", "must be 0 or more",
+              lambda x: x is None or x >= 0),                                     # None: filled from the tables
+             ("lr critic_lr rtg_scale lr_period", "must be > 0", lambda x: x is None or x > 0),
+             ("gamma tau", "must lie in (0, 1]", lambda x: 0 < x <= 1), ("ema_decay dropout", "must lie in [0, 1)",
+              lambda x: 0 <= x < 1))
+    bad = [f"{flag(k)}: {rule}" for keys, rule, ok in rules for k in keys.split() if not ok(v(k))]
     bad += [f"{flag(k)}: use {' or '.join(ok)}" for k, ok in (("method", METHODS), ("mixer", ("conv", "attention")),
             ("lr_schedule", ("cosine", "warmup")), ("init", ("torch", "dc")), ("eval_actor", ("target", "online")))
             if v(k) not in ok]
-    bad += [f"{flag(k)}: must lie in {span}" for k, span, ok in (("gamma", "(0, 1]", 0 < cfg.gamma <= 1),
-            ("tau", "(0, 1]", 0 < cfg.tau <= 1), ("ema_decay", "[0, 1)", 0 <= cfg.ema_decay < 1),
-            ("dropout", "[0, 1)", 0 <= cfg.dropout < 1)) if not ok]
     bad += [msg for wrong, msg in (
         (cfg.K is not None and cfg.K < 2, f"--K {cfg.K}: a window needs at least 2 steps for Eq. (7); give K >= 2"),
-        (cfg.eval_episodes > 1000, f"--eval-episodes {cfg.eval_episodes}: at most 1000 (seed s's episodes would "
-                                   "reach seed s + 1's)"),
+        (cfg.eval_episodes > 1000, f"--eval-episodes {cfg.eval_episodes}: at most 1000 (the next seed's start states)"),
         (not re.fullmatch(r"auto|cpu|cuda(:\d+)?", cfg.device), f"--device {cfg.device!r}: use auto, cpu, cuda or cuda:N"),
         (not cfg.critic and (bool(cfg.eta) or cfg.n_candidates != 1 or cfg.critic_rtg), "--no-critic leaves nothing to "
-         "compute the Q term or score candidates: it needs --eta 0, --n-candidates 1 and --no-critic-rtg (or --method "
-         "dc or bc)"),
+         "compute the Q term or score candidates: give --eta 0 --n-candidates 1 --no-critic-rtg (or --method bc)"),
         (cfg.mixer == "attention" and (cfg.n_heads < 1 or cfg.embed_dim % cfg.n_heads),
          f"--n-heads {cfg.n_heads}: must divide --embed-dim {cfg.embed_dim}")) if wrong]
     if bad:
@@ -617,13 +597,12 @@ EVAL_COLUMNS = dict(eval_score="score", eval_return="return_mean", eval_success=
                     eval_seconds="seconds")   # log.csv column <- key of the evaluation's result
 
 class Run:
-    """One training run: data, agent, folder, the losses summed since the last row, the last evaluation.
-    t_row: when the last row was written, moved on by the evaluations since (steps/s counts training)."""
+    """One training run: data, agent, folder, the losses summed since the last row, the last evaluation."""
     LOSSES = ("critic", "bc", "q", "alpha", "q_mean", "q_pi")     # a subclass may add its own columns
 
-    def __init__(self, cfg: Config, source, ds: Dataset, agent: QDC, gen, run_dir: str, start=0, last_eval=None):
+    def __init__(self, cfg: Config, source, ds: Dataset, agent: QDC, gen, run_dir: str):
         self.cfg, self.source, self.ds, self.agent, self.gen, self.run_dir = cfg, source, ds, agent, gen, run_dir
-        self.start, self.last_eval, self.eval_seconds, self.sums, self.n_sum, self.t_row = start, last_eval, 0.0, {}, 0, 0.0
+        self.start, self.last_eval, self.eval_seconds, self.sums, self.n_sum, self.t_row = 0, None, 0.0, {}, 0, 0.0
         self.fields = ["step", *self.LOSSES, "steps_per_s", *EVAL_COLUMNS]
         self.can_eval = source.env_id is not None and cfg.eval_episodes > 0
 
@@ -636,7 +615,11 @@ class Run:
         data.write_atomic(str(log), text.getvalue())
 
     def reopen(self, ckpt: dict):
-        """A resumed run's log: its rows up to the checkpoint (any written after it go)."""
+        """Continue from checkpoint `ckpt` (weights, optimizers, RNG states, step, last evaluation); rows after it go."""
+        self.agent.load_state_dict(ckpt["agent"])
+        self.gen.set_state(ckpt["rng"]["sample"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        self.start, self.last_eval = ckpt["step"], ckpt["last_eval"] or None
         self.write_log(self.start)
 
     def checkpoint(self, step: int, **extra):
@@ -653,7 +636,7 @@ class Run:
         ev = evaluate(self.agent, self.source, (self.ds.state_mean, self.ds.state_std), self.cfg.eval_episodes,
                       eval_seed(self.cfg.seed))
         seconds = time.time() - t0
-        self.eval_seconds, self.t_row = self.eval_seconds + seconds, self.t_row + seconds
+        self.eval_seconds, self.t_row = self.eval_seconds + seconds, self.t_row + seconds   # steps/s: training only
         self.last_eval = dict(ev, step=step, seconds=round(seconds, 1))
         return self.last_eval
 
@@ -700,12 +683,9 @@ def setup_run(cfg: Config, resume: str = "", agent_cls=None, ckpt: dict | None =
     if not resume:
         (run := run_cls(cfg, source, ds, agent, gen, new_run_dir(cfg))).checkpoint(0)
         run.write_log()
-        return run
-    agent.load_state_dict(ckpt["agent"])
-    gen.set_state(ckpt["rng"]["sample"])
-    torch.set_rng_state(ckpt["rng"]["torch"])
-    run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))   # a folder or its file
-    (run := run_cls(cfg, source, ds, agent, gen, run_dir, ckpt["step"], ckpt["last_eval"] or None)).reopen(ckpt)
+    else:
+        run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))   # a folder or its file
+        (run := run_cls(cfg, source, ds, agent, gen, run_dir)).reopen(ckpt)
     return run
 
 def new_run_dir(cfg: Config) -> str:

@@ -537,8 +537,8 @@ def test_methods_are_presets_that_explicit_options_override():
     assert qdc.method_config("qt", n_heads=2).n_heads == 2
     with pytest.raises(ValueError, match="--no-critic leaves nothing"):
         qdc.check_config(qdc.method_config("dc", eta=1.0))
-    with pytest.raises(ValueError, match="--method 'td3'"):
-        qdc.method_config("td3")
+    with pytest.raises(ValueError, match="--method 'td3': use qdc or qt or dc or bc or dc-select"):
+        qdc.check_config(qdc.method_config("td3"))
     # bc and dc condition on one target return: the first (highest) of the table
     assert qdc.resolve(bc, "maze2d-umaze", 0.0).targets == (300.0,)
     assert qdc.resolve(qdc.method_config("dc"), "maze2d-umaze", 0.0).targets == (300.0,)

@@ -121,8 +121,9 @@ class DurableRun(qdc.Run):
     def reopen(self, ckpt: dict):
         """A run that stopped between its pre-evaluation checkpoint and that row makes the row now, as the
         uninterrupted run made it (a copy written before the kill is dropped first)."""
+        super().reopen(ckpt)
         if not (pending := ckpt.get("pending")):
-            return super().reopen(ckpt)
+            return
         self.write_log(self.start - 1)
         self.sums, self.n_sum, self.t_row = pending["sums"], pending["n_sum"], time.time() - pending["seconds"]
         evaluates = pending.get("evaluate", True) and self.can_eval     # older pending rows say whether they do

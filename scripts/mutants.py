@@ -300,7 +300,7 @@ MUTANTS = [
       "inference scores candidates with max(Q1', Q2') instead of min"),
     M("select_first_candidate", "[torch.arange(E), best]", "[torch.arange(E), 0]",
       "inference returns candidate 0's action whatever the scores"),
-    M("select_scores_oldest_state", "rep(s[:, -1]).float()", "rep(s[:, 0]).float()",
+    M("select_scores_oldest_state", 'rep(ctx["states"][:, -1]).float()', 'rep(ctx["states"][:, -k]).float()',
       "candidates scored at the oldest state of the context instead of s_t"),
     M("select_crop_one_short", "k = min(k, actor.context_needed)", "k = min(k, actor.context_needed - 1)",
       "inference crops the history one step shorter than the receptive field"),
@@ -337,7 +337,7 @@ MUTANTS = [
     # ---- the run (qdc.py §4), caught by test_run.py unless said -----------------------------
     M("build_rtg_unscaled", "ds.rtg = ds.rtg / cfg.rtg_scale", "ds.rtg = ds.rtg",
       "build() does not divide the training R̂ by the scale (inference still does)"),
-    M("resume_sample_rng_lost", 'gen.set_state(ckpt["rng"]["sample"])', "pass",
+    M("resume_sample_rng_lost", 'self.gen.set_state(ckpt["rng"]["sample"])', "pass",
       "a resumed run does not restore the window sampler's RNG", tests="test_run.py"),
     M("resume_torch_rng_lost", 'torch.set_rng_state(ckpt["rng"]["torch"])', "pass",
       "a resumed run does not restore torch's RNG (dropout draws differ)", tests="test_run.py"),
