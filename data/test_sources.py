@@ -564,6 +564,17 @@ def test_remove_stale_tmp_takes_permission_error_as_alive(tmp_path, monkeypatch)
     assert remove_stale_tmp(p) == [] and os.path.exists(f"{p}.tmp-4242")
 
 
+def test_write_atomic_replaces_the_file_whole_and_clears_a_dead_writers_copy(tmp_path):
+    """Text and bytes both land as given; the file is replaced, not appended to; a dead writer's
+    <path>.tmp-<PID> is removed and this writer leaves none of its own."""
+    p = str(tmp_path / "log.csv")
+    touch(f"{p}.tmp-{dead_pid()}")
+    assert data.write_atomic(p, "step,bc\r\n1,0.5\r\n") == p
+    assert open(p, "rb").read() == b"step,bc\r\n1,0.5\r\n"
+    data.write_atomic(p, b"\x00\x01")
+    assert open(p, "rb").read() == b"\x00\x01" and os.listdir(tmp_path) == ["log.csv"]
+
+
 def test_io_module_imports_no_torch():
     code = ("import sys, data._io; assert callable(data._io.remove_stale_tmp); "
             "assert 'torch' not in sys.modules")
