@@ -526,8 +526,9 @@ def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation
     (of the seeds that reach it: scores_at),
     mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
-    (or goes the other way); within it, the claim is not shown at this budget. final_evals: from
-    results/<grid>-final.csv (`final`) instead of the runs' own evaluations."""
+    (or goes the other way); within it, the claim is not shown at this budget. No verdict before
+    the runs' last step (their `steps` column). final_evals: from results/<grid>-final.csv
+    (`final`) instead of the runs' own evaluations."""
     print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
     for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
         read = lambda g: list(csv.DictReader(open(p))) if os.path.isfile(
@@ -540,10 +541,16 @@ def verdicts(final_evals=False):
             print(f"| {paper} | grid {grid}: {missing}: {what} | | not measured |")
             continue
         step = min(step_a, step_b)
+        planned = max((int(o["steps"]) for o in rows if o["env"] == env and o["label"] in (a, b) and o.get("steps")),
+                      default=0)                  # the runs' own length: no verdict from a grid still running
+        if step < planned:                        # running: the furthest evaluation both have, on any seeds
+            step = max(step, min(max(int(o["step"]) for o in rows if o["env"] == env and o["label"] == m) for m in (a, b)))
         sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
         d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
-        if math.isnan(ed):
+        if step < planned:
+            verdict = f"running: no verdict before {planned // 1000}k"
+        elif math.isnan(ed):
             verdict = "one seed: no verdict"
         elif rel == ">":
             verdict = "holds" if d > 2 * ed else "goes the other way" if d < -2 * ed else "not shown at this budget"

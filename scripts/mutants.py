@@ -534,6 +534,12 @@ MUTANTS = [
     M("final_seed_shared", "seed = FINAL_SEED * (r[\"seed\"] + 1)", "seed = FINAL_SEED",
       "the re-evaluations of all seeds share their start states",
       "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("verdict_while_running", '        if step < planned:\n            verdict = f"running',
+      '        if False:\n            verdict = f"running', "a grid still running gets a verdict from its early steps",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
+    M("running_row_shows_early_step", "            step = max(step, min(max(", "            step = min(step, min(max(",
+      "a running grid's row shows the step its newest seed reached, not the furthest both methods have",
+      "scripts/experiments.py", "scripts/test_experiments.py"),
 ]
 
 

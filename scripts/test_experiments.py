@@ -155,6 +155,23 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     # (20 + 30)/2 = 25 ± 5 against dc-select's 5 ± 1 is +20 ± √26 = 5.1, beyond twice its error
     assert lines[5].endswith("qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 | holds |")
     assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[6]
+    # grid M still running, both methods planned for 20k: two seeds at 4k, and qdc s0 also at 8k. The row
+    # shows the furthest evaluation both methods have (4k: dc has no 8k), and no verdict
+    with open(tmp_path / "M.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["env", "label", "seed", "step", "score", "origin", "batch_size", "steps"])
+        w.writeheader()
+        w.writerows(dict(env="maze2d-medium", label=m, seed=seed, step=step, score=score, origin="rebuilt",
+                         batch_size=64, steps=20000) for m, base in (("qdc", 90), ("dc", 10)) for seed, score in
+                    enumerate((base, base + 2)) for step in ((4000, 8000) if (m, seed) == ("qdc", 0) else (4000,)))
+        w.writerow(dict(env="maze2d-medium", label="bc", seed=0, step=8000, score=30, origin="rebuilt",
+                        batch_size=64, steps=20000))
+    ex.verdicts()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[7].endswith("4k steps of batch 64: qdc 91.0 ± 1.0 (2 seeds), dc 11.0 ± 1.0 (2 seeds) | +80.0 ± 1.4 "
+                             "| running: no verdict before 20k |")
+    # qdc against bc: bc's one seed is at 8k, where qdc has seed 0 (90): one seed each, still no verdict
+    assert lines[8].endswith("8k steps of batch 64: qdc 90.0 (1 seed), bc 30.0 (1 seed) | +60.0 "
+                             "| running: no verdict before 20k |")
     ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
     lines = capsys.readouterr().out.splitlines()
     assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) | | not measured |")
