@@ -28,8 +28,9 @@ by default); --dt-target NUMBER or --dt-target best (the dataset's best episode 
 
 Cost, measured on this project's 2-core CPU machine while its grid ran on both cores (one thread):
 TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same; DT with d3rlpy's
-defaults (default encoder: embed 256, 3 layers, context 20, batch 64; ~50 GFLOP an update) ~6 s a
-step, and ~45 ms an action per episode at evaluation: 20k DT steps do not fit on such a machine
+defaults (default encoder: embed 256, 3 layers, context 20, batch 64; 2.7 M parameters, ~50 GFLOP an
+update) 2.6 to 6 s a step by the load (a profile: 58 % backward, 40 % forward, 0.3 % sampling), and
+~45 ms an action per episode at evaluation: 20k DT steps do not fit on such a machine
 (`run-all --algos td3bc,iql` leaves DT out).
 
 Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
