@@ -526,8 +526,8 @@ def check_config(cfg: Config):
              ("eval_every eval_episodes ema_start eta grad_clip weight_decay rtg_noise", "must be 0 or more",
               lambda x: x is None or x >= 0),                                     # None: filled from the tables
              ("lr critic_lr rtg_scale lr_period", "must be > 0", lambda x: x is None or x > 0),
-             ("gamma tau", "must lie in (0, 1]", lambda x: 0 < x <= 1), ("ema_decay dropout", "must lie in [0, 1)",
-              lambda x: 0 <= x < 1))
+             ("gamma tau", "must lie in (0, 1]", lambda x: 0 < x <= 1),
+             ("ema_decay dropout", "must lie in [0, 1)", lambda x: 0 <= x < 1))
     bad = [f"{flag(k)}: {rule}" for keys, rule, ok in rules for k in keys.split() if not ok(v(k))]
     bad += [f"{flag(k)}: use {' or '.join(ok)}" for k, ok in (("method", METHODS), ("mixer", ("conv", "attention")),
             ("lr_schedule", ("cosine", "warmup")), ("init", ("torch", "dc")), ("eval_actor", ("target", "online")))

@@ -134,13 +134,15 @@ def qdc_cli(*args, timeout=120):
 def test_bad_options_are_refused_before_anything_starts(tmp_path, tiny_maze):
     """Every bad option gets one line naming it and the fix; exit code 1, no traceback, no run folder."""
     code, out, err = qdc_cli("--dataset", tiny_maze, "--steps", "0", "--batch-size", "0", "--K", "-3",
-                             "--log-every", "0", "--eta", "-1", "--device", "foo",
+                             "--log-every", "0", "--eta", "-1", "--device", "foo", "--lr", "0", "--gamma", "1.5",
+                             "--dropout", "1.0",
                              "--eval-episodes", "1001", "--lr-schedule", "step", "--init", "xavier",
                              "--out-dir", str(tmp_path / "runs"))
     assert code == 1 and "Traceback" not in err
     for line in ("--steps 0: must be a positive integer", "--batch-size 0: must be a positive integer",
                  "--log-every 0: must be a positive integer", "--K -3: a window needs at least 2 steps",
-                 "--eta -1.0: must be 0 or more",
+                 "--eta -1.0: must be 0 or more", "--lr 0.0: must be > 0", "--gamma 1.5: must lie in (0, 1]",
+                 "--dropout 1.0: must lie in [0, 1)",
                  "--device 'foo': use auto, cpu, cuda or cuda:N", "--eval-episodes 1001: at most 1000",
                  "--lr-schedule 'step': use cosine or warmup", "--init 'xavier': use torch or dc"):
         assert line in err, line

@@ -369,6 +369,10 @@ MUTANTS = [
       '    tmp = f"{path}.tmp-{os.getpid()}"\n    with open(tmp, "wb")',
       "write_atomic leaves the temporary copies of killed writers beside checkpoints and logs", "data/_io.py",
       "data/test_sources.py"),
+    M("rule_positive_allows_zero_lr", "lambda x: x is None or x > 0)", "lambda x: x is None or x >= 0)",
+      "--lr 0 passes the option check: a run that never learns", tests="test_run.py"),
+    M("rule_dropout_allows_one", "lambda x: 0 <= x < 1))", "lambda x: 0 <= x <= 1))",
+      "--dropout 1 passes the option check: every activation dropped", tests="test_run.py"),
     M("official_file_settings_dropped", 'if source.origin == "file":', "if True:",
       "an officially named D4RL file given with --dataset loses its reference scores and settings "
       "(data.open_source, moved from run_io.py to data/__init__.py)", "data/__init__.py", "test_run.py"),
