@@ -3,6 +3,7 @@ import csv
 import json
 import os
 import shutil
+import signal
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -230,7 +231,16 @@ def test_a_run_held_by_another_driver_is_run_once_that_driver_lets_go(tmp_path, 
 
     monkeypatch.setattr(ex, "command", finish)
     monkeypatch.setattr(ex, "collect", lambda *a: None)
-    assert ex.run(root, "A", [r1, r2], jobs=1)    # True: not stopped
+
+    def too_long(signum, frame):
+        raise TimeoutError("after 60 s the driver still waits: the run the other driver let go was never taken up")
+    old = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(60)
+    try:
+        assert ex.run(root, "A", [r1, r2], jobs=1)    # True: not stopped
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
     assert order == [r2["name"], r1["name"]]
     assert [ex.state(root, "A", r)[0] for r in (r1, r2)] == ["done", "done"]
 
