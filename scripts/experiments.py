@@ -12,7 +12,9 @@ Each grid below is data: a list of runs (method, dataset, seed, steps, options).
 in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
 started, resumes from its checkpoint every run that stopped before its last step (a killed or
 interrupted one), skips finished ones (summary.json with the run's step count) and extends
-finished runs whose grid entry now asks for more steps. Several drivers may run one grid at once
+finished runs whose grid entry now asks for more steps. An extension entry (`extended`) continues a
+finished run in a folder of its own, once its method's seeds have all finished, if their mean curve
+still rises (`trend`). Several drivers may run one grid at once
 (say one per machine core, started at different times): a lock file per run keeps them apart.
 SIGINT / SIGTERM are passed on to the
 running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
@@ -28,6 +30,7 @@ import fcntl
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -46,6 +49,35 @@ def runs(method, env, seeds, steps, every, episodes=10, tag="", named=None, **op
                  steps=steps,
                  eval_every=every, eval_episodes=episodes, options=options) for seed in seeds]
 
+
+def extended(line, steps, seed=0):
+    """The entry that continues `line`'s run at `seed` (line: one method's runs, one per seed, all
+    of one length) to `steps`, in a folder of its own, so the run's own folder stays as it
+    finished. It runs only if the method's mean curve still rises at the line's last step (trend);
+    until every run of the line has finished, it waits."""
+    r = next(r for r in line if r["seed"] == seed)
+    k = f"-{steps // 1000}k"
+    return dict(r, name=r["name"] + k, label=r["label"] + k, steps=steps, extends=r, decided_by=list(line))
+
+
+def trend(points, steps):
+    """Slope, in score per 1000 steps, of the least-squares line through the evaluations
+    [(step, score)] made from steps / 2 on (nan with fewer than two). A curve still rises at
+    `steps` when this is positive. The rule leans toward extending: a needless extension costs
+    core-hours, a missed one judges a method that learns slowly before it has learned."""
+    pts = [(s / 1000, v) for s, v in points if s >= steps / 2]
+    if len(pts) < 2:
+        return float("nan")
+    mx, my = (sum(p[i] for p in pts) / len(pts) for i in (0, 1))
+    return sum((x - mx) * (y - my) for x, y in pts) / sum((x - mx) ** 2 for x, _ in pts)
+
+
+M_AB = [r for maze in ("medium", "large") for seed in (0, 1, 2) for m in ("qdc", "dc", "bc")
+        for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)]
+M_C = [r for maze in ("medium", "large") for seed in (0, 1, 2)
+       for r in runs("qdc", f"maze2d-{maze}", (seed,), 20_000, 2_000, tag="-eta1", eta=1.0, holdout=0.0)
+       + runs("qt", f"maze2d-{maze}", (seed,), 20_000, 4_000, holdout=0.0)]
+lines = lambda rs: [[r for r in rs if (r["env"], r["label"]) == key] for key in dict.fromkeys((r["env"], r["label"]) for r in rs)]
 
 GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
@@ -85,13 +117,11 @@ GRIDS = {
           for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000, named="dc" if m == "bc" else None)],
     # M, stitching where behaviour cloning fails (Table 2: DT 8.2 / 2.3, QDC 172.8 / 238.5): rebuilt
     # maze2d-medium, then maze2d-large; qdc (QT's η), dc (DC's own recipe), bc (qdc without the critic),
-    # seed-major; then qdc at η = 1 and qt on both. Evaluation start states fixed per seed (qdc.eval_seed);
-    # no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its attention is slowest).
-    "M": [r for maze in ("medium", "large") for seed in (0, 1, 2) for m in ("qdc", "dc", "bc")
-          for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)]
-    + [r for maze in ("medium", "large") for seed in (0, 1, 2)
-       for r in runs("qdc", f"maze2d-{maze}", (seed,), 20_000, 2_000, tag="-eta1", eta=1.0, holdout=0.0)
-       + runs("qt", f"maze2d-{maze}", (seed,), 20_000, 4_000, holdout=0.0)],
+    # seed-major (M_AB); then qdc at η = 1 and qt on both (M_C). Evaluation start states fixed per seed
+    # (qdc.eval_seed); no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its
+    # attention is slowest).
+    # Each line still rising at 20k (trend) goes on to 50k at seed 0: (a) and (b)'s before (c) starts.
+    "M": M_AB + [extended(line, 50_000) for line in lines(M_AB)] + M_C + [extended(line, 50_000) for line in lines(M_C)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [r for maze in ("open", "umaze", "medium", "large") for dense in ("", "-dense")
@@ -109,8 +139,14 @@ def run_dir(root, grid, r):
     return os.path.join(root, grid, r["name"])
 
 
+# An extension (`extended`) not yet started: waiting for its line to finish, not run because its line
+# no longer rises, or not run because its run's checkpoint is not on this machine.
+NOT_RUN = ("flat", "gone")
+
+
 def state(root, grid, r):
-    """('done' | 'partial' | 'new', step reached)."""
+    """('done' | 'partial' | 'new', step reached), or for an extension not started yet, 'wait' or
+    one of NOT_RUN."""
     d = run_dir(root, grid, r)
     summary = os.path.join(d, "summary.json")
     if os.path.isfile(summary):
@@ -126,7 +162,32 @@ def state(root, grid, r):
         reached = max((o["step"] for o in committed(grid).get(r["name"], [])), default=0)
         if reached >= r["steps"]:
             return "done", reached
+    if r.get("extends"):
+        return extension_state(root, grid, r)
     return "new", 0
+
+
+def evals(root, grid, r):
+    """{step: score} of a run's evaluations: its log here, else its committed rows."""
+    rows = read_log(run_dir(root, grid, r))
+    if rows:
+        return {int(o["step"]): float(o["eval_score"]) for o in rows if o.get("eval_score") not in ("", None)}
+    return {o["step"]: o["score"] for o in committed(grid).get(r["name"], [])}
+
+
+def extension_state(root, grid, r):
+    """An extension not started: 'wait' until every run of its line is done, then 'new' if the
+    line's mean curve (the steps all its seeds have) still rises at their last step (trend), else
+    'flat'; 'gone' if the run it continues has no checkpoint here to continue from."""
+    base, line = r["extends"], r["decided_by"]
+    if any(state(root, grid, o)[0] != "done" for o in line):
+        return "wait", 0
+    if not os.path.isfile(os.path.join(run_dir(root, grid, base), "checkpoint.pt")):
+        return "gone", 0
+    curves = [evals(root, grid, o) for o in line]
+    steps = sorted(set.intersection(*(set(c) for c in curves)))
+    mean = [(step, sum(c[step] for c in curves) / len(curves)) for step in steps]
+    return ("new" if trend(mean, base["steps"]) > 0 else "flat"), 0
 
 
 def committed(grid):
@@ -156,6 +217,13 @@ def command(root, grid, r):
     script = "qt_code.py" if r["options"].get("qt_code") else "durable.py"
     args = [sys.executable, os.path.join(REPO, "scripts", script)]
     kind, _ = state(root, grid, r)
+    if kind == "new" and r.get("extends"):     # continue the finished run from a copy of its folder
+        os.makedirs(d, exist_ok=True)
+        for name in ("log.csv", "checkpoint.pt"):
+            tmp = os.path.join(d, f"{name}.{os.getpid()}.tmp")
+            shutil.copyfile(os.path.join(run_dir(root, grid, r["extends"]), name), tmp)
+            os.replace(tmp, os.path.join(d, name))         # the checkpoint last: a copy cut short starts again
+        kind = "partial"
     if kind == "partial":
         return args + ["--resume", d, "--steps", str(r["steps"])]
     if os.path.isdir(d):          # started but stopped before its first checkpoint: start it again
@@ -172,12 +240,16 @@ def command(root, grid, r):
 
 def core_hours(root, grid, entries):
     """(hours, runs whose evaluations were not timed): one core per run, so the training time
-    of each log interval (its steps over its steps/s) plus each evaluation's eval_seconds."""
+    of each log interval (its steps over its steps/s) plus each evaluation's eval_seconds. An
+    extension's rows up to the step it continues from are its run's, counted there."""
     seconds, untimed = 0.0, 0
     for r in entries:
         prev, timed = 0, True
         for row in read_log(run_dir(root, grid, r)):
             step = int(row["step"])
+            if r.get("extends") and step <= r["extends"]["steps"]:
+                prev = step
+                continue
             if row.get("steps_per_s") and float(row["steps_per_s"]) > 0:
                 seconds += (step - prev) / float(row["steps_per_s"])
             if row.get("eval_score") not in ("", None):
@@ -193,27 +265,36 @@ def core_hours(root, grid, entries):
 def status(root, grid, entries, running=None, jobs=1):
     """Print done / running / waiting and an ETA from the runs' measured speeds, `jobs` at a time.
     A run counts as running when this driver runs it, a live driver holds its lock, or its
-    output moved in the last 2 minutes."""
-    counts, left, speeds = defaultdict(int), 0, []
+    output moved in the last 2 minutes. An extension whose line is still running is shown as
+    'if rising' and left out of the ETA; one its line's trend ruled out, as 'not run'."""
+    counts, left, maybe, speeds = defaultdict(int), 0, 0, []
     for r in entries:
         kind, step = state(root, grid, r)
         out = os.path.join(root, grid, r["name"] + ".out")
         busy = r["name"] in (running or {}) or locked(root, grid, r) or \
             (kind != "done" and os.path.isfile(out) and time.time() - os.path.getmtime(out) < 120)
-        kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting"}[kind]
+        kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting", "wait": "if rising",
+                                       "flat": "not run", "gone": "not run"}[kind]
         counts[kind] += 1
         rows = [x for x in read_log(run_dir(root, grid, r)) if x.get("steps_per_s")]
         if rows:
             step = int(rows[-1]["step"])
             speeds.append(float(rows[-1]["steps_per_s"]))
-        if kind != "done":
+        elif r.get("extends"):
+            step = r["extends"]["steps"]
+        if kind == "if rising":
+            maybe += r["steps"] - step
+        elif kind != "done" and kind != "not run":
             left += r["steps"] - step
-            print(f"  {kind:<8} {r['name']:<40} step {step:>6}/{r['steps']}")
+        if kind != "done":
+            print(f"  {kind:<9} {r['name']:<40} step {step:>6}/{r['steps']}")
     sps = (sum(speeds) / len(speeds)) if speeds else None
     hours = left / sps / max(1, jobs) / 3600 if sps else None
     eta = f"about {hours:.1f} h of {jobs} process(es)" if sps else "unknown"
     print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
-          f"{left} steps left" + (f", {eta} at {sps:.1f} steps/s a run (evaluations not counted)" if sps else ""))
+          f"{left} steps left" + (f", {eta} at {sps:.1f} steps/s a run (evaluations not counted)" if sps else "")
+          + (f"; {counts['if rising']} extension(s) await their lines ({maybe} steps more if all run)" if maybe else "")
+          + (f"; {counts['not run']} extension(s) not run" if counts["not run"] else ""))
     hours, untimed = core_hours(root, grid, entries)
     print(f"{time.strftime('%Y-%m-%d %H:%M')}: {hours:.2f} core-hours so far"
           + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
@@ -259,9 +340,10 @@ def release(root, grid, r):
 def run(root, grid, entries, jobs):
     """Run the grid's unfinished runs, `jobs` at a time, until every one is done (or a signal
     stops them; then False). A run that another driver holds is retried when its lock frees:
-    that driver may stop, or exit, before the run is finished."""
-    todo = [r for r in entries if state(root, grid, r)[0] != "done"]
-    procs, stop, held = {}, [], []
+    that driver may stop, or exit, before the run is finished. An extension waits for its line;
+    one whose line this driver will not finish is left for a later `run`."""
+    todo = [r for r in entries if state(root, grid, r)[0] not in ("done",) + NOT_RUN]
+    procs, stop, held, waiting = {}, [], [], []
 
     def forward(signum, frame):
         stop.append(signum)
@@ -271,20 +353,29 @@ def run(root, grid, entries, jobs):
     before = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     t_status = 0.0
-    while (todo or procs or held) and not (stop and not procs):
-        if not todo and held and len(procs) < jobs:   # runs other drivers held: retry those now free
-            todo = [r for r in held if not locked(root, grid, r)]
-            held = [r for r in held if r not in todo]
+    while (todo or procs or held or waiting) and not (stop and not procs):
+        if not todo and (held or waiting) and len(procs) < jobs:   # held runs now free; extensions again
+            todo = [r for r in held if not locked(root, grid, r)] + waiting
+            held, waiting = [r for r in held if r not in todo], []
         while todo and len(procs) < jobs and not stop:
             r = todo.pop(0)
-            if state(root, grid, r)[0] == "done":
+            kind = state(root, grid, r)[0]
+            if kind in ("done",) + NOT_RUN:
+                if kind in NOT_RUN:
+                    print(f"{r['name']}: not run ({kind})", flush=True)
                 continue                          # finished meanwhile
+            if kind == "wait":
+                waiting.append(r)
+                continue
             if not claim(root, grid, r):
                 held.append(r)                    # another driver runs it
                 continue
             log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
             procs[r["name"]] = (r, subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
                                                     env=env, cwd=REPO, start_new_session=True))  # signals: ours only
+        if waiting and not (todo or procs or held):    # nothing left here that could finish their lines
+            print("not run, their lines unfinished: " + ", ".join(r["name"] for r in waiting), flush=True)
+            break
         for name, (r, p) in list(procs.items()):
             if p.poll() is not None:
                 del procs[name]
@@ -350,8 +441,8 @@ def collect(root, grid, entries):
         config = summary.get("config", {})
         settings = summary.get("settings") or config     # one resolved config; older runs: a settings dict
         for row in read_log(d):
-            if row.get("eval_score") in ("", None):
-                continue
+            if row.get("eval_score") in ("", None) or (r.get("extends") and int(row["step"]) <= r["extends"]["steps"]):
+                continue                       # an extension's rows up to its start are its run's
             out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
                             step=int(row["step"]), score=float(row["eval_score"]),
                             score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},

@@ -368,3 +368,107 @@ def test_maze_picture_draws_walls_goal_and_each_path_in_pointmazes_frame(tmp_pat
     gx, gy = maze.eval_goal
     goal = re.findall(r'<circle cx="([\d.]+)" cy="([\d.]+)" r="18.0"', text)
     assert goal[0] == (f"{174 + 36 * gx:.1f}", f"{194 - 36 * gy:.1f}") and len(goal) == 2
+
+
+def test_trend_is_the_least_squares_slope_of_the_second_half():
+    """Evaluations at 10k, 12k, 14k scoring 0, 2, 4 rise 1 point per 1000 steps; the one at 2k
+    (100) is before half of 20k and left out. A level second half has slope 0 and does not rise."""
+    assert ex.trend([(2000, 100.0), (10_000, 0.0), (12_000, 2.0), (14_000, 4.0)], 20_000) == pytest.approx(1.0)
+    assert ex.trend([(10_000, 5.0), (15_000, 9.0), (20_000, 5.0)], 20_000) == pytest.approx(0.0, abs=1e-12)
+    assert ex.trend([(18_000, 3.0), (20_000, 2.0)], 20_000) == pytest.approx(-0.5)
+    assert ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000) != ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000)  # nan
+
+
+def dc_line():
+    """dc's runs at seeds 0 and 1 (20k steps), and the extension of seed 0's to 50k."""
+    line = ex.runs("dc", "maze2d-medium", (0, 1), 20_000, 2_000)
+    return line, ex.extended(line, 50_000)
+
+
+def write_run(root, r, evals, steps=None):
+    """fake_run again (anew), its checkpoint naming the run."""
+    d = os.path.join(root, "A", r["name"])
+    if os.path.isdir(d):
+        shutil.rmtree(d)
+    fake_run(root, r["name"], evals, steps=steps)
+    open(os.path.join(d, "checkpoint.pt"), "w").write(f"weights of {r['name']}")
+
+
+def test_an_extension_waits_for_its_line_then_runs_only_if_the_line_still_rises(tmp_path):
+    """dc's seeds 0 and 1 at 10k/20k: (0, 10) and (4, 8), mean (2, 9), slope +0.7 per 1000 steps:
+    seed 0 goes on to 50k from a copy of its folder (its own untouched), and only its rows past
+    20k are the extension's. With seed 1 at (20, 0) the mean is (10, 5): slope −0.5, not run
+    (though seed 0 alone rises); with (10, 0), a level (5, 5), not run either.
+    Without seed 0's checkpoint there is nothing to continue: not run either."""
+    root = str(tmp_path)
+    line, ext = dc_line()
+    assert ext["name"] == "maze2d-medium-dc-s0-50k" and ext["label"] == "dc-50k" and ext["steps"] == 50_000
+    write_run(root, line[0], {10_000: 0.0, 20_000: 10.0}, steps=20_000)
+    write_run(root, line[1], {10_000: 4.0})                       # seed 1 still running
+    assert ex.state(root, "A", ext) == ("wait", 0)
+    write_run(root, line[1], {10_000: 4.0, 20_000: 8.0}, steps=20_000)
+    assert ex.state(root, "A", ext) == ("new", 0)
+    cmd = ex.command(root, "A", ext)
+    d = os.path.join(root, "A", ext["name"])
+    assert cmd[-4:] == ["--resume", d, "--steps", "50000"]
+    assert open(os.path.join(d, "checkpoint.pt")).read() == f"weights of {line[0]['name']}"
+    assert sorted(os.listdir(d)) == ["checkpoint.pt", "log.csv"]        # no summary.json: not done
+    assert ex.state(root, "A", ext) == ("partial", 20_000)
+    with open(os.path.join(d, "log.csv"), "a", newline="") as f:        # the extension's first evaluation
+        csv.DictWriter(f, FIELDS).writerow(dict(step=22_000, critic=1, bc=1, eval_score=12.0, eval_return=24.0,
+                                                eval_success=0.5, steps_per_s=2.0))
+    ex.collect(root, "A", line + [ext])
+    with open(tmp_path / "results" / "A.csv") as f:
+        rows = [(o["label"], o["seed"], o["step"], o["score"]) for o in csv.DictReader(f)]
+    assert rows == [("dc", "0", "10000", "0.0"), ("dc", "0", "20000", "10.0"), ("dc", "1", "10000", "4.0"),
+                    ("dc", "1", "20000", "8.0"), ("dc-50k", "0", "22000", "12.0")]
+    # core-hours: seed 0's 20k and seed 1's 20k at 4 steps/s, the extension's 2k at 2 steps/s only
+    assert ex.core_hours(root, "A", line + [ext])[0] * 3600 == pytest.approx(2 * 20_000 / 4 + 2000 / 2)
+    shutil.rmtree(d)
+    write_run(root, line[1], {10_000: 20.0, 20_000: 0.0}, steps=20_000)
+    assert ex.state(root, "A", ext) == ("flat", 0)
+    write_run(root, line[1], {10_000: 10.0, 20_000: 0.0}, steps=20_000)       # mean (5, 5): level is not rising
+    assert ex.state(root, "A", ext) == ("flat", 0)
+    write_run(root, line[1], {10_000: 4.0, 20_000: 8.0}, steps=20_000)
+    os.remove(os.path.join(root, "A", line[0]["name"], "checkpoint.pt"))
+    assert ex.state(root, "A", ext) == ("gone", 0)
+
+
+def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_one(tmp_path, monkeypatch):
+    """One job: seed 1 of a rising line runs first (the extension waits behind it), then the
+    extension. A flat line's extension is never started, and the driver returns with nothing
+    left. An extension whose line this driver does not run is left, not waited on forever."""
+    root = str(tmp_path)
+    line, ext = dc_line()
+    write_run(root, line[0], {10_000: 0.0, 20_000: 10.0}, steps=20_000)
+    write_run(root, line[1], {10_000: 4.0})
+    order = []
+
+    def finish(root_, grid, r):
+        order.append(r["name"])
+        d = ex.run_dir(root_, grid, r)
+        evals = {10_000: 4.0, 20_000: 8.0} if r is line[1] else {}
+        code = (f"import json, os, csv; os.makedirs({d!r}, exist_ok=True); "
+                f"w = csv.writer(open(os.path.join({d!r}, 'log.csv'), 'w')); w.writerow(['step', 'eval_score']); "
+                f"w.writerows({sorted(evals.items())!r}); "
+                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
+        return [sys.executable, "-c", code]
+
+    monkeypatch.setattr(ex, "command", finish)
+    monkeypatch.setattr(ex, "collect", lambda *a: None)
+    def too_long(signum, frame):
+        raise TimeoutError("after 60 s the driver still waits for an extension whose line it does not run")
+    old = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(60)
+    try:
+        assert ex.run(root, "A", [ext] + line, jobs=1)
+        assert order == [line[1]["name"], ext["name"]]
+        shutil.rmtree(ex.run_dir(root, "A", ext))
+        write_run(root, line[1], {10_000: 20.0, 20_000: 0.0}, steps=20_000)      # now the line falls
+        order.clear()
+        assert ex.run(root, "A", [ext] + line, jobs=1) and order == []
+        write_run(root, line[1], {10_000: 4.0})                                  # unfinished, not in `entries`
+        assert ex.run(root, "A", [ext], jobs=1) and order == []
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
