@@ -5,6 +5,7 @@ project's eval env, eval seeds and score normalization. Rows go to results/peers
     python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
     python scripts/peers.py run-all            # the planned set, one run after another
     python scripts/peers.py run-all --dry-run  # what it would run, and what is already in the CSV
+    python scripts/peers.py resume-check --algo dt --env hopper-medium-replay --steps 30 --eval-every 10 --kill-at 20
 
 Process layout. d3rlpy pins gymnasium 1.0.0, the project needs 1.4, so they live apart:
   * this file, run by the project's python, resolves the dataset (data.resolve), makes the eval
@@ -30,13 +31,16 @@ Cost, measured on this project's 2-core CPU machine while its grid ran on both c
 TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same; DT with d3rlpy's
 defaults (default encoder: embed 256, 3 layers, context 20, batch 64; 2.7 M parameters, ~50 GFLOP an
 update) 2.6 to 6 s a step by the load (a profile: 58 % backward, 40 % forward, 0.3 % sampling), and
-~45 ms an action per episode at evaluation: 20k DT steps do not fit on such a machine
-(`run-all --algos td3bc,iql` leaves DT out).
+~45 ms an action per episode at evaluation: a 20k-step DT run takes 15 h or more of a core here,
+across several sessions' stops (see Resuming); `run-all --algos td3bc,iql` leaves DT out.
 
 Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
-again; a run that has all its rows is skipped; one that has some is trained again from its start
-(d3rlpy.seed(seed), one CPU thread) but only up to its last missing evaluation, evaluating only the
-missing steps. The CSV is rewritten under a lock via a temp file and os.replace, so two peers.py
+again; a run that has all its rows is skipped. The worker checkpoints after each evaluation and
+every 10 minutes (LOG_DIR/<run>.ckpt.pt: d3rlpy's modules and optimizers as its own save_model
+writes them, its gradient-step count, and the numpy, random and torch RNG states, so a resumed
+run draws the batches it would have drawn). A run stopped without warning continues from its
+checkpoint when every evaluation it lacks comes after it; otherwise it is trained again from its
+start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. The CSV is rewritten under a lock via a temp file and os.replace, so two peers.py
 processes, or a rerun, lose no rows.
 """
 from __future__ import annotations
@@ -46,9 +50,11 @@ import contextlib
 import csv
 import fcntl
 import hashlib
+import io
 import json
 import math
 import os
+import random
 import subprocess
 import sys
 import tempfile
@@ -68,6 +74,7 @@ ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "
 # DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
 EPISODES = 10
+CHECKPOINT_S = 600      # a worker checkpoints after each evaluation and at least this often (seconds)
 
 
 def eval_seed(seed: int, i: int) -> int:
@@ -208,6 +215,25 @@ def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
     return out
 
 
+def checkpoint_step(path: str, key: dict) -> int:
+    """The step of the run checkpoint at `path`, if there is one of this run (`key`), else 0."""
+    if not os.path.exists(path):
+        return 0
+    import torch
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:       # cut short on a full disk, say: start again
+        print(f"peers: {path} unreadable ({type(e).__name__}); the run starts again", flush=True)
+        return 0
+    return int(state["step"]) if state.get("key") == key else 0
+
+
+def start_step(saved: int, needed: list[int]) -> int:
+    """Where a run continues: its checkpoint's step if every evaluation it still lacks comes after it
+    (those before were made, and the model has moved on); else 0, from the start."""
+    return saved if needed and saved < min(needed) else 0
+
+
 # ---------------------------------------------------------------------------------------------
 # the venv
 # ---------------------------------------------------------------------------------------------
@@ -284,20 +310,45 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
                       terminals=f["terminals"][()].astype(np.float32).reshape(n),
                       timeouts=(f["timeouts"][()] if "timeouts" in f else np.zeros(n)).astype(np.float32).reshape(n))
     d3rlpy.seed(spec["seed"])
-    dataset = d3rlpy.dataset.MDPDataset(**arrays)
+    dataset = d3rlpy.dataset.MDPDataset(**arrays)     # (its constructor draws no random numbers)
     returns = [float(ep.compute_return()) for ep in dataset.episodes]
     in_episodes = sum(int(ep.size()) for ep in dataset.episodes)
     config = getattr(d3rlpy.algos, spec["config_class"])()
     algo = config.create(device=False)
     is_dt = spec["algo"] == "dt"
-    evals, last = set(spec["eval_steps"]), max(spec["eval_steps"])
+    evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
+    clock = dict(train=0.0, since=time.time(), saved=time.time())
+    if start:   # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
+        state = torch.load(spec["checkpoint"], map_location="cpu", weights_only=False)
+        if state["step"] != start or state["key"] != spec["key"]:
+            raise RuntimeError(f"worker: {spec['checkpoint']} holds step {state['step']} of {state['key']}, "
+                               f"not step {start} of {spec['key']}")
+        algo.build_with_dataset(dataset)
+        algo._impl.load_model(io.BytesIO(state["modules"]))
+        algo._grad_step = state["grad_step"]       # TD3+BC's delayed actor updates count it
+        np.random.set_state(state["numpy"])        # d3rlpy samples batches with numpy's global RNG
+        random.setstate(state["random"])
+        torch.set_rng_state(state["torch"])
+        clock["train"] = state["train_s"]
+
+    def save(step):
+        """The checkpoint, atomically: a run stopped without warning continues from its last one."""
+        buf = io.BytesIO()
+        algo._impl.save_model(buf)
+        train_s = clock["train"] + time.time() - clock["since"]
+        tmp = f"{spec['checkpoint']}.{os.getpid()}.tmp"
+        torch.save(dict(step=step, key=spec["key"], modules=buf.getvalue(), grad_step=algo._grad_step,
+                        numpy=np.random.get_state(), random=random.getstate(), torch=torch.get_rng_state(),
+                        train_s=train_s), tmp)
+        os.replace(tmp, spec["checkpoint"])
+        clock["saved"] = time.time()
     fields = json.loads(config.serialize())
     send(cout, dict(type="hello", d3rlpy=d3rlpy.__version__, torch=torch.__version__, config=fields,
                     n_rows=int(n), n_episodes=len(returns), rows_in_episodes=in_episodes,
                     best_return=max(returns), mean_return=float(np.mean(returns))))
     h, _ = recv(cin)   # the parent's go, with DT's target return (it may depend on best_return)
     target = h.get("target_return")
-    clock = dict(train=0.0, since=time.time())
+    clock["since"] = time.time()
 
     def serve(a):
         wrappers = {}
@@ -321,17 +372,21 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     parent = os.getppid()
 
     def callback(a, epoch, step):
+        step += start                     # fit counts from 1 again after a resume
         if step % 100 == 0 and os.getppid() != parent:
             raise SystemExit("worker: the parent peers.py has gone; stopping")
         if step not in evals:
+            if time.time() - clock["saved"] > spec["checkpoint_s"]:
+                save(step)
             return
         clock["train"] += time.time() - clock["since"]
         send(cout, dict(type="eval", step=step, train_s=clock["train"]))
         serve(a)
         clock["since"] = time.time()
+        save(step)
 
-    algo.fit(dataset, n_steps=last, n_steps_per_epoch=last, experiment_name=spec["run"], with_timestamp=False,
-             logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
+    algo.fit(dataset, n_steps=last - start, n_steps_per_epoch=last - start, experiment_name=spec["run"],
+             with_timestamp=False, logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
     send(cout, dict(type="done", train_s=clock["train"]))
 
 
@@ -430,9 +485,17 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     py = ensure_venv(venv)
     os.makedirs(log_dir, exist_ok=True)
     log_path = os.path.join(log_dir, f"{name}.log")
-    spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed)
+    ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
+    key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+    saved = checkpoint_step(ckpt, key)
+    start = start_step(saved, needed)
+    spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,
+                checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S)
     t0 = time.time()
-    print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults), evaluating at {needed}"
+    print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults)"
+          + (f" from its checkpoint at step {start}" if start else
+             f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
+          + f", evaluating at {needed}"
           + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
     from multiprocessing.connection import Connection
     r1, w1 = os.pipe()
@@ -495,6 +558,48 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         log.write(msg + "\n")
 
 
+def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv: str = VENV) -> float:
+    """Train one run straight through, and the same run killed (SIGKILL, no warning) once its
+    checkpoint reaches `kill_at`, then continued; return the largest difference between the two
+    final checkpoints' tensors (d3rlpy's modules and optimizer states). 0 means exact."""
+    import signal
+    import torch
+    work = tempfile.mkdtemp(prefix="qdc-peers-resume-")
+    args = lambda tag: (env, algo, 0, steps, every, 2, os.path.join(work, f"{tag}.csv"), venv, os.path.join(work, tag))
+    run_one(*args("straight"))
+    name = run_name(resolve_source(env).name, algo, 0)
+    ckpt = os.path.join(work, "killed", f"{name}.ckpt.pt")
+    e, a, seed, n, k, episodes, csv_path, v, log_dir = args("killed")
+    code = (f"import sys; sys.path.insert(0, {HERE!r}); import peers; "
+            f"peers.run_one({e!r}, {a!r}, {seed}, {n}, {k}, {episodes}, {csv_path!r}, {v!r}, {log_dir!r})")
+    p = subprocess.Popen([sys.executable, "-c", code], start_new_session=True, stdout=subprocess.DEVNULL)
+    while not (os.path.exists(ckpt) and torch.load(ckpt, weights_only=False)["step"] >= kill_at):
+        if p.poll() is not None:
+            raise RuntimeError(f"the run to be killed ended first (exit {p.returncode}): lower --kill-at")
+        time.sleep(1)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    run_one(*args("killed"))
+
+    def tensors(path):
+        out, todo = {}, [("", torch.load(io.BytesIO(torch.load(path, weights_only=False)["modules"]),
+                                         weights_only=False))]
+        while todo:
+            pre, d = todo.pop()
+            for key, val in d.items():
+                if isinstance(val, dict):
+                    todo.append((f"{pre}{key}.", val))
+                elif torch.is_tensor(val):
+                    out[f"{pre}{key}"] = val.double()
+        return out
+    ta, tb = tensors(os.path.join(work, "straight", f"{name}.ckpt.pt")), tensors(ckpt)
+    assert ta.keys() == tb.keys(), "the two checkpoints hold different modules"
+    diff = max(float((ta[key] - tb[key]).abs().max()) for key in ta)
+    print(f"peers: {name}, {steps} steps, killed at {kill_at} and continued: {len(ta)} tensors, "
+          f"largest difference from the run straight through {diff:g} ({work})", flush=True)
+    return diff
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------------
@@ -518,6 +623,13 @@ def main(argv=None) -> int:
     a.add_argument("--dry-run", action="store_true", help="list the runs and what the CSV already has")
     a.add_argument("--algos", default=",".join(ALGOS), help="only these algos of the plan, comma separated "
                    "(default: all; on 2 busy CPU cores DT's defaults cost seconds a step)")
+    c = sub.add_parser("resume-check", help="a run killed and continued against the same run straight through")
+    c.add_argument("--env", default="maze2d-medium")
+    c.add_argument("--algo", default="td3bc", choices=sorted(ALGOS))
+    c.add_argument("--steps", type=int, default=300)
+    c.add_argument("--eval-every", type=int, default=100)
+    c.add_argument("--kill-at", type=int, default=200, help="kill once the checkpoint reaches this step")
+    c.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
     w = sub.add_parser("worker", help=argparse.SUPPRESS)
     w.add_argument("--fd-in", type=int, required=True)
     w.add_argument("--fd-out", type=int, required=True)
@@ -527,6 +639,11 @@ def main(argv=None) -> int:
         worker(json.loads(args.spec), args.fd_in, args.fd_out)
         return 0
     try:
+        if args.cmd == "resume-check":
+            check_args(args.algo, 0, args.steps, args.eval_every, 2, None)
+            if not 0 < args.kill_at < args.steps:
+                raise ValueError(f"--kill-at {args.kill_at}: must be between 0 and --steps {args.steps}")
+            return 0 if resume_check(args.env, args.algo, args.steps, args.eval_every, args.kill_at, args.venv) == 0 else 1
         if args.cmd == "run":
             check_args(args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target)
             run_one(args.env, args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.csv,

@@ -72,3 +72,29 @@ def test_plan_is_the_issues_set():
     assert {(e, a) for e, a, *_ in peers.PLAN} == {
         ("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
         ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
+
+
+def test_a_run_continues_from_its_checkpoint_only_if_no_missing_evaluation_comes_before_it():
+    """Checkpoint at 200: with 300 and 400 missing it continues from 200; with 100 missing (an
+    evaluation the model has moved past) or 200 itself (a row lost between the evaluation and the
+    CSV) it starts again; with no checkpoint (0) or nothing missing, from 0."""
+    assert peers.start_step(200, [300, 400]) == 200
+    assert peers.start_step(200, [100, 300]) == 0
+    assert peers.start_step(200, [200, 300]) == 0
+    assert peers.start_step(0, [100]) == 0
+    assert peers.start_step(200, []) == 0
+
+
+def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
+    """The step of a checkpoint written for this run; 0 for another run's, a torn file, or none."""
+    import torch
+    key = dict(run="maze2d-medium-d3rlpy-dt-s0", data="/d/m.hdf5", library=peers.LIBRARY, steps=20000)
+    path = str(tmp_path / "run.ckpt.pt")
+    assert peers.checkpoint_step(path, key) == 0
+    torch.save(dict(step=6000, key=key, modules=b""), path)
+    assert peers.checkpoint_step(path, key) == 6000
+    assert peers.checkpoint_step(path, dict(key, steps=50000)) == 0
+    assert peers.checkpoint_step(path, dict(key, run="maze2d-medium-d3rlpy-dt-s1")) == 0
+    with open(path, "r+b") as f:
+        f.truncate(10)
+    assert peers.checkpoint_step(path, key) == 0
