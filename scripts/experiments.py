@@ -238,36 +238,54 @@ def command(root, grid, r):
     return args
 
 
-def core_hours(root, grid, entries):
-    """(hours, runs whose evaluations were not timed): one core per run, so the training time
-    of each log interval (its steps over its steps/s) plus each evaluation's eval_seconds. An
-    extension's rows up to the step it continues from are its run's, counted there."""
-    seconds, untimed = 0.0, 0
-    for r in entries:
-        prev, timed = 0, True
-        for row in read_log(run_dir(root, grid, r)):
-            step = int(row["step"])
-            if r.get("extends") and step <= r["extends"]["steps"]:
-                prev = step
-                continue
-            if row.get("steps_per_s") and float(row["steps_per_s"]) > 0:
-                seconds += (step - prev) / float(row["steps_per_s"])
-            if row.get("eval_score") not in ("", None):
-                if row.get("eval_seconds") in ("", None):
-                    timed = False
-                else:
-                    seconds += float(row["eval_seconds"])
+def run_seconds(root, grid, r):
+    """(seconds, steps they cover, whether every evaluation was timed) of one run on its core: the
+    training time of each log interval (its steps over its steps/s) plus each evaluation's
+    eval_seconds. An extension's rows up to the step it continues from are its run's, counted there."""
+    seconds, steps, prev, timed = 0.0, 0, 0, True
+    for row in read_log(run_dir(root, grid, r)):
+        step = int(row["step"])
+        if r.get("extends") and step <= r["extends"]["steps"]:
             prev = step
-        untimed += not timed
-    return seconds / 3600, untimed
+            continue
+        if row.get("steps_per_s") and float(row["steps_per_s"]) > 0:
+            seconds += (step - prev) / float(row["steps_per_s"])
+            steps += step - prev
+        if row.get("eval_score") not in ("", None):
+            if row.get("eval_seconds") in ("", None):
+                timed = False
+            else:
+                seconds += float(row["eval_seconds"])
+        prev = step
+    return seconds, steps, timed
+
+
+def core_hours(root, grid, entries):
+    """(hours, runs whose evaluations were not timed), one core per run (run_seconds)."""
+    measured = [run_seconds(root, grid, r) for r in entries]
+    return sum(m[0] for m in measured) / 3600, sum(not m[2] for m in measured)
+
+
+def seconds_per_step(root, grid, entries):
+    """{(env, method): seconds a step, evaluations included}, measured on the entries' logs, with
+    (None, method) over all envs and (None, None) over all runs: what a run not yet started will
+    cost is read from the nearest of these."""
+    tot = defaultdict(lambda: [0.0, 0])
+    for r in entries:
+        sec, steps, _ = run_seconds(root, grid, r)
+        for key in ((r["env"], r["method"]), (None, r["method"]), (None, None)):
+            tot[key][0] += sec
+            tot[key][1] += steps
+    return {k: sec / steps for k, (sec, steps) in tot.items() if steps}
 
 
 def status(root, grid, entries, running=None, jobs=1):
-    """Print done / running / waiting and an ETA from the runs' measured speeds, `jobs` at a time.
+    """Print done / running / waiting and an ETA, `jobs` runs at a time, each run's steps left at
+    the cost a step measured so far of its method on its env (seconds_per_step, evaluations included).
     A run counts as running when this driver runs it, a live driver holds its lock, or its
     output moved in the last 2 minutes. An extension whose line is still running is shown as
     'if rising' and left out of the ETA; one its line's trend ruled out, as 'not run'."""
-    counts, left, maybe, speeds = defaultdict(int), 0, 0, []
+    counts, left, maybe, cost = defaultdict(int), [0, 0.0], [0, 0.0], seconds_per_step(root, grid, entries)
     for r in entries:
         kind, step = state(root, grid, r)
         out = os.path.join(root, grid, r["name"] + ".out")
@@ -279,21 +297,20 @@ def status(root, grid, entries, running=None, jobs=1):
         rows = [x for x in read_log(run_dir(root, grid, r)) if x.get("steps_per_s")]
         if rows:
             step = int(rows[-1]["step"])
-            speeds.append(float(rows[-1]["steps_per_s"]))
         elif r.get("extends"):
             step = r["extends"]["steps"]
-        if kind == "if rising":
-            maybe += r["steps"] - step
-        elif kind != "done" and kind != "not run":
-            left += r["steps"] - step
+        spp = next((cost[k] for k in ((r["env"], r["method"]), (None, r["method"]), (None, None)) if k in cost), 0.0)
+        for total, counted in ((maybe, kind == "if rising"), (left, kind not in ("done", "not run", "if rising"))):
+            if counted:
+                total[0] += r["steps"] - step
+                total[1] += (r["steps"] - step) * spp
         if kind != "done":
             print(f"  {kind:<9} {r['name']:<40} step {step:>6}/{r['steps']}")
-    sps = (sum(speeds) / len(speeds)) if speeds else None
-    hours = left / sps / max(1, jobs) / 3600 if sps else None
-    eta = f"about {hours:.1f} h of {jobs} process(es)" if sps else "unknown"
+    h = lambda t: f"about {t[1] / 3600 / max(1, jobs):.1f} h of {jobs} process(es)" if cost else "time unknown"
     print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
-          f"{left} steps left" + (f", {eta} at {sps:.1f} steps/s a run (evaluations not counted)" if sps else "")
-          + (f"; {counts['if rising']} extension(s) await their lines ({maybe} steps more if all run)" if maybe else "")
+          f"{left[0]} steps left, {h(left)} at the cost of a step measured so far (evaluations included)"
+          + (f"; {counts['if rising']} extension(s) await their lines ({maybe[0]} steps, {h(maybe)}, if all run)"
+             if maybe[0] else "")
           + (f"; {counts['not run']} extension(s) not run" if counts["not run"] else ""))
     hours, untimed = core_hours(root, grid, entries)
     print(f"{time.strftime('%Y-%m-%d %H:%M')}: {hours:.2f} core-hours so far"

@@ -472,3 +472,22 @@ def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
+
+
+def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path, capsys):
+    """qdc's seed 0 took 100/4 + 200/2 + 50 = 175 s for 300 steps (evaluation included): 7/12 s a
+    step; bc's seed 1 (grid A's "dc") 200 steps at 10 steps/s: 0.1 s. Left: qdc 19700 + 20000
+    steps at 7/12 s, bc 19800 + 20000 at 0.1 s: 27138.3 s, 3.77 h on two processes. With no run
+    measured the time is unknown."""
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    qdc0, qdc1, bc0, bc1 = (grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "qdc-s1", "dc-s0", "dc-s1"))
+    ex.status(str(tmp_path), "A", [qdc1], jobs=2)
+    assert "20000 steps left, time unknown" in capsys.readouterr().out
+    for r, log in ((qdc0, "100,4.0,,\n300,2.0,7.5,50\n"), (bc1, "200,10.0,,\n")):
+        d = tmp_path / "A" / r["name"]
+        d.mkdir(parents=True)
+        (d / "log.csv").write_text("step,steps_per_s,eval_score,eval_seconds\n" + log)
+    cost = ex.seconds_per_step(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1])
+    assert cost[("maze2d-umaze", "qdc")] == pytest.approx(7 / 12) and cost[("maze2d-umaze", "bc")] == pytest.approx(0.1)
+    ex.status(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1], jobs=2)
+    assert f"{19700 + 20000 + 19800 + 20000} steps left, about 3.8 h of 2 process(es)" in capsys.readouterr().out
