@@ -7,6 +7,7 @@
     python scripts/experiments.py final A --episodes 50   # finished runs' last checkpoints, evaluated again
     python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
+    python scripts/experiments.py run M --skip=-50k,-eta1,-qt   # M's lines (a) and (b) alone
 
 Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
 in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
@@ -761,6 +762,12 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
             print(f"{target}: {', '.join(t for t, _ in panels)}")
 
 
+def select(entries, only="", skip=""):
+    """The entries whose names hold a fragment of `only` (all if empty) and none of `skip`."""
+    has = lambda r, frags: any(k in r["name"] for k in frags.split(",") if k)
+    return [r for r in entries if (not only or has(r, only)) and not has(r, skip)]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths"))
@@ -768,10 +775,11 @@ def main(argv=None):
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
+    ap.add_argument("--skip", default="", help="comma-separated run-name fragments to leave out (after --only)")
     ap.add_argument("--episodes", type=int, default=50, help="final: episodes per checkpoint")
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
     a = ap.parse_args(argv)
-    entries = [r for r in GRIDS[a.grid] if not a.only or any(k in r["name"] for k in a.only.split(","))]
+    entries = select(GRIDS[a.grid], a.only, a.skip)
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
         verdicts(a.final)
     elif a.action == "paths":

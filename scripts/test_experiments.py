@@ -491,3 +491,12 @@ def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path
     assert cost[("maze2d-umaze", "qdc")] == pytest.approx(7 / 12) and cost[("maze2d-umaze", "bc")] == pytest.approx(0.1)
     ex.status(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1], jobs=2)
     assert f"{19700 + 20000 + 19800 + 20000} steps left, about 3.8 h of 2 process(es)" in capsys.readouterr().out
+
+
+def test_skip_leaves_out_grid_ms_extensions_and_line_c():
+    """--skip=-50k,-eta1,-qt keeps M's lines (a) and (b): qdc, dc and bc on both mazes, 3 seeds each."""
+    kept = ex.select(ex.GRIDS["M"], skip="-50k,-eta1,-qt")
+    assert len(kept) == 18 and {r["label"] for r in kept} == {"qdc", "dc", "bc"}
+    assert [r["name"] for r in ex.select(ex.GRIDS["M"], only="large-dc", skip="-50k")] == [
+        "maze2d-large-dc-s0", "maze2d-large-dc-s1", "maze2d-large-dc-s2"]
+    assert len(ex.select(ex.GRIDS["M"])) == 40
