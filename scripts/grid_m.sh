@@ -9,8 +9,9 @@
 # bookkeeping); the peer's runs from this checkout. Every step continues from its checkpoints and
 # skips what is done, so after a stop, running this again goes on where it was.
 # Usage: bash scripts/grid_m.sh [FROZEN] [ROOT]        (defaults: ~/qdc-grid ~/qdc-runs)
+# (QDC_REPO=checkout bash copy-of-this-script ... runs a copy, which edits of the checkout cannot disturb.)
 set -uo pipefail
-HERE=$(cd "$(dirname "$0")/.." && pwd)
+HERE=${QDC_REPO:-$(cd "$(dirname "$0")/.." && pwd)}
 FROZEN=${1:-$HOME/qdc-grid}
 ROOT=${2:-$HOME/qdc-runs}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
