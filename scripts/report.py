@@ -133,24 +133,28 @@ def curve(grid, seed=None, labels=None, by_seed=False):
     return "\n".join(out)
 
 
-def goal(grid):
-    """Maze2D re-evaluations: when the ball arrives (mean steps to the goal) and how much of the rest it
-    stays (the mean return over the mean steps left after arrival: the sparse reward pays 1 a step there)."""
-    rows = rows_of(grid)
+def goal(grid, env=None):
+    """Maze2D evaluations of finished runs at their last step: when the ball arrives (mean steps to the goal, over
+    the episodes that reach it) and how much of the rest it stays there. The sparse reward pays 1 a
+    step at the goal, so the return summed over episodes, over the steps left after arrival summed
+    over the episodes that arrive, is that share: return / (reach · (length − arrival))."""
+    rows = [o for o in rows_of(grid) if env in (None, o["env"])]
     if not rows:
-        return f"results/{grid}.csv does not exist yet."
+        return f"results/{grid}.csv has no {env or 'rows'} yet."
     seeds = sorted({int(o["seed"]) for o in rows})
     out = ["| run | " + " | ".join(f"seed {s}: arrives after | stays | reach" for s in seeds) + " |",
            "|---" * (1 + 3 * len(seeds)) + "|"]
     for label in labels_in(rows):
         cells = []
         for s in seeds:
-            o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s), None)
+            # a grid's row at the run's last step (`steps`); a re-evaluation's only row
+            o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s
+                      and int(o["step"]) == int(o.get("steps") or o["step"])), None)
             if o is None or o.get("steps_to_goal") in ("", None):
                 cells += ["", "", ""]
                 continue
-            t, n = float(o["steps_to_goal"]), float(o["length"])
-            cells += [fmt(t), f"{100 * float(o['return']) / (n - t):.0f} %", f"{100 * float(o['success_rate']):.0f} %"]
+            t, n, reach = float(o["steps_to_goal"]), float(o["length"]), float(o["success_rate"])
+            cells += [fmt(t), f"{100 * float(o['return']) / (reach * (n - t)):.0f} %", f"{100 * reach:.0f} %"]
         out.append(f"| {shown(grid, label)} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -180,7 +184,7 @@ def render(name):
         return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
                      opts.get("by") == "seed")
     if kind == "goal":
-        return goal(pos[0])
+        return goal(pos[0], opts.get("env"))
     if kind == "qt-official":
         return qt_official()
     raise ValueError(f"unknown block {name!r}")

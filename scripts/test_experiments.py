@@ -500,3 +500,24 @@ def test_skip_leaves_out_grid_ms_extensions_and_line_c():
     assert [r["name"] for r in ex.select(ex.GRIDS["M"], only="large-dc", skip="-50k")] == [
         "maze2d-large-dc-s0", "maze2d-large-dc-s1", "maze2d-large-dc-s2"]
     assert len(ex.select(ex.GRIDS["M"])) == 40
+
+
+def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
+    """qdc arrives after 168 steps in every episode and returns 407 of the 600 − 168 = 432 steps
+    left: stays 94 %. dc arrives in 6 of 10 episodes, after 329.2 steps, and returns 57.2 on
+    average: 572 of 6 · 270.8 = 1624.8 steps left, 35 % (not 57.2 / 270.8 = 21 %, which would count
+    the episodes that never arrive). bc's run has not finished (step 12k of 20k): no cells."""
+    import report
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "return", "success_rate", "length",
+              "steps_to_goal", "steps", "origin"]
+    rows = [dict(grid="M", run=f"maze2d-medium-{m}-s0", label=m, method=m, env="maze2d-medium", seed=0, step=step,
+                 score=0.0, success_rate=reach, length=600.0, steps_to_goal=t, steps=20000, origin="rebuilt",
+                 **{"return": ret}) for m, step, ret, reach, t in (("qdc", 18000, 1.0, 0.1, 500.0),
+                                                                    ("qdc", 20000, 407.0, 1.0, 168.0),
+                                                                    ("dc", 20000, 57.2, 0.6, 329.2),
+                                                                    ("bc", 12000, 30.0, 0.5, 300.0))]
+    ex.write_rows(str(tmp_path / "M.csv"), fields, rows)
+    table = report.goal("M", "maze2d-medium").splitlines()
+    assert table[2:] == ["| qdc | 168.0 | 94 % | 100 % |", "| dc | 329.2 | 35 % | 60 % |", "| bc |  |  |  |"]
+    assert "no maze2d-large" in report.goal("M", "maze2d-large")
