@@ -101,10 +101,12 @@ def scores(grid):
     return "\n".join(out)
 
 
-def curve(grid, seed=None, labels=None, by_seed=False):
+def curve(grid, seed=None, labels=None, by_seed=False, skip=""):
     """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
-    seed's scores (`seed`), or a row for each seed (`by_seed`)."""
-    rows = [o for o in rows_of(grid) if seed is None or int(o["seed"]) == int(seed)]
+    seed's scores (`seed`), or a row for each seed (`by_seed`); labels holding a `skip` fragment
+    (comma-separated) left out, with their steps."""
+    rows = [o for o in rows_of(grid) if (seed is None or int(o["seed"]) == int(seed))
+            and not any(k in o["label"] for k in skip.split(",") if k)]
     if not rows:
         return f"results/{grid}.csv has no rows" + (f" at seed {seed}." if seed is not None else " yet.")
     steps = sorted({int(o["step"]) for o in rows})
@@ -182,7 +184,7 @@ def render(name):
         return scores(pos[0])
     if kind == "curve":
         return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
-                     opts.get("by") == "seed")
+                     opts.get("by") == "seed", opts.get("skip", ""))
     if kind == "goal":
         return goal(pos[0], opts.get("env"))
     if kind == "qt-official":

@@ -521,3 +521,17 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
     table = report.goal("M", "maze2d-medium").splitlines()
     assert table[2:] == ["| qdc | 168.0 | 94 % | 100 % |", "| dc | 329.2 | 35 % | 60 % |", "| bc |  |  |  |"]
     assert "no maze2d-large" in report.goal("M", "maze2d-large")
+
+
+def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypatch):
+    """`curve M by=seed skip=-50k`: the rows of dc-50k, and its 22k column, are left out."""
+    import report
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score"]
+    rows = [dict(grid="M", run=run, label=label, method="dc", env="maze2d-medium", seed=0, step=step, score=v)
+            for run, label, step, v in (("maze2d-medium-dc-s0", "dc", 20000, 12.0),
+                                        ("maze2d-medium-dc-s0-50k", "dc-50k", 22000, 15.0))]
+    ex.write_rows(str(tmp_path / "M.csv"), fields, rows)
+    assert report.render("curve M by=seed skip=-50k").splitlines() == [
+        "| run, seed | 20k |", "|---|---|", "| dc s0 | 12.0 |"]
+    assert "| dc-50k s0 |  | 15.0 |" in report.render("curve M by=seed")
