@@ -1,4 +1,5 @@
 """The experiment driver's bookkeeping, on run folders written by hand (no training)."""
+import contextlib
 import csv
 import json
 import os
@@ -35,6 +36,34 @@ def fake_run(root, name, evals, steps=None, checkpoint=True):
         with open(os.path.join(d, "summary.json"), "w") as f:
             json.dump(dict(steps=steps, settings=dict(eta=5.0, K=20, lr_period=100000),
                            config=dict(mixer="conv", batch_size=64), origin="rebuilt", source="maze2d-umaze"), f)
+
+
+def finishing(order, evals=lambda r: {}):
+    """A stand-in for experiments.command: each "run" is a process that writes the log (the
+    evaluations evals(r), {step: score}) and summary.json of a finished run, in the order given."""
+    def command(root, grid, r):
+        order.append(r["name"])
+        d = ex.run_dir(root, grid, r)
+        code = (f"import json, os, csv; os.makedirs({d!r}, exist_ok=True); "
+                f"w = csv.writer(open(os.path.join({d!r}, 'log.csv'), 'w')); w.writerow(['step', 'eval_score']); "
+                f"w.writerows({sorted(evals(r).items())!r}); "
+                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
+        return [sys.executable, "-c", code]
+    return command
+
+
+@contextlib.contextmanager
+def within(seconds, why):
+    """Fail with `why` after `seconds` (SIGALRM), so a driver that waits forever fails here."""
+    def too_long(signum, frame):
+        raise TimeoutError(f"after {seconds} s the driver still waits: {why}")
+    old = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def test_states_commands_and_collected_means(tmp_path, monkeypatch):
@@ -221,26 +250,10 @@ def test_a_run_held_by_another_driver_is_run_once_that_driver_lets_go(tmp_path, 
     os.makedirs(tmp_path / "A")
     (tmp_path / "A" / (r1["name"] + ".lock")).write_text(str(other.pid))
     order = []
-
-    def finish(root_, grid, r):
-        order.append(r["name"])
-        d = ex.run_dir(root_, grid, r)
-        code = (f"import json, os; os.makedirs({d!r}, exist_ok=True); "
-                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
-        return [sys.executable, "-c", code]
-
-    monkeypatch.setattr(ex, "command", finish)
+    monkeypatch.setattr(ex, "command", finishing(order))
     monkeypatch.setattr(ex, "collect", lambda *a: None)
-
-    def too_long(signum, frame):
-        raise TimeoutError("after 60 s the driver still waits: the run the other driver let go was never taken up")
-    old = signal.signal(signal.SIGALRM, too_long)
-    signal.alarm(60)
-    try:
+    with within(60, "the run the other driver let go was never taken up"):
         assert ex.run(root, "A", [r1, r2], jobs=1)    # True: not stopped
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
     assert order == [r2["name"], r1["name"]]
     assert [ex.state(root, "A", r)[0] for r in (r1, r2)] == ["done", "done"]
 
@@ -443,24 +456,9 @@ def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_
     write_run(root, line[0], {10_000: 0.0, 20_000: 10.0}, steps=20_000)
     write_run(root, line[1], {10_000: 4.0})
     order = []
-
-    def finish(root_, grid, r):
-        order.append(r["name"])
-        d = ex.run_dir(root_, grid, r)
-        evals = {10_000: 4.0, 20_000: 8.0} if r is line[1] else {}
-        code = (f"import json, os, csv; os.makedirs({d!r}, exist_ok=True); "
-                f"w = csv.writer(open(os.path.join({d!r}, 'log.csv'), 'w')); w.writerow(['step', 'eval_score']); "
-                f"w.writerows({sorted(evals.items())!r}); "
-                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
-        return [sys.executable, "-c", code]
-
-    monkeypatch.setattr(ex, "command", finish)
+    monkeypatch.setattr(ex, "command", finishing(order, lambda r: {10_000: 4.0, 20_000: 8.0} if r is line[1] else {}))
     monkeypatch.setattr(ex, "collect", lambda *a: None)
-    def too_long(signum, frame):
-        raise TimeoutError("after 60 s the driver still waits for an extension whose line it does not run")
-    old = signal.signal(signal.SIGALRM, too_long)
-    signal.alarm(60)
-    try:
+    with within(60, "for an extension whose line it does not run"):
         assert ex.run(root, "A", [ext] + line, jobs=1)
         assert order == [line[1]["name"], ext["name"]]
         shutil.rmtree(ex.run_dir(root, "A", ext))
@@ -469,9 +467,6 @@ def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_
         assert ex.run(root, "A", [ext] + line, jobs=1) and order == []
         write_run(root, line[1], {10_000: 4.0})                                  # unfinished, not in `entries`
         assert ex.run(root, "A", [ext], jobs=1) and order == []
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path, capsys):
