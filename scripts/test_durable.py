@@ -21,6 +21,19 @@ def args(tiny_maze, tmp_path, name, **kw):
     return [f"--{k.replace('_', '-')}={v}" for k, v in (base | kw).items()]
 
 
+def dies(*a, **k):
+    raise RuntimeError("the eval env crashed")
+
+
+def dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, name):
+    """Run `name` until its evaluation at step 10 crashes (after the checkpoint saved before it)."""
+    real = qdc.evaluate
+    monkeypatch.setattr(qdc, "evaluate", dies)
+    with pytest.raises(RuntimeError, match="crashed"):
+        durable.main(args(tiny_maze, tmp_path, name))
+    monkeypatch.setattr(qdc, "evaluate", real)
+
+
 def rows(path):
     return [{k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")}
             for r in csv.DictReader(open(os.path.join(path, "log.csv")))]
@@ -32,15 +45,8 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     after it. Each resumes at step 10 without training again: it evaluates, writes that row once, and
     both logs then equal uninterrupted run a's in every loss and score (a positive steps/s in the row)."""
     durable.main(args(tiny_maze, tmp_path, "a"))
-    real_eval, real_ckpt, real_step = qdc.evaluate, qdc.Run.checkpoint, qdc.QDC.train_step
-
-    def dies(*a, **k):
-        raise RuntimeError("the eval env crashed")
-
-    monkeypatch.setattr(qdc, "evaluate", dies)
-    with pytest.raises(RuntimeError, match="crashed"):
-        durable.main(args(tiny_maze, tmp_path, "b"))
-    monkeypatch.setattr(qdc, "evaluate", real_eval)
+    real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
+    dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, "b")
 
     def killed_after_the_row(self, step, **extra):
         if step == 10 and not extra:
@@ -112,15 +118,8 @@ def test_a_pending_row_once_written_is_not_made_again(tmp_path, tiny_maze, monke
     """Run b dies during its evaluation at step 10. Its resume makes that evaluation, writes the row,
     saves a checkpoint that no longer holds a pending row, and is killed before its next step. Resumed
     again, it evaluates only at step 20 (not at 10 a second time) and its log holds each row once."""
-    real_eval, real_train = qdc.evaluate, qdc.train
-
-    def dies(*a, **k):
-        raise RuntimeError("the eval env crashed")
-
-    monkeypatch.setattr(qdc, "evaluate", dies)
-    with pytest.raises(RuntimeError, match="crashed"):
-        durable.main(args(tiny_maze, tmp_path, "b"))
-    monkeypatch.setattr(qdc, "evaluate", real_eval)
+    real_train = qdc.train
+    dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, "b")
     monkeypatch.setattr(qdc, "train", lambda *a, **k: dies())
     with pytest.raises(RuntimeError, match="crashed"):
         durable.main(["--resume", str(tmp_path / "b")])
