@@ -584,7 +584,7 @@ MUTANTS = [
     M("goal_stay_counts_episodes_never_arriving", "float(o['return']) / (reach * (n - t))", "float(o['return']) / (n - t)",
       "the share of time at the goal counts the episodes that never arrive as ones that left it",
       "scripts/report.py", "scripts/test_experiments.py"),
-    M("goal_row_of_an_unfinished_step", 'and int(o["step"]) == int(o.get("steps") or o["step"])), None)', "), None)",
+    M("goal_row_of_an_unfinished_step", 'and int(o["step"]) == int(o.get("steps") or o["step"])]', "]",
       "the goal table reads a run's first evaluation, not its last step's",
       "scripts/report.py", "scripts/test_experiments.py"),
     M("running_row_shows_early_step", "            step = max(step, min(max(", "            step = min(step, min(max(",

@@ -140,18 +140,17 @@ def goal(grid, env=None):
     the episodes that reach it) and how much of the rest it stays there. The sparse reward pays 1 a
     step at the goal, so the return summed over episodes, over the steps left after arrival summed
     over the episodes that arrive, is that share: return / (reach · (length − arrival))."""
-    rows = [o for o in rows_of(grid) if env in (None, o["env"])]
+    # a grid's rows at their run's last step (`steps`); a re-evaluation's only row
+    rows = [o for o in rows_of(grid) if env in (None, o["env"]) and int(o["step"]) == int(o.get("steps") or o["step"])]
     if not rows:
-        return f"results/{grid}.csv has no {env or 'rows'} yet."
+        return f"results/{grid}.csv has no finished {env or 'run'} yet."
     seeds = sorted({int(o["seed"]) for o in rows})
     out = ["| run | " + " | ".join(f"seed {s}: arrives after | stays | reach" for s in seeds) + " |",
            "|---" * (1 + 3 * len(seeds)) + "|"]
     for label in labels_in(rows):
         cells = []
         for s in seeds:
-            # a grid's row at the run's last step (`steps`); a re-evaluation's only row
-            o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s
-                      and int(o["step"]) == int(o.get("steps") or o["step"])), None)
+            o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s), None)
             if o is None or o.get("steps_to_goal") in ("", None):
                 cells += ["", "", ""]
                 continue
