@@ -15,7 +15,7 @@ started, resumes from its checkpoint every run that stopped before its last step
 interrupted one), skips finished ones (summary.json with the run's step count) and extends
 finished runs whose grid entry now asks for more steps. An extension entry (`extended`) continues a
 finished run in a folder of its own, once its method's seeds have all finished, if their mean curve
-still rises (`trend`). Several drivers may run one grid at once
+still rises (`rises`). Several drivers may run one grid at once
 (say one per machine core, started at different times): a lock file per run keeps them apart.
 SIGINT / SIGTERM are passed on to the
 running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
@@ -54,7 +54,7 @@ def runs(method, env, seeds, steps, every, episodes=10, tag="", named=None, **op
 def extended(line, steps, seed=0):
     """The entry that continues `line`'s run at `seed` (line: one method's runs, one per seed, all
     of one length) to `steps`, in a folder of its own, so the run's own folder stays as it
-    finished. It runs only if the method's mean curve still rises at the line's last step (trend);
+    finished. It runs only if the method's mean curve still rises at the line's last step (rises);
     until every run of the line has finished, it waits."""
     r = next(r for r in line if r["seed"] == seed)
     k = f"-{steps // 1000}k"
@@ -63,9 +63,7 @@ def extended(line, steps, seed=0):
 
 def trend(points, steps):
     """Slope, in score per 1000 steps, of the least-squares line through the evaluations
-    [(step, score)] made from steps / 2 on (nan with fewer than two). A curve still rises at
-    `steps` when this is positive. The rule leans toward extending: a needless extension costs
-    core-hours, a missed one judges a method that learns slowly before it has learned."""
+    [(step, score)] made from steps / 2 on (nan with fewer than two)."""
     pts = [(s / 1000, v) for s, v in points if s >= steps / 2]
     if len(pts) < 2:
         return float("nan")
@@ -121,7 +119,7 @@ GRIDS = {
     # seed-major (M_AB); then qdc at η = 1 and qt on both (M_C). Evaluation start states fixed per seed
     # (qdc.eval_seed); no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its
     # attention is slowest).
-    # Each line still rising at 20k (trend) goes on to 50k at seed 0: (a) and (b)'s before (c) starts.
+    # Each line still rising at 20k (rises) goes on to 50k at seed 0: (a) and (b)'s before (c) starts.
     "M": M_AB + [extended(line, 50_000) for line in lines(M_AB)] + M_C + [extended(line, 50_000) for line in lines(M_C)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
@@ -169,26 +167,42 @@ def state(root, grid, r):
 
 
 def evals(root, grid, r):
-    """{step: score} of a run's evaluations: its log here, else its committed rows."""
+    """{step: (score, its standard error over the episodes)} of a run's evaluations: its log here,
+    else its committed rows (an error not recorded counts as 0)."""
+    se = lambda v: float(v) if v not in ("", None) else 0.0
     rows = read_log(run_dir(root, grid, r))
     if rows:
-        return {int(o["step"]): float(o["eval_score"]) for o in rows if o.get("eval_score") not in ("", None)}
-    return {o["step"]: o["score"] for o in committed(grid).get(r["name"], [])}
+        return {int(o["step"]): (float(o["eval_score"]), se(o.get("eval_score_se"))) for o in rows
+                if o.get("eval_score") not in ("", None)}
+    return {o["step"]: (o["score"], se(o.get("score_se"))) for o in committed(grid).get(r["name"], [])}
+
+
+def rises(curves, steps):
+    """Whether a line (curves: one {step: (score, s.e.)} per seed) still rises at `steps`: its mean
+    over seeds, at the evaluations all seeds have from steps / 2 on, has a least-squares line that
+    rises across that half by more than the noise of one of its points (the mean, over those
+    points, of the mean's standard error √(Σ s.e.²) / n from the evaluations' own errors). It leans
+    toward extending: a needless extension costs core-hours, a missed one judges a method that
+    learns slowly before it has learned."""
+    at = sorted(step for step in set.intersection(*(set(c) for c in curves)) if step >= steps / 2)
+    if len(at) < 2:
+        return False
+    n = len(curves)
+    mean = [(step, sum(c[step][0] for c in curves) / n) for step in at]
+    noise = sum(math.sqrt(sum(c[step][1] ** 2 for c in curves)) / n for step in at) / len(at)
+    return trend(mean, steps) * (at[-1] - at[0]) / 1000 > noise
 
 
 def extension_state(root, grid, r):
     """An extension not started: 'wait' until every run of its line is done, then 'new' if the
-    line's mean curve (the steps all its seeds have) still rises at their last step (trend), else
-    'flat'; 'gone' if the run it continues has no checkpoint here to continue from."""
+    line still rises at its last step (rises), else 'flat'; 'gone' if the run it continues has
+    no checkpoint here to continue from."""
     base, line = r["extends"], r["decided_by"]
     if any(state(root, grid, o)[0] != "done" for o in line):
         return "wait", 0
     if not os.path.isfile(os.path.join(run_dir(root, grid, base), "checkpoint.pt")):
         return "gone", 0
-    curves = [evals(root, grid, o) for o in line]
-    steps = sorted(set.intersection(*(set(c) for c in curves)))
-    mean = [(step, sum(c[step] for c in curves) / len(curves)) for step in steps]
-    return ("new" if trend(mean, base["steps"]) > 0 else "flat"), 0
+    return ("new" if rises([evals(root, grid, o) for o in line], base["steps"]) else "flat"), 0
 
 
 def committed(grid):

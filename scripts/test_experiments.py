@@ -385,11 +385,23 @@ def test_maze_picture_draws_walls_goal_and_each_path_in_pointmazes_frame(tmp_pat
 
 def test_trend_is_the_least_squares_slope_of_the_second_half():
     """Evaluations at 10k, 12k, 14k scoring 0, 2, 4 rise 1 point per 1000 steps; the one at 2k
-    (100) is before half of 20k and left out. A level second half has slope 0 and does not rise."""
+    (100) is before half of 20k and left out. A level second half has slope 0."""
     assert ex.trend([(2000, 100.0), (10_000, 0.0), (12_000, 2.0), (14_000, 4.0)], 20_000) == pytest.approx(1.0)
     assert ex.trend([(10_000, 5.0), (15_000, 9.0), (20_000, 5.0)], 20_000) == pytest.approx(0.0, abs=1e-12)
     assert ex.trend([(18_000, 3.0), (20_000, 2.0)], 20_000) == pytest.approx(-0.5)
     assert ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000) != ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000)  # nan
+
+
+def test_a_line_rises_when_its_fitted_rise_beats_the_noise_of_one_point():
+    """Seeds at 10k/20k scoring (0, 10) and (4, 8): the mean (2, 9) rises 7 across the half. With
+    every evaluation's s.e. 9.8 a point of the mean has √(2·9.8²)/2 = 6.93 of noise: it rises;
+    with 10, 7.07: it does not. An evaluation before 10k (2k) or one only seed 0 has (18k) is left out."""
+    def line(se):
+        return [{2000: (90.0, 0.0), 10_000: (0.0, se), 18_000: (50.0, se), 20_000: (10.0, se)},
+                {2000: (0.0, 0.0), 10_000: (4.0, se), 20_000: (8.0, se)}]
+    assert ex.rises(line(0.0), 20_000) and ex.rises(line(9.8), 20_000)
+    assert not ex.rises(line(10.0), 20_000)
+    assert not ex.rises([{20_000: (5.0, 0.0)}], 20_000)          # one point: no line
 
 
 def dc_line():
