@@ -101,14 +101,16 @@ def scores(grid):
     return "\n".join(out)
 
 
-def curve(grid, seed=None, labels=None, by_seed=False, skip=""):
+def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
     """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
     seed's scores (`seed`), or a row for each seed (`by_seed`); labels holding a `skip` fragment
-    (comma-separated) left out, with their steps."""
+    (comma-separated) left out with their steps, and with `only`, all labels but those holding one."""
+    has = lambda o, frags: any(k in o["label"] for k in frags.split(",") if k)
     rows = [o for o in rows_of(grid) if (seed is None or int(o["seed"]) == int(seed))
-            and not any(k in o["label"] for k in skip.split(",") if k)]
+            and not has(o, skip) and (not only or has(o, only))]
     if not rows:
-        return f"results/{grid}.csv has no rows" + (f" at seed {seed}." if seed is not None else " yet.")
+        return f"results/{grid}.csv has no rows" + (f" at seed {seed}" if seed is not None else "") + (
+            f" of labels holding {only}" if only else "") + " yet."
     steps = sorted({int(o["step"]) for o in rows})
     head = f"seed {seed}" if seed is not None else "run, seed" if by_seed else "mean over seeds"
     out = [f"| {head} | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |", "|---" * (len(steps) + 1) + "|"]
@@ -183,7 +185,7 @@ def render(name):
         return scores(pos[0])
     if kind == "curve":
         return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
-                     opts.get("by") == "seed", opts.get("skip", ""))
+                     opts.get("by") == "seed", opts.get("skip", ""), opts.get("only", ""))
     if kind == "goal":
         return goal(pos[0], opts.get("env"))
     if kind == "qt-official":

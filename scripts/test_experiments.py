@@ -531,7 +531,8 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
 
 
 def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypatch):
-    """`curve M by=seed skip=-50k`: the rows of dc-50k, and its 22k column, are left out."""
+    """`curve M by=seed skip=-50k`: the rows of dc-50k, and its 22k column, are left out;
+    `only=-50k` shows them alone."""
     import report
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score"]
@@ -542,3 +543,6 @@ def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypa
     assert report.render("curve M by=seed skip=-50k").splitlines() == [
         "| run, seed | 20k |", "|---|---|", "| dc s0 | 12.0 |"]
     assert "| dc-50k s0 |  | 15.0 |" in report.render("curve M by=seed")
+    assert report.render("curve M by=seed only=-50k").splitlines() == ["| run, seed | 22k |", "|---|---|",
+                                                                     "| dc-50k s0 | 15.0 |"]
+    assert report.render("curve M by=seed only=-eta1") == "results/M.csv has no rows of labels holding -eta1 yet."
