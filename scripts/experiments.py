@@ -253,6 +253,11 @@ def command(root, grid, r):
     return args
 
 
+def inherited(r, step) -> bool:
+    """Whether a row at `step` of run r's log is an extension's copy of its run's row (counted there)."""
+    return bool(r.get("extends")) and step <= r["extends"]["steps"]
+
+
 def run_seconds(root, grid, r):
     """(seconds, steps they cover, whether every evaluation was timed) of one run on its core: the
     training time of each log interval (its steps over its steps/s) plus each evaluation's
@@ -260,7 +265,7 @@ def run_seconds(root, grid, r):
     seconds, steps, prev, timed = 0.0, 0, 0, True
     for row in read_log(run_dir(root, grid, r)):
         step = int(row["step"])
-        if r.get("extends") and step <= r["extends"]["steps"]:
+        if inherited(r, step):
             prev = step
             continue
         if row.get("steps_per_s") and float(row["steps_per_s"]) > 0:
@@ -281,6 +286,9 @@ def core_hours(root, grid, entries):
     return sum(m[0] for m in measured) / 3600, sum(not m[2] for m in measured)
 
 
+cost_keys = lambda r: ((r["env"], r["method"]), (None, r["method"]), (None, None))   # nearest first
+
+
 def seconds_per_step(root, grid, entries):
     """{(env, method): seconds a step, evaluations included}, measured on the entries' logs, with
     (None, method) over all envs and (None, None) over all runs: what a run not yet started will
@@ -288,7 +296,7 @@ def seconds_per_step(root, grid, entries):
     tot = defaultdict(lambda: [0.0, 0])
     for r in entries:
         sec, steps, _ = run_seconds(root, grid, r)
-        for key in ((r["env"], r["method"]), (None, r["method"]), (None, None)):
+        for key in cost_keys(r):
             tot[key][0] += sec
             tot[key][1] += steps
     return {k: sec / steps for k, (sec, steps) in tot.items() if steps}
@@ -314,7 +322,7 @@ def status(root, grid, entries, running=None, jobs=1):
             step = int(rows[-1]["step"])
         elif r.get("extends"):
             step = r["extends"]["steps"]
-        spp = next((cost[k] for k in ((r["env"], r["method"]), (None, r["method"]), (None, None)) if k in cost), 0.0)
+        spp = next((cost[k] for k in cost_keys(r) if k in cost), 0.0)
         for total, counted in ((maybe, kind == "if rising"), (left, kind not in ("done", "not run", "if rising"))):
             if counted:
                 total[0] += r["steps"] - step
@@ -392,10 +400,10 @@ def run(root, grid, entries, jobs):
         while todo and len(procs) < jobs and not stop:
             r = todo.pop(0)
             kind = state(root, grid, r)[0]
-            if kind in ("done",) + NOT_RUN:
-                if kind in NOT_RUN:
-                    print(f"{r['name']}: not run ({kind})", flush=True)
-                continue                          # finished meanwhile
+            if kind in NOT_RUN:
+                print(f"{r['name']}: not run ({kind})", flush=True)
+            if kind in ("done",) + NOT_RUN:       # finished meanwhile, or an extension ruled out
+                continue
             if kind == "wait":
                 waiting.append(r)
                 continue
@@ -473,8 +481,8 @@ def collect(root, grid, entries):
         config = summary.get("config", {})
         settings = summary.get("settings") or config     # one resolved config; older runs: a settings dict
         for row in read_log(d):
-            if row.get("eval_score") in ("", None) or (r.get("extends") and int(row["step"]) <= r["extends"]["steps"]):
-                continue                       # an extension's rows up to its start are its run's
+            if row.get("eval_score") in ("", None) or inherited(r, int(row["step"])):
+                continue
             out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
                             step=int(row["step"]), score=float(row["eval_score"]),
                             score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},
@@ -777,10 +785,14 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
             print(f"{target}: {', '.join(t for t, _ in panels)}")
 
 
+def holds(text, fragments) -> bool:
+    """Whether `text` holds one of the comma-separated `fragments`."""
+    return any(k in text for k in fragments.split(",") if k)
+
+
 def select(entries, only="", skip=""):
     """The entries whose names hold a fragment of `only` (all if empty) and none of `skip`."""
-    has = lambda r, frags: any(k in r["name"] for k in frags.split(",") if k)
-    return [r for r in entries if (not only or has(r, only)) and not has(r, skip)]
+    return [r for r in entries if (not only or holds(r["name"], only)) and not holds(r["name"], skip)]
 
 
 def main(argv=None):

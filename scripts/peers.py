@@ -565,21 +565,21 @@ def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv
     import signal
     import torch
     work = tempfile.mkdtemp(prefix="qdc-peers-resume-")
-    args = lambda tag: (env, algo, 0, steps, every, 2, os.path.join(work, f"{tag}.csv"), venv, os.path.join(work, tag))
-    run_one(*args("straight"))
+    cli = lambda tag: ["run", "--env", env, "--algo", algo, "--seed", "0", "--steps", str(steps), "--eval-every",
+                       str(every), "--episodes", "2", "--csv", os.path.join(work, f"{tag}.csv"), "--venv", venv,
+                       "--log-dir", os.path.join(work, tag)]
+    main(cli("straight"))
     name = run_name(resolve_source(env).name, algo, 0)
     ckpt = os.path.join(work, "killed", f"{name}.ckpt.pt")
-    e, a, seed, n, k, episodes, csv_path, v, log_dir = args("killed")
-    code = (f"import sys; sys.path.insert(0, {HERE!r}); import peers; "
-            f"peers.run_one({e!r}, {a!r}, {seed}, {n}, {k}, {episodes}, {csv_path!r}, {v!r}, {log_dir!r})")
-    p = subprocess.Popen([sys.executable, "-c", code], start_new_session=True, stdout=subprocess.DEVNULL)
+    p = subprocess.Popen([sys.executable, os.path.abspath(__file__)] + cli("killed"), start_new_session=True,
+                         stdout=subprocess.DEVNULL)
     while not (os.path.exists(ckpt) and torch.load(ckpt, weights_only=False)["step"] >= kill_at):
         if p.poll() is not None:
             raise RuntimeError(f"the run to be killed ended first (exit {p.returncode}): lower --kill-at")
         time.sleep(1)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
-    run_one(*args("killed"))
+    main(cli("killed"))
 
     def tensors(path):
         out, todo = {}, [("", torch.load(io.BytesIO(torch.load(path, weights_only=False)["modules"]),

@@ -105,9 +105,8 @@ def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
     """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
     seed's scores (`seed`), or a row for each seed (`by_seed`); labels holding a `skip` fragment
     (comma-separated) left out with their steps, and with `only`, all labels but those holding one."""
-    has = lambda o, frags: any(k in o["label"] for k in frags.split(",") if k)
     rows = [o for o in rows_of(grid) if (seed is None or int(o["seed"]) == int(seed))
-            and not has(o, skip) and (not only or has(o, only))]
+            and not ex.holds(o["label"], skip) and (not only or ex.holds(o["label"], only))]
     if not rows:
         return f"results/{grid}.csv has no rows" + (f" at seed {seed}" if seed is not None else "") + (
             f" of labels holding {only}" if only else "") + " yet."
