@@ -40,8 +40,10 @@ every 10 minutes (LOG_DIR/<run>.ckpt.pt: d3rlpy's modules and optimizers as its 
 writes them, its gradient-step count, and the numpy, random and torch RNG states, so a resumed
 run draws the batches it would have drawn). A run stopped without warning continues from its
 checkpoint when every evaluation it lacks comes after it; otherwise it is trained again from its
-start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. The CSV is rewritten under a lock via a temp file and os.replace, so two peers.py
-processes, or a rerun, lose no rows.
+start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. The CSV is rewritten
+under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
+run trains under a lock of its own (LOG_DIR/<run>.lock), so a second process given the same run
+waits for the first and then finds nothing left to do.
 """
 from __future__ import annotations
 
@@ -194,6 +196,25 @@ def locked(path: str):
     h = hashlib.sha1(os.path.abspath(path).encode()).hexdigest()[:12]
     with open(os.path.join(tempfile.gettempdir(), f"qdc-peers-{h}.lock"), "w") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def run_lock(log_dir: str, name: str):
+    """Hold run `name`'s lock (LOG_DIR/<run>.lock) while it trains: a second process given the same
+    run (a driver and a hand-started copy, say) waits here for the first to finish instead of
+    training beside it into the same checkpoint, then finds its rows in the CSV and has nothing to do."""
+    os.makedirs(log_dir, exist_ok=True)
+    path = os.path.join(log_dir, f"{name}.lock")
+    with open(path, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"peers: {name} is running in another process (it holds {path}); waiting for it", flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
         try:
             yield
         finally:
@@ -476,6 +497,14 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         raise ValueError(f"--algo dt on {env}: no target return in QT's table for it; give --dt-target")
     src = resolve_source(env)
     name = run_name(src.name, algo, seed)
+    with run_lock(log_dir, name):
+        _run_locked(src, name, algo, seed, steps, every, episodes, csv_path, venv, log_dir, target, why,
+                    dt_target)
+
+
+def _run_locked(src, name, algo, seed, steps, every, episodes, csv_path, venv, log_dir, target, why,
+                dt_target) -> None:
+    """run_one's body, under the run's lock: what the CSV lacks is read only once the lock is held."""
     planned = eval_steps(steps, every)
     have = done_steps(csv_path, name, steps, episodes)
     needed = [s for s in planned if s not in have]

@@ -98,3 +98,38 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     with open(path, "r+b") as f:
         f.truncate(10)
     assert peers.checkpoint_step(path, key) == 0
+
+
+def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsys):
+    """While one holder has the run's lock, a second enters only after the first leaves, and says
+    why it waits; another run's lock does not hold it up."""
+    import threading
+    order = []
+    first_in, release = threading.Event(), threading.Event()
+
+    def first():
+        with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s0"):
+            order.append("first in")
+            first_in.set()
+            release.wait(5)
+            order.append("first out")
+
+    t = threading.Thread(target=first)
+    t.start()
+    first_in.wait(5)
+    with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s1"):   # another run: no wait
+        order.append("other run")
+
+    def again():
+        with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s0"):
+            order.append("second in")
+
+    second = threading.Thread(target=again)
+    second.start()
+    second.join(0.3)
+    assert second.is_alive(), "the second holder entered while the first held the lock"
+    release.set()
+    t.join(5)
+    second.join(5)
+    assert order == ["first in", "other run", "first out", "second in"]
+    assert "maze2d-medium-d3rlpy-dt-s0 is running in another process" in capsys.readouterr().out
