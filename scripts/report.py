@@ -152,8 +152,11 @@ def goal(grid, env=None):
         cells = []
         for s in seeds:
             o = next((o for o in rows if o["label"] == label and int(o["seed"]) == s), None)
-            if o is None or o.get("steps_to_goal") in ("", None):
+            if o is None:
                 cells += ["", "", ""]
+                continue
+            if o.get("steps_to_goal") in ("", None):      # no episode arrived: nothing to average
+                cells += ["–", "–", f"{100 * float(o['success_rate']):.0f} %"]
                 continue
             t, n, reach = float(o["steps_to_goal"]), float(o["length"]), float(o["success_rate"])
             cells += [fmt(t), f"{100 * float(o['return']) / (reach * (n - t)):.0f} %", f"{100 * reach:.0f} %"]

@@ -513,7 +513,8 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
     """qdc arrives after 168 steps in every episode and returns 407 of the 600 − 168 = 432 steps
     left: stays 94 %. dc arrives in 6 of 10 episodes, after 329.2 steps, and returns 57.2 on
     average: 572 of 6 · 270.8 = 1624.8 steps left, 35 % (not 57.2 / 270.8 = 21 %, which would count
-    the episodes that never arrive). bc's run has not finished (step 12k of 20k): no row."""
+    the episodes that never arrive). qt's episodes never arrive: no arrival or stay, reach 0 %.
+    bc's run has not finished (step 12k of 20k): no row."""
     import report
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "return", "success_rate", "length",
@@ -523,10 +524,11 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
                  **{"return": ret}) for m, step, ret, reach, t in (("qdc", 18000, 1.0, 0.1, 500.0),
                                                                     ("qdc", 20000, 407.0, 1.0, 168.0),
                                                                     ("dc", 20000, 57.2, 0.6, 329.2),
-                                                                    ("bc", 12000, 30.0, 0.5, 300.0))]
+                                                                    ("bc", 12000, 30.0, 0.5, 300.0),
+                                                                    ("qt", 20000, 0.0, 0.0, ""))]
     ex.write_rows(str(tmp_path / "M.csv"), fields, rows)
     table = report.goal("M", "maze2d-medium").splitlines()
-    assert table[2:] == ["| qdc | 168.0 | 94 % | 100 % |", "| dc | 329.2 | 35 % | 60 % |"]
+    assert table[2:] == ["| qdc | 168.0 | 94 % | 100 % |", "| qt | – | – | 0 % |", "| dc | 329.2 | 35 % | 60 % |"]
     assert "no finished maze2d-large" in report.goal("M", "maze2d-large")
 
 
