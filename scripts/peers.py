@@ -42,8 +42,8 @@ run draws the batches it would have drawn). A run stopped without warning contin
 checkpoint when every evaluation it lacks comes after it; otherwise it is trained again from its
 start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. The CSV is rewritten
 under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
-run trains under a lock of its own (LOG_DIR/<run>.lock), so a second process given the same run
-waits for the first and then finds nothing left to do.
+run trains under a lock of its own (on its checkpoint's path), so a second process given the same
+run waits for the first and then finds nothing left to do.
 """
 from __future__ import annotations
 
@@ -191,29 +191,16 @@ def write_rows_atomic(path: str, rows: list[dict]) -> None:
 
 
 @contextlib.contextmanager
-def locked(path: str):
-    """An exclusive lock for `path`, held in a lock file outside the repository."""
+def locked(path: str, waiting: str = ""):
+    """An exclusive lock for `path`, held in a lock file outside the repository; `waiting`, if given,
+    is printed when another process holds it."""
     h = hashlib.sha1(os.path.abspath(path).encode()).hexdigest()[:12]
     with open(os.path.join(tempfile.gettempdir(), f"qdc-peers-{h}.lock"), "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-@contextlib.contextmanager
-def run_lock(log_dir: str, name: str):
-    """Hold run `name`'s lock (LOG_DIR/<run>.lock) while it trains: a second process given the same
-    run (a driver and a hand-started copy, say) waits here for the first to finish instead of
-    training beside it into the same checkpoint, then finds its rows in the CSV and has nothing to do."""
-    os.makedirs(log_dir, exist_ok=True)
-    path = os.path.join(log_dir, f"{name}.lock")
-    with open(path, "w") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"peers: {name} is running in another process (it holds {path}); waiting for it", flush=True)
+            if waiting:
+                print(waiting, flush=True)
             fcntl.flock(f, fcntl.LOCK_EX)
         try:
             yield
@@ -497,94 +484,89 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         raise ValueError(f"--algo dt on {env}: no target return in QT's table for it; give --dt-target")
     src = resolve_source(env)
     name = run_name(src.name, algo, seed)
-    with run_lock(log_dir, name):
-        _run_locked(src, name, algo, seed, steps, every, episodes, csv_path, venv, log_dir, target, why,
-                    dt_target)
-
-
-def _run_locked(src, name, algo, seed, steps, every, episodes, csv_path, venv, log_dir, target, why,
-                dt_target) -> None:
-    """run_one's body, under the run's lock: what the CSV lacks is read only once the lock is held."""
-    planned = eval_steps(steps, every)
-    have = done_steps(csv_path, name, steps, episodes)
-    needed = [s for s in planned if s not in have]
-    if not needed:
-        print(f"peers: {name}: all {len(planned)} evaluations are in {csv_path}; nothing to do", flush=True)
-        return
-    py = ensure_venv(venv)
-    os.makedirs(log_dir, exist_ok=True)
-    log_path = os.path.join(log_dir, f"{name}.log")
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
-    key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
-    saved = checkpoint_step(ckpt, key)
-    start = start_step(saved, needed)
-    spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,
-                checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S)
-    t0 = time.time()
-    print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults)"
-          + (f" from its checkpoint at step {start}" if start else
-             f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
-          + f", evaluating at {needed}"
-          + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
-    from multiprocessing.connection import Connection
-    r1, w1 = os.pipe()
-    r2, w2 = os.pipe()
-    with open(log_path, "a") as log:
-        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
-        log.flush()
-        environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
-                                 "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ, cwd=log_dir)
-    os.close(r1)
-    os.close(w2)
-    to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
-    finished = False
-    try:
-        hello, _ = recv(from_w)
-        if algo == "dt" and dt_target == "best":
-            target = hello["best_return"]
+    # one process trains a run at a time: a second given the same run (a driver and a hand-started
+    # copy, say) waits here, then reads the CSV the first has filled and has nothing left to do
+    with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
+        planned = eval_steps(steps, every)
+        have = done_steps(csv_path, name, steps, episodes)
+        needed = [s for s in planned if s not in have]
+        if not needed:
+            print(f"peers: {name}: all {len(planned)} evaluations are in {csv_path}; nothing to do", flush=True)
+            return
+        py = ensure_venv(venv)
+        os.makedirs(log_dir, exist_ok=True)
+        log_path = os.path.join(log_dir, f"{name}.log")
+        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+        saved = checkpoint_step(ckpt, key)
+        start = start_step(saved, needed)
+        spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,
+                    checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S)
+        t0 = time.time()
+        print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults)"
+              + (f" from its checkpoint at step {start}" if start else
+                 f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
+              + f", evaluating at {needed}"
+              + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
+        from multiprocessing.connection import Connection
+        r1, w1 = os.pipe()
+        r2, w2 = os.pipe()
         with open(log_path, "a") as log:
-            log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
-                      f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
-        send(to_w, dict(type="go", target_return=target))
-        while True:
-            h, _ = recv(from_w)
-            if h["type"] == "done":
-                break
-            if h["type"] != "eval":
-                raise RuntimeError(f"worker sent {h['type']!r}")
-            t = time.time()
-            res = evaluate(to_w, from_w, src, seed, episodes)
-            eval_s = time.time() - t
-            row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
-            add_rows(csv_path, [row])
-            msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
-                   f"{res['return_mean']:.1f}, length {res['length']:.0f}"
-                   + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
-                   + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
-            print(msg, flush=True)
+            log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
+            log.flush()
+            environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+            proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
+                                     "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ, cwd=log_dir)
+        os.close(r1)
+        os.close(w2)
+        to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
+        finished = False
+        try:
+            hello, _ = recv(from_w)
+            if algo == "dt" and dt_target == "best":
+                target = hello["best_return"]
             with open(log_path, "a") as log:
-                log.write(msg + "\n")
-        finished = True
-    except (EOFError, BrokenPipeError) as e:
-        proc.wait()
-        tail = open(log_path).read()[-3000:]
-        raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
-                           f"its log {log_path} ends:\n{tail}") from None
-    finally:
-        to_w.close()
-        from_w.close()
-        if proc.poll() is None and not finished:
-            proc.kill()     # this side failed: the worker would wait on the pipe for ever
+                log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
+                          f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
+            send(to_w, dict(type="go", target_return=target))
+            while True:
+                h, _ = recv(from_w)
+                if h["type"] == "done":
+                    break
+                if h["type"] != "eval":
+                    raise RuntimeError(f"worker sent {h['type']!r}")
+                t = time.time()
+                res = evaluate(to_w, from_w, src, seed, episodes)
+                eval_s = time.time() - t
+                row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
+                add_rows(csv_path, [row])
+                msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
+                       f"{res['return_mean']:.1f}, length {res['length']:.0f}"
+                       + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
+                       + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
+                print(msg, flush=True)
+                with open(log_path, "a") as log:
+                    log.write(msg + "\n")
+            finished = True
+        except (EOFError, BrokenPipeError) as e:
             proc.wait()
-    rc = proc.wait()
-    if rc != 0:
-        raise RuntimeError(f"{name}: worker exit {rc}; see {log_path}")
-    msg = f"peers: {name}: done in {time.time() - t0:.0f}s wall"
-    print(msg, flush=True)
-    with open(log_path, "a") as log:
-        log.write(msg + "\n")
+            tail = open(log_path).read()[-3000:]
+            raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
+                               f"its log {log_path} ends:\n{tail}") from None
+        finally:
+            to_w.close()
+            from_w.close()
+            if proc.poll() is None and not finished:
+                proc.kill()     # this side failed: the worker would wait on the pipe for ever
+                proc.wait()
+        rc = proc.wait()
+        if rc != 0:
+            raise RuntimeError(f"{name}: worker exit {rc}; see {log_path}")
+        msg = f"peers: {name}: done in {time.time() - t0:.0f}s wall"
+        print(msg, flush=True)
+        with open(log_path, "a") as log:
+            log.write(msg + "\n")
 
 
 def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv: str = VENV) -> float:

@@ -102,13 +102,15 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
 
 def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsys):
     """While one holder has the run's lock, a second enters only after the first leaves, and says
-    why it waits; another run's lock does not hold it up."""
+    why it waits; another run's lock does not hold it up. (run_one holds the lock on the run's
+    checkpoint path while it trains.)"""
     import threading
+    s0 = str(tmp_path / "maze2d-medium-d3rlpy-dt-s0.ckpt.pt")
     order = []
     first_in, release = threading.Event(), threading.Event()
 
     def first():
-        with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s0"):
+        with peers.locked(s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"):
             order.append("first in")
             first_in.set()
             release.wait(5)
@@ -117,11 +119,11 @@ def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsy
     t = threading.Thread(target=first)
     t.start()
     first_in.wait(5)
-    with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s1"):   # another run: no wait
+    with peers.locked(str(tmp_path / "maze2d-medium-d3rlpy-dt-s1.ckpt.pt")):   # another run: no wait
         order.append("other run")
 
     def again():
-        with peers.run_lock(str(tmp_path), "maze2d-medium-d3rlpy-dt-s0"):
+        with peers.locked(s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"):
             order.append("second in")
 
     second = threading.Thread(target=again)
