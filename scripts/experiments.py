@@ -8,6 +8,7 @@
     python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
     python scripts/experiments.py run M --skip=-50k,-eta1,-qt   # M's lines (a) and (b) alone
+    python scripts/experiments.py paths M --seed 2   # seed 2's evaluation paths, qdc's and dc's, per maze
 
 Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
 in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
@@ -749,9 +750,15 @@ class Recorder:
         self.env.close()
 
 
+def paths_file(grid, env, seed):
+    """results/<grid>-paths-<env>.svg for seed 0 (the README's pictures), -s<seed>.svg for another seed."""
+    return os.path.join(RESULTS, f"{grid}-paths-{env}{f'-s{seed}' if seed else ''}.svg")
+
+
 def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
-    """results/<grid>-paths-<maze>.svg: the evaluation paths of `labels`' last checkpoints at `seed`, on
-    the run's own evaluation start states, for each Maze2D dataset of the grid."""
+    """results/<grid>-paths-<maze>.svg (-s<seed>.svg for a seed other than 0): the evaluation paths of
+    `labels`' last checkpoints at `seed`, on the run's own evaluation start states, for each Maze2D
+    dataset of the grid."""
     import torch
     sys.path.insert(0, REPO)
     sys.path.insert(0, os.path.join(REPO, "scripts"))
@@ -780,7 +787,7 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
             panels.append((f"{label}, step {ckpt['step']}, seed {seed}: score {ev.get('score', float('nan')):.1f}"
                            f"{reach} ({source.origin} data)", [np.stack(e.seen)[:, :2] for e in envs]))
         if panels:
-            target = os.path.join(RESULTS, f"{grid}-paths-{env}.svg")
+            target = paths_file(grid, env, seed)
             maze_svg(maze2d.parse_name(env)[0], panels, target)
             print(f"{target}: {', '.join(t for t, _ in panels)}")
 
@@ -805,12 +812,13 @@ def main(argv=None):
     ap.add_argument("--skip", default="", help="comma-separated run-name fragments to leave out (after --only)")
     ap.add_argument("--episodes", type=int, default=50, help="final: episodes per checkpoint")
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
+    ap.add_argument("--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw")
     a = ap.parse_args(argv)
     entries = select(GRIDS[a.grid], a.only, a.skip)
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
         verdicts(a.final)
     elif a.action == "paths":
-        paths(a.root, a.grid, entries)
+        paths(a.root, a.grid, entries, seed=a.seed)
     elif a.action == "final":
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":

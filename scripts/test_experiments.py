@@ -383,6 +383,17 @@ def test_maze_picture_draws_walls_goal_and_each_path_in_pointmazes_frame(tmp_pat
     assert goal[0] == (f"{174 + 36 * gx:.1f}", f"{194 - 36 * gy:.1f}") and len(goal) == 2
 
 
+def test_paths_draws_the_seed_it_is_given_into_a_file_of_that_seeds_name(monkeypatch, tmp_path):
+    """`paths M --seed 2` draws seed 2's checkpoints, beside (not over) seed 0's pictures."""
+    got = []
+    monkeypatch.setattr(ex, "paths", lambda root, grid, entries, seed=0: got.append((grid, seed, len(entries))))
+    ex.main(["paths", "M", "--seed", "2", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
+    ex.main(["paths", "M", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
+    assert got == [("M", 2, 1), ("M", 0, 1)]
+    assert ex.paths_file("M", "maze2d-large", 0) == os.path.join(ex.RESULTS, "M-paths-maze2d-large.svg")
+    assert ex.paths_file("M", "maze2d-large", 2) == os.path.join(ex.RESULTS, "M-paths-maze2d-large-s2.svg")
+
+
 def test_trend_is_the_least_squares_slope_of_the_second_half():
     """Evaluations at 10k, 12k, 14k scoring 0, 2, 4 rise 1 point per 1000 steps; the one at 2k
     (100) is before half of 20k and left out. A level second half has slope 0."""
