@@ -9,6 +9,7 @@
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
     python scripts/experiments.py run M --skip=-50k,-eta1,-qt   # M's lines (a) and (b) alone
     python scripts/experiments.py paths M --seed 2   # seed 2's evaluation paths, qdc's and dc's, per maze
+    python scripts/experiments.py cross M --only large-qdc-s   # each seed's checkpoint on each seed's start states
 
 Each grid below is data: a list of runs (method, dataset, seed, steps, options). A run lives
 in ROOT/<grid>/<name>/ (outside the checkout by default). `run` starts the runs that have not
@@ -612,6 +613,39 @@ def final(root, grid, entries, episodes):
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
+CROSS_FIELDS = FINAL_FIELDS[:7] + ["start_seed"] + FINAL_FIELDS[7:]
+
+
+def cross(root, grid, entries):
+    """results/<grid>-cross.csv: each finished run's last checkpoint evaluated from the evaluation start
+    states of every seed of its line (its method on its dataset; qdc.eval_seed), its own included,
+    which replays the run's last evaluation. Whether a seed's score is its start states or its
+    training. Rows already there are kept; extensions (-50k) are left out (the same runs, further on)."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+    import qdc
+    os.makedirs(RESULTS, exist_ok=True)
+    path = os.path.join(RESULTS, f"{grid}-cross.csv")
+    key = lambda o: (o["run"], int(o["start_seed"]))
+    have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
+    entries = [r for r in entries if not r.get("extends")]
+    for r in entries:
+        ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
+        if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
+            continue
+        for s in sorted({o["seed"] for o in entries if (o["env"], o["label"]) == (r["env"], r["label"])}):
+            if (r["name"], s) in have:
+                continue
+            ev = eval_only(ckpt, r["eval_episodes"], qdc.eval_seed(s))
+            row = dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
+                       step=ev["step"], start_seed=s, episodes=r["eval_episodes"], eval_seed=qdc.eval_seed(s),
+                       score=ev.get("score", ""), score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]},
+                       length=ev["length_mean"], success_rate=ev.get("success_rate", ""),
+                       steps_to_goal=ev.get("steps_to_goal", ""), origin=ev["origin"])
+            add_row(path, CROSS_FIELDS, row, key)
+            print(f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}", flush=True)
+
+
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
 CLAIMS = [
     ("A", "maze2d-umaze", "qdc", ">", "dc", "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
@@ -804,7 +838,7 @@ def select(entries, only="", skip=""):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths"))
+    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths", "cross"))
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
@@ -819,6 +853,8 @@ def main(argv=None):
         verdicts(a.final)
     elif a.action == "paths":
         paths(a.root, a.grid, entries, seed=a.seed)
+    elif a.action == "cross":
+        cross(a.root, a.grid, entries)
     elif a.action == "final":
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":

@@ -164,6 +164,25 @@ def goal(grid, env=None):
     return "\n".join(out)
 
 
+def cross(grid, env, label):
+    """Each checkpoint (a row per seed) from each seed's evaluation start states (a column each): its score
+    and how many of its episodes reach the goal, from results/<grid>-cross.csv."""
+    rows = [o for o in rows_of(f"{grid}-cross") if o["env"] == env and o["label"] == label]
+    if not rows:
+        return f"results/{grid}-cross.csv has no {label} rows on {env} yet."
+    starts = sorted({int(o["start_seed"]) for o in rows})
+    out = ["| checkpoint | " + " | ".join(f"seed {s}'s start states" for s in starts) + " |", "|---" * (len(starts) + 1) + "|"]
+    for seed in sorted({int(o["seed"]) for o in rows}):
+        cells = []
+        for s in starts:
+            o = next((o for o in rows if int(o["seed"]) == seed and int(o["start_seed"]) == s), None)
+            arrive = "" if o is None or o["success_rate"] in ("", None) else \
+                f" ({round(float(o['success_rate']) * int(o['episodes']))} of {o['episodes']} arrive)"
+            cells.append("" if o is None else fmt(float(o["score"])) + arrive)
+        out.append(f"| {shown(grid, label)} s{seed} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def qt_official():
     rows = rows_of("qt-official")
     if not rows:
@@ -190,6 +209,8 @@ def render(name):
                      opts.get("by") == "seed", opts.get("skip", ""), opts.get("only", ""))
     if kind == "goal":
         return goal(pos[0], opts.get("env"))
+    if kind == "cross":
+        return cross(pos[0], opts["env"], opts["label"])
     if kind == "qt-official":
         return qt_official()
     raise ValueError(f"unknown block {name!r}")

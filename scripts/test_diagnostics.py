@@ -1,6 +1,6 @@
 """The diagnostic scripts' arithmetic: grad_balance.py on a tiny agent (the Q term is α·Q̄ with
 α = η / mean|Q|, Eq. 10, so its gradient is linear in η while BC's does not depend on it), and
-critic_on_policy.py's discounted returns by hand."""
+critic_on_policy.py's discounted returns by hand, maze_cells.py's cells, shares and crossings by hand."""
 import os
 import sys
 
@@ -12,6 +12,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import critic_on_policy  # noqa: E402
 import grad_balance  # noqa: E402
+import maze_cells  # noqa: E402
 import qdc  # noqa: E402
 
 
@@ -70,3 +71,20 @@ def test_after_arrival_by_hand():
     assert t == 2 and held == pytest.approx(0.75) and act == pytest.approx(0.625) and speed == pytest.approx(2.5)
     t, held, _, _ = critic_on_policy.after_arrival([False] * 3, actions[:3], speeds[:3])
     assert t is None and np.isnan(held)
+
+
+def test_maze_cells_puts_each_state_in_its_cell_and_counts_moves_across_a_region():
+    """umaze is 5 × 5: cell (r, c) spans x in [c − 2.5, c − 1.5), y in (1.5 − r, 2.5 − r]. So (−1.2, 1.3)
+    is cell (1, 1), (−0.5, 1.5) lies on the left edge of column 2 and the top edge of row 1: (1, 2),
+    (0.2, 0.6) is (1, 2) and (0.9, 0.1) is (2, 3). The four rows visit (1, 1), (1, 2), (1, 2), (2, 3):
+    shares 1/4, 1/2, 1/4; the region {(1, 2)} is entered once and left once, {(1, 1), (2, 3)} left
+    once (row 0 to 1) and entered once (row 2 to 3)."""
+    from data import maze2d
+    shape = maze2d.MAZES["umaze"].shape
+    cells = maze_cells.cells_of([[-1.2, 1.3], [-0.5, 1.5], [0.2, 0.6], [0.9, 0.1]], shape)
+    assert cells.tolist() == [[1, 1], [1, 2], [1, 2], [2, 3]]
+    share = maze_cells.shares(cells, shape)
+    assert share[1, 1] == 0.25 and share[1, 2] == 0.5 and share[2, 3] == 0.25 and share.sum() == 1.0
+    assert maze_cells.crossings(cells, {(1, 2)}) == (1, 1)
+    assert maze_cells.crossings(cells, {(1, 1), (2, 3)}) == (1, 1)
+    assert maze_cells.crossings(cells, {(3, 3)}) == (0, 0)

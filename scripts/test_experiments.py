@@ -20,9 +20,9 @@ def own_results(tmp_path, monkeypatch):
 FIELDS = ["step", "critic", "bc", "eval_score", "eval_return", "eval_success", "eval_score_se", "steps_per_s"]
 
 
-def fake_run(root, name, evals, steps=None, checkpoint=True):
+def fake_run(root, name, evals, steps=None, checkpoint=True, grid="A"):
     """A run folder: log.csv with evaluations {step: score}, a checkpoint, a summary if `steps`."""
-    d = os.path.join(root, "A", name)
+    d = os.path.join(root, grid, name)
     os.makedirs(d)
     with open(os.path.join(d, "log.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)
@@ -307,6 +307,42 @@ def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, mo
     line = capsys.readouterr().out.splitlines()[2]
     assert "20k steps, final checkpoints, 30 episodes each" in line
     assert "qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 | not shown at this budget |" in line
+
+
+def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_path, monkeypatch):
+    """`cross M --only large-qdc-s`: the three finished qdc runs on maze2d-large (not the 50k extension,
+    not dc's run), each from start states 10000, 11000 and 12000 (qdc.eval_seed), on its own 10
+    episodes: 9 evaluations, and none when run again. The table: a row per checkpoint, a column per
+    seed's start states; seed 2's start states cost 30 points, seed 2's checkpoint 20, and on its own
+    states it arrives in 0.6 of 10 episodes: 6."""
+    import report
+    root = str(tmp_path)
+    names = [f"maze2d-large-qdc-s{k}" for k in range(3)]
+    for n in names + ["maze2d-large-dc-s0", "maze2d-large-qdc-s0-50k"]:
+        fake_run(root, n, {20000: 1.0}, steps=50_000 if n.endswith("50k") else 20_000, grid="M")
+    calls = []
+
+    def fake_eval(checkpoint, episodes, seed):
+        name = os.path.basename(os.path.dirname(checkpoint))
+        calls.append((name, episodes, seed))
+        k, start = int(name[-1]), (seed - 10_000) // 1_000
+        return dict(step=20000, score=99.0 - 30 * (start == 2) - 20 * (k == 2), score_se=1.0, return_mean=400.0,
+                    length_mean=800.0, success_rate=0.6 if k == start == 2 else 1.0, steps_to_goal=300.0,
+                    origin="rebuilt")
+
+    monkeypatch.setattr(ex, "eval_only", fake_eval)
+    entries = ex.select(ex.GRIDS["M"], only="large-qdc-s") + ex.select(ex.GRIDS["M"], only="large-dc-s0")
+    ex.cross(root, "M", entries)
+    ex.cross(root, "M", entries)
+    assert sorted(c for c in calls if "qdc" in c[0]) == [(n, 10, 10_000 + 1_000 * s) for n in names for s in range(3)]
+    assert [c for c in calls if "dc-s0" in c[0] and "qdc" not in c[0]] == [("maze2d-large-dc-s0", 10, 10_000)]
+    monkeypatch.setattr(report.ex, "RESULTS", ex.RESULTS)
+    table = report.cross("M", "maze2d-large", "qdc").splitlines()
+    assert table[0] == "| checkpoint | seed 0's start states | seed 1's start states | seed 2's start states |"
+    assert table[2:] == ["| qdc s0 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
+                         "| qdc s1 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
+                         "| qdc s2 | 79.0 (10 of 10 arrive) | 79.0 (10 of 10 arrive) | 49.0 (6 of 10 arrive) |"]
+    assert "no bc rows" in report.cross("M", "maze2d-large", "bc")
 
 
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
