@@ -18,7 +18,7 @@ Where the env reports `success` (Maze2D), also when the episodes reach the goal 
 behave after it: the fraction of the remaining steps at the goal, the mean action norm |a| and
 the mean speed |v| (the observation's last two entries) after arrival.
 
-    python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200]
+    python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200] [--per-episode]
 """
 import argparse
 import json
@@ -105,6 +105,8 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--min-tail", type=int, default=200)
     ap.add_argument("--seed", type=int, default=None, help="default: the run's own evaluation seed at that step")
+    ap.add_argument("--per-episode", action="store_true", help="also a line per episode: its start, when it "
+                    "reaches the goal, G_0, and the critic's Q1 and min Q' at its first step")
     a = ap.parse_args(argv)
     ckpt, agent, source, (mean, std) = qdc.load_agent(a.checkpoint, "cpu", ckpt=durable.load(a.checkpoint))
     cfg = agent.cfg
@@ -140,6 +142,17 @@ def main(argv=None):
                 qt = agent.critic_target(states, actions).min(0).values.numpy()
             keep, g, b = targets(env.rewards, env.terminated, float(qt[-1]), cfg.gamma, a.min_tail)
             q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
+        if a.per_episode:
+            for i, env in enumerate(rec.envs):
+                s0 = torch.as_tensor((env.obs[0] - mean) / std, dtype=torch.float32)[None]
+                a0 = torch.as_tensor(env.actions[0])[None]
+                with torch.no_grad():
+                    q1_0 = float(agent.critic(s0, a0, heads=1)[0][0])
+                    qt_0 = float(agent.critic_target(s0, a0).min(0).values[0])
+                hit = np.flatnonzero(env.success) if env.success else []
+                print(f"episode {i} (env seed {seed + i}): start {np.round(env.obs[0][:2], 2).tolist()}, "
+                      + (f"at the goal from step {int(hit[0]) + 1}" if len(hit) else "never at the goal")
+                      + f", return {sum(env.rewards):.0f}, G_0 {g0[i]:.2f}, Q1 {q1_0:.2f}, min Q' {qt_0:.2f}")
         q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
         corr = lambda x, y: (float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0
                              else float("nan"))
