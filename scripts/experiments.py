@@ -591,6 +591,15 @@ def eval_only(checkpoint, episodes, seed) -> dict:
     return json.loads(lines[-1])
 
 
+def eval_row(grid, r, ev, episodes, seed, **extra):
+    """A CSV row of an --eval-only evaluation `ev` of run `r`'s checkpoint, `episodes` from env seed `seed`."""
+    return dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
+                step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
+                score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
+                success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
+                origin=ev["origin"], **extra)
+
+
 def final(root, grid, entries, episodes):
     """results/<grid>-final.csv: each finished run's last checkpoint evaluated again on `episodes`
     episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
@@ -604,12 +613,7 @@ def final(root, grid, entries, episodes):
             continue                      # unfinished, evaluated already, or finished on a machine that is gone
         seed = FINAL_SEED * (r["seed"] + 1)
         ev = eval_only(ckpt, episodes, seed)
-        row = dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
-                   step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
-                   score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
-                   success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
-                   origin=ev["origin"])
-        add_row(path, FINAL_FIELDS, row, key)
+        add_row(path, FINAL_FIELDS, eval_row(grid, r, ev, episodes, seed), key)
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
@@ -637,12 +641,7 @@ def cross(root, grid, entries):
             if (r["name"], s) in have:
                 continue
             ev = eval_only(ckpt, r["eval_episodes"], qdc.eval_seed(s))
-            row = dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
-                       step=ev["step"], start_seed=s, episodes=r["eval_episodes"], eval_seed=qdc.eval_seed(s),
-                       score=ev.get("score", ""), score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]},
-                       length=ev["length_mean"], success_rate=ev.get("success_rate", ""),
-                       steps_to_goal=ev.get("steps_to_goal", ""), origin=ev["origin"])
-            add_row(path, CROSS_FIELDS, row, key)
+            add_row(path, CROSS_FIELDS, eval_row(grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s), key)
             print(f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
