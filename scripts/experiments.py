@@ -662,7 +662,7 @@ CLAIMS = [
      f"(maze2d-{maze})"),
     ("M", f"maze2d-{maze}", "qdc", ">", "qt", f"the convolution beats attention under the Q term (Table 2, maze2d-{maze}: "
      f"QDC {qdc}, QT {qt})"))
-    # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 7 core-hours a run here
+    # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 6 core-hours a run here
     + ((("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt", f"QDC above a peer's Decision Transformer, d3rlpy's own code "
          f"and defaults (Table 2, maze2d-{maze}: DT {dt})", "peers"),) if maze == "medium" else ())]
 

@@ -2,7 +2,7 @@
 # Grid M and the peer's Decision Transformer on a 2-core CPU machine, one process per core, in this order:
 #   1. grid M's lines (a) and (b): qdc, dc and bc on rebuilt maze2d-medium and maze2d-large, seeds 0-2;
 #   2. d3rlpy's DT with its defaults (scripts/peers.py run): maze2d-medium at seeds 0 and 1 side by side,
-#      then hopper-medium-replay; about 7 h a run here;
+#      then hopper-medium-replay; about 6 h a run here;
 #   3. the rest of grid M: the extensions to 50k of lines still rising at 20k, line (c), its extensions.
 # Grid M runs from FROZEN, a clone of this repository whose qdc.py, data/ and scripts/run_io.py are those
 # of 05d1a3f, the commit its runs started with (its branch grid-M adds only the driver's later

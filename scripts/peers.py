@@ -30,10 +30,10 @@ by default); --dt-target NUMBER or --dt-target best (the dataset's best episode 
 Cost, measured on this project's 2-core CPU machine while its grid ran on both cores (one thread):
 TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same; DT with d3rlpy's
 defaults (default encoder: embed 256, 3 layers, context 20, batch 64; 2.7 M parameters, ~50 GFLOP an
-update) 1.26 s a step on maze2d-medium (its first 2,000 in 2,521 s, beside two or three other
-processes on the two cores; 2.6 to 6 s measured earlier beside more) (a profile: 58 % backward,
-40 % forward, 0.3 % sampling), and an evaluation of 10 episodes of 600 steps in 79 s: a 20k-step
-DT run takes about 7 h of a core here, across sessions' stops (see Resuming);
+update) 0.96 s a step on maze2d-medium with one process per core (seed 1's first 2,000 in 1,920 s),
+1.26 s beside two or three other processes (seed 0's), 2.6 to 6 s measured earlier beside more (a
+profile: 58 % backward, 40 % forward, 0.3 % sampling), and an evaluation of 10 episodes of 600
+steps in 45 to 79 s: a 20k-step DT run takes about 6 h of a core here, across sessions' stops (see Resuming);
 `run-all --algos td3bc,iql` leaves DT out.
 
 Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
