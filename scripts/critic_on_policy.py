@@ -134,7 +134,7 @@ def main(argv=None):
                      f"{out['speed_after']:.2f}")
     if cfg.critic:
         q1s, qts, gs, bs = [], [], [], []
-        for env in rec.envs:
+        for i, env in enumerate(rec.envs):
             states = torch.as_tensor((np.stack(env.obs[:-1]) - mean) / std, dtype=torch.float32)
             actions = torch.as_tensor(np.stack(env.actions))
             with torch.no_grad():
@@ -142,17 +142,11 @@ def main(argv=None):
                 qt = agent.critic_target(states, actions).min(0).values.numpy()
             keep, g, b = targets(env.rewards, env.terminated, float(qt[-1]), cfg.gamma, a.min_tail)
             q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
-        if a.per_episode:
-            for i, env in enumerate(rec.envs):
-                s0 = torch.as_tensor((env.obs[0] - mean) / std, dtype=torch.float32)[None]
-                a0 = torch.as_tensor(env.actions[0])[None]
-                with torch.no_grad():
-                    q1_0 = float(agent.critic(s0, a0, heads=1)[0][0])
-                    qt_0 = float(agent.critic_target(s0, a0).min(0).values[0])
+            if a.per_episode:
                 hit = np.flatnonzero(env.success) if env.success else []
                 print(f"episode {i} (env seed {seed + i}): start {np.round(env.obs[0][:2], 2).tolist()}, "
                       + (f"at the goal from step {int(hit[0]) + 1}" if len(hit) else "never at the goal")
-                      + f", return {sum(env.rewards):.0f}, G_0 {g0[i]:.2f}, Q1 {q1_0:.2f}, min Q' {qt_0:.2f}")
+                      + f", return {sum(env.rewards):.0f}, G_0 {g0[i]:.2f}, Q1 {q1[0]:.2f}, min Q' {qt[0]:.2f}")
         q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
         corr = lambda x, y: (float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0
                              else float("nan"))
