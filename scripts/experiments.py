@@ -579,11 +579,11 @@ FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episod
                 "return", "length", "success_rate", "steps_to_goal", "origin"]
 
 
-def eval_only(checkpoint, episodes, seed) -> dict:
+def eval_only(checkpoint, episodes, seed, inference=()) -> dict:
     """`--eval-only` (through scripts/durable.py, which reads older checkpoints too) in a one-thread
-    process; its JSON line."""
+    process, with `inference`'s extra options (--n-candidates 1 …); its JSON line."""
     p = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "durable.py"), "--eval-only", checkpoint, "--eval-episodes",
-                        str(episodes), "--seed", str(seed)], capture_output=True, text=True, cwd=REPO,
+                        str(episodes), "--seed", str(seed), *inference], capture_output=True, text=True, cwd=REPO,
                        env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))
     lines = [line for line in p.stdout.splitlines() if line.startswith("{")]
     if p.returncode or not lines:
@@ -643,6 +643,45 @@ def cross(root, grid, entries):
             ev = eval_only(ckpt, r["eval_episodes"], qdc.eval_seed(s))
             add_row(path, CROSS_FIELDS, eval_row(grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s), key)
             print(f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}", flush=True)
+
+
+RULE_FIELDS = FINAL_FIELDS + ["rule"]
+
+
+def alone(root, grid, entries, episodes):
+    """results/<grid>-alone.csv: each finished run whose actor was trained with the Q term (η ≠ 0), its
+    last checkpoint acting by bc's rule: the one target return bc acts on (the dataset family's first),
+    no candidates, no critic at inference (--n-candidates 1 --no-critic-rtg --targets T). Twice: from its
+    own evaluation start states on its own episode count (beside its last evaluation and bc's at that
+    seed), and from `final`'s `episodes` (beside <grid>-final.csv). What the Q term taught the actor, apart
+    from the critic's choice of R̂. Rows already there are kept; extensions (-50k) are left out."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+    import qdc
+    os.makedirs(RESULTS, exist_ok=True)
+    path = os.path.join(RESULTS, f"{grid}-alone.csv")
+    key = lambda o: (o["run"], int(o["eval_seed"]), int(o["episodes"]))
+    have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
+    for r in entries:
+        preset = qdc.METHODS[r["method"]] | r["options"]
+        if r.get("extends") or preset.get("eta", -1.0) == 0 or preset.get("critic") is False:
+            continue
+        ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
+        if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
+            continue
+        family = r["env"].split("-")[0]
+        if family not in qdc.ENV_SETTINGS:
+            raise ValueError(f"alone: {r['env']} has no target returns in qdc.ENV_SETTINGS, so bc's one target is "
+                             f"not defined for it; leave its runs out with --skip {r['name']}")
+        target = qdc.ENV_SETTINGS[family][1][0]
+        rule = f"--n-candidates 1 --no-critic-rtg --targets {target:g}"
+        for n, seed in ((r["eval_episodes"], qdc.eval_seed(r["seed"])), (episodes, FINAL_SEED * (r["seed"] + 1))):
+            if (r["name"], seed, n) in have:
+                continue
+            ev = eval_only(ckpt, n, seed, rule.split())
+            add_row(path, RULE_FIELDS, eval_row(grid, r, ev, n, seed, rule=rule), key)
+            print(f"{r['name']} by bc's rule ({rule}), {n} episodes from seed {seed}: score "
+                  f"{ev.get('score', float('nan')):.1f}", flush=True)
 
 
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
@@ -837,13 +876,14 @@ def select(entries, only="", skip=""):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths", "cross"))
+    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths", "cross",
+                                           "alone"))
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
     ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
     ap.add_argument("--skip", default="", help="comma-separated run-name fragments to leave out (after --only)")
-    ap.add_argument("--episodes", type=int, default=50, help="final: episodes per checkpoint")
+    ap.add_argument("--episodes", type=int, default=50, help="final, alone: episodes per checkpoint")
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
     ap.add_argument("--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw")
     a = ap.parse_args(argv)
@@ -854,6 +894,8 @@ def main(argv=None):
         paths(a.root, a.grid, entries, seed=a.seed)
     elif a.action == "cross":
         cross(a.root, a.grid, entries)
+    elif a.action == "alone":
+        alone(a.root, a.grid, entries, a.episodes)
     elif a.action == "final":
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":

@@ -183,6 +183,43 @@ def cross(grid, env, label):
     return "\n".join(out)
 
 
+def alone(grid, env, base="bc"):
+    """Each run of results/<grid>-alone.csv (a row per run): its score by its own rule, its actor's score by
+    `base`'s rule, and `base`'s score at the same seed, from the same start states: first the run's own
+    last evaluation's (<grid>.csv), then `final`'s fresh ones (<grid>-final.csv); with, where the env
+    reports success, how many episodes reach the goal and what share of the steps after arrival they
+    stay there (goal())."""
+    rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env]
+    if not rows:
+        return f"results/{grid}-alone.csv has no rows on {env} yet."
+    last = lambda o: int(o["step"]) == int(o.get("steps") or o["step"])
+    own = {(o["label"], int(o["seed"])): o for o in rows_of(grid) if o["env"] == env and last(o)}
+    fin = {(o["label"], int(o["seed"]), int(o["episodes"])): o for o in rows_of(f"{grid}-final") if o["env"] == env}
+
+    def cell(o, n):
+        if o is None:
+            return ""
+        if o.get("success_rate") in ("", None):
+            return fmt(float(o["score"]))
+        reach, t = float(o["success_rate"]), o.get("steps_to_goal")
+        stays = "" if t in ("", None) or not reach else \
+            f", stay {100 * float(o['return']) / (reach * (float(o['length']) - float(t))):.0f} %"   # as in goal()
+        return fmt(float(o["score"])) + f" ({round(reach * n)} of {n} arrive{stays})"
+
+    out = [f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
+           f"{base}'s rule | {base} |", "|---" * 7 + "|"]
+    for label in labels_in(rows):
+        for seed in sorted({int(o["seed"]) for o in rows if o["label"] == label}):
+            mine = [o for o in rows if o["label"] == label and int(o["seed"]) == seed]
+            near = next((o for o in mine if int(o["eval_seed"]) < ex.FINAL_SEED), None)
+            fresh = next((o for o in mine if int(o["eval_seed"]) >= ex.FINAL_SEED), None)
+            n, m = (int(o["episodes"]) if o else 0 for o in (near, fresh))
+            cells = [cell(own.get((label, seed)), n), cell(near, n), cell(own.get((base, seed)), n),
+                     cell(fin.get((label, seed, m)), m), cell(fresh, m), cell(fin.get((base, seed, m)), m)]
+            out.append(f"| {shown(grid, label)} s{seed} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def qt_official():
     rows = rows_of("qt-official")
     if not rows:
@@ -211,6 +248,8 @@ def render(name):
         return goal(pos[0], opts.get("env"))
     if kind == "cross":
         return cross(pos[0], opts["env"], opts["label"])
+    if kind == "alone":
+        return alone(pos[0], opts["env"], opts.get("base", "bc"))
     if kind == "qt-official":
         return qt_official()
     raise ValueError(f"unknown block {name!r}")

@@ -345,6 +345,54 @@ def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_
     assert "no bc rows" in report.cross("M", "maze2d-large", "bc")
 
 
+def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_finals_start_states(tmp_path, monkeypatch):
+    """`alone M`: of five finished runs on maze2d-medium at seed 1, only qdc's and qdc-eta1's actors
+    were trained with the Q term (bc and dc have no critic; the 50k extension is the same run again).
+    Each acts by bc's rule: one target, 300 (Maze2D's first), no candidates, no critic at inference,
+    from seed 1's own start states 11000 on its 10 episodes and from final's 2,000,000 on 30: four
+    evaluations, none when run again. The table sets each beside the run's own score and bc's, on
+    the same start states."""
+    import report
+    root = str(tmp_path)
+    names = ["maze2d-medium-qdc-s1", "maze2d-medium-qdc-eta1-s1", "maze2d-medium-bc-s1", "maze2d-medium-dc-s1"]
+    for n in names + ["maze2d-medium-qdc-s0-50k"]:
+        fake_run(root, n, {20000: 1.0}, steps=50_000 if n.endswith("50k") else 20_000, grid="M")
+    calls = []
+
+    def fake_eval(checkpoint, episodes, seed, inference=()):
+        name = os.path.basename(os.path.dirname(checkpoint))
+        calls.append((name, episodes, seed, tuple(inference)))
+        return dict(step=20000, score=80.0 + (seed > 100_000), score_se=1.0, return_mean=324.0, length_mean=600.0,
+                    success_rate=0.9, steps_to_goal=200.0, origin="rebuilt")     # stays 324 / (0.9 · 400): 90 %
+
+    monkeypatch.setattr(ex, "eval_only", fake_eval)
+    entries = [r for r in ex.GRIDS["M"] if r["name"] in names or r["name"] == "maze2d-medium-qdc-s0-50k"]
+    assert len(entries) == 5
+    ex.alone(root, "M", entries, 30)
+    ex.alone(root, "M", entries, 30)
+    rule = ("--n-candidates", "1", "--no-critic-rtg", "--targets", "300")
+    assert sorted(calls) == [(n, e, s, rule) for n in sorted(names[:2]) for e, s in ((10, 11_000), (30, 2_000_000))]
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "success_rate", "steps", "return",
+              "length", "steps_to_goal"]
+    ex.write_rows(os.path.join(ex.RESULTS, "M.csv"), fields, [         # qdc's 20k: 380 / (1.0 · 400) stays 95 %
+        dict(grid="M", run=f"maze2d-medium-{m}-s1", label=m, method=m, env="maze2d-medium", seed=1, step=st,
+             score=sc, success_rate=sr, steps=20000, **{"return": ret}, length=600, steps_to_goal=t)
+        for m, st, sc, sr, ret, t in (("qdc", 18000, 50.0, 0.5, 100, 300), ("qdc", 20000, 95.0, 1.0, 380, 200),
+                                      ("bc", 20000, 12.0, 0.7, 56, 400))])   # bc: 56 / (0.7 · 200) = 40 %
+    ex.write_rows(os.path.join(ex.RESULTS, "M-final.csv"), ex.FINAL_FIELDS, [
+        dict(grid="M", run=f"maze2d-medium-{m}-s1", label=m, method=m, env="maze2d-medium", seed=1, step=20000,
+             episodes=30, eval_seed=2_000_000, score=sc, success_rate=sr) for m, sc, sr in (("qdc", 90.0, 1.0), ("bc", 10.0, 0.5))])
+    monkeypatch.setattr(report.ex, "RESULTS", ex.RESULTS)
+    table = report.alone("M", "maze2d-medium").splitlines()
+    assert table[0].startswith("| run | own rule, its last evaluation | bc's rule | bc | own rule, `final`'s episodes |")
+    assert table[2:] == [
+        "| qdc s1 | 95.0 (10 of 10 arrive, stay 95 %) | 80.0 (9 of 10 arrive, stay 90 %) | 12.0 (7 of 10 arrive, "
+        "stay 40 %) | 90.0 (30 of 30 arrive) | 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |",
+        "| qdc-eta1 s1 |  | 80.0 (9 of 10 arrive, stay 90 %) | 12.0 (7 of 10 arrive, stay 40 %) |  "
+        "| 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |"]          # no rows of its own in M.csv or M-final.csv; bc's are the seed's
+    assert "no rows on maze2d-large" in report.alone("M", "maze2d-large")
+
+
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
     """Two `final` processes side by side (one per core): while this one evaluates, the other adds
     its row to A-final.csv. Both rows must be there at the end. Holding the rows read at the start
