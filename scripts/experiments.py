@@ -645,22 +645,36 @@ def cross(root, grid, entries):
             print(f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}", flush=True)
 
 
-RULE_FIELDS = FINAL_FIELDS + ["rule"]
+RULE_FIELDS = FINAL_FIELDS + ["rule", "critic_share"]    # critic_share: steps acting on the critic's own R̂
 
 
-def alone(root, grid, entries, episodes):
+def bc_rule(env):
+    """bc's inference rule as --eval-only options: the one target return bc acts on (its dataset family's
+    first in qdc.ENV_SETTINGS), one candidate, no critic-estimated R̂."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+    import qdc
+    family = env.split("-")[0]
+    if family not in qdc.ENV_SETTINGS:
+        raise ValueError(f"alone: {env} has no target returns in qdc.ENV_SETTINGS, so bc's one target is not "
+                         f"defined for it; leave its runs out with --skip {env}")
+    return f"--n-candidates 1 --no-critic-rtg --targets {qdc.ENV_SETTINGS[family][1][0]:g}"
+
+
+def alone(root, grid, entries, episodes, rules=()):
     """results/<grid>-alone.csv: each finished run whose actor was trained with the Q term (η ≠ 0), its
-    last checkpoint acting by bc's rule: the one target return bc acts on (the dataset family's first),
-    no candidates, no critic at inference (--n-candidates 1 --no-critic-rtg --targets T). Twice: from its
-    own evaluation start states on its own episode count (beside its last evaluation and bc's at that
-    seed), and from `final`'s `episodes` (beside <grid>-final.csv). What the Q term taught the actor, apart
-    from the critic's choice of R̂. Rows already there are kept; extensions (-50k) are left out."""
+    last checkpoint acting by bc's rule (bc_rule: one target, no candidates, no critic at inference).
+    Twice: from its own evaluation start states on its own episode count (beside its last evaluation
+    and bc's at that seed), and from `final`'s `episodes` (beside <grid>-final.csv). What the Q term
+    taught the actor, apart from the critic's choice of R̂. Each of `rules` (more --eval-only options,
+    "--n-candidates 7 --critic-rtg" …) is evaluated from the run's own start states too: which part of
+    the rule does the work. Rows already there are kept; extensions (-50k) are left out."""
     if REPO not in sys.path:
         sys.path.insert(0, REPO)
     import qdc
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-alone.csv")
-    key = lambda o: (o["run"], int(o["eval_seed"]), int(o["episodes"]))
+    key = lambda o: (o["run"], int(o["eval_seed"]), int(o["episodes"]), o["rule"])
     have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         preset = qdc.METHODS[r["method"]] | r["options"]
@@ -669,19 +683,16 @@ def alone(root, grid, entries, episodes):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        family = r["env"].split("-")[0]
-        if family not in qdc.ENV_SETTINGS:
-            raise ValueError(f"alone: {r['env']} has no target returns in qdc.ENV_SETTINGS, so bc's one target is "
-                             f"not defined for it; leave its runs out with --skip {r['name']}")
-        target = qdc.ENV_SETTINGS[family][1][0]
-        rule = f"--n-candidates 1 --no-critic-rtg --targets {target:g}"
-        for n, seed in ((r["eval_episodes"], qdc.eval_seed(r["seed"])), (episodes, FINAL_SEED * (r["seed"] + 1))):
-            if (r["name"], seed, n) in have:
+        own, fresh, bc = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1), bc_rule(r["env"])
+        plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] + [(x, r["eval_episodes"], own) for x in rules]
+        for rule, n, seed in plan:
+            if (r["name"], seed, n, rule) in have:
                 continue
             ev = eval_only(ckpt, n, seed, rule.split())
-            add_row(path, RULE_FIELDS, eval_row(grid, r, ev, n, seed, rule=rule), key)
-            print(f"{r['name']} by bc's rule ({rule}), {n} episodes from seed {seed}: score "
-                  f"{ev.get('score', float('nan')):.1f}", flush=True)
+            add_row(path, RULE_FIELDS, eval_row(grid, r, ev, n, seed, rule=rule, critic_share=ev["chosen"]["critic"]), key)
+            have.add((r["name"], seed, n, rule))
+            print(f"{r['name']} by {rule}, {n} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}",
+                  flush=True)
 
 
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
@@ -886,6 +897,8 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=50, help="final, alone: episodes per checkpoint")
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
     ap.add_argument("--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw")
+    ap.add_argument("--rule", action="append", default=[], help="alone: more --eval-only options to act by, from "
+                    "each run's own start states (repeatable), e.g. --rule='--n-candidates 7 --critic-rtg'")
     a = ap.parse_args(argv)
     entries = select(GRIDS[a.grid], a.only, a.skip)
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
@@ -895,7 +908,7 @@ def main(argv=None):
     elif a.action == "cross":
         cross(a.root, a.grid, entries)
     elif a.action == "alone":
-        alone(a.root, a.grid, entries, a.episodes)
+        alone(a.root, a.grid, entries, a.episodes, a.rule)
     elif a.action == "final":
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":

@@ -183,28 +183,60 @@ def cross(grid, env, label):
     return "\n".join(out)
 
 
+def last_evaluations(grid, env):
+    """{(label, seed): row} of each run's evaluation at its last step in results/<grid>.csv."""
+    return {(o["label"], int(o["seed"])): o for o in rows_of(grid)
+            if o["env"] == env and int(o["step"]) == int(o.get("steps") or o["step"])}
+
+
+def arrive_cell(o, n):
+    """A score, with how many of its n episodes reach the goal and what share of the steps after arrival
+    they stay there (as in goal()), where the env reports success."""
+    if o is None:
+        return ""
+    if o.get("success_rate") in ("", None):
+        return fmt(float(o["score"]))
+    reach, t = float(o["success_rate"]), o.get("steps_to_goal")
+    stays = "" if t in ("", None) or not reach else \
+        f", stay {100 * float(o['return']) / (reach * (float(o['length']) - float(t))):.0f} %"
+    return fmt(float(o["score"])) + f" ({round(reach * n)} of {n} arrive{stays})"
+
+
+def rules(grid, env, label):
+    """`label`'s runs on `env` by each inference rule of results/<grid>-alone.csv from their own start
+    states (a row per rule, a column per seed), under the rule they ran with (their last evaluation in
+    results/<grid>.csv), with the share of steps that acted on the critic's own estimate of R̂."""
+    rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env and o["label"] == label
+            and int(o["eval_seed"]) < ex.FINAL_SEED]
+    if not rows:
+        return f"results/{grid}-alone.csv has no {label} rows on {env} yet."
+    seeds = sorted({int(o["seed"]) for o in rows})
+    own = last_evaluations(grid, env)
+    n = int(rows[0]["episodes"])
+    out = ["| rule | " + " | ".join(f"seed {s}" for s in seeds) + " | critic's R̂ acted on |", "|---" * (len(seeds) + 2) + "|"]
+    out.append("| its own (the run's last evaluation) | " + " | ".join(arrive_cell(own.get((label, s)), n) for s in seeds)
+               + " | |")
+    for rule in dict.fromkeys(o["rule"] for o in rows):
+        by = {int(o["seed"]): o for o in rows if o["rule"] == rule}
+        shares = [float(o["critic_share"]) for o in by.values() if o.get("critic_share") not in ("", None)]
+        lo, hi = (f"{100 * f(shares):.0f}" for f in (min, max)) if shares else ("", "")
+        share = "" if not shares else "none" if hi == "0" else f"{lo} % of steps" if lo == hi else f"{lo}–{hi} % of steps"
+        out.append(f"| `{rule}` | " + " | ".join(arrive_cell(by.get(s), n) for s in seeds) + f" | {share} |")
+    return "\n".join(out)
+
+
 def alone(grid, env, base="bc"):
     """Each run of results/<grid>-alone.csv (a row per run): its score by its own rule, its actor's score by
     `base`'s rule, and `base`'s score at the same seed, from the same start states: first the run's own
     last evaluation's (<grid>.csv), then `final`'s fresh ones (<grid>-final.csv); with, where the env
     reports success, how many episodes reach the goal and what share of the steps after arrival they
     stay there (goal())."""
-    rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env]
+    rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env and o["rule"] == ex.bc_rule(env)]
     if not rows:
         return f"results/{grid}-alone.csv has no rows on {env} yet."
-    last = lambda o: int(o["step"]) == int(o.get("steps") or o["step"])
-    own = {(o["label"], int(o["seed"])): o for o in rows_of(grid) if o["env"] == env and last(o)}
+    own = last_evaluations(grid, env)
     fin = {(o["label"], int(o["seed"]), int(o["episodes"])): o for o in rows_of(f"{grid}-final") if o["env"] == env}
-
-    def cell(o, n):
-        if o is None:
-            return ""
-        if o.get("success_rate") in ("", None):
-            return fmt(float(o["score"]))
-        reach, t = float(o["success_rate"]), o.get("steps_to_goal")
-        stays = "" if t in ("", None) or not reach else \
-            f", stay {100 * float(o['return']) / (reach * (float(o['length']) - float(t))):.0f} %"   # as in goal()
-        return fmt(float(o["score"])) + f" ({round(reach * n)} of {n} arrive{stays})"
+    cell = arrive_cell
 
     out = [f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
            f"{base}'s rule | {base} |", "|---" * 7 + "|"]
@@ -248,6 +280,8 @@ def render(name):
         return goal(pos[0], opts.get("env"))
     if kind == "cross":
         return cross(pos[0], opts["env"], opts["label"])
+    if kind == "rules":
+        return rules(pos[0], opts["env"], opts["label"])
     if kind == "alone":
         return alone(pos[0], opts["env"], opts.get("base", "bc"))
     if kind == "qt-official":

@@ -362,16 +362,23 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     def fake_eval(checkpoint, episodes, seed, inference=()):
         name = os.path.basename(os.path.dirname(checkpoint))
         calls.append((name, episodes, seed, tuple(inference)))
-        return dict(step=20000, score=80.0 + (seed > 100_000), score_se=1.0, return_mean=324.0, length_mean=600.0,
-                    success_rate=0.9, steps_to_goal=200.0, origin="rebuilt")     # stays 324 / (0.9 · 400): 90 %
+        critic = "--critic-rtg" in inference      # the critic's own R̂ lifts the score 19 points
+        return dict(step=20000, score=80.0 + (seed > 100_000) + 19 * critic, score_se=1.0, return_mean=324.0,
+                    length_mean=600.0, success_rate=0.9, steps_to_goal=200.0, origin="rebuilt",
+                    chosen={"300": 1 - 0.4 * critic, "critic": 0.4 * critic})  # stays 324 / (0.9 · 400): 90 %
 
     monkeypatch.setattr(ex, "eval_only", fake_eval)
     entries = [r for r in ex.GRIDS["M"] if r["name"] in names or r["name"] == "maze2d-medium-qdc-s0-50k"]
     assert len(entries) == 5
     ex.alone(root, "M", entries, 30)
-    ex.alone(root, "M", entries, 30)
+    ex.alone(root, "M", entries, 30, rules=["--n-candidates 7 --critic-rtg"])
+    ex.alone(root, "M", entries, 30, rules=["--n-candidates 7 --critic-rtg"])
     rule = ("--n-candidates", "1", "--no-critic-rtg", "--targets", "300")
-    assert sorted(calls) == [(n, e, s, rule) for n in sorted(names[:2]) for e, s in ((10, 11_000), (30, 2_000_000))]
+    assert ex.bc_rule("maze2d-large") == " ".join(rule)
+    assert sorted(calls) == sorted([(n, e, s, rule) for n in names[:2] for e, s in ((10, 11_000), (30, 2_000_000))]
+                                   + [(n, 10, 11_000, ("--n-candidates", "7", "--critic-rtg")) for n in names[:2]])
+    with pytest.raises(ValueError, match="no target returns"):
+        ex.bc_rule("cartpole-replay")      # a family outside qdc.ENV_SETTINGS
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "success_rate", "steps", "return",
               "length", "steps_to_goal"]
     ex.write_rows(os.path.join(ex.RESULTS, "M.csv"), fields, [         # qdc's 20k: 380 / (1.0 · 400) stays 95 %
@@ -391,6 +398,12 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
         "| qdc-eta1 s1 |  | 80.0 (9 of 10 arrive, stay 90 %) | 12.0 (7 of 10 arrive, stay 40 %) |  "
         "| 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |"]          # no rows of its own in M.csv or M-final.csv; bc's are the seed's
     assert "no rows on maze2d-large" in report.alone("M", "maze2d-large")
+    table = report.rules("M", "maze2d-medium", "qdc").splitlines()    # the 30 fresh episodes are not here
+    assert table[0] == "| rule | seed 1 | critic's R̂ acted on |"
+    assert table[2:] == ["| its own (the run's last evaluation) | 95.0 (10 of 10 arrive, stay 95 %) | |",
+                         "| `--n-candidates 1 --no-critic-rtg --targets 300` | 80.0 (9 of 10 arrive, stay 90 %) | none |",
+                         "| `--n-candidates 7 --critic-rtg` | 99.0 (9 of 10 arrive, stay 90 %) | 40 % of steps |"]
+    assert "no bc rows" in report.rules("M", "maze2d-medium", "bc")
 
 
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
