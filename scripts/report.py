@@ -136,6 +136,13 @@ def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
     return "\n".join(out)
 
 
+def stay_share(o):
+    """The share of the steps left after arrival that a Maze2D evaluation's arriving episodes spend at the
+    goal: return / (reach · (length − arrival)), the sparse reward paying 1 a step there."""
+    t, n, reach = float(o["steps_to_goal"]), float(o["length"]), float(o["success_rate"])
+    return float(o["return"]) / (reach * (n - t))
+
+
 def goal(grid, env=None):
     """Maze2D evaluations of finished runs at their last step: when the ball arrives (mean steps to the goal, over
     the episodes that reach it) and how much of the rest it stays there. The sparse reward pays 1 a
@@ -158,8 +165,7 @@ def goal(grid, env=None):
             if o.get("steps_to_goal") in ("", None):      # no episode arrived: nothing to average
                 cells += ["–", "–", f"{100 * float(o['success_rate']):.0f} %"]
                 continue
-            t, n, reach = float(o["steps_to_goal"]), float(o["length"]), float(o["success_rate"])
-            cells += [fmt(t), f"{100 * float(o['return']) / (reach * (n - t)):.0f} %", f"{100 * reach:.0f} %"]
+            cells += [fmt(float(o["steps_to_goal"])), f"{100 * stay_share(o):.0f} %", f"{100 * float(o['success_rate']):.0f} %"]
         out.append(f"| {shown(grid, label)} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -191,20 +197,19 @@ def last_evaluations(grid, env):
 
 def arrive_cell(o, n):
     """A score, with how many of its n episodes reach the goal and what share of the steps after arrival
-    they stay there (as in goal()), where the env reports success."""
+    they stay there (stay_share), where the env reports success."""
     if o is None:
         return ""
     if o.get("success_rate") in ("", None):
         return fmt(float(o["score"]))
-    reach, t = float(o["success_rate"]), o.get("steps_to_goal")
-    stays = "" if t in ("", None) or not reach else \
-        f", stay {100 * float(o['return']) / (reach * (float(o['length']) - float(t))):.0f} %"
+    reach = float(o["success_rate"])
+    stays = "" if o.get("steps_to_goal") in ("", None) or not reach else f", stay {100 * stay_share(o):.0f} %"
     return fmt(float(o["score"])) + f" ({round(reach * n)} of {n} arrive{stays})"
 
 
 def rules(grid, env, label):
     """`label`'s runs on `env` by each inference rule of results/<grid>-alone.csv from their own start
-    states (a row per rule, a column per seed), under the rule they ran with (their last evaluation in
+    states (a row per rule, a column per seed), after the rule they ran with (their last evaluation in
     results/<grid>.csv), with the share of steps that acted on the critic's own estimate of R̂."""
     rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env and o["label"] == label
             and int(o["eval_seed"]) < ex.FINAL_SEED]
@@ -230,14 +235,13 @@ def alone(grid, env, base="bc"):
     `base`'s rule, and `base`'s score at the same seed, from the same start states: first the run's own
     last evaluation's (<grid>.csv), then `final`'s fresh ones (<grid>-final.csv); with, where the env
     reports success, how many episodes reach the goal and what share of the steps after arrival they
-    stay there (goal())."""
+    stay there (stay_share)."""
     rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env and o["rule"] == ex.bc_rule(env)]
     if not rows:
         return f"results/{grid}-alone.csv has no rows on {env} yet."
     own = last_evaluations(grid, env)
     fin = {(o["label"], int(o["seed"]), int(o["episodes"])): o for o in rows_of(f"{grid}-final") if o["env"] == env}
     cell = arrive_cell
-
     out = [f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
            f"{base}'s rule | {base} |", "|---" * 7 + "|"]
     for label in labels_in(rows):
