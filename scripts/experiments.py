@@ -667,8 +667,10 @@ def alone(root, grid, entries, episodes, rules=()):
     Twice: from its own evaluation start states on its own episode count (beside its last evaluation
     and bc's at that seed), and from `final`'s `episodes` (beside <grid>-final.csv). What the Q term
     taught the actor, apart from the critic's choice of R̂. Each of `rules` (more --eval-only options,
-    "--n-candidates 7 --critic-rtg" …) is evaluated from the run's own start states too: which part of
-    the rule does the work. Rows already there are kept; extensions (-50k) are left out."""
+    "--n-candidates 7 --critic-rtg" …) is evaluated from the own start states of every finished run of
+    `entries`, with a Q term or not (choose them with --only): which part of the rule does the work,
+    and whether another target alone would lift bc. Rows already there are kept; extensions (-50k) are
+    left out."""
     if REPO not in sys.path:
         sys.path.insert(0, REPO)
     import qdc
@@ -678,13 +680,13 @@ def alone(root, grid, entries, episodes, rules=()):
     have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         preset = qdc.METHODS[r["method"]] | r["options"]
-        if r.get("extends") or preset.get("eta", -1.0) == 0 or preset.get("critic") is False:
-            continue
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
-        if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
+        if r.get("extends") or state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        own, fresh, bc = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1), bc_rule(r["env"])
-        plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] + [(x, r["eval_episodes"], own) for x in rules]
+        own, fresh = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1)
+        q_term = preset.get("eta", -1.0) != 0 and preset.get("critic") is not False
+        plan = [(bc_rule(r["env"]), r["eval_episodes"], own), (bc_rule(r["env"]), episodes, fresh)] * q_term \
+            + [(x, r["eval_episodes"], own) for x in rules]
         for rule, n, seed in plan:
             if (r["name"], seed, n, rule) in have:
                 continue
@@ -898,7 +900,7 @@ def main(argv=None):
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
     ap.add_argument("--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw")
     ap.add_argument("--rule", action="append", default=[], help="alone: more --eval-only options to act by, from "
-                    "each run's own start states (repeatable), e.g. --rule='--n-candidates 7 --critic-rtg'")
+                    "each selected run's own start states (repeatable), e.g. --rule='--n-candidates 7 --critic-rtg'")
     a = ap.parse_args(argv)
     entries = select(GRIDS[a.grid], a.only, a.skip)
     if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table

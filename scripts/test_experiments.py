@@ -350,8 +350,9 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     were trained with the Q term (bc and dc have no critic; the 50k extension is the same run again).
     Each acts by bc's rule: one target, 300 (Maze2D's first), no candidates, no critic at inference,
     from seed 1's own start states 11000 on its 10 episodes and from final's 2,000,000 on 30: four
-    evaluations, none when run again. The table sets each beside the run's own score and bc's, on
-    the same start states."""
+    evaluations, none when run again; a further rule (--rule) adds one evaluation per selected run,
+    from its own start states, bc's run included. The tables set each beside the run's own score and
+    bc's, on the same start states."""
     import report
     root = str(tmp_path)
     names = ["maze2d-medium-qdc-s1", "maze2d-medium-qdc-eta1-s1", "maze2d-medium-bc-s1", "maze2d-medium-dc-s1"]
@@ -371,12 +372,16 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     entries = [r for r in ex.GRIDS["M"] if r["name"] in names or r["name"] == "maze2d-medium-qdc-s0-50k"]
     assert len(entries) == 5
     ex.alone(root, "M", entries, 30)
-    ex.alone(root, "M", entries, 30, rules=["--n-candidates 7 --critic-rtg"])
-    ex.alone(root, "M", entries, 30, rules=["--n-candidates 7 --critic-rtg"])
+    qdcs = ex.select(entries, only="qdc")
+    ex.alone(root, "M", qdcs, 30, rules=["--n-candidates 7 --critic-rtg"])
+    ex.alone(root, "M", qdcs, 30, rules=["--n-candidates 7 --critic-rtg"])
     rule = ("--n-candidates", "1", "--no-critic-rtg", "--targets", "300")
     assert ex.bc_rule("maze2d-large") == " ".join(rule)
     assert sorted(calls) == sorted([(n, e, s, rule) for n in names[:2] for e, s in ((10, 11_000), (30, 2_000_000))]
                                    + [(n, 10, 11_000, ("--n-candidates", "7", "--critic-rtg")) for n in names[:2]])
+    calls.clear()                          # another target for bc's actor: a rule for every run selected
+    ex.alone(root, "M", ex.select(entries, only="bc-s"), 30, rules=["--targets 20"])
+    assert calls == [("maze2d-medium-bc-s1", 10, 11_000, ("--targets", "20"))]
     with pytest.raises(ValueError, match="no target returns"):
         ex.bc_rule("cartpole-replay")      # a family outside qdc.ENV_SETTINGS
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "success_rate", "steps", "return",
@@ -403,7 +408,10 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     assert table[2:] == ["| its own (the run's last evaluation) | 95.0 (10 of 10 arrive, stay 95 %) | |",
                          "| `--n-candidates 1 --no-critic-rtg --targets 300` | 80.0 (9 of 10 arrive, stay 90 %) | none |",
                          "| `--n-candidates 7 --critic-rtg` | 99.0 (9 of 10 arrive, stay 90 %) | 40 % of steps |"]
-    assert "no bc rows" in report.rules("M", "maze2d-medium", "bc")
+    assert report.rules("M", "maze2d-medium", "bc").splitlines()[2:] == [
+        "| its own (the run's last evaluation) | 12.0 (7 of 10 arrive, stay 40 %) | |",
+        "| `--targets 20` | 80.0 (9 of 10 arrive, stay 90 %) | none |"]
+    assert "no dc rows" in report.rules("M", "maze2d-medium", "dc")
 
 
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
