@@ -712,6 +712,9 @@ CLAIMS = [
      f"(Table 2, maze2d-{maze}: QDC {qdc}, DT {dt}; DC not reported there); dc as DC's repository trains it"),
     ("M", f"maze2d-{maze}", "qdc", ">", "bc", f"the Q term itself: QDC above the same actor and recipe without the critic "
      f"(maze2d-{maze})"),
+    ("M-alone", f"maze2d-{maze}", "qdc by bc's rule", ">", "bc", f"the Q term in training, not the critic's choice at "
+     f"inference: QDC's actor acting by bc's rule (one target, no critic) above bc (maze2d-{maze}; no number in the "
+     f"paper)", "M"),
     ("M", f"maze2d-{maze}", "qdc", ">", "qt", f"the convolution beats attention under the Q term (Table 2, maze2d-{maze}: "
      f"QDC {qdc}, QT {qt})"))
     # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 6 core-hours a run here
@@ -740,6 +743,19 @@ def mean_se(v):
     return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
 
 
+def alone_rows(grid, final_evals=False):
+    """results/<grid>-alone.csv's evaluations by bc's rule, as verdicts reads rows: labelled "<label> by
+    bc's rule", with the run's batch size and length from results/<grid>.csv; those from the run's own
+    start states, or with final_evals those from `final`'s."""
+    path, runs_path = (os.path.join(RESULTS, f"{grid}{x}.csv") for x in ("-alone", ""))
+    if not os.path.isfile(path) or not os.path.isfile(runs_path):
+        return []
+    of = {o["run"]: o for o in csv.DictReader(open(runs_path))}
+    return [dict(o, label=f"{o['label']} by bc's rule", batch_size=of[o["run"]]["batch_size"], steps=of[o["run"]]["steps"])
+            for o in csv.DictReader(open(path)) if o["rule"] == bc_rule(o["env"]) and o["run"] in of
+            and (int(o["eval_seed"]) >= FINAL_SEED) == final_evals]
+
+
 def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation
     (of the seeds that reach it: scores_at),
@@ -749,8 +765,9 @@ def verdicts(final_evals=False):
     (`final`) instead of the runs' own evaluations."""
     print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
     for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
-        read = lambda g: list(csv.DictReader(open(p))) if os.path.isfile(
-            p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
+        read = lambda g: alone_rows(g[:-len("-alone")], final_evals) if g.endswith("-alone") else \
+            list(csv.DictReader(open(p))) if os.path.isfile(
+                p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
         rows = read(grid) + (read(other[0]) if other else [])
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:

@@ -345,7 +345,8 @@ def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_
     assert "no bc rows" in report.cross("M", "maze2d-large", "bc")
 
 
-def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_finals_start_states(tmp_path, monkeypatch):
+def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_finals_start_states(tmp_path, monkeypatch,
+                                                                                                  capsys):
     """`alone M`: of five finished runs on maze2d-medium at seed 1, only qdc's and qdc-eta1's actors
     were trained with the Q term (bc and dc have no critic; the 50k extension is the same run again).
     Each acts by bc's rule: one target, 300 (Maze2D's first), no candidates, no critic at inference,
@@ -385,10 +386,11 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     with pytest.raises(ValueError, match="no target returns"):
         ex.bc_rule("cartpole-replay")      # a family outside qdc.ENV_SETTINGS
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "success_rate", "steps", "return",
-              "length", "steps_to_goal"]
+              "length", "steps_to_goal", "batch_size", "origin"]
     ex.write_rows(os.path.join(ex.RESULTS, "M.csv"), fields, [         # qdc's 20k: 380 / (1.0 · 400) stays 95 %
         dict(grid="M", run=f"maze2d-medium-{m}-s1", label=m, method=m, env="maze2d-medium", seed=1, step=st,
-             score=sc, success_rate=sr, steps=20000, **{"return": ret}, length=600, steps_to_goal=t)
+             score=sc, success_rate=sr, steps=20000, **{"return": ret}, length=600, steps_to_goal=t, batch_size=64,
+             origin="rebuilt")
         for m, st, sc, sr, ret, t in (("qdc", 18000, 50.0, 0.5, 100, 300), ("qdc", 20000, 95.0, 1.0, 380, 200),
                                       ("bc", 20000, 12.0, 0.7, 56, 400))])   # bc: 56 / (0.7 · 200) = 40 %
     ex.write_rows(os.path.join(ex.RESULTS, "M-final.csv"), ex.FINAL_FIELDS, [
@@ -412,6 +414,14 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
         "| its own (the run's last evaluation) | 12.0 (7 of 10 arrive, stay 40 %) | |",
         "| `--targets 20` | 80.0 (9 of 10 arrive, stay 90 %) | none |"]
     assert "no dc rows" in report.rules("M", "maze2d-medium", "dc")
+    capsys.readouterr()                    # the verdict row: qdc's actor by bc's rule (its own start states) vs bc
+    ex.verdicts()
+    line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
+    assert line.endswith("maze2d-medium (rebuilt data), 20k steps of batch 64: qdc by bc's rule 80.0 (1 seed), "
+                         "bc 12.0 (1 seed) | +68.0 | one seed: no verdict |")
+    ex.verdicts(final_evals=True)          # and on final's start states: 81.0 against bc's 10.0
+    line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
+    assert "30 episodes each on seeds no other seed shares: qdc by bc's rule 81.0 (1 seed), bc 10.0 (1 seed) | +71.0 |" in line
 
 
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
