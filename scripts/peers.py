@@ -42,7 +42,10 @@ every 10 minutes (LOG_DIR/<run>.ckpt.pt: d3rlpy's modules and optimizers as its 
 writes them, its gradient-step count, and the numpy, random and torch RNG states, so a resumed
 run draws the batches it would have drawn). A run stopped without warning continues from its
 checkpoint when every evaluation it lacks comes after it; otherwise it is trained again from its
-start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. The CSV is rewritten
+start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. Every row is also kept
+in LOG_DIR/rows.csv, and a run first puts back into the CSV the rows of its own that the CSV lacks
+(restore_rows): a checkout laid anew, its peers.csv back at the last commit, does not send a run
+whose checkpoint has moved past those evaluations back to step 0. The CSV is rewritten
 under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
 run trains under a lock of its own (on its checkpoint's path), so a second process given the same
 run waits for the first and then finds nothing left to do.
@@ -213,6 +216,19 @@ def locked(path: str, waiting: str = ""):
 def add_rows(path: str, new: list[dict]) -> None:
     with locked(path):
         write_rows_atomic(path, merge_rows(read_rows(path), new))
+
+
+def restore_rows(csv_path: str, side: str, run: str) -> list[int]:
+    """Put back into the CSV the rows of `run` that the side file has and the CSV lacks; the steps put
+    back. The side file keeps every row beside the checkpoints, outside the checkout: a checkout laid
+    anew has peers.csv as of its last commit, and an evaluation missing from before the checkpoint
+    would send the run back to step 0 (start_step)."""
+    with locked(csv_path):
+        have = {_key(r) for r in read_rows(csv_path)}
+        lost = [r for r in read_rows(side) if r["run"] == run and _key(r) not in have]
+        if lost:
+            write_rows_atomic(csv_path, merge_rows(read_rows(csv_path), lost))
+    return sorted(int(r["step"]) for r in lost)
 
 
 def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
@@ -491,6 +507,10 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     # copy, say) waits here, then reads the CSV the first has filled and has nothing left to do
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
         planned = eval_steps(steps, every)
+        side = os.path.join(log_dir, "rows.csv")     # every row this machine made, beside the checkpoints
+        back = restore_rows(csv_path, side, name)
+        if back:
+            print(f"peers: {name}: steps {back} put back into {csv_path} from {side}", flush=True)
         have = done_steps(csv_path, name, steps, episodes)
         needed = [s for s in planned if s not in have]
         if not needed:
@@ -543,6 +563,7 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
                 eval_s = time.time() - t
                 row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
                 add_rows(csv_path, [row])
+                add_rows(side, [row])
                 msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
                        f"{res['return_mean']:.1f}, length {res['length']:.0f}"
                        + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")

@@ -85,6 +85,21 @@ def test_a_run_continues_from_its_checkpoint_only_if_no_missing_evaluation_comes
     assert peers.start_step(200, []) == 0
 
 
+def test_rows_lost_with_a_checkout_laid_anew_come_back_from_the_side_file(tmp_path):
+    """The CSV as committed holds seed 0's 2k; the side file beside the checkpoints also has its 4k
+    (made after the commit), another score for 2k, and seed 1's 2k. Putting back seed 0's rows adds
+    its 4k only: the CSV's own 2k stays, seed 1's row waits for seed 1's run; a second time, nothing."""
+    csv_path, side = str(tmp_path / "peers.csv"), str(tmp_path / "runs" / "rows.csv")
+    s0, s1 = "maze2d-medium-d3rlpy-dt-s0", "maze2d-medium-d3rlpy-dt-s1"
+    peers.add_rows(csv_path, [row(s0, 2000, 1.7)])
+    peers.add_rows(side, [row(s0, 2000, 9.9), row(s0, 4000, 2.7), row(s1, 2000, -1.0)])
+    assert peers.restore_rows(csv_path, side, s0) == [4000]
+    assert [(r["run"], r["step"], r["score"]) for r in peers.read_rows(csv_path)] == [(s0, "2000", "1.7"), (s0, "4000", "2.7")]
+    assert peers.done_steps(csv_path, s0, 20000, 10) == {2000, 4000}
+    assert peers.restore_rows(csv_path, side, s0) == []
+    assert peers.restore_rows(str(tmp_path / "none.csv"), str(tmp_path / "no-side.csv"), s0) == []
+
+
 def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     """The step of a checkpoint written for this run; 0 for another run's, a torn file, or none."""
     import torch
