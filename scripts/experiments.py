@@ -471,9 +471,7 @@ def collect(root, grid, entries):
                 summary = json.load(f)
         elif os.path.isfile(os.path.join(d, "checkpoint.pt")):     # a run still going: its checkpoint
             import torch
-            if REPO not in sys.path:
-                sys.path.insert(0, REPO)
-            import data
+            data = repo_module("data")
             try:
                 ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
                 summary = dict(settings=ckpt.get("settings", {}), config=ckpt["config"], origin=ckpt["source"]["origin"],
@@ -620,14 +618,19 @@ def final(root, grid, entries, episodes):
 CROSS_FIELDS = FINAL_FIELDS[:7] + ["start_seed"] + FINAL_FIELDS[7:]
 
 
+def repo_module(name):
+    """A module of the repository (qdc, data), imported with the repository on sys.path."""
+    if REPO not in sys.path:
+        sys.path.insert(0, REPO)
+    return __import__(name)
+
+
 def cross(root, grid, entries):
     """results/<grid>-cross.csv: each finished run's last checkpoint evaluated from the evaluation start
     states of every seed of its line (its method on its dataset; qdc.eval_seed), its own included,
     which replays the run's last evaluation. Whether a seed's score is its start states or its
     training. Rows already there are kept; extensions (-50k) are left out (the same runs, further on)."""
-    if REPO not in sys.path:
-        sys.path.insert(0, REPO)
-    import qdc
+    qdc = repo_module("qdc")
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-cross.csv")
     key = lambda o: (o["run"], int(o["start_seed"]))
@@ -651,9 +654,7 @@ RULE_FIELDS = FINAL_FIELDS + ["rule", "critic_share"]    # critic_share: steps a
 def bc_rule(env):
     """bc's inference rule as --eval-only options: the one target return bc acts on (its dataset family's
     first in qdc.ENV_SETTINGS), one candidate, no critic-estimated R̂."""
-    if REPO not in sys.path:
-        sys.path.insert(0, REPO)
-    import qdc
+    qdc = repo_module("qdc")
     family = env.split("-")[0]
     if family not in qdc.ENV_SETTINGS:
         raise ValueError(f"alone: {env} has no target returns in qdc.ENV_SETTINGS, so bc's one target is not "
@@ -671,9 +672,7 @@ def alone(root, grid, entries, episodes, rules=()):
     `entries`, with a Q term or not (choose them with --only): which part of the rule does the work,
     and whether another target alone would lift bc. Rows already there are kept; extensions (-50k) are
     left out."""
-    if REPO not in sys.path:
-        sys.path.insert(0, REPO)
-    import qdc
+    qdc = repo_module("qdc")
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-alone.csv")
     key = lambda o: (o["run"], int(o["eval_seed"]), int(o["episodes"]), o["rule"])
@@ -683,10 +682,9 @@ def alone(root, grid, entries, episodes, rules=()):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if r.get("extends") or state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        own, fresh = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1)
+        own, fresh, bc = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1), bc_rule(r["env"])
         q_term = preset.get("eta", -1.0) != 0 and preset.get("critic") is not False
-        plan = [(bc_rule(r["env"]), r["eval_episodes"], own), (bc_rule(r["env"]), episodes, fresh)] * q_term \
-            + [(x, r["eval_episodes"], own) for x in rules]
+        plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [(x, r["eval_episodes"], own) for x in rules]
         for rule, n, seed in plan:
             if (r["name"], seed, n, rule) in have:
                 continue

@@ -224,10 +224,11 @@ def restore_rows(csv_path: str, side: str, run: str) -> list[int]:
     anew has peers.csv as of its last commit, and an evaluation missing from before the checkpoint
     would send the run back to step 0 (start_step)."""
     with locked(csv_path):
-        have = {_key(r) for r in read_rows(csv_path)}
+        rows = read_rows(csv_path)
+        have = {_key(r) for r in rows}
         lost = [r for r in read_rows(side) if r["run"] == run and _key(r) not in have]
         if lost:
-            write_rows_atomic(csv_path, merge_rows(read_rows(csv_path), lost))
+            write_rows_atomic(csv_path, merge_rows(rows, lost))
     return sorted(int(r["step"]) for r in lost)
 
 

@@ -241,7 +241,6 @@ def alone(grid, env, base="bc"):
         return f"results/{grid}-alone.csv has no rows on {env} yet."
     own = last_evaluations(grid, env)
     fin = {(o["label"], int(o["seed"]), int(o["episodes"])): o for o in rows_of(f"{grid}-final") if o["env"] == env}
-    cell = arrive_cell
     out = [f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
            f"{base}'s rule | {base} |", "|---" * 7 + "|"]
     for label in labels_in(rows):
@@ -250,8 +249,8 @@ def alone(grid, env, base="bc"):
             near = next((o for o in mine if int(o["eval_seed"]) < ex.FINAL_SEED), None)
             fresh = next((o for o in mine if int(o["eval_seed"]) >= ex.FINAL_SEED), None)
             n, m = (int(o["episodes"]) if o else 0 for o in (near, fresh))
-            cells = [cell(own.get((label, seed)), n), cell(near, n), cell(own.get((base, seed)), n),
-                     cell(fin.get((label, seed, m)), m), cell(fresh, m), cell(fin.get((base, seed, m)), m)]
+            cells = [arrive_cell(own.get((label, seed)), n), arrive_cell(near, n), arrive_cell(own.get((base, seed)), n),
+                     arrive_cell(fin.get((label, seed, m)), m), arrive_cell(fresh, m), arrive_cell(fin.get((base, seed, m)), m)]
             out.append(f"| {shown(grid, label)} s{seed} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
