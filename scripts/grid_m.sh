@@ -2,7 +2,8 @@
 # Grid M and the peer's Decision Transformer on a 2-core CPU machine, one process per core, in this order:
 #   1. grid M's lines (a) and (b): qdc, dc and bc on rebuilt maze2d-medium and maze2d-large, seeds 0-2;
 #   2. d3rlpy's DT with its defaults (scripts/peers.py run): maze2d-medium at seeds 0 and 1, then
-#      hopper-medium-replay's two, two at a time; about 6 h a run here;
+#      hopper-medium-replay's two, two at a time; about 6 h a run here; each finished run's last
+#      checkpoint is then scored on final's 50 start states (peers.py final, results/peers-final.csv);
 #   3. the rest of grid M: the extensions to 50k of lines still rising at 20k, line (c), its extensions.
 # Grid M runs from FROZEN, a clone of this repository whose qdc.py, data/ and scripts/run_io.py are those
 # of 05d1a3f, the commit its runs started with (its branch grid-M adds only the driver's later
@@ -24,5 +25,5 @@ fi
 # the four DT runs as a queue on two slots, so a core freed by one run starts the next at once
 printf '%s\n' "maze2d-medium 0 2000" "maze2d-medium 1 2000" "hopper-medium-replay 0 4000" "hopper-medium-replay 1 4000" |
     xargs -P 2 -L 1 bash -c 'python "$0/scripts/peers.py" run --env "$1" --algo dt --seed "$2" --steps 20000 \
-        --eval-every "$3"' "$HERE" || exit $?
+        --eval-every "$3" && python "$0/scripts/peers.py" final --env "$1" --algo dt --seed "$2"' "$HERE" || exit $?
 cd "$FROZEN" && python scripts/experiments.py run M --root "$ROOT" -j 2

@@ -5,6 +5,7 @@ project's eval env, eval seeds and score normalization. Rows go to results/peers
     python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
     python scripts/peers.py run-all            # the planned set, one run after another
     python scripts/peers.py run-all --dry-run  # what it would run, and what is already in the CSV
+    python scripts/peers.py final --env maze2d-medium --algo dt --seed 0   # 20k checkpoint, final's 50 episodes
     python scripts/peers.py resume-check --algo dt --env hopper-medium-replay --steps 30 --eval-every 10 --kill-at 20
 
 Process layout. d3rlpy pins gymnasium 1.0.0, the project needs 1.4, so they live apart:
@@ -23,6 +24,8 @@ Process layout. d3rlpy pins gymnasium 1.0.0, the project needs 1.4, so they live
 Evaluation, the project's rule: at training seed s, every evaluation runs episodes i = 0..E-1 (E = 10)
 from env.reset(seed=10000 + 1000*s + i), all in lockstep, greedy; score = 100 (R - ref_min) /
 (ref_max - ref_min), mean and standard error over the E episodes.
+`final` scores a finished run's last checkpoint again, as scripts/experiments.py's `final` does the
+grids' runs: 50 episodes from env seeds 10000 + 1000*FINAL_SEED*(s + 1) + i, into results/peers-final.csv.
 DT's target return: the top inference target of QT's table (qdc.py ENV_SETTINGS): maze2d 300,
 hopper 3600, halfcheetah 12000, walker2d 5000, in raw reward units (d3rlpy's DT has no reward scaler
 by default); --dt-target NUMBER or --dt-target best (the dataset's best episode return) override it.
@@ -81,6 +84,12 @@ ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "
 # DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
 EPISODES = 10
+# `final` (scripts/experiments.py's, and this file's): a finished run's last checkpoint scored again on
+# 50 episodes, episode i of training seed s from env seed 10000 + 1000 * FINAL_SEED * (s + 1) + i:
+# the start states grid M's own final checkpoints were scored on, and no other seed's
+FINAL_CSV = os.path.join(REPO, "results", "peers-final.csv")
+FINAL_EPISODES = 50
+FINAL_SEED = 1_000_000
 CHECKPOINT_S = 600      # a worker checkpoints after each evaluation and at least this often (seconds)
 
 
@@ -98,6 +107,9 @@ FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "sco
           "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
           "eta", "mixer", "K", "batch_size", "lr_period", "qt_code", "steps", "data", "origin",
           "episodes", "target_return", "train_s", "eval_s", "library", "notes"]
+# results/peers-final.csv's: the grids' -final.csv columns (scripts/experiments.py FINAL_FIELDS), then these
+FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
+                "return", "length", "success_rate", "steps_to_goal", "origin", "target_return", "library", "notes"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,12 +173,12 @@ def _key(row: dict):
     return row["run"], int(row["step"])
 
 
-def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
-    """old's rows with new's added; a new row replaces the old one of the same (run, step).
+def merge_rows(old: list[dict], new: list[dict], key=_key) -> list[dict]:
+    """old's rows with new's added; a new row replaces the old one of the same key (run, step).
     Sorted by env, label, seed, step."""
-    by = {_key(r): r for r in old}
+    by = {key(r): r for r in old}
     for r in new:
-        by[_key(r)] = r
+        by[key(r)] = r
 
     def order(r):
         try:
@@ -177,16 +189,16 @@ def merge_rows(old: list[dict], new: list[dict]) -> list[dict]:
     return sorted(by.values(), key=order)
 
 
-def write_rows_atomic(path: str, rows: list[dict]) -> None:
+def write_rows_atomic(path: str, rows: list[dict], fields: list[str] = FIELDS) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".peers-", suffix=".csv.tmp", dir=d)
     try:
         with os.fdopen(fd, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=FIELDS, extrasaction="ignore")
+            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             w.writeheader()
             for r in rows:
-                w.writerow({k: ("" if r.get(k) is None else r.get(k, "")) for k in FIELDS})
+                w.writerow({k: ("" if r.get(k) is None else r.get(k, "")) for k in fields})
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
@@ -213,9 +225,9 @@ def locked(path: str, waiting: str = ""):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def add_rows(path: str, new: list[dict]) -> None:
+def add_rows(path: str, new: list[dict], fields: list[str] = FIELDS, key=_key) -> None:
     with locked(path):
-        write_rows_atomic(path, merge_rows(read_rows(path), new))
+        write_rows_atomic(path, merge_rows(read_rows(path), new, key), fields)
 
 
 def restore_rows(csv_path: str, side: str, run: str) -> list[int]:
@@ -412,8 +424,12 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
         clock["since"] = time.time()
         save(step)
 
-    algo.fit(dataset, n_steps=last - start, n_steps_per_epoch=last - start, experiment_name=spec["run"],
-             with_timestamp=False, logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
+    if spec.get("eval_only"):     # `final`: the checkpoint's model, evaluated once, no training
+        send(cout, dict(type="eval", step=start, train_s=clock["train"]))
+        serve(algo)
+    else:
+        algo.fit(dataset, n_steps=last - start, n_steps_per_epoch=last - start, experiment_name=spec["run"],
+                 with_timestamp=False, logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
     send(cout, dict(type="done", train_s=clock["train"]))
 
 
@@ -481,14 +497,20 @@ def make_row(source, algo, seed, step, steps, episodes, res, hello, target, targ
             "train_s": round(train_s, 1), "eval_s": round(eval_s, 1), "library": LIBRARY, "notes": notes}
 
 
-def resolve_source(env: str):
+def canonical_env(env: str) -> str:
+    """The dataset's canonical name (data.canonical), or a ValueError that names the known ones."""
     if REPO not in sys.path:
         sys.path.insert(0, REPO)
     import data
     try:
-        data.canonical(env)
+        return data.canonical(env)
     except ValueError as e:
         raise ValueError(f"--env: {e}") from None
+
+
+def resolve_source(env: str):
+    canonical_env(env)
+    import data
     src = data.resolve(env)
     if src.env_id is None or src.ref_min is None or src.ref_max is None:
         raise ValueError(f"--env {env}: {src.describe()}: needs an eval env and reference scores")
@@ -531,66 +553,131 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
                  f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
               + f", evaluating at {needed}"
               + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
-        from multiprocessing.connection import Connection
-        r1, w1 = os.pipe()
-        r2, w2 = os.pipe()
+        def on_eval(h, hello, target, to_w, from_w):
+            t = time.time()
+            res = evaluate(to_w, from_w, src, seed, episodes)
+            eval_s = time.time() - t
+            row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
+            add_rows(csv_path, [row])
+            add_rows(side, [row])
+            return res, eval_s
+        drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0)
+
+
+def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -> None:
+    """Spawn the worker for `spec` under the venv's python `py`, give it DT's target, and call
+    on_eval(header, hello, target, to_w, from_w) at each evaluation it stops at, with the pipe's two
+    ends; on_eval returns (the evaluation's metrics, its seconds)."""
+    from multiprocessing.connection import Connection
+    r1, w1 = os.pipe()
+    r2, w2 = os.pipe()
+    with open(log_path, "a") as log:
+        log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
+        log.flush()
+        environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
+                                 "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ,
+                                cwd=os.path.dirname(log_path))
+    os.close(r1)
+    os.close(w2)
+    to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
+    finished = False
+    try:
+        hello, _ = recv(from_w)
+        if algo == "dt" and dt_target == "best":
+            target = hello["best_return"]
         with open(log_path, "a") as log:
-            log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
-            log.flush()
-            environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-            proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
-                                     "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
-                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ, cwd=log_dir)
-        os.close(r1)
-        os.close(w2)
-        to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
-        finished = False
-        try:
-            hello, _ = recv(from_w)
-            if algo == "dt" and dt_target == "best":
-                target = hello["best_return"]
+            log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
+                      f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
+        send(to_w, dict(type="go", target_return=target))
+        while True:
+            h, _ = recv(from_w)
+            if h["type"] == "done":
+                break
+            if h["type"] != "eval":
+                raise RuntimeError(f"worker sent {h['type']!r}")
+            res, eval_s = on_eval(h, hello, target, to_w, from_w)
+            msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
+                   f"{res['return_mean']:.1f}, length {res['length']:.0f}"
+                   + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
+                   + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
+            print(msg, flush=True)
             with open(log_path, "a") as log:
-                log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
-                          f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
-            send(to_w, dict(type="go", target_return=target))
-            while True:
-                h, _ = recv(from_w)
-                if h["type"] == "done":
-                    break
-                if h["type"] != "eval":
-                    raise RuntimeError(f"worker sent {h['type']!r}")
-                t = time.time()
-                res = evaluate(to_w, from_w, src, seed, episodes)
-                eval_s = time.time() - t
-                row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
-                add_rows(csv_path, [row])
-                add_rows(side, [row])
-                msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
-                       f"{res['return_mean']:.1f}, length {res['length']:.0f}"
-                       + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
-                       + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
-                print(msg, flush=True)
-                with open(log_path, "a") as log:
-                    log.write(msg + "\n")
-            finished = True
-        except (EOFError, BrokenPipeError) as e:
+                log.write(msg + "\n")
+        finished = True
+    except (EOFError, BrokenPipeError) as e:
+        proc.wait()
+        tail = open(log_path).read()[-3000:]
+        raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
+                           f"its log {log_path} ends:\n{tail}") from None
+    finally:
+        to_w.close()
+        from_w.close()
+        if proc.poll() is None and not finished:
+            proc.kill()     # this side failed: the worker would wait on the pipe for ever
             proc.wait()
-            tail = open(log_path).read()[-3000:]
-            raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
-                               f"its log {log_path} ends:\n{tail}") from None
-        finally:
-            to_w.close()
-            from_w.close()
-            if proc.poll() is None and not finished:
-                proc.kill()     # this side failed: the worker would wait on the pipe for ever
-                proc.wait()
-        rc = proc.wait()
-        if rc != 0:
-            raise RuntimeError(f"{name}: worker exit {rc}; see {log_path}")
-        msg = f"peers: {name}: done in {time.time() - t0:.0f}s wall"
-        print(msg, flush=True)
-        with open(log_path, "a") as log:
-            log.write(msg + "\n")
+    rc = proc.wait()
+    if rc != 0:
+        raise RuntimeError(f"{name}: worker exit {rc}; see {log_path}")
+    msg = f"peers: {name}: done in {time.time() - t0:.0f}s wall"
+    print(msg, flush=True)
+    with open(log_path, "a") as log:
+        log.write(msg + "\n")
+
+
+def final_key(row: dict):
+    return row["run"], int(row["step"]), int(row["episodes"])
+
+
+def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_EPISODES, csv_path: str = CSV_PATH,
+              final_csv: str = FINAL_CSV, venv: str = VENV, log_dir: str = LOG_DIR) -> None:
+    """A finished run's last checkpoint evaluated again on `episodes` episodes from `final`'s start
+    states (FINAL_SEED), into `final_csv`, as experiments.py's `final` scores the grids' runs. DT acts
+    on the target its run was evaluated with (the CSV's target_return). A run already in `final_csv`
+    at that episode count is skipped; one without its last evaluation in `csv_path`, or whose
+    checkpoint is not at its last step, is refused before anything is built."""
+    check_args(algo, seed, steps, 1, episodes, None)
+    name = run_name(canonical_env(env), algo, seed)
+    if (name, steps, episodes) in {final_key(r) for r in read_rows(final_csv)}:
+        print(f"peers: {name}: {episodes} final episodes are in {final_csv}; nothing to do", flush=True)
+        return
+    last = [r for r in read_rows(csv_path) if r["run"] == name and str(r.get("steps")) == str(steps)
+            and int(r["step"]) == steps and r.get("score", "") != ""]
+    if not last:
+        raise ValueError(f"final: {csv_path} has no evaluation of {name} at its last step {steps}: finish the run "
+                         f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})")
+    target = float(last[0]["target_return"]) if algo == "dt" else None
+    src = resolve_source(env)
+    ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
+    with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
+        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+        saved = checkpoint_step(ckpt, key)
+        if saved != steps:
+            raise ValueError(f"final: {ckpt} " + (f"is at step {saved}" if saved else "is missing or of another run")
+                             + f", not at {name}'s last step {steps}: the run finished on another machine, or "
+                             f"was trained again; run it again to make its checkpoint")
+        py = ensure_venv(venv)
+        log_path = os.path.join(log_dir, f"{name}.log")
+        fseed = FINAL_SEED * (seed + 1)
+        spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=[steps],
+                    checkpoint=ckpt, key=key, start=steps, checkpoint_s=CHECKPOINT_S, eval_only=True)
+        print(f"peers: {name}: its checkpoint at step {steps}, {episodes} episodes from env seeds "
+              f"10000 + 1000*{fseed} + i; worker log {log_path}", flush=True)
+
+        def on_eval(h, hello, target, to_w, from_w):
+            t = time.time()
+            res = evaluate(to_w, from_w, src, fseed, episodes)
+            row = {"grid": "peers", "run": name, "label": label(algo), "method": label(algo), "env": src.name,
+                   "seed": seed, "step": h["step"], "episodes": episodes, "eval_seed": fseed, "score": res["score"],
+                   "score_se": res["score_se"], "return": res["return_mean"], "length": res["length"],
+                   "success_rate": res.get("success_rate", ""), "steps_to_goal": res.get("steps_to_goal", ""),
+                   "origin": src.origin, "target_return": target if algo == "dt" else "", "library": LIBRARY,
+                   "notes": f"{ALGOS[algo]}() defaults, the run's checkpoint at its last step; {episodes} greedy "
+                            f"episodes, env seeds 10000+1000*{fseed}+i"}
+            add_rows(final_csv, [row], FINAL_FIELDS, final_key)
+            return res, time.time() - t
+        drive(name, spec, py, log_path, algo, None, target, "the run's own target", on_eval, time.time())
 
 
 def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv: str = VENV) -> float:
@@ -665,6 +752,16 @@ def main(argv=None) -> int:
     c.add_argument("--eval-every", type=int, default=100)
     c.add_argument("--kill-at", type=int, default=200, help="kill once the checkpoint reaches this step")
     c.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
+    f = sub.add_parser("final", help="a finished run's last checkpoint on final's 50 fresh start states")
+    f.add_argument("--env", required=True)
+    f.add_argument("--algo", required=True, choices=sorted(ALGOS))
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--steps", type=int, default=20000, help="the run's length")
+    f.add_argument("--episodes", type=int, default=FINAL_EPISODES, help="episodes (default 50)")
+    f.add_argument("--csv", default=CSV_PATH, help="the runs' rows (default results/peers.csv)")
+    f.add_argument("--final-csv", default=FINAL_CSV, help="rows go here (default results/peers-final.csv)")
+    f.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
+    f.add_argument("--log-dir", default=LOG_DIR, help="the runs' checkpoints and worker logs")
     w = sub.add_parser("worker", help=argparse.SUPPRESS)
     w.add_argument("--fd-in", type=int, required=True)
     w.add_argument("--fd-out", type=int, required=True)
@@ -679,6 +776,10 @@ def main(argv=None) -> int:
             if not 0 < args.kill_at < args.steps:
                 raise ValueError(f"--kill-at {args.kill_at}: must be between 0 and --steps {args.steps}")
             return 0 if resume_check(args.env, args.algo, args.steps, args.eval_every, args.kill_at, args.venv) == 0 else 1
+        if args.cmd == "final":
+            final_one(args.env, args.algo, args.seed, args.steps, args.episodes, args.csv, args.final_csv,
+                      args.venv, args.log_dir)
+            return 0
         if args.cmd == "run":
             check_args(args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target)
             run_one(args.env, args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.csv,

@@ -150,3 +150,59 @@ def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsy
     second.join(5)
     assert order == ["first in", "other run", "first out", "second in"]
     assert "maze2d-medium-d3rlpy-dt-s0 is running in another process" in capsys.readouterr().out
+
+
+def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys):
+    """`final` re-scores a run's last checkpoint on final's start states. Refused before anything is
+    built: a run whose last evaluation (20k) is not in peers.csv, and a run whose checkpoint is
+    missing or at another step. Skipped: a run already in peers-final.csv at that step and episode
+    count (another episode count or step is a new row). A finished run with its checkpoint at 20k
+    gets as far as the venv."""
+    import types
+    import torch
+    csv_path, final_csv, log = (str(tmp_path / x) for x in ("peers.csv", "peers-final.csv", "log"))
+    os.makedirs(log)
+    name = "maze2d-medium-d3rlpy-dt-s1"
+    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
+    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
+
+    def no_venv(venv):
+        raise RuntimeError("reached the venv")
+    monkeypatch.setattr(peers, "ensure_venv", no_venv)
+    call = lambda **kw: peers.final_one("maze2d-medium", "dt", 1, 20000, kw.get("episodes", 50), csv_path, final_csv,
+                                        str(tmp_path / "venv"), log)
+    peers.add_rows(csv_path, [dict(row(name, 18000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)])
+    with pytest.raises(ValueError, match="no evaluation of maze2d-medium-d3rlpy-dt-s1 at its last step 20000"):
+        call()
+    peers.add_rows(csv_path, [dict(row(name, 20000, 5.0), seed=1, label="d3rlpy-dt", target_return=300.0)])
+    with pytest.raises(ValueError, match="is missing or of another run"):
+        call()
+    ckpt = os.path.join(log, f"{name}.ckpt.pt")
+    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+    torch.save(dict(step=18000, key=key, modules=b""), ckpt)
+    with pytest.raises(ValueError, match="is at step 18000, not at maze2d-medium-d3rlpy-dt-s1's last step 20000"):
+        call()
+    torch.save(dict(step=20000, key=key, modules=b""), ckpt)
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call()
+    peers.add_rows(final_csv, [dict(grid="peers", run=name, step=20000, episodes=50, eval_seed=2_000_000, score=9.0)],
+                   peers.FINAL_FIELDS, peers.final_key)
+    call()                                                  # already there: nothing to do
+    assert "50 final episodes are in" in capsys.readouterr().out
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call(episodes=100)
+    assert not os.path.exists(tmp_path / "venv")
+    with open(final_csv, newline="") as f:
+        assert next(csv.reader(f)) == peers.FINAL_FIELDS
+
+
+def test_final_start_states_are_the_grids_and_no_other_seeds():
+    """final's env seeds, 10000 + 1000 * 1e6 * (s + 1) + i, are those of experiments.py's `final` (which
+    passes 1e6 * (s + 1) as --seed to qdc.py's rule 10000 + 1000 * seed + i), and its columns begin as
+    the grids' -final.csv columns, so `verdicts --final` reads peers-final.csv beside M-final.csv."""
+    import experiments
+    assert peers.FINAL_SEED == experiments.FINAL_SEED
+    assert peers.FINAL_FIELDS[:len(experiments.FINAL_FIELDS)] == experiments.FINAL_FIELDS
+    seeds = {peers.eval_seed(peers.FINAL_SEED * (s + 1), i) for s in (0, 1, 2) for i in range(50)}
+    assert len(seeds) == 150 and min(seeds) == 10000 + 10 ** 9
+    assert not seeds & {peers.eval_seed(s, i) for s in range(3) for i in range(1000)}
