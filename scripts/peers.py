@@ -635,7 +635,7 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
     """A finished run's last checkpoint evaluated again on `episodes` episodes from `final`'s start
     states (FINAL_SEED), into `final_csv`, as experiments.py's `final` scores the grids' runs. DT acts
     on the target its run was evaluated with (the CSV's target_return). A run already in `final_csv`
-    at that episode count is skipped; one without its last evaluation in `csv_path`, or whose
+    at that step and episode count is skipped; one without its last evaluation in `csv_path`, or whose
     checkpoint is not at its last step, is refused before anything is built."""
     check_args(algo, seed, steps, 1, episodes, None)
     name = run_name(canonical_env(env), algo, seed)
