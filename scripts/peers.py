@@ -6,6 +6,7 @@ project's eval env, eval seeds and score normalization. Rows go to results/peers
     python scripts/peers.py run-all            # the planned set, one run after another
     python scripts/peers.py run-all --dry-run  # what it would run, and what is already in the CSV
     python scripts/peers.py final --env maze2d-medium --algo dt --seed 0   # 20k checkpoint, final's 50 episodes
+    python scripts/peers.py repeat --from SCRATCH.csv   # a run trained again from step 0, set against its rows
     python scripts/peers.py resume-check --algo dt --env hopper-medium-replay --steps 30 --eval-every 10 --kill-at 20
 
 Process layout. d3rlpy pins gymnasium 1.0.0, the project needs 1.4, so they live apart:
@@ -48,7 +49,11 @@ checkpoint when every evaluation it lacks comes after it; otherwise it is traine
 start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. Every row is also kept
 in LOG_DIR/rows.csv, and a run first puts back into the CSV the rows of its own that the CSV lacks
 (restore_rows): a checkout laid anew, its peers.csv back at the last commit, does not send a run
-whose checkpoint has moved past those evaluations back to step 0. The CSV is rewritten
+whose checkpoint has moved past those evaluations back to step 0. A run whose checkpoint went with
+a machine is trained again from step 0 with --csv SCRATCH.csv, so that it evaluates every step
+again; `repeat --from SCRATCH.csv` then checks that each step both CSVs hold agrees to the last
+digit and adds the new steps (their notes say so), or refuses (--replace: the new rows replace all
+of the old run's). The CSV is rewritten
 under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
 run trains under a lock of its own (on its checkpoint's path), so a second process given the same
 run waits for the first and then finds nothing left to do.
@@ -626,6 +631,55 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
         log.write(msg + "\n")
 
 
+# what an evaluation measured: equal to the last digit when a run trained again repeats it
+MEASURED = ["score", "score_se", "return", "success_rate", "length", "steps_to_goal"]
+
+
+def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -> list[int]:
+    """Rows of a run trained again from step 0 (its checkpoint lost with a machine) into `scratch`,
+    set against the run's rows in `csv_path`: every step both have must agree in MEASURED to the
+    last digit (same total steps and episodes); then the steps only `scratch` has are added to
+    `csv_path`, their notes saying so, and the steps added are returned. A disagreement is refused
+    with the steps that differ, and nothing is written; replace=True then puts the new run's rows in
+    place of all of the old run's, so that every row of a run comes from one training."""
+    new = read_rows(scratch)
+    runs = {r["run"] for r in new}
+    if len(runs) != 1:
+        raise ValueError(f"{scratch}: holds rows of {len(runs)} runs ({', '.join(sorted(runs)) or 'none'}); "
+                         "give the scratch CSV of one run")
+    run = runs.pop()
+    with locked(csv_path):
+        rows = read_rows(csv_path)
+        old = {int(r["step"]): r for r in rows if r["run"] == run}
+        diff, same = [], []
+        for r in new:
+            o = old.get(int(r["step"]))
+            if o is None:
+                continue
+            keys = [k for k in ("steps", "episodes") + tuple(MEASURED) if str(o.get(k, "")) != str(r.get(k, ""))]
+            (diff if keys else same).append((int(r["step"]), keys))
+        if diff and not replace:
+            raise ValueError(f"{run}: the run trained again differs from {csv_path} at "
+                             + "; ".join(f"step {s} ({', '.join(k)})" for s, k in sorted(diff))
+                             + ". It is another training: --replace puts its rows in place of all of the old "
+                             "run's; nothing was written")
+        if diff:
+            kept = [r for r in rows if r["run"] != run]
+            note = "; trained again from step 0: these rows replace the earlier training's, which differed"
+            write_rows_atomic(csv_path, merge_rows(kept, [dict(r, notes=r.get("notes", "") + note) for r in new]))
+            return sorted(int(r["step"]) for r in new)
+        added = [r for r in new if int(r["step"]) not in old]
+        note = "; trained again from step 0 (its checkpoint was lost)" + (
+            f"; its evaluations at steps {', '.join(str(s) for s, _ in sorted(same))} repeated the earlier "
+            "training's to the last digit" if same else "")
+        if added:
+            write_rows_atomic(csv_path, merge_rows(rows, [dict(r, notes=r.get("notes", "") + note) for r in added]))
+    print(f"peers: {run}: {len(same)} evaluations agree to the last digit with {csv_path} "
+          f"(steps {', '.join(str(s) for s, _ in sorted(same)) or 'none'}); "
+          + (f"added steps {', '.join(str(int(r['step'])) for r in added)}" if added else "nothing to add"), flush=True)
+    return sorted(int(r["step"]) for r in added)
+
+
 def final_key(row: dict):
     return row["run"], int(row["step"]), int(row["episodes"])
 
@@ -762,6 +816,10 @@ def main(argv=None) -> int:
     f.add_argument("--final-csv", default=FINAL_CSV, help="rows go here (default results/peers-final.csv)")
     f.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
     f.add_argument("--log-dir", default=LOG_DIR, help="the runs' checkpoints and worker logs")
+    e = sub.add_parser("repeat", help="a run trained again from step 0 into a scratch CSV, set against its rows")
+    e.add_argument("--from", dest="scratch", required=True, help="the scratch CSV the run trained again wrote")
+    e.add_argument("--csv", default=CSV_PATH, help="the run's rows (default results/peers.csv)")
+    e.add_argument("--replace", action="store_true", help="where they differ, the new rows replace all of the old")
     w = sub.add_parser("worker", help=argparse.SUPPRESS)
     w.add_argument("--fd-in", type=int, required=True)
     w.add_argument("--fd-out", type=int, required=True)
@@ -776,6 +834,9 @@ def main(argv=None) -> int:
             if not 0 < args.kill_at < args.steps:
                 raise ValueError(f"--kill-at {args.kill_at}: must be between 0 and --steps {args.steps}")
             return 0 if resume_check(args.env, args.algo, args.steps, args.eval_every, args.kill_at, args.venv) == 0 else 1
+        if args.cmd == "repeat":
+            repeat_rows(args.scratch, args.csv, args.replace)
+            return 0
         if args.cmd == "final":
             final_one(args.env, args.algo, args.seed, args.steps, args.episodes, args.csv, args.final_csv,
                       args.venv, args.log_dir)

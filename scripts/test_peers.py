@@ -206,3 +206,38 @@ def test_final_start_states_are_the_grids_and_no_other_seeds():
     seeds = {peers.eval_seed(peers.FINAL_SEED * (s + 1), i) for s in (0, 1, 2) for i in range(50)}
     assert len(seeds) == 150 and min(seeds) == 10000 + 10 ** 9
     assert not seeds & {peers.eval_seed(s, i) for s in range(3) for i in range(1000)}
+
+
+def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tmp_path):
+    """`repeat`: the run trained again from step 0 wrote steps 2000 and 4000 to a scratch CSV; the
+    committed CSV has 2000 (and another run). Equal to the last digit at 2000: 4000 is added, its
+    notes saying so, the rest untouched. A return off by 0.1 at 2000 is refused, naming the step and
+    the column, and nothing is written; --replace then puts the new run's rows in place of the old."""
+    name, other = "maze2d-medium-d3rlpy-dt-s1", "maze2d-medium-d3rlpy-dt-s0"
+    csv_path, scratch = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
+    peers.add_rows(csv_path, [row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
+                              row(other, 2000, 1.7, notes="n")])
+    peers.add_rows(scratch, [row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
+                             row(name, 4000, 4.9, notes="n")])
+    assert peers.repeat_rows(scratch, csv_path) == [4000]
+    rows = {(r["run"], r["step"]): r for r in peers.read_rows(csv_path)}
+    assert sorted(rows) == [(other, "2000"), (name, "2000"), (name, "4000")]
+    assert rows[(name, "4000")]["score"] == "4.9"
+    assert rows[(name, "4000")]["notes"].startswith("n; trained again from step 0")
+    assert "steps 2000 repeated" in rows[(name, "4000")]["notes"]
+    assert rows[(name, "2000")]["notes"] == "n" and rows[(other, "2000")]["notes"] == "n"
+    assert peers.repeat_rows(scratch, csv_path) == []            # again: all agree, nothing to add
+
+    peers.add_rows(scratch, [row(name, 2000, -1.028363705935811, **{"return": 1.8}, notes="m")])
+    before = open(csv_path).read()
+    with pytest.raises(ValueError, match=r"differs from .* at step 2000 \(return\)"):
+        peers.repeat_rows(scratch, csv_path)
+    assert open(csv_path).read() == before
+    assert peers.repeat_rows(scratch, csv_path, replace=True) == [2000, 4000]
+    rows = {(r["run"], r["step"]): r for r in peers.read_rows(csv_path)}
+    assert rows[(name, "2000")]["return"] == "1.8" and "replace the earlier training's" in rows[(name, "2000")]["notes"]
+    assert rows[(other, "2000")]["notes"] == "n"
+
+    peers.add_rows(scratch, [row(other, 6000, 1.0)])
+    with pytest.raises(ValueError, match="holds rows of 2 runs"):
+        peers.repeat_rows(scratch, csv_path)
