@@ -22,8 +22,7 @@ if ! git -C "$FROZEN" diff --quiet 05d1a3f -- qdc.py data scripts/run_io.py; the
     exit 2
 fi
 (cd "$FROZEN" && python scripts/experiments.py run M --root "$ROOT" -j 2 --skip=-50k,-eta1,-qt) || exit $?
-# the four DT runs as a queue on two slots, so a core freed by one run starts the next at once
+# the four DT runs as a queue on two slots, so a core freed by one run starts the next at once (scripts/peer_dt.sh)
 printf '%s\n' "maze2d-medium 0 2000" "maze2d-medium 1 2000" "hopper-medium-replay 0 4000" "hopper-medium-replay 1 4000" |
-    xargs -P 2 -L 1 bash -c 'python "$0/scripts/peers.py" run --env "$1" --algo dt --seed "$2" --steps 20000 \
-        --eval-every "$3" && python "$0/scripts/peers.py" final --env "$1" --algo dt --seed "$2"' "$HERE" || exit $?
+    xargs -P 2 -L 1 bash -c 'bash "$0/scripts/peer_dt.sh" "$2" "$3" "$4" "$1"' "$HERE" "$ROOT" || exit $?
 cd "$FROZEN" && python scripts/experiments.py run M --root "$ROOT" -j 2

@@ -50,10 +50,10 @@ start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. Ev
 in LOG_DIR/rows.csv, and a run first puts back into the CSV the rows of its own that the CSV lacks
 (restore_rows): a checkout laid anew, its peers.csv back at the last commit, does not send a run
 whose checkpoint has moved past those evaluations back to step 0. A run whose checkpoint went with
-a machine is trained again from step 0 with --csv SCRATCH.csv, so that it evaluates every step
-again; `repeat --from SCRATCH.csv` then checks that each step both CSVs hold agrees to the last
-digit and adds the new steps (their notes say so), or refuses (--replace: the new rows replace all
-of the old run's). The CSV is rewritten
+a machine trains again from step 0; given `run --again SCRATCH.csv`, it then evaluates every step
+into that file, and `repeat` checks that each step both CSVs hold agrees to the last digit and adds
+the new steps (their notes say so), or refuses (`repeat --replace`: the new rows replace all of the
+old run's). The CSV is rewritten
 under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
 run trains under a lock of its own (on its checkpoint's path), so a second process given the same
 run waits for the first and then finds nothing left to do.
@@ -522,8 +522,22 @@ def resolve_source(env: str):
     return src
 
 
+def must_train_again(csv_path: str, name: str, steps: int, every: int, episodes: int, ckpt: str, key: dict) -> bool:
+    """Whether the run has evaluations in the CSV and yet would train from step 0 to make the rest
+    (its checkpoint is missing, of another run, or past a missing evaluation)."""
+    have = done_steps(csv_path, name, steps, episodes)
+    needed = [s for s in eval_steps(steps, every) if s not in have]
+    return bool(have) and bool(needed) and start_step(checkpoint_step(ckpt, key), needed) == 0
+
+
 def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: int = EPISODES,
-            csv_path: str = CSV_PATH, venv: str = VENV, log_dir: str = LOG_DIR, dt_target=None) -> None:
+            csv_path: str = CSV_PATH, venv: str = VENV, log_dir: str = LOG_DIR, dt_target=None,
+            again: str = "", side_file: bool = True) -> None:
+    """One run: train, evaluate at each step of eval_steps that the CSV lacks, write the rows. With
+    `again` (a scratch CSV's path): a run that must train from step 0 over rows the CSV already has
+    (must_train_again), or whose scratch CSV exists from such a training cut short, writes every
+    evaluation to `again` instead and is then set against the CSV by repeat_rows; that training keeps
+    no side file (side_file=False), so its rows reach the CSV through repeat_rows alone."""
     check_args(algo, seed, steps, every, episodes, dt_target)
     target, why = dt_target_for(env, dt_target)
     if algo == "dt" and target is None and dt_target != "best":
@@ -531,12 +545,23 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     src = resolve_source(env)
     name = run_name(src.name, algo, seed)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
+    side = os.path.join(log_dir, "rows.csv")     # every row this machine made, beside the checkpoints
+    if again:
+        restore_rows(csv_path, side, name)
+        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+        finished = set(eval_steps(steps, every)) <= done_steps(csv_path, name, steps, episodes)
+        if not finished and (os.path.exists(again) or must_train_again(csv_path, name, steps, every, episodes,
+                                                                        ckpt, key)):
+            print(f"peers: {name}: trained again from step 0 over rows {csv_path} has; every evaluation goes to "
+                  f"{again}, then `repeat` sets them against those rows", flush=True)
+            run_one(env, algo, seed, steps, every, episodes, again, venv, log_dir, dt_target, side_file=False)
+            repeat_rows(again, csv_path)
+            return
     # one process trains a run at a time: a second given the same run (a driver and a hand-started
     # copy, say) waits here, then reads the CSV the first has filled and has nothing left to do
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
         planned = eval_steps(steps, every)
-        side = os.path.join(log_dir, "rows.csv")     # every row this machine made, beside the checkpoints
-        back = restore_rows(csv_path, side, name)
+        back = restore_rows(csv_path, side, name) if side_file else []
         if back:
             print(f"peers: {name}: steps {back} put back into {csv_path} from {side}", flush=True)
         have = done_steps(csv_path, name, steps, episodes)
@@ -564,7 +589,8 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
             eval_s = time.time() - t
             row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
             add_rows(csv_path, [row])
-            add_rows(side, [row])
+            if side_file:
+                add_rows(side, [row])
             return res, eval_s
         drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0)
 
@@ -795,6 +821,9 @@ def main(argv=None) -> int:
     r.add_argument("--steps", type=int, default=20000)
     r.add_argument("--eval-every", type=int, default=4000)
     r.add_argument("--dt-target", default=None, help="DT's target return: a number or 'best' (default: QT's table)")
+    r.add_argument("--again", default="", metavar="SCRATCH.csv",
+                   help="if the run must train from step 0 over rows the CSV has, evaluate every step into this "
+                        "file, then add its new steps only if the rest agree (repeat)")
     a = sub.add_parser("run-all", parents=[common], help="the planned set, one run at a time")
     a.add_argument("--dry-run", action="store_true", help="list the runs and what the CSV already has")
     a.add_argument("--algos", default=",".join(ALGOS), help="only these algos of the plan, comma separated "
@@ -844,7 +873,7 @@ def main(argv=None) -> int:
         if args.cmd == "run":
             check_args(args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target)
             run_one(args.env, args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.csv,
-                    args.venv, args.log_dir, args.dt_target)
+                    args.venv, args.log_dir, args.dt_target, args.again)
         else:
             if args.episodes < 1:
                 raise ValueError(f"--episodes {args.episodes}: must be >= 1")

@@ -241,3 +241,44 @@ def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tm
     peers.add_rows(scratch, [row(other, 6000, 1.0)])
     with pytest.raises(ValueError, match="holds rows of 2 runs"):
         peers.repeat_rows(scratch, csv_path)
+
+
+def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(tmp_path, monkeypatch, capsys):
+    """must_train_again: rows in the CSV and the rest to make from step 0 (no checkpoint here, or one
+    past a missing evaluation). A checkpoint at 2000 with 4000 missing continues instead; a run with
+    every row, or none, trains nothing again. run --again then sends such a run, and only such a run,
+    to the scratch CSV (here it gets as far as the venv), and a finished run does nothing."""
+    import types
+    import torch
+    csv_path, again, log = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv"), str(tmp_path / "log")
+    os.makedirs(log)
+    name = "maze2d-medium-d3rlpy-dt-s1"
+    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
+    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
+
+    def no_venv(venv):
+        raise RuntimeError("reached the venv")
+    monkeypatch.setattr(peers, "ensure_venv", no_venv)
+    ckpt = os.path.join(log, f"{name}.ckpt.pt")
+    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
+    again_needed = lambda: peers.must_train_again(csv_path, name, 6000, 2000, 10, ckpt, key)
+    assert not again_needed()                                     # no rows: a first training
+    peers.add_rows(csv_path, [dict(row(name, 2000, 1.0), steps=6000)])
+    assert again_needed()                                         # rows, no checkpoint
+    torch.save(dict(step=2000, key=key), ckpt)
+    assert not again_needed()                                     # continues from 2000
+    torch.save(dict(step=4000, key=key), ckpt)
+    peers.add_rows(csv_path, [dict(row(name, 6000, 3.0), steps=6000)])
+    assert again_needed()                                         # 4000 missing, checkpoint past it
+    torch.save(dict(step=2000, key=dict(key, run="another")), ckpt)
+    assert again_needed()                                         # the checkpoint is another run's
+    call = lambda: peers.run_one("maze2d-medium", "dt", 1, 6000, 2000, 10, csv_path, str(tmp_path / "venv"), log,
+                                 None, again)
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call()
+    assert f"every evaluation goes to {again}" in capsys.readouterr().out
+    peers.add_rows(csv_path, [dict(row(name, 4000, 2.0), steps=6000)])
+    open(again, "w").close()
+    call()                                                        # finished: nothing to do, scratch or not
+    out = capsys.readouterr().out
+    assert "nothing to do" in out and "every evaluation goes to" not in out and os.path.getsize(again) == 0
