@@ -552,8 +552,8 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         finished = set(eval_steps(steps, every)) <= done_steps(csv_path, name, steps, episodes)
         if not finished and (os.path.exists(again) or must_train_again(csv_path, name, steps, every, episodes,
                                                                         ckpt, key)):
-            print(f"peers: {name}: trained again from step 0 over rows {csv_path} has; every evaluation goes to "
-                  f"{again}, then `repeat` sets them against those rows", flush=True)
+            print(f"peers: {name}: training again from step 0, over rows that {csv_path} holds; every evaluation "
+                  f"goes to {again}, then `repeat` sets them against those rows", flush=True)
             run_one(env, algo, seed, steps, every, episodes, again, venv, log_dir, dt_target, side_file=False)
             repeat_rows(again, csv_path)
             return
