@@ -546,10 +546,11 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     name = run_name(src.name, algo, seed)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
     side = os.path.join(log_dir, "rows.csv")     # every row this machine made, beside the checkpoints
+    key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+    planned = eval_steps(steps, every)
     if again:
         restore_rows(csv_path, side, name)
-        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
-        finished = set(eval_steps(steps, every)) <= done_steps(csv_path, name, steps, episodes)
+        finished = set(planned) <= done_steps(csv_path, name, steps, episodes)
         if not finished and (os.path.exists(again) or must_train_again(csv_path, name, steps, every, episodes,
                                                                         ckpt, key)):
             print(f"peers: {name}: training again from step 0, over rows that {csv_path} holds; every evaluation "
@@ -560,7 +561,6 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     # one process trains a run at a time: a second given the same run (a driver and a hand-started
     # copy, say) waits here, then reads the CSV the first has filled and has nothing left to do
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
-        planned = eval_steps(steps, every)
         back = restore_rows(csv_path, side, name) if side_file else []
         if back:
             print(f"peers: {name}: steps {back} put back into {csv_path} from {side}", flush=True)
@@ -572,7 +572,6 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         py = ensure_venv(venv)
         os.makedirs(log_dir, exist_ok=True)
         log_path = os.path.join(log_dir, f"{name}.log")
-        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
         saved = checkpoint_step(ckpt, key)
         start = start_step(saved, needed)
         spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,

@@ -14,6 +14,22 @@ def row(run, step, score, **kw):
                 score=score, steps=20000, episodes=10, **kw)
 
 
+def dt_run_without_venv(tmp_path, monkeypatch):
+    """maze2d-medium's DT seed 1 on a stand-in dataset, its log folder made; building the venv raises
+    "reached the venv", so a test sees how far a command gets without installing anything.
+    Returns (run name, source, log folder)."""
+    import types
+    log = str(tmp_path / "log")
+    os.makedirs(log)
+    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
+    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
+
+    def no_venv(venv):
+        raise RuntimeError("reached the venv")
+    monkeypatch.setattr(peers, "ensure_venv", no_venv)
+    return "maze2d-medium-d3rlpy-dt-s1", src, log
+
+
 def test_eval_steps_and_seeds():
     assert peers.eval_steps(20000, 4000) == [4000, 8000, 12000, 16000, 20000]
     assert peers.eval_steps(300, 200) == [200, 300]
@@ -158,17 +174,9 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
     missing or at another step. Skipped: a run already in peers-final.csv at that step and episode
     count (another episode count or step is a new row). A finished run with its checkpoint at 20k
     gets as far as the venv."""
-    import types
     import torch
-    csv_path, final_csv, log = (str(tmp_path / x) for x in ("peers.csv", "peers-final.csv", "log"))
-    os.makedirs(log)
-    name = "maze2d-medium-d3rlpy-dt-s1"
-    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
-    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
-
-    def no_venv(venv):
-        raise RuntimeError("reached the venv")
-    monkeypatch.setattr(peers, "ensure_venv", no_venv)
+    csv_path, final_csv = str(tmp_path / "peers.csv"), str(tmp_path / "peers-final.csv")
+    name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
     call = lambda **kw: peers.final_one("maze2d-medium", "dt", 1, 20000, kw.get("episodes", 50), csv_path, final_csv,
                                         str(tmp_path / "venv"), log)
     peers.add_rows(csv_path, [dict(row(name, 18000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)])
@@ -248,17 +256,9 @@ def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(t
     past a missing evaluation). A checkpoint at 2000 with 4000 missing continues instead; a run with
     every row, or none, trains nothing again. run --again then sends such a run, and only such a run,
     to the scratch CSV (here it gets as far as the venv), and a finished run does nothing."""
-    import types
     import torch
-    csv_path, again, log = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv"), str(tmp_path / "log")
-    os.makedirs(log)
-    name = "maze2d-medium-d3rlpy-dt-s1"
-    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
-    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
-
-    def no_venv(venv):
-        raise RuntimeError("reached the venv")
-    monkeypatch.setattr(peers, "ensure_venv", no_venv)
+    csv_path, again = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
+    name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
     key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
     again_needed = lambda: peers.must_train_again(csv_path, name, 6000, 2000, 10, ckpt, key)
