@@ -1,5 +1,6 @@
 """Peer baselines: a peer library's own algorithms (d3rlpy 2.8.1: DecisionTransformer, TD3PlusBC,
-IQL, each with d3rlpy's default settings) trained on this project's datasets and evaluated with this
+IQL, each with d3rlpy's default settings; and dt-repro, DecisionTransformer with the settings of
+d3rlpy's own reproduction script, CHANGES) trained on this project's datasets and evaluated with this
 project's eval env, eval seeds and score normalization. Rows go to results/peers.csv.
 
     python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
@@ -84,8 +85,36 @@ LOG_DIR = os.path.expanduser("~/qdc-runs/peers")
 LIBRARY = "d3rlpy 2.8.1"
 D3RLPY_VERSION = "2.8.1"
 
-# algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults)
-ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig"}
+# algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults, unless CHANGES says otherwise)
+ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig",
+         "dt-repro": "DecisionTransformerConfig"}
+# algo flag -> the fields it sets on its config, in d3rlpy's own serialized form (config.serialize()), put over
+# the defaults' and read back by Config.deserialize in the worker. dt-repro is DT as d3rlpy's own reproduction
+# script trains it on D4RL locomotion: reproductions/offline/decision_transformer.py, lines 29-51 at v2.8.1
+# (commit 4e7bba7): AdamW with weight decay 1e-4, gradient-norm clip 0.25 and a 10k-step linear warmup;
+# a one-layer linear state embedding of width 128 (the defaults' encoder is an MLP of width 256, which sets
+# the transformer's width too); states standardized over the dataset; rewards and returns-to-go times 0.001.
+# The fields equal to the defaults are listed as well, so that the whole of the script's call is pinned here.
+CHANGES = {"dt-repro": {
+    "batch_size": 64, "learning_rate": 1e-4, "context_size": 20, "num_heads": 1, "num_layers": 3,
+    "max_timestep": 1000, "position_encoding_type": "simple",
+    "optim_factory": {"type": "adam_w", "params": {"weight_decay": 1e-4, "clip_grad_norm": 0.25,
+                      "lr_scheduler_factory": {"type": "warmup", "params": {"warmup_steps": 10000}}}},
+    "encoder_factory": {"type": "vector", "params": {"hidden_units": [128], "exclude_last_activation": True}},
+    "observation_scaler": {"type": "standard", "params": {}},
+    "reward_scaler": {"type": "multiply", "params": {"multiplier": 0.001}}}}
+
+
+def is_dt(algo: str) -> bool:
+    return ALGOS[algo] == "DecisionTransformerConfig"
+
+
+def settings(algo: str) -> str:
+    """How a run's config was made, for its rows' notes."""
+    if algo == "dt-repro":
+        return ("DecisionTransformerConfig as d3rlpy's reproductions/offline/decision_transformer.py (v2.8.1) sets it: "
+                "AdamW wd 1e-4, clip 0.25, 10k warmup, linear embedding 128, standardized states, rewards x 0.001")
+    return f"{ALGOS[algo]}() defaults"
 # DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
 EPISODES = 10
@@ -104,8 +133,11 @@ def eval_seed(seed: int, i: int) -> int:
 
 
 # The planned set: (env, algo, seed, steps, eval_every), in the order run-all runs it.
+# The issue's set first; then DT as d3rlpy's reproduction script trains it (dt-repro), beside its defaults' DT.
 PLAN = ([("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
-        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")])
+        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")]
+        + [(e, "dt-repro", s, 20000, every) for e, every in (("hopper-medium-replay", 4000), ("maze2d-medium", 2000))
+           for s in (0, 1)])
 
 # The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
 FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
@@ -357,9 +389,10 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     dataset = d3rlpy.dataset.MDPDataset(**arrays)     # (its constructor draws no random numbers)
     returns = [float(ep.compute_return()) for ep in dataset.episodes]
     in_episodes = sum(int(ep.size()) for ep in dataset.episodes)
-    config = getattr(d3rlpy.algos, spec["config_class"])()
+    cls, changes = getattr(d3rlpy.algos, spec["config_class"]), spec.get("changes") or {}
+    config = cls.deserialize(json.dumps(json.loads(cls().serialize()) | changes)) if changes else cls()
     algo = config.create(device=False)
-    is_dt = spec["algo"] == "dt"
+    is_dt = spec["config_class"] == "DecisionTransformerConfig"
     evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
     clock = dict(train=0.0, since=time.time(), saved=time.time())
     if start:   # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
@@ -369,6 +402,9 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
                                f"not step {start} of {spec['key']}")
         algo.build_with_dataset(dataset)
         algo._impl.load_model(io.BytesIO(state["modules"]))
+        if changes:   # fit() fits the scalers on the data; `final` does not call it (no random numbers drawn)
+            from d3rlpy.algos.utility import build_scalers_with_trajectory_slicer, build_scalers_with_transition_picker
+            (build_scalers_with_trajectory_slicer if is_dt else build_scalers_with_transition_picker)(algo, dataset)
         algo._grad_step = state["grad_step"]       # TD3+BC's delayed actor updates count it
         np.random.set_state(state["numpy"])        # d3rlpy samples batches with numpy's global RNG
         random.setstate(state["random"])
@@ -386,7 +422,8 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
                         train_s=train_s), tmp)
         os.replace(tmp, spec["checkpoint"])
         clock["saved"] = time.time()
-    fields = json.loads(config.serialize())
+    # the fields it was made from (a scaler not yet fit to the data cannot be serialized)
+    fields = json.loads(cls().serialize()) | changes if changes else json.loads(config.serialize())
     send(cout, dict(type="hello", d3rlpy=d3rlpy.__version__, torch=torch.__version__, config=fields,
                     n_rows=int(n), n_episodes=len(returns), rows_in_episodes=in_episodes,
                     best_return=max(returns), mean_return=float(np.mean(returns))))
@@ -484,21 +521,23 @@ def evaluate(to_w, from_w, source, seed: int, episodes: int) -> dict:
 
 def make_row(source, algo, seed, step, steps, episodes, res, hello, target, target_why, train_s, eval_s) -> dict:
     cfg = hello["config"]
-    notes = (f"{ALGOS[algo]}() defaults (d3rlpy {hello['d3rlpy']}, torch {hello['torch']}, cpu, 1 thread); "
+    notes = (f"{settings(algo)} (d3rlpy {hello['d3rlpy']}, torch {hello['torch']}, cpu, 1 thread); "
              f"MDPDataset(observations, actions, rewards, terminals, timeouts): {hello['n_episodes']} episodes, "
              f"{hello['rows_in_episodes']}/{hello['n_rows']} rows (a trailing unfinished episode is dropped); "
              f"eval: {episodes} greedy episodes, env seeds 10000+1000*{seed}+i")
-    if algo == "dt":
-        notes += (f"; DT target return {target:g} ({target_why}; raw reward units, no reward scaler) via "
+    if is_dt(algo):
+        scaled = "times 0.001 by its reward scaler" if cfg.get("reward_scaler", {}).get("type") == "multiply" else \
+            "no reward scaler"
+        notes += (f"; DT target return {target:g} ({target_why}; raw reward units, {scaled}) via "
                   f"as_stateful_wrapper, identity action sampler; dataset best return {hello['best_return']:g}")
     return {"grid": "peers", "run": run_name(source.name, algo, seed), "label": label(algo), "method": label(algo),
             "env": source.name, "seed": seed, "step": step, "score": res["score"], "score_se": res["score_se"],
             "return": res["return_mean"], "success_rate": res.get("success_rate", ""), "length": res["length"],
             "steps_to_goal": res.get("steps_to_goal", ""),
             "alpha": cfg.get("alpha", "") if algo == "td3bc" else "",
-            "mixer": "attention" if algo == "dt" else "", "K": cfg.get("context_size", "") if algo == "dt" else "",
+            "mixer": "attention" if is_dt(algo) else "", "K": cfg.get("context_size", "") if is_dt(algo) else "",
             "batch_size": cfg.get("batch_size", ""), "steps": steps, "data": source.describe(),
-            "origin": source.origin, "episodes": episodes, "target_return": target if algo == "dt" else "",
+            "origin": source.origin, "episodes": episodes, "target_return": target if is_dt(algo) else "",
             "train_s": round(train_s, 1), "eval_s": round(eval_s, 1), "library": LIBRARY, "notes": notes}
 
 
@@ -540,8 +579,8 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     no side file (side_file=False), so its rows reach the CSV through repeat_rows alone."""
     check_args(algo, seed, steps, every, episodes, dt_target)
     target, why = dt_target_for(env, dt_target)
-    if algo == "dt" and target is None and dt_target != "best":
-        raise ValueError(f"--algo dt on {env}: no target return in QT's table for it; give --dt-target")
+    if is_dt(algo) and target is None and dt_target != "best":
+        raise ValueError(f"--algo {algo} on {env}: no target return in QT's table for it; give --dt-target")
     src = resolve_source(env)
     name = run_name(src.name, algo, seed)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
@@ -575,9 +614,9 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         saved = checkpoint_step(ckpt, key)
         start = start_step(saved, needed)
         spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,
-                    checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S)
+                    checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S, changes=CHANGES.get(algo, {}))
         t0 = time.time()
-        print(f"peers: {name}: training {steps} steps ({ALGOS[algo]} defaults)"
+        print(f"peers: {name}: training {steps} steps ({settings(algo)})"
               + (f" from its checkpoint at step {start}" if start else
                  f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
               + f", evaluating at {needed}"
@@ -615,7 +654,7 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
     finished = False
     try:
         hello, _ = recv(from_w)
-        if algo == "dt" and dt_target == "best":
+        if is_dt(algo) and dt_target == "best":
             target = hello["best_return"]
         with open(log_path, "a") as log:
             log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
@@ -726,7 +765,7 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
     if not last:
         raise ValueError(f"final: {csv_path} has no evaluation of {name} at its last step {steps}: finish the run "
                          f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})")
-    target = float(last[0]["target_return"]) if algo == "dt" else None
+    target = float(last[0]["target_return"]) if is_dt(algo) else None
     src = resolve_source(env)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
@@ -740,7 +779,8 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
         log_path = os.path.join(log_dir, f"{name}.log")
         fseed = FINAL_SEED * (seed + 1)
         spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=[steps],
-                    checkpoint=ckpt, key=key, start=steps, checkpoint_s=CHECKPOINT_S, eval_only=True)
+                    checkpoint=ckpt, key=key, start=steps, checkpoint_s=CHECKPOINT_S, eval_only=True,
+                    changes=CHANGES.get(algo, {}))
         print(f"peers: {name}: its checkpoint at step {steps}, {episodes} episodes from env seeds "
               f"10000 + 1000*{fseed} + i; worker log {log_path}", flush=True)
 
@@ -751,8 +791,8 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
                    "seed": seed, "step": h["step"], "episodes": episodes, "eval_seed": fseed, "score": res["score"],
                    "score_se": res["score_se"], "return": res["return_mean"], "length": res["length"],
                    "success_rate": res.get("success_rate", ""), "steps_to_goal": res.get("steps_to_goal", ""),
-                   "origin": src.origin, "target_return": target if algo == "dt" else "", "library": LIBRARY,
-                   "notes": f"{ALGOS[algo]}() defaults, the run's checkpoint at its last step; {episodes} greedy "
+                   "origin": src.origin, "target_return": target if is_dt(algo) else "", "library": LIBRARY,
+                   "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
                             f"episodes, env seeds 10000+1000*{fseed}+i"}
             add_rows(final_csv, [row], FINAL_FIELDS, final_key)
             return res, time.time() - t

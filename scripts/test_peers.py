@@ -82,12 +82,64 @@ def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
     assert not os.path.exists(tmp_path / "venv") and not os.path.exists(tmp_path / "x.csv")
 
 
-def test_plan_is_the_issues_set():
-    assert len(peers.PLAN) == 10
+def test_plan_is_the_issues_set_then_dt_as_d3rlpys_reproduction_trains_it():
+    assert len(peers.PLAN) == 14
     assert peers.PLAN[0][0] == "maze2d-medium"
-    assert {(e, a) for e, a, *_ in peers.PLAN} == {
+    assert {(e, a) for e, a, *_ in peers.PLAN[:10]} == {
         ("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
         ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
+    assert [(e, a, s) for e, a, s, *_ in peers.PLAN[10:]] == [
+        ("hopper-medium-replay", "dt-repro", 0), ("hopper-medium-replay", "dt-repro", 1),
+        ("maze2d-medium", "dt-repro", 0), ("maze2d-medium", "dt-repro", 1)]
+    assert {(steps, every) for _, _, _, steps, every in peers.PLAN} == {(20000, 2000), (20000, 4000)}
+
+
+def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
+    """reproductions/offline/decision_transformer.py, lines 29-51 at d3rlpy v2.8.1, transcribed by hand."""
+    ch = peers.CHANGES["dt-repro"]
+    opt = ch["optim_factory"]
+    assert (opt["type"], opt["params"]["weight_decay"], opt["params"]["clip_grad_norm"]) == ("adam_w", 1e-4, 0.25)
+    assert opt["params"]["lr_scheduler_factory"] == {"type": "warmup", "params": {"warmup_steps": 10000}}
+    assert ch["encoder_factory"] == {"type": "vector", "params": {"hidden_units": [128], "exclude_last_activation": True}}
+    assert ch["observation_scaler"]["type"] == "standard"
+    assert ch["reward_scaler"] == {"type": "multiply", "params": {"multiplier": 0.001}}
+    assert [ch[k] for k in ("batch_size", "learning_rate", "context_size", "num_heads", "num_layers", "max_timestep",
+                            "position_encoding_type")] == [64, 1e-4, 20, 1, 3, 1000, "simple"]
+    assert set(peers.CHANGES) == {"dt-repro"}            # every other algo: d3rlpy's defaults, untouched
+    assert peers.is_dt("dt") and peers.is_dt("dt-repro") and not peers.is_dt("td3bc")
+    assert peers.run_name("hopper-medium-replay", "dt-repro", 1) == "hopper-medium-replay-d3rlpy-dt-repro-s1"
+    assert peers.dt_target_for("hopper-medium-replay", None)[0] == 3600.0   # the script's hopper target too
+    import types
+    src = types.SimpleNamespace(name="hopper-medium-replay", describe=lambda: "rebuilt", origin="rebuilt")
+    res = dict(score=1.0, score_se=0.5, return_mean=40.0, length=100.0)
+    hello = dict(d3rlpy="2.8.1", torch="2.13.0", n_episodes=3, rows_in_episodes=30, n_rows=30, best_return=50.0)
+    row = lambda algo, cfg: peers.make_row(src, algo, 0, 4000, 20000, 10, res, dict(hello, config=cfg), 3600.0,
+                                           "QT's table target", 1.0, 1.0)
+    repro, dt = row("dt-repro", {"batch_size": 64, "context_size": 20} | ch), row("dt", {"batch_size": 64,
+                                                                                       "context_size": 20})
+    assert (repro["label"], repro["K"], repro["target_return"], repro["mixer"]) == ("d3rlpy-dt-repro", 20, 3600.0,
+                                                                                    "attention")
+    assert "reproductions/offline/decision_transformer.py" in repro["notes"] and "times 0.001" in repro["notes"]
+    assert "DecisionTransformerConfig() defaults" in dt["notes"] and "no reward scaler" in dt["notes"]
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(peers.VENV, "bin", "python")),
+                    reason="needs the d3rlpy venv, which peers.py makes on first use")
+def test_the_worker_builds_d3rlpys_reproduction_config_from_changes():
+    """What the worker does with CHANGES (deserialize over the defaults) gives the script's objects."""
+    import json
+    import subprocess
+    code = ("import json, sys, d3rlpy; cls = d3rlpy.algos.DecisionTransformerConfig; "
+            "c = cls.deserialize(json.dumps(json.loads(cls().serialize()) | json.loads(sys.argv[1]))); "
+            "o, e = c.optim_factory, c.encoder_factory; print(json.dumps([type(o).__name__, o.weight_decay, "
+            "o.clip_grad_norm, type(o.lr_scheduler_factory).__name__, o.lr_scheduler_factory.warmup_steps, "
+            "type(e).__name__, e.hidden_units, e.exclude_last_activation, type(c.observation_scaler).__name__, "
+            "type(c.reward_scaler).__name__, c.reward_scaler.multiplier, c.position_encoding_type.value]))")
+    out = subprocess.run([os.path.join(peers.VENV, "bin", "python"), "-c", code, json.dumps(peers.CHANGES["dt-repro"])],
+                         capture_output=True, text=True, check=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert json.loads(out.stdout.splitlines()[-1]) == [
+        "AdamWFactory", 1e-4, 0.25, "WarmupSchedulerFactory", 10000, "VectorEncoderFactory", [128], True,
+        "StandardObservationScaler", "MultiplyRewardScaler", 0.001, "simple"]
 
 
 def test_a_run_continues_from_its_checkpoint_only_if_no_missing_evaluation_comes_before_it():
