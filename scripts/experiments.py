@@ -717,7 +717,11 @@ CLAIMS = [
      f"QDC {qdc}, QT {qt})"))
     # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 6 core-hours a run here
     + ((("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt", f"QDC above a peer's Decision Transformer, d3rlpy's own code "
-         f"and defaults (Table 2, maze2d-{maze}: DT {dt})", "peers"),) if maze == "medium" else ())]
+         f"and defaults (Table 2, maze2d-{maze}: DT {dt})", "peers"),
+        ("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt-repro", "the same, with d3rlpy's DT as its reproduction script "
+         "trains it", "peers")) if maze == "medium" else ())] + [
+    ("B", "hopper-medium-replay", "qdc", ">", "d3rlpy-dt-repro", "QDC above a peer's Decision Transformer, d3rlpy's DT as "
+     "its reproduction script trains it (Table 1, hopper-medium-replay: QDC 99.6 ± 0.6, DT 82.7)", "peers")]
 
 
 def scores_at(rows, env, label, step=None):
@@ -771,7 +775,8 @@ def verdicts(final_evals=False):
         if not sa or not sb:
             missing = a if not sa else b
             what = "no finished run re-evaluated (`final`)" if final_evals else "not run yet"
-            print(f"| {paper} | grid {grid}: {missing}: {what} | | not measured |")
+            where = other[0] if other and missing == b else f"grid {grid}"
+            print(f"| {paper} | {where}: {missing}: {what} | | not measured |")
             continue
         step = min(step_a, step_b)
         planned = max((int(o["steps"]) for o in rows if o["env"] == env and o["label"] in (a, b) and o.get("steps")),
