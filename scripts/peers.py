@@ -39,7 +39,8 @@ update) 0.96 s a step on maze2d-medium with one process per core (seed 1's first
 1.26 s beside two or three other processes (seed 0's), 2.6 to 6 s measured earlier beside more (a
 profile: 58 % backward, 40 % forward, 0.3 % sampling), and an evaluation of 10 episodes of 600
 steps in 45 to 79 s: a 20k-step DT run takes about 6 h of a core here, across sessions' stops (see Resuming);
-`run-all --algos td3bc,iql` leaves DT out.
+`run-all --algos td3bc,iql` leaves DT out. dt-repro's narrower model (width 128) trains at 0.32 s a step
+on hopper-medium-replay beside one DT process on the other core (1,866 steps in its first 600 s).
 
 Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
 again; a run that has all its rows is skipped. The worker checkpoints after each evaluation and
