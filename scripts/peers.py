@@ -88,14 +88,18 @@ D3RLPY_VERSION = "2.8.1"
 
 # algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults, unless CHANGES says otherwise)
 ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig",
-         "dt-repro": "DecisionTransformerConfig"}
+         "dt-repro": "DecisionTransformerConfig", "td3bc-repro": "TD3PlusBCConfig", "iql-repro": "IQLConfig"}
 # algo flag -> the fields it sets on its config, in d3rlpy's own serialized form (config.serialize()), put over
-# the defaults' and read back by Config.deserialize in the worker. dt-repro is DT as d3rlpy's own reproduction
-# script trains it on D4RL locomotion: reproductions/offline/decision_transformer.py, lines 29-51 at v2.8.1
-# (commit 4e7bba7): AdamW with weight decay 1e-4, gradient-norm clip 0.25 and a 10k-step linear warmup;
-# a one-layer linear state embedding of width 128 (the defaults' encoder is an MLP of width 256, which sets
-# the transformer's width too); states standardized over the dataset; rewards and returns-to-go times 0.001.
-# The fields equal to the defaults are listed as well, so that the whole of the script's call is pinned here.
+# the defaults' and read back by Config.deserialize in the worker. X-repro is X as d3rlpy's own reproduction
+# script for D4RL trains it, reproductions/offline/*.py at v2.8.1 (commit 4e7bba7); the fields equal to the
+# defaults are listed too, so that the whole of each script's call is pinned here.
+#  * dt-repro, decision_transformer.py lines 29-51: AdamW with weight decay 1e-4, gradient-norm clip 0.25 and a
+#    10k-step linear warmup; a one-layer linear state embedding of width 128 (the defaults' encoder is an MLP of
+#    width 256, which sets the transformer's width too); states standardized over the dataset; rewards and
+#    returns-to-go times 0.001.
+#  * td3bc-repro, td3_plus_bc.py lines 20-30: states standardized over the dataset (as TD3+BC's paper does).
+#  * iql-repro, iql.py lines 20-38: rewards scaled by 1000 / (the data's best - worst episode return), and a
+#    cosine schedule of the actor's learning rate over 500k steps (the script's length).
 CHANGES = {"dt-repro": {
     "batch_size": 64, "learning_rate": 1e-4, "context_size": 20, "num_heads": 1, "num_layers": 3,
     "max_timestep": 1000, "position_encoding_type": "simple",
@@ -103,7 +107,17 @@ CHANGES = {"dt-repro": {
                       "lr_scheduler_factory": {"type": "warmup", "params": {"warmup_steps": 10000}}}},
     "encoder_factory": {"type": "vector", "params": {"hidden_units": [128], "exclude_last_activation": True}},
     "observation_scaler": {"type": "standard", "params": {}},
-    "reward_scaler": {"type": "multiply", "params": {"multiplier": 0.001}}}}
+    "reward_scaler": {"type": "multiply", "params": {"multiplier": 0.001}}},
+  "td3bc-repro": {
+    "actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256, "target_smoothing_sigma": 0.2,
+    "target_smoothing_clip": 0.5, "alpha": 2.5, "update_actor_interval": 2,
+    "observation_scaler": {"type": "standard", "params": {}}},
+  "iql-repro": {
+    "actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256, "weight_temp": 3.0,
+    "max_weight": 100.0, "expectile": 0.7,
+    "actor_optim_factory": {"type": "adam", "params": {
+        "lr_scheduler_factory": {"type": "cosine_annealing", "params": {"T_max": 500000}}}},
+    "reward_scaler": {"type": "return", "params": {"multiplier": 1000.0}}}}
 
 
 def is_dt(algo: str) -> bool:
@@ -112,9 +126,13 @@ def is_dt(algo: str) -> bool:
 
 def settings(algo: str) -> str:
     """How a run's config was made, for its rows' notes."""
-    if algo == "dt-repro":
-        return ("DecisionTransformerConfig as d3rlpy's reproductions/offline/decision_transformer.py (v2.8.1) sets it: "
-                "AdamW wd 1e-4, clip 0.25, 10k warmup, linear embedding 128, standardized states, rewards x 0.001")
+    how = {"dt-repro": ("decision_transformer.py", "AdamW wd 1e-4, clip 0.25, 10k warmup, linear embedding 128, "
+                                               "standardized states, rewards x 0.001"),
+           "td3bc-repro": ("td3_plus_bc.py", "standardized states"),
+           "iql-repro": ("iql.py", "rewards x 1000 / (best - worst episode return), actor lr cosine over 500k")}
+    if algo in how:
+        script, what = how[algo]
+        return f"{ALGOS[algo]} as d3rlpy's reproductions/offline/{script} (v2.8.1) sets it: {what}"
     return f"{ALGOS[algo]}() defaults"
 # DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
@@ -134,11 +152,11 @@ def eval_seed(seed: int, i: int) -> int:
 
 
 # The planned set: (env, algo, seed, steps, eval_every), in the order run-all runs it.
-# The issue's set first; then DT as d3rlpy's reproduction script trains it (dt-repro), beside its defaults' DT.
+# The issue's set (d3rlpy's defaults) first; then the same algorithms as d3rlpy's reproduction scripts train them.
 PLAN = ([("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
         + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")]
-        + [(e, "dt-repro", s, 20000, every) for e, every in (("hopper-medium-replay", 4000), ("maze2d-medium", 2000))
-           for s in (0, 1)])
+        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro", "iql-repro")]
+        + [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro")])
 
 # The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
 FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
@@ -535,7 +553,7 @@ def make_row(source, algo, seed, step, steps, episodes, res, hello, target, targ
             "env": source.name, "seed": seed, "step": step, "score": res["score"], "score_se": res["score_se"],
             "return": res["return_mean"], "success_rate": res.get("success_rate", ""), "length": res["length"],
             "steps_to_goal": res.get("steps_to_goal", ""),
-            "alpha": cfg.get("alpha", "") if algo == "td3bc" else "",
+            "alpha": cfg.get("alpha", "") if ALGOS[algo] == "TD3PlusBCConfig" else "",
             "mixer": "attention" if is_dt(algo) else "", "K": cfg.get("context_size", "") if is_dt(algo) else "",
             "batch_size": cfg.get("batch_size", ""), "steps": steps, "data": source.describe(),
             "origin": source.origin, "episodes": episodes, "target_return": target if is_dt(algo) else "",

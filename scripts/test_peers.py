@@ -82,16 +82,17 @@ def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
     assert not os.path.exists(tmp_path / "venv") and not os.path.exists(tmp_path / "x.csv")
 
 
-def test_plan_is_the_issues_set_then_dt_as_d3rlpys_reproduction_trains_it():
-    assert len(peers.PLAN) == 14
+def test_plan_is_the_issues_set_then_the_same_as_d3rlpys_reproduction_scripts_train_them():
+    assert len(peers.PLAN) == 20
     assert peers.PLAN[0][0] == "maze2d-medium"
-    assert {(e, a) for e, a, *_ in peers.PLAN[:10]} == {
-        ("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
-        ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
-    assert [(e, a, s) for e, a, s, *_ in peers.PLAN[10:]] == [
-        ("hopper-medium-replay", "dt-repro", 0), ("hopper-medium-replay", "dt-repro", 1),
-        ("maze2d-medium", "dt-repro", 0), ("maze2d-medium", "dt-repro", 1)]
-    assert {(steps, every) for _, _, _, steps, every in peers.PLAN} == {(20000, 2000), (20000, 4000)}
+    issue = {("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
+             ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
+    assert {(e, a) for e, a, *_ in peers.PLAN[:10]} == issue
+    assert sorted((e, a, s) for e, a, s, *_ in peers.PLAN[10:]) == sorted(
+        (e, a + "-repro", s) for e, a in issue for s in (0, 1) if (e, a) != ("maze2d-medium", "iql"))
+    assert {(e, every) for e, _, _, steps, every in peers.PLAN if steps == 20000} == {
+        ("maze2d-medium", 2000), ("hopper-medium-replay", 4000)}
+    assert all(steps == 20000 for _, _, _, steps, _ in peers.PLAN)
 
 
 def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
@@ -105,7 +106,8 @@ def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
     assert ch["reward_scaler"] == {"type": "multiply", "params": {"multiplier": 0.001}}
     assert [ch[k] for k in ("batch_size", "learning_rate", "context_size", "num_heads", "num_layers", "max_timestep",
                             "position_encoding_type")] == [64, 1e-4, 20, 1, 3, 1000, "simple"]
-    assert set(peers.CHANGES) == {"dt-repro"}            # every other algo: d3rlpy's defaults, untouched
+    assert set(peers.CHANGES) == {"dt-repro", "td3bc-repro", "iql-repro"}   # the rest: d3rlpy's defaults
+    assert not peers.is_dt("td3bc-repro") and peers.ALGOS["iql-repro"] == "IQLConfig"
     assert peers.is_dt("dt") and peers.is_dt("dt-repro") and not peers.is_dt("td3bc")
     assert peers.run_name("hopper-medium-replay", "dt-repro", 1) == "hopper-medium-replay-d3rlpy-dt-repro-s1"
     assert peers.dt_target_for("hopper-medium-replay", None)[0] == 3600.0   # the script's hopper target too
@@ -121,6 +123,21 @@ def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
                                                                                     "attention")
     assert "reproductions/offline/decision_transformer.py" in repro["notes"] and "times 0.001" in repro["notes"]
     assert "DecisionTransformerConfig() defaults" in dt["notes"] and "no reward scaler" in dt["notes"]
+
+
+def test_td3bc_and_iql_repro_are_d3rlpys_reproduction_scripts_settings():
+    """td3_plus_bc.py lines 20-30 and iql.py lines 20-38 at d3rlpy v2.8.1, transcribed by hand."""
+    t, i = peers.CHANGES["td3bc-repro"], peers.CHANGES["iql-repro"]
+    assert t == {"actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256,
+                 "target_smoothing_sigma": 0.2, "target_smoothing_clip": 0.5, "alpha": 2.5, "update_actor_interval": 2,
+                 "observation_scaler": {"type": "standard", "params": {}}}
+    assert i["reward_scaler"] == {"type": "return", "params": {"multiplier": 1000.0}}
+    assert i["actor_optim_factory"]["params"]["lr_scheduler_factory"] == {"type": "cosine_annealing",
+                                                                          "params": {"T_max": 500000}}
+    assert [i[k] for k in ("actor_learning_rate", "critic_learning_rate", "batch_size", "weight_temp", "max_weight",
+                           "expectile")] == [3e-4, 3e-4, 256, 3.0, 100.0, 0.7]
+    assert "td3_plus_bc.py" in peers.settings("td3bc-repro") and "iql.py" in peers.settings("iql-repro")
+    assert peers.settings("iql") == "IQLConfig() defaults"
 
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(peers.VENV, "bin", "python")),
@@ -140,6 +157,15 @@ def test_the_worker_builds_d3rlpys_reproduction_config_from_changes():
     assert json.loads(out.stdout.splitlines()[-1]) == [
         "AdamWFactory", 1e-4, 0.25, "WarmupSchedulerFactory", 10000, "VectorEncoderFactory", [128], True,
         "StandardObservationScaler", "MultiplyRewardScaler", 0.001, "simple"]
+    code = ("import json, sys, d3rlpy; ch = json.loads(sys.argv[1]); made = lambda cls, a: cls.deserialize("
+            "json.dumps(json.loads(cls().serialize()) | ch[a])); t = made(d3rlpy.algos.TD3PlusBCConfig, 'td3bc-repro'); "
+            "i = made(d3rlpy.algos.IQLConfig, 'iql-repro'); s = i.actor_optim_factory.lr_scheduler_factory; "
+            "print(json.dumps([type(t.observation_scaler).__name__, t.alpha, type(i.reward_scaler).__name__, "
+            "i.reward_scaler.multiplier, type(s).__name__, s.T_max, i.critic_optim_factory.lr_scheduler_factory]))")
+    out = subprocess.run([os.path.join(peers.VENV, "bin", "python"), "-c", code, json.dumps(peers.CHANGES)],
+                         capture_output=True, text=True, check=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert json.loads(out.stdout.splitlines()[-1]) == [
+        "StandardObservationScaler", 2.5, "ReturnBasedRewardScaler", 1000.0, "CosineAnnealingLRFactory", 500000, None]
 
 
 def test_a_run_continues_from_its_checkpoint_only_if_no_missing_evaluation_comes_before_it():
