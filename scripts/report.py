@@ -101,6 +101,28 @@ def scores(grid):
     return "\n".join(out)
 
 
+def peers():
+    """results/peers.csv: each d3rlpy algorithm and dataset, by its defaults and by its reproduction script's
+    settings (labels ending -repro) side by side, each at its last step that two seeds reached (scores_at)."""
+    rows = rows_of("peers")
+    if not rows:
+        return "results/peers.csv does not exist yet."
+
+    def cell(env, label):
+        by, step = ex.scores_at(rows, env, label)
+        if not by:
+            return "not run yet"
+        return ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by)) + f" at {step // 1000}k" + (
+            f"; {pm(list(by.values()))}" if len(by) > 1 else "")
+    out = ["| algorithm | data | d3rlpy's defaults | its reproduction script's settings |", "|---|---|---|---|"]
+    for env in dict.fromkeys(o["env"] for o in rows):
+        here = [o for o in rows if o["env"] == env]
+        for base in sorted(dict.fromkeys(o["label"].removesuffix("-repro") for o in here)):
+            origin = next(o["origin"] for o in here if o["label"].removesuffix("-repro") == base)
+            out.append(f"| {base} | {env} ({origin}) | {cell(env, base)} | {cell(env, base + '-repro')} |")
+    return "\n".join(out)
+
+
 def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
     """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
     seed's scores (`seed`), or a row for each seed (`by_seed`); labels holding a `skip` fragment
@@ -276,6 +298,8 @@ def render(name):
         return verdicts(final="--final" in pos)
     if kind == "scores":
         return scores(pos[0])
+    if kind == "peers":
+        return peers()
     if kind == "curve":
         return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
                      opts.get("by") == "seed", opts.get("skip", ""), opts.get("only", ""))

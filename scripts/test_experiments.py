@@ -674,3 +674,24 @@ def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypa
     assert report.render("curve M by=seed only=-50k").splitlines() == ["| run, seed | 22k |", "|---|---|",
                                                                      "| dc-50k s0 | 15.0 |"]
     assert report.render("curve M by=seed only=-eta1") == "results/M.csv has no rows of labels holding -eta1 yet."
+
+
+def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduction_settings(tmp_path, monkeypatch):
+    """`peers`: dt's two seeds at 20k give 10 and 20, mean 15 ± 5; dt-repro's one seed at 8k (its 4k row
+    is passed over), 80; td3bc has no -repro rows; on maze2d-medium, dt-repro alone (no defaults' rows)."""
+    import report
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "origin"]
+    rows = [dict(grid="peers", run=f"{env}-{label}-s{seed}", label=label, method=label, env=env, seed=seed, step=step,
+                 score=v, origin="rebuilt")
+            for env, label, seed, step, v in (
+                ("hopper-medium-replay", "d3rlpy-dt", 0, 20000, 10.0), ("hopper-medium-replay", "d3rlpy-dt", 1, 20000, 20.0),
+                ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 4000, 60.0),
+                ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 8000, 80.0),
+                ("hopper-medium-replay", "d3rlpy-td3bc", 0, 20000, 11.0),
+                ("maze2d-medium", "d3rlpy-dt-repro", 0, 2000, 5.0))]
+    ex.write_rows(str(tmp_path / "peers.csv"), fields, rows)
+    assert report.render("peers").splitlines()[2:] == [
+        "| d3rlpy-dt | hopper-medium-replay (rebuilt) | 10.0 (s0), 20.0 (s1) at 20k; 15.0 ± 5.0 | 80.0 (s0) at 8k |",
+        "| d3rlpy-td3bc | hopper-medium-replay (rebuilt) | 11.0 (s0) at 20k | not run yet |",
+        "| d3rlpy-dt | maze2d-medium (rebuilt) | not run yet | 5.0 (s0) at 2k |"]
