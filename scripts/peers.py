@@ -1,6 +1,6 @@
 """Peer baselines: a peer library's own algorithms (d3rlpy 2.8.1: DecisionTransformer, TD3PlusBC,
-IQL, each with d3rlpy's default settings; and dt-repro, DecisionTransformer with the settings of
-d3rlpy's own reproduction script, CHANGES) trained on this project's datasets and evaluated with this
+IQL, each with d3rlpy's default settings; the same as d3rlpy's own reproduction scripts for D4RL
+train them, dt-repro, td3bc-repro and iql-repro (CHANGES); and plain BC by its defaults, bc) trained on this project's datasets and evaluated with this
 project's eval env, eval seeds and score normalization. Rows go to results/peers.csv.
 
     python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
@@ -88,7 +88,8 @@ D3RLPY_VERSION = "2.8.1"
 
 # algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults, unless CHANGES says otherwise)
 ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig",
-         "dt-repro": "DecisionTransformerConfig", "td3bc-repro": "TD3PlusBCConfig", "iql-repro": "IQLConfig"}
+         "dt-repro": "DecisionTransformerConfig", "td3bc-repro": "TD3PlusBCConfig", "iql-repro": "IQLConfig",
+         "bc": "BCConfig"}   # plain behaviour cloning: no critic, no return-to-go (d3rlpy has no reproduction script)
 # algo flag -> the fields it sets on its config, in d3rlpy's own serialized form (config.serialize()), put over
 # the defaults' and read back by Config.deserialize in the worker. X-repro is X as d3rlpy's own reproduction
 # script for D4RL trains it, reproductions/offline/*.py at v2.8.1 (commit 4e7bba7); the fields equal to the
@@ -156,7 +157,8 @@ def eval_seed(seed: int, i: int) -> int:
 PLAN = ([("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
         + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")]
         + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro", "iql-repro")]
-        + [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro")])
+        + [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro")]
+        + [("hopper-medium-replay", "bc", s, 20000, 4000) for s in (0, 1)])
 
 # The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
 FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",

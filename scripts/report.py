@@ -103,15 +103,16 @@ def scores(grid):
 
 def peers():
     """results/peers.csv: each d3rlpy algorithm and dataset, by its defaults and by its reproduction script's
-    settings (labels ending -repro) side by side, each at its last step that two seeds reached (scores_at)."""
+    settings (labels ending -repro) side by side, each at its last step that two seeds reached (scores_at);
+    – where no data has a run of it."""
     rows = rows_of("peers")
     if not rows:
         return "results/peers.csv does not exist yet."
 
     def cell(env, label):
         by, step = ex.scores_at(rows, env, label)
-        if not by:
-            return "not run yet"
+        if not by:     # no run of it on any data: an algorithm with no reproduction script (bc)
+            return "not run yet" if any(o["label"] == label for o in rows) else "–"
         return ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by)) + f" at {step // 1000}k" + (
             f"; {pm(list(by.values()))}" if len(by) > 1 else "")
     out = ["| algorithm | data | d3rlpy's defaults | its reproduction script's settings |", "|---|---|---|---|"]

@@ -678,7 +678,7 @@ def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypa
 
 def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduction_settings(tmp_path, monkeypatch):
     """`peers`: dt's two seeds at 20k give 10 and 20, mean 15 ± 5; dt-repro's one seed at 8k (its 4k row
-    is passed over), 80; td3bc has no -repro rows; on maze2d-medium, dt-repro alone (no defaults' rows)."""
+    is passed over), 80; td3bc has no -repro rows on any data (–); on maze2d-medium, dt-repro alone."""
     import report
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "origin"]
@@ -693,5 +693,5 @@ def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduc
     ex.write_rows(str(tmp_path / "peers.csv"), fields, rows)
     assert report.render("peers").splitlines()[2:] == [
         "| d3rlpy-dt | hopper-medium-replay (rebuilt) | 10.0 (s0), 20.0 (s1) at 20k; 15.0 ± 5.0 | 80.0 (s0) at 8k |",
-        "| d3rlpy-td3bc | hopper-medium-replay (rebuilt) | 11.0 (s0) at 20k | not run yet |",
+        "| d3rlpy-td3bc | hopper-medium-replay (rebuilt) | 11.0 (s0) at 20k | – |",
         "| d3rlpy-dt | maze2d-medium (rebuilt) | not run yet | 5.0 (s0) at 2k |"]

@@ -83,12 +83,14 @@ def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
 
 
 def test_plan_is_the_issues_set_then_the_same_as_d3rlpys_reproduction_scripts_train_them():
-    assert len(peers.PLAN) == 20
+    assert len(peers.PLAN) == 22
+    assert [(e, a, s) for e, a, s, *_ in peers.PLAN[20:]] == [("hopper-medium-replay", "bc", 0),
+                                                              ("hopper-medium-replay", "bc", 1)]
     assert peers.PLAN[0][0] == "maze2d-medium"
     issue = {("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
              ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
     assert {(e, a) for e, a, *_ in peers.PLAN[:10]} == issue
-    assert sorted((e, a, s) for e, a, s, *_ in peers.PLAN[10:]) == sorted(
+    assert sorted((e, a, s) for e, a, s, *_ in peers.PLAN[10:20]) == sorted(
         (e, a + "-repro", s) for e, a in issue for s in (0, 1) if (e, a) != ("maze2d-medium", "iql"))
     assert {(e, every) for e, _, _, steps, every in peers.PLAN if steps == 20000} == {
         ("maze2d-medium", 2000), ("hopper-medium-replay", 4000)}
@@ -137,7 +139,7 @@ def test_td3bc_and_iql_repro_are_d3rlpys_reproduction_scripts_settings():
     assert [i[k] for k in ("actor_learning_rate", "critic_learning_rate", "batch_size", "weight_temp", "max_weight",
                            "expectile")] == [3e-4, 3e-4, 256, 3.0, 100.0, 0.7]
     assert "td3_plus_bc.py" in peers.settings("td3bc-repro") and "iql.py" in peers.settings("iql-repro")
-    assert peers.settings("iql") == "IQLConfig() defaults"
+    assert peers.settings("iql") == "IQLConfig() defaults" and peers.settings("bc") == "BCConfig() defaults"
 
 
 @pytest.mark.skipif(not os.path.exists(os.path.join(peers.VENV, "bin", "python")),
