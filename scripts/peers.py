@@ -33,7 +33,8 @@ hopper 3600, halfcheetah 12000, walker2d 5000, in raw reward units (d3rlpy's DT 
 by default); --dt-target NUMBER or --dt-target best (the dataset's best episode return) override it.
 
 Cost, measured on this project's 2-core CPU machine while its grid ran on both cores (one thread):
-TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same; DT with d3rlpy's
+TD3+BC ~80 ms a step (d3rlpy's sampler ~20 ms of it), IQL about the same, beside two grid processes, and
+18 ms (TD3+BC), 24 ms (IQL) and 6 ms (BC) beside one DT process (20k steps in 365, 478 and 124 s); DT with d3rlpy's
 defaults (default encoder: embed 256, 3 layers, context 20, batch 64; 2.7 M parameters, ~50 GFLOP an
 update) 0.96 s a step on maze2d-medium with one process per core (seed 1's first 2,000 in 1,920 s),
 1.26 s beside two or three other processes (seed 0's), 2.6 to 6 s measured earlier beside more (a
