@@ -1,7 +1,8 @@
 """Peer baselines: a peer library's own algorithms (d3rlpy 2.8.1: DecisionTransformer, TD3PlusBC,
 IQL, each with d3rlpy's default settings; the same as d3rlpy's own reproduction scripts for D4RL
-train them, dt-repro, td3bc-repro and iql-repro (CHANGES); and plain BC by its defaults, bc) trained on this project's datasets and evaluated with this
-project's eval env, eval seeds and score normalization. Rows go to results/peers.csv.
+train them, dt-repro, td3bc-repro and iql-repro (CHANGES); and plain BC by its defaults, bc) trained
+on this project's datasets and evaluated with this project's eval env, eval seeds and score
+normalization. Rows go to results/peers.csv.
 
     python scripts/peers.py run --env maze2d-medium --algo td3bc --seed 0 --steps 20000 --eval-every 2000
     python scripts/peers.py run-all            # the planned set, one run after another
@@ -414,7 +415,7 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     cls, changes = getattr(d3rlpy.algos, spec["config_class"]), spec.get("changes") or {}
     config = cls.deserialize(json.dumps(json.loads(cls().serialize()) | changes)) if changes else cls()
     algo = config.create(device=False)
-    is_dt = spec["config_class"] == "DecisionTransformerConfig"
+    transformer = spec["config_class"] == "DecisionTransformerConfig"
     evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
     clock = dict(train=0.0, since=time.time(), saved=time.time())
     if start:   # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
@@ -426,7 +427,7 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
         algo._impl.load_model(io.BytesIO(state["modules"]))
         if changes:   # fit() fits the scalers on the data; `final` does not call it (no random numbers drawn)
             from d3rlpy.algos.utility import build_scalers_with_trajectory_slicer, build_scalers_with_transition_picker
-            (build_scalers_with_trajectory_slicer if is_dt else build_scalers_with_transition_picker)(algo, dataset)
+            (build_scalers_with_trajectory_slicer if transformer else build_scalers_with_transition_picker)(algo, dataset)
         algo._grad_step = state["grad_step"]       # TD3+BC's delayed actor updates count it
         np.random.set_state(state["numpy"])        # d3rlpy samples batches with numpy's global RNG
         random.setstate(state["random"])
@@ -461,7 +462,7 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
                 return
             if h["type"] != "act":
                 raise RuntimeError(f"worker: unexpected message {h['type']!r}")
-            if is_dt:
+            if transformer:
                 out = []
                 for j, (i, first, r) in enumerate(zip(h["ids"], h["first"], h["rewards"])):
                     if first:
