@@ -415,7 +415,7 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     cls, changes = getattr(d3rlpy.algos, spec["config_class"]), spec.get("changes") or {}
     config = cls.deserialize(json.dumps(json.loads(cls().serialize()) | changes)) if changes else cls()
     algo = config.create(device=False)
-    transformer = spec["config_class"] == "DecisionTransformerConfig"
+    transformer = is_dt(spec["algo"])
     evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
     clock = dict(train=0.0, since=time.time(), saved=time.time())
     if start:   # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
