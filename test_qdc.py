@@ -128,7 +128,7 @@ def test_eq4_token_order_rtg_state_action():
     """With d = 3, R̂ embeds to (c, 0, 0), s to (0, c, 0), a to (0, 0, c). LayerNorm maps
     (c, 0, 0), c > 0, to (2, -1, -1)/√2 = (1.414, -0.707, -0.707). Token 3t is R̂_t, 3t+1 is s_t,
     3t+2 is a_t: the 1.414 sits in component 0, 1, 2 in turn."""
-    m = qdc.ConvFormer(state_dim=1, act_dim=1, max_ep_len=10, d=3, n_layers=1, window=2, dropout=0.0)
+    m = make_actor(1, 1, 10, embed_dim=3, n_layers=1, conv_window=2, dropout=0.0)
     with torch.no_grad():
         for lin, j in ((m.embed_rtg, 0), (m.embed_state, 1), (m.embed_action, 2)):
             lin.weight.zero_(), lin.bias.zero_()
@@ -148,7 +148,7 @@ def test_eq4_timestep_embedding_is_added_to_all_three_tokens():
     """With the R̂, s and a embeddings zeroed, every token of step t is LN(time[t]); time[1] =
     (c, 0, 0) gives (1.414, -0.707, -0.707) at all three tokens of step 1, and time[0] = 0 gives
     0 at the tokens of step 0."""
-    m = qdc.ConvFormer(state_dim=1, act_dim=1, max_ep_len=10, d=3, n_layers=1, window=2, dropout=0.0)
+    m = make_actor(1, 1, 10, embed_dim=3, n_layers=1, conv_window=2, dropout=0.0)
     with torch.no_grad():
         for lin in (m.embed_rtg, m.embed_state, m.embed_action):
             lin.weight.zero_(), lin.bias.zero_()
@@ -288,10 +288,16 @@ def test_eq6_each_layernorm_makes_its_branch_scale_invariant():
         assert torch.allclose(branch(10 * x), branch(x), atol=1e-4), silence
 
 
-def small_actor(seed=0, **kw):  # noqa: E302 (used by the Eq. 4 test above)
+def small_actor(seed=0, max_ep_len=50, window=3, **kw):
+    """A 2-block actor of width 16 (state 3, action 2), dropout off, in eval mode."""
     torch.manual_seed(seed)
-    args = dict(state_dim=3, act_dim=2, max_ep_len=50, d=16, n_layers=2, window=3, dropout=0.0) | kw
-    return qdc.ConvFormer(**args).eval()
+    args = dict(embed_dim=16, n_layers=2, conv_window=window, dropout=0.0) | kw
+    return make_actor(3, 2, max_ep_len, **args).eval()
+
+
+def make_actor(state_dim, act_dim, max_ep_len, **fields):
+    """A ConvFormer of the Config with `fields` (K = 20 unless given)."""
+    return qdc.ConvFormer(qdc.Config(**({"K": 20} | fields)), state_dim, act_dim, max_ep_len)
 
 
 def random_window(B=2, K=6, S=3, A=2, seed=0):
@@ -591,7 +597,7 @@ def test_dc_init_is_gpt2_in_the_blocks_and_conv1d_default_in_the_mixer():
     the embeddings and head keep PyTorch's init, the same as init torch's from the same seed."""
     def actor(init):
         torch.manual_seed(0)
-        return qdc.ConvFormer(3, 2, 50, d=32, n_layers=2, window=4, init=init)
+        return make_actor(3, 2, 50, embed_dim=32, n_layers=2, conv_window=4, init=init)
     dc, plain = actor("dc"), actor("torch")
     lin = dc.blocks[0].mlp[0]
     assert abs(lin.weight.std().item() - 0.02) < 0.001 and torch.count_nonzero(lin.bias) == 0
@@ -771,7 +777,7 @@ def test_build_divides_training_rtg_by_the_scale(tmp_path):
         for k, v in tiny_arrays([1.0, 2.0, 3.0], ends=[2]).items():
             f[k] = v
     cfg = qdc.Config(rtg_scale=4.0, embed_dim=16, n_layers=1)
-    ds, cfg, agent = qdc.build(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+    ds, cfg = qdc.load_dataset(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
     assert cfg.rtg_scale == 4.0 and ds.rtg.tolist() == [1.5, 1.25, 0.75]
 
 

@@ -1,5 +1,6 @@
-"""The run's plumbing around the algorithm: the data loader's checks, the CLI, run folders,
-checkpoints, --resume and --eval-only, bad options. The equations are in test_qdc.py.
+"""The run's plumbing around the algorithm: the data loader's checks, the CLI, run folders, bad
+options, OS errors, standing alone. The equations are in test_qdc.py; --resume, --eval-only and
+signals, which live in scripts/durable.py, are tested in scripts/test_durable.py.
 
 Run: pytest -q test_run.py
 """
@@ -27,7 +28,7 @@ def test_actions_outside_the_tanh_range_are_refused(tmp_path):
         for k, v in arrays.items():
             f[k] = v
     with pytest.raises(ValueError, match=r"actions reach 2 .*into \[-1, 1\]"):
-        qdc.build(qdc.Config(), types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+        qdc.load_dataset(qdc.Config(), types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
 
 
 def test_loader_reads_a_hand_written_file(tmp_path):
@@ -76,49 +77,10 @@ def test_missing_file_and_unknown_env_name():
 
 def test_help_lists_every_config_field(capsys):
     with pytest.raises(SystemExit):
-        qdc.parser().parse_args(["--help"])
+        qdc.Config.arg_parser().parse_args(["--help"])
     out = capsys.readouterr().out
     for f in dataclasses.fields(qdc.Config):
         assert "--" + f.name.replace("_", "-") in out
-
-
-def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
-    """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
-    (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
-    the checkpoint, as a kill -9 would leave, is dropped). Run C: 20 steps, finished,
-    then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
-    logged loss of B and C equals A's. Resuming with another config is refused; the options the table
-    filled in (η, K, ...) need not be given again."""
-    import signal
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 20:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    stopped = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
-    assert stopped["interrupted"] and stopped["step"] == 20
-    with open(tmp_path / "b" / "log.csv", "a") as f:      # a row logged after the checkpoint (then kill -9)
-        f.write("25,9,9,9,9,9,9,9,,,,\n")
-    with pytest.raises(ValueError, match="another config"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
-    with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
-                 resume=str(tmp_path / "b"))
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
-    # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
-    with pytest.raises(ValueError, match="cannot shorten"):
-        qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10), resume=str(tmp_path / "c"))
-    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c"))
-    a, b, c = ((tmp_path / r / "log.csv").read_text().splitlines() for r in "abc")
-    losses = lambda rows: [r.split(",")[:6] for r in rows]       # step, critic, bc, q, alpha, q_mean
-    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
 
 
 def qdc_cli(*args, timeout=120):
@@ -178,85 +140,15 @@ def test_an_official_d4rl_file_keeps_its_reference_scores_and_settings(tmp_path,
         data.open_source("", official, "Hopper-v5")
 
 
-def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, monkeypatch, capsys):
-    """A run without evaluation still prints its folder. A second run named like an existing one
-    is refused with the fix; two runs with default names started in the same second get two folders."""
+def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, capsys):
+    """A run without evaluation still prints its folder; a second run named like an existing one
+    is refused with the fix, and the first run's files are untouched."""
     qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
     assert f"without evaluation | data: rebuilt | run: {tmp_path / 'x'}" in capsys.readouterr().out
+    before = (tmp_path / "x" / "log.csv").read_text()
     with pytest.raises(ValueError, match=r"already holds a run; choose another --run-name, or continue"):
         qdc.main(tiny_config(tmp_path, tiny_maze, run_name="x", steps=2, eval_episodes=0))
-    monkeypatch.setattr(qdc.time, "strftime", lambda *a: "20260101-000000")
-    one = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
-    two = qdc.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
-    assert one != two and os.path.basename(two) == os.path.basename(one) + "-2"
-
-
-def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
-    """20 steps, evaluations at 10 and 20; the evaluation at 20 fails. The checkpoint of step 10 is kept,
-    so --resume trains steps 11-20 again and evaluates: the log then equals an uninterrupted run's in
-    every loss and score, and the last progress line shows the final score."""
-    import csv
-    conf = lambda name: tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
-    qdc.main(conf("a"))
-    real, calls = qdc.evaluate, []
-
-    def second_fails(*a, **k):
-        calls.append(1)
-        if len(calls) == 2:
-            raise RuntimeError("the eval env crashed")
-        return real(*a, **k)
-
-    monkeypatch.setattr(qdc, "evaluate", second_fails)
-    with pytest.raises(RuntimeError, match="crashed"):
-        qdc.main(conf("r"))
-    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] == 10
-    monkeypatch.setattr(qdc, "evaluate", real)
-    capsys.readouterr()
-    out = qdc.main(conf("r"), resume=str(tmp_path / "r"))
-    last = [r for r in capsys.readouterr().out.splitlines() if r.startswith("step")][-1]
-    assert f"eval@20 {out['final']['score']:.1f}" in last
-    a, r = (list(csv.DictReader(open(tmp_path / n / "log.csv"))) for n in "ar")
-    same = lambda rows: [{k: v for k, v in x.items() if k not in ("steps_per_s", "eval_seconds")} for x in rows]
-    assert [x["step"] for x in r] == ["5", "10", "15", "20"] and same(a) == same(r)
-
-
-def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):
-    """SIGINT during training: the step finishes, a checkpoint is saved, the exit status is 130."""
-    import signal
-    import subprocess
-    import sys
-    args = [sys.executable, os.path.join(HERE, "qdc.py"), "--dataset", tiny_maze, "--steps", "100000",
-            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--eval-episodes", "0",
-            "--log-every", "1", "--out-dir", str(tmp_path), "--run-name", "r"]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))
-    for line in p.stdout:
-        if line.startswith("step"):
-            p.send_signal(signal.SIGINT)
-            break
-    rest, _ = p.communicate(timeout=120)
-    assert p.returncode == 130 and f"--resume {tmp_path / 'r'}" in rest
-    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
-
-
-def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
-    """The first SIGINT asks the loop to stop after its step; a second raises KeyboardInterrupt there and
-    then. Outside the block, the handlers that were there before are back."""
-    import signal
-    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with pytest.raises(KeyboardInterrupt):
-        with qdc.stop_requests() as stop:
-            os.kill(os.getpid(), signal.SIGTERM)
-            assert stop == [signal.SIGTERM]
-            os.kill(os.getpid(), signal.SIGINT)
-    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
-
-
-def test_checkpoint_from_another_program_is_refused(tmp_path):
-    p = tmp_path / "x.pt"
-    torch.save({"weights": torch.zeros(1)}, p)
-    with pytest.raises(ValueError, match="not a qdc-checkpoint"):
-        qdc.load_checkpoint(str(p))
+    assert (tmp_path / "x" / "log.csv").read_text() == before
 
 
 def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze):
@@ -279,49 +171,3 @@ def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze)
     assert {"log.csv", "checkpoint.pt", "summary.json"} <= set(os.listdir(tmp_path / "runs" / "r"))
 
 
-def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, tiny_maze, monkeypatch):
-    """A run dies at step 3, long before its first evaluation (like a kill -9 in its first seconds): its
-    folder holds the checkpoint made at step 0 and the rows so far. --resume starts it again from step 0
-    in that folder, with the saved config, and its log equals an uninterrupted run's; a new run of that
-    name is refused."""
-    import csv
-    conf = lambda name, **kw: tiny_config(tmp_path, tiny_maze, run_name=name, steps=10, log_every=1, eval_episodes=0,
-                                          **kw)
-    qdc.main(conf("a"))
-    real_step = qdc.QDC.train_step
-
-    def dies(self, b):
-        if self.step_count == 3:
-            raise RuntimeError("killed")
-        return real_step(self, b)
-
-    monkeypatch.setattr(qdc.QDC, "train_step", dies)
-    with pytest.raises(RuntimeError, match="killed"):
-        qdc.main(conf("b"))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
-    assert sorted(os.listdir(tmp_path / "b")) == ["checkpoint.pt", "log.csv"]
-    with pytest.raises(ValueError, match="already holds a run"):
-        qdc.main(conf("b"))
-    saved = qdc.load_checkpoint(str(tmp_path / "b"))
-    assert saved["step"] == 0 and (saved["config"]["K"], saved["config"]["eta"]) == (5, 3.0)
-    assert tuple(saved["config"]["targets"]) == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
-    qdc.cli(["--resume", str(tmp_path / "b")])                         # nothing else given: the saved config
-    a, b = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "ab")
-    same = lambda rows: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
-    assert len(a) == 10 and same(a) == same(b)
-    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
-        qdc.cli(["--resume", str(tmp_path)])
-
-
-def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference_rule(tmp_path, tiny_maze):
-    """--eval-only on a checkpoint starts from the run's own evaluation states (10000 + 1000·seed), so it
-    replays the final evaluation's return; it may change the inference rule (one target, no critic row:
-    every pick is that target), and nothing else."""
-    out = qdc.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=4, log_every=2))
-    ckpt = str(tmp_path / "r" / "checkpoint.pt")
-    again = qdc.evaluate_checkpoint(ckpt, episodes=1)
-    assert again["return_mean"] == out["final"]["return_mean"] > 0
-    dc_rule = qdc.evaluate_checkpoint(ckpt, episodes=1, n_candidates=1, critic_rtg=False, targets=(77.0,))
-    assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
-    with pytest.raises(ValueError, match="can change only"):
-        qdc.evaluate_checkpoint(ckpt, episodes=1, lr=1.0)

@@ -593,3 +593,9 @@ def write_atomic(path: str, content: bytes | str) -> str:
     """`content` written to `path` at once: no reader sees half a file (see data/_io.py)."""
     from data._io import write_atomic as write
     return write(path, content)
+
+
+def append_line(path: str, text: str) -> str:
+    """`text` appended to the existing file `path` whole or not at all (see data/_io.py)."""
+    from data._io import append_line as append
+    return append(path, text)

@@ -67,9 +67,37 @@ def write_atomic(path: str, content: bytes | str) -> str:
     """Write `content` to a temporary file beside `path`, then move it into place; returns `path`."""
     remove_stale_tmp(path)
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(content.encode() if isinstance(content, str) else content)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(content.encode() if isinstance(content, str) else content)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # a full disk, a read-only or vanished folder, a kill: the old file stays as it was
+        # and no temporary copy is left beside it
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def append_line(path: str, text: str) -> str:
+    """Append `text` to the existing file `path` in one write; a write that fails (a full disk)
+    is cut back off, so the file holds whole lines only. A missing file is an error (it was
+    removed under its writer), not created anew."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        size = os.fstat(fd).st_size
+        try:
+            written = os.write(fd, text.encode())
+            if written != len(text.encode()):
+                raise OSError(28, "No space left on device (a partial write)", path)
+        except BaseException:
+            os.ftruncate(fd, size)
+            raise
+    finally:
+        os.close(fd)
     return path
 
 

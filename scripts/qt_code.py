@@ -36,8 +36,7 @@ def names(text: str) -> set:
 
 @dataclasses.dataclass
 class QTCodeConfig(durable.DurableConfig):
-    qt_code: str = qdc.opt("", "QT code's ways of training to switch on: all, or a comma-separated list of "
-                               + ", ".join(QT_CODE))
+    qt_code: str = qdc.option("", "QT code's ways of training: all, or some of " + ", ".join(QT_CODE))
 
     def __post_init__(self):
         super().__post_init__()
@@ -86,9 +85,9 @@ class QTCodeQDC(qdc.QDC):
             self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
 
     def make_actor(self, state_dim, act_dim, max_ep_len):
-        c = self.cfg
-        return QTActor(state_dim, act_dim, max_ep_len, c.embed_dim, c.n_layers, c.conv_window, c.dropout, c.K,
-                       c.mixer, c.n_heads, c.init, gpt2="init" in self.qt, state_head="state-loss" in self.qt)
+        gpt2 = "init" in self.qt
+        state_head = "state-loss" in self.qt
+        return QTActor(self.cfg, state_dim, act_dim, max_ep_len, gpt2=gpt2, state_head=state_head)
 
     def critic_targets(self, b):
         self.actor_target.train("target-policy" in self.qt)       # QT's code: dropout on in π_θ'
@@ -130,5 +129,17 @@ class QTCodeQDC(qdc.QDC):
         super().update_targets()
 
 
+class QTCodeRun(durable.DurableRun):
+    """durable.py's run, training QTCodeQDC."""
+
+    def make_agent(self) -> QTCodeQDC:
+        max_ep_len = max(self.ds.max_len, 1000)
+        return QTCodeQDC(self.cfg, self.ds.state_dim, self.ds.act_dim, max_ep_len, self.device)
+
+
+def cli(argv=None) -> dict:
+    return durable.cli(argv, config_type=QTCodeConfig, agent_type=QTCodeQDC, run_type=QTCodeRun)
+
+
 if __name__ == "__main__":
-    qdc.run_cli(lambda: durable.main(cls=QTCodeConfig, agent_cls=QTCodeQDC))
+    qdc.run_cli(cli)

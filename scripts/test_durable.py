@@ -30,7 +30,7 @@ def dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, name):
     real = qdc.evaluate
     monkeypatch.setattr(qdc, "evaluate", dies)
     with pytest.raises(RuntimeError, match="crashed"):
-        durable.main(args(tiny_maze, tmp_path, name))
+        durable.cli(args(tiny_maze, tmp_path, name))
     monkeypatch.setattr(qdc, "evaluate", real)
 
 
@@ -44,7 +44,7 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     the checkpoint saved before it); run c dies after writing step 10's row but before the checkpoint
     after it. Each resumes at step 10 without training again: it evaluates, writes that row once, and
     both logs then equal uninterrupted run a's in every loss and score (a positive steps/s in the row)."""
-    durable.main(args(tiny_maze, tmp_path, "a"))
+    durable.cli(args(tiny_maze, tmp_path, "a"))
     real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
     dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, "b")
 
@@ -55,7 +55,7 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
 
     monkeypatch.setattr(qdc.Run, "checkpoint", killed_after_the_row)
     with pytest.raises(RuntimeError, match="killed"):
-        durable.main(args(tiny_maze, tmp_path, "c"))
+        durable.cli(args(tiny_maze, tmp_path, "c"))
     monkeypatch.setattr(qdc.Run, "checkpoint", real_ckpt)
     assert [r["step"] for r in rows(tmp_path / "c")] == ["5", "10"]
     steps = []
@@ -64,7 +64,7 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     for name in "bc":
         busy[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]
         assert busy[name]["n_sum"] == 5 and busy[name]["seconds"] > 0    # steps 6-10 and their training time
-        durable.main(["--resume", str(tmp_path / name)])
+        durable.cli(["--resume", str(tmp_path / name)])
     assert steps == list(range(10, 20)) * 2                    # steps 11-20, twice: nothing trained again
     a, b, c = (rows(tmp_path / r) for r in "abc")
     assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
@@ -86,19 +86,19 @@ def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_ma
     monkeypatch.setattr(durable, "time", types.SimpleNamespace(time=lambda: clock[0]))
     for minutes, every, expected in ((3.0, 1, [0, 3, 6, 9]), (3.0, 2, [0, 4, 8, 9]), (0.0, 1, [0, 9])):
         saved.clear()
-        durable.main(args(tiny_maze, tmp_path, f"t{minutes:g}-{every}", steps=9, log_every=every, eval_episodes=0)
+        durable.cli(args(tiny_maze, tmp_path, f"t{minutes:g}-{every}", steps=9, log_every=every, eval_episodes=0)
                      + ["--checkpoint-minutes", str(minutes)])
         assert sorted(set(saved)) == expected, (minutes, every)
     with pytest.raises(ValueError, match="--checkpoint-minutes -1.0: must be 0 or more"):
-        durable.main(["--checkpoint-minutes", "-1"])
+        durable.cli(["--checkpoint-minutes", "-1"])
 
 
 def test_a_checkpoint_of_the_previous_format_resumes_with_the_same_losses(tmp_path, tiny_maze):
     """qdc-checkpoint-2 kept η, clip, K, the period, scale and targets in a `settings` dict beside a config
     that said "from the table" (η -1, K 0, ...). Such a checkpoint (made here from a new one at step 10)
     resumes to step 20 with the losses and scores of a run that never stopped."""
-    durable.main(args(tiny_maze, tmp_path, "a"))
-    durable.main(args(tiny_maze, tmp_path, "old", steps=10))
+    durable.cli(args(tiny_maze, tmp_path, "a"))
+    durable.cli(args(tiny_maze, tmp_path, "old", steps=10))
     path = tmp_path / "old" / "checkpoint.pt"
     ckpt = torch.load(path, weights_only=True)
     c = ckpt["config"]
@@ -108,9 +108,8 @@ def test_a_checkpoint_of_the_previous_format_resumes_with_the_same_losses(tmp_pa
                               checkpoint_minutes=10.0)
     ckpt["format"] = "qdc-checkpoint-2"
     torch.save(ckpt, path)
-    with pytest.raises(ValueError, match="not a qdc-checkpoint-3"):
-        qdc.load_checkpoint(str(path))
-    durable.main(["--resume", str(tmp_path / "old"), "--steps", "20"])
+    assert durable.load_checkpoint(str(path))["config"]["K"] == c["K"]  # upgraded as it is read
+    durable.cli(["--resume", str(tmp_path / "old"), "--steps", "20"])
     assert rows(tmp_path / "a") == rows(tmp_path / "old")
 
 
@@ -122,13 +121,13 @@ def test_a_pending_row_once_written_is_not_made_again(tmp_path, tiny_maze, monke
     dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, "b")
     monkeypatch.setattr(qdc, "train", lambda *a, **k: dies())
     with pytest.raises(RuntimeError, match="crashed"):
-        durable.main(["--resume", str(tmp_path / "b")])
+        durable.cli(["--resume", str(tmp_path / "b")])
     monkeypatch.setattr(qdc, "train", real_train)
     assert not torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True).get("pending")
     assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1]["eval_score"] != ""
     evaluated, real_run_eval = [], qdc.Run.evaluate
     monkeypatch.setattr(qdc.Run, "evaluate", lambda self, step: (evaluated.append(step), real_run_eval(self, step))[1])
-    durable.main(["--resume", str(tmp_path / "b")])
+    durable.cli(["--resume", str(tmp_path / "b")])
     assert evaluated == [20] and [r["step"] for r in rows(tmp_path / "b")] == ["5", "10", "15", "20"]
 
 
@@ -148,7 +147,7 @@ def test_upgrade_folds_the_old_settings_into_the_config():
     assert (c["eta"], c["grad_clip"], c["K"], c["lr_period"], c["rtg_scale"], c["targets"]) == \
         (5.0, 20, 20, 100_000, 10.0, (300.0, 20.0))
     assert c["method"] == "bc" and "qt_code" not in c and "checkpoint_minutes" not in c
-    assert qdc.config_from(c).targets == (300.0, 20.0)
+    assert durable.config_from(c).targets == (300.0, 20.0)
     assert durable.upgrade(dict(old, config=config | {"lr_schedule": "warmup"}))["config"]["method"] == "dc"
     with pytest.raises(ValueError, match="trained with --qt-code"):
         durable.upgrade(dict(old, config=config | {"qt_code": "init"}))
@@ -192,11 +191,186 @@ def test_heldout_td_error_is_eq7_without_a_step():
 def test_holdout_runs_log_the_heldout_td_error_and_check_the_fraction(tmp_path, tiny_maze):
     """A durable run with --holdout 0.1 logs td_heldout > 0 at every row, measured on the same 512 held-out
     windows for every training seed; --holdout 0.7 is refused."""
-    durable.main(args(tiny_maze, tmp_path, "h", holdout=0.1))
+    durable.cli(args(tiny_maze, tmp_path, "h", holdout=0.1))
     assert all(float(r["td_heldout"]) > 0 for r in rows(tmp_path / "h"))
     cfg = lambda seed: durable.DurableConfig(dataset=tiny_maze, K=5, embed_dim=32, n_layers=1, eval_episodes=0,
                                              holdout=0.2, seed=seed, out_dir=str(tmp_path), run_name=f"w{seed}")
-    r0, r1 = (qdc.setup_run(cfg(seed), run_cls=durable.DurableRun) for seed in (0, 1))
+    r0, r1 = (durable.DurableRun(cfg(seed)) for seed in (0, 1))
     assert r0.held["mask"].shape == (512, 5) and all(torch.equal(r0.held[k], r1.held[k]) for k in r0.held)
     with pytest.raises(ValueError, match=r"--holdout 0.7: must lie in \[0, 0.5\]"):
-        durable.main(args(tiny_maze, tmp_path, "h2", holdout=0.7))
+        durable.cli(args(tiny_maze, tmp_path, "h2", holdout=0.7))
+
+
+# ── resume, signals, --eval-only (moved here from test_run.py with the code they test) ────────
+from test_qdc import tiny_config  # noqa: E402
+
+
+def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
+    """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
+    (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
+    the checkpoint, as a kill -9 would leave, is dropped). Run C: 20 steps, finished,
+    then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
+    logged loss of B and C equals A's. Resuming with another config is refused; the options the table
+    filled in (η, K, ...) need not be given again."""
+    import signal
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
+    real_step = qdc.QDC.train_step
+
+    def step_then_interrupt(self, batch):
+        out = real_step(self, batch)
+        if self.step_count == 20:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
+    stopped = durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
+    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    assert stopped["interrupted"] and stopped["step"] == 20
+    with open(tmp_path / "b" / "log.csv", "a") as f:      # a row logged after the checkpoint (then kill -9)
+        f.write("25,9,9,9,9,9,9,9,,,,\n")
+    with pytest.raises(ValueError, match="another config"):
+        durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
+    with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
+        durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
+                 resume=str(tmp_path / "b"))
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
+    # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
+    with pytest.raises(ValueError, match="cannot shorten"):
+        durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10), resume=str(tmp_path / "c"))
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c"))
+    a, b, c = ((tmp_path / r / "log.csv").read_text().splitlines() for r in "abc")
+    losses = lambda rows: [r.split(",")[:6] for r in rows]       # step, critic, bc, q, alpha, q_mean
+    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
+
+
+
+def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
+    """qdc.py, 20 steps, evaluations at 10 and 20; the evaluation at 20 fails. The checkpoint of step 10
+    is kept, so durable.py's --resume trains steps 11-20 again and evaluates: the log then equals an
+    uninterrupted run's in every loss and score (durable.py's td_heldout column aside, empty without
+    --holdout), and the last progress line shows the final score."""
+    import csv
+    conf = lambda name: tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
+    qdc.main(conf("a"))
+    real, calls = qdc.evaluate, []
+
+    def second_fails(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("the eval env crashed")
+        return real(*a, **k)
+
+    monkeypatch.setattr(qdc, "evaluate", second_fails)
+    with pytest.raises(RuntimeError, match="crashed"):
+        qdc.main(conf("r"))
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] == 10
+    monkeypatch.setattr(qdc, "evaluate", real)
+    capsys.readouterr()
+    out = durable.main(conf("r"), resume=str(tmp_path / "r"))
+    last = [r for r in capsys.readouterr().out.splitlines() if r.startswith("step")][-1]
+    assert f"eval@20 {out['final']['score']:.1f}" in last
+    a, r = (list(csv.DictReader(open(tmp_path / n / "log.csv"))) for n in "ar")
+    skip = ("steps_per_s", "eval_seconds", "td_heldout")
+    same = lambda rows: [{k: v for k, v in x.items() if k not in skip} for x in rows]
+    assert [x["step"] for x in r] == ["5", "10", "15", "20"] and same(a) == same(r)
+
+
+def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze):
+    """SIGINT during training: the step finishes, a checkpoint is saved, the exit status is 130."""
+    import signal
+    import subprocess
+    import sys
+    args = [sys.executable, os.path.join(HERE, "durable.py"), "--dataset", tiny_maze, "--steps", "100000",
+            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--eval-episodes", "0",
+            "--log-every", "1", "--out-dir", str(tmp_path), "--run-name", "r"]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    for line in p.stdout:
+        if line.startswith("step"):
+            p.send_signal(signal.SIGINT)
+            break
+    rest, _ = p.communicate(timeout=120)
+    assert p.returncode == 130 and f"--resume {tmp_path / 'r'}" in rest
+    assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
+
+
+def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
+    """The first SIGINT asks the loop to stop after its step; a second raises KeyboardInterrupt there and
+    then. Outside the block, the handlers that were there before are back."""
+    import signal
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with durable.stop_requests([]) as stop:
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert stop == [signal.SIGTERM]
+            os.kill(os.getpid(), signal.SIGINT)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+
+def test_checkpoint_from_another_program_is_refused(tmp_path):
+    p = tmp_path / "x.pt"
+    torch.save({"weights": torch.zeros(1)}, p)
+    with pytest.raises(ValueError, match="not a qdc-checkpoint"):
+        durable.load_checkpoint(str(p))
+
+
+
+
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, tiny_maze, monkeypatch):
+    """A run dies at step 3, long before its first evaluation (like a kill -9 in its first seconds): its
+    folder holds the checkpoint made at step 0 and the rows so far. --resume starts it again from step 0
+    in that folder, with the saved config, and its log equals an uninterrupted run's; a new run of that
+    name is refused."""
+    import csv
+    conf = lambda name, **kw: tiny_config(tmp_path, tiny_maze, run_name=name, steps=10, log_every=1, eval_episodes=0,
+                                          **kw)
+    durable.main(conf("a"))
+    real_step = qdc.QDC.train_step
+
+    def dies(self, b):
+        if self.step_count == 3:
+            raise RuntimeError("killed")
+        return real_step(self, b)
+
+    monkeypatch.setattr(qdc.QDC, "train_step", dies)
+    with pytest.raises(RuntimeError, match="killed"):
+        durable.main(conf("b"))
+    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    assert sorted(os.listdir(tmp_path / "b")) == ["checkpoint.pt", "log.csv"]
+    with pytest.raises(ValueError, match="already holds a run"):
+        durable.main(conf("b"))
+    saved = durable.load_checkpoint(str(tmp_path / "b"))
+    assert saved["step"] == 0 and (saved["config"]["K"], saved["config"]["eta"]) == (5, 3.0)
+    assert tuple(saved["config"]["targets"]) == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
+    durable.cli(["--resume", str(tmp_path / "b")])                         # nothing else given: the saved config
+    a, b = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "ab")
+    same = lambda rows: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+    assert len(a) == 10 and same(a) == same(b)
+    with pytest.raises(FileNotFoundError, match="no checkpoint at"):
+        durable.cli(["--resume", str(tmp_path)])
+
+
+def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference_rule(tmp_path, tiny_maze):
+    """--eval-only on a checkpoint starts from the run's own evaluation states (10000 + 1000·seed), so it
+    replays the final evaluation's return; it may change the inference rule (one target, no critic row:
+    every pick is that target), and nothing else."""
+    out = durable.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=4, log_every=2))
+    ckpt = str(tmp_path / "r" / "checkpoint.pt")
+    again = durable.evaluate_checkpoint(ckpt, episodes=1)
+    assert again["return_mean"] == out["final"]["return_mean"] > 0
+    dc_rule = durable.evaluate_checkpoint(ckpt, episodes=1, n_candidates=1, critic_rtg=False, targets=(77.0,))
+    assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
+    with pytest.raises(ValueError, match="can change only"):
+        durable.evaluate_checkpoint(ckpt, episodes=1, lr=1.0)
+
+
+def test_two_runs_with_default_names_in_the_same_second_get_two_folders(tmp_path, tiny_maze, monkeypatch):
+    """durable.py claims a default-named folder with os.makedirs, which fails on one that exists:
+    the second run started in the same second gets NAME-2, and neither overwrites the other."""
+    monkeypatch.setattr(durable.time, "strftime", lambda *a: "-20260101-000000")
+    one = durable.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
+    two = durable.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
+    assert os.path.basename(one) == "maze2d-umaze-dense-rebuilt.hdf5-qdc-s0-20260101-000000"
+    assert os.path.basename(two) == os.path.basename(one) + "-2"

@@ -59,7 +59,8 @@ def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
     assert qt_code.next_state_loss(s_pred, states, torch.tensor([[0.0, 1, 1]])).item() == 1.0
     # The prediction at step i comes from the a_i token: it sees s_i, a_i, not s_{i+1}
     torch.manual_seed(0)
-    net = qt_code.QTActor(2, 1, 50, d=16, n_layers=2, window=3, dropout=0.0, K=4, state_head=True)
+    cfg = qdc.Config(embed_dim=16, n_layers=2, conv_window=3, dropout=0.0, K=4)
+    net = qt_code.QTActor(cfg, 2, 1, 50, state_head=True)
     b = window_batch([[1.0, 2, 4, 8]], [False])
     args = lambda st, ac: (b["rtg"], st, ac, b["timesteps"], b["mask"])
     a, s_next = net(*args(b["states"], b["actions"]), next_states=True)
@@ -83,9 +84,10 @@ def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
 def test_qt_init_is_gpt2s_inside_the_blocks_only():
     """init: every Linear in the blocks N(0, 0.02) with zero bias; embeddings and head as PyTorch's."""
     torch.manual_seed(0)
-    plain = qdc.ConvFormer(3, 2, 50, d=64, n_layers=2, mixer="attention")
+    cfg = qdc.Config(K=20, embed_dim=64, n_layers=2, mixer="attention")
+    plain = qdc.ConvFormer(cfg, 3, 2, 50)
     torch.manual_seed(0)
-    gpt2 = qt_code.QTActor(3, 2, 50, d=64, n_layers=2, mixer="attention", gpt2=True)
+    gpt2 = qt_code.QTActor(cfg, 3, 2, 50, gpt2=True)
     for name in ("embed_state", "embed_time", "head"):
         assert torch.equal(getattr(plain, name).weight, getattr(gpt2, name).weight), name
     lin = [m for m in gpt2.blocks.modules() if isinstance(m, nn.Linear)]
