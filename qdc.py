@@ -156,7 +156,7 @@ DC_DATASETS = {"hopper-medium": {"K": 8, "embed_dim": 256}}
 
 
 def method_config(method: str, **options) -> Config:
-    """The Config of a method's preset, the `options` given on top (check_config checks `method`)."""
+    """The Config of a method's preset, `options` on top (check_config checks `method`)."""
     return Config(**(preset(method, options.get("env", "")) | options))
 
 
@@ -169,7 +169,8 @@ def preset(method: str, env: str) -> dict:
 
 
 # ── Per-dataset settings, read by name ─────────────────────────────────────────────────────────
-T_QT = 500_000  # QT's cosine period unless its run.sh says otherwise
+# QT's cosine period unless its run.sh says otherwise
+T_QT = 500_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,7 +217,8 @@ DATASET_SETTINGS = {
     "maze2d-large": S(eta=4.0, grad_clip=9, K=20),
     "maze2d-large-dense": S(eta=4.0, grad_clip=9, K=20),
 }
-DEFAULT_SETTINGS = S(eta=1.0, grad_clip=9, K=20)  # datasets outside QT's table (*-expert, files)
+# datasets outside QT's table (*-expert, files)
+DEFAULT_SETTINGS = S(eta=1.0, grad_clip=9, K=20)
 ENV_SETTINGS = {
     "hopper": FamilySettings(rtg_scale=1000.0, targets=(3600, 1800)),
     "halfcheetah": FamilySettings(rtg_scale=1000.0, targets=(12000, 9000, 6000)),
@@ -237,7 +239,8 @@ def resolve(cfg: Config, name: str, max_return: float) -> Config:
         family = FamilySettings(rtg_scale=max(1.0, abs(max_return)), targets=(max_return,))
     targets = tuple(float(t) for t in (cfg.targets or family.targets))
     if not cfg.critic:
-        targets = targets[:1]  # nothing scores candidates: the first target alone
+        # nothing scores candidates: the first target alone
+        targets = targets[:1]
     filled = dict(
         eta=table.eta,
         grad_clip=table.grad_clip,
@@ -265,7 +268,8 @@ class Dataset:
         rew = arrays["rewards"]
         n = len(rew)
         ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
-        ends = np.unique(np.append(ends + 1, n))  # a stream may end mid-episode
+        # a stream may end mid-episode
+        ends = np.unique(np.append(ends + 1, n))
         starts = np.concatenate([[0], ends[:-1]])
         lengths = ends - starts
         traj_of = np.repeat(np.arange(len(lengths)), lengths)  # [N] trajectory of each row
@@ -283,12 +287,14 @@ class Dataset:
         self.states = to_tensor((obs - self.state_mean) / self.state_std, device)
         self.actions = to_tensor(arrays["actions"], device)
         self.rewards = to_tensor(rew, device)
-        self.rtg = to_tensor(rtg, device)  # unscaled; Run divides it by the scale
+        # unscaled; Run divides it by the scale
+        self.rtg = to_tensor(rtg, device)
         self.terminal = to_tensor(arrays["terminals"], device, torch.bool)  # [N]
         self.timesteps = to_tensor(np.arange(n) - starts[traj_of], device, torch.long)
         self.start_of = to_tensor(starts[traj_of], device, torch.long)
         self.end_of = to_tensor(ends[traj_of], device, torch.long)
-        self.train_rows = torch.arange(n, device=device)  # window starts (durable.py: --holdout)
+        # window starts (durable.py: --holdout)
+        self.train_rows = torch.arange(n, device=device)
 
     def sample(self, batch_size: int, K: int, generator: torch.Generator, rows=None) -> dict:
         """Eq. (3): B windows of K steps from rows drawn uniformly from `rows` (default: the
@@ -299,8 +305,10 @@ class Dataset:
         i = rows[draw]
         last = torch.minimum(i + K, self.end_of[i]) - 1  # [B] index of step t
         idx = last[:, None] - (K - 1) + torch.arange(K, device=dev)  # [B, K]
-        mask = idx >= i[:, None]  # left padding
-        idx = torch.where(mask, idx, last[:, None])  # any valid row; masked below
+        # left padding
+        mask = idx >= i[:, None]
+        # any valid row; masked below
+        idx = torch.where(mask, idx, last[:, None])
         m = mask.float()
         return dict(
             states=self.states[idx] * m[..., None],
@@ -337,9 +345,11 @@ class CausalConvMixer(nn.Module):
         T, L = x.shape[1], self.window
         types = torch.arange(T, device=x.device) % 3  # 0 R̂, 1 s, 2 a
         w = self.weight[types]  # [T, d, L]
-        xp = F.pad(x, (0, 0, L - 1, 0))  # zeros before the start
+        # zeros before the start
+        xp = F.pad(x, (0, 0, L - 1, 0))
         y = self.bias[types] + xp[:, :T] * w[..., 0]
-        for tap in range(1, L):  # L taps, not a loop over samples
+        # L taps, not a loop over samples
+        for tap in range(1, L):
             y = y + xp[:, tap : tap + T] * w[..., tap]
         return y
 
@@ -387,7 +397,8 @@ class Block(nn.Module):
 
     def forward(self, x, token_mask, keep=None):  # x [B, T, d]; token_mask [B, T, 1]
         x = x + self.mixer(self.ln1(x), token_mask)
-        if keep is not None:  # positions whose output is needed later; the FFN acts per token
+        # positions whose output is needed later; the FFN acts per token
+        if keep is not None:
             x = x[:, keep]
         return x + self.mlp(self.ln2(x))
 
@@ -456,7 +467,8 @@ class ConvFormer(nn.Module):
         token_mask = mask.repeat_interleave(3, dim=1)[..., None]  # [B, 3K, 1]
         x = self.drop(self.embed(rtg, states, actions, timesteps))  # [B, 3K, d]
         for i, block in enumerate(self.blocks):
-            keep = slice(1, None, 3) if i == len(self.blocks) - 1 else None  # the state tokens
+            # the state tokens
+            keep = slice(1, None, 3) if i == len(self.blocks) - 1 else None
             x = block(x, token_mask, keep=keep)
         a = torch.tanh(self.head(self.ln_f(x)))  # [B, K, act]
         return a[:, -1] if last_only else a
@@ -524,7 +536,8 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     q_hat [B, K], mask [B, K], terminal [B]. Position t is trained only where s_t is terminal
     (toward r_t)."""
     m = torch.cat([mask[:, :-1], terminal[:, None].to(mask.dtype)], 1)
-    return masked_mean((q - q_hat[None]) ** 2, m)  # a sum over the two heads of their means
+    # a sum over the two heads of their means
+    return masked_mean((q - q_hat[None]) ** 2, m)
 
 
 # ── §3.3 Eq. (9)-(10): the α-normalized combined actor loss, and one training step ─────────────
@@ -581,7 +594,8 @@ class QDC:
     @torch.no_grad()
     def critic_targets(self, b: dict) -> torch.Tensor:
         """Eq. (8): Q̂ [B, K] at every window position, in fp32 (also under --bf16)."""
-        k = -self.actor.context_needed  # â_t at the last state needs only the receptive field
+        # â_t at the last state needs only the receptive field
+        k = -self.actor.context_needed
         with self.autocast:
             a_hat = self.actor_target(**{n: b[n][:, k:] for n in INPUTS}, last_only=True)
         q_next = self.critic_target(b["states"][:, -1], a_hat.float()).min(0).values  # [B]
@@ -598,7 +612,7 @@ class QDC:
         opt.step()
 
     def critic_update(self, b: dict):
-        """Eq. (7): regress Q_φ1, Q_φ2 at the data's (s_m, a_m) on Q̂_m. Returns (loss, Q [2, B, K])."""
+        """Eq. (7): fit Q_φ1, Q_φ2 at the data's (s_m, a_m) to Q̂_m. Returns (loss, Q [2, B, K])."""
         q_hat = self.critic_targets(b)
         with self.autocast:
             q = self.critic(b["states"], b["actions"]).float()  # [2, B, K]
@@ -638,7 +652,8 @@ class QDC:
         """One update of the critics (Eq. 7-8), the actor (Eq. 9-10) and the targets; nothing
         waits for the device."""
         zero = torch.zeros((), device=b["mask"].device)
-        l_critic, q = zero, None  # bc, dc: no critic at all
+        # bc, dc: no critic at all
+        l_critic, q = zero, None
         if self.cfg.critic:
             l_critic, q = self.critic_update(b)
         l_dc, l_q, alpha, q_pi = self.actor_update(b, q)
@@ -692,7 +707,8 @@ def select_actions(actor, critic_target, ctx: dict, cand_rtg):
     rows["rtg"] = cand_rtg[:, :, -k:].reshape(E * C, k)
     pred = actor(**rows, last_only=True)
     s_t = ctx["states"][:, -1].repeat_interleave(C, dim=0)  # [E·C, s]
-    with torch.autocast(pred.device.type, enabled=False):  # fp32 scores: bf16 would tie close Q's
+    # fp32 scores: bf16 would tie close Q's
+    with torch.autocast(pred.device.type, enabled=False):
         q = critic_target(s_t.float(), pred.float()).min(0).values.reshape(E, C)
     best = q.argmax(1)
     return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
@@ -719,7 +735,8 @@ def inference_step(agent: QDC, actor, hist: dict, q_est, t: int, live, step_envs
     ctx = {key: v[live] for key, v in hist.items()}
     with agent.autocast:
         act, best, _ = select_actions(actor, agent.critic_target, ctx, cand[live])
-    hist["actions"][live, -1] = act.float()  # a_t's slot held 0 until now
+    # a_t's slot held 0 until now
+    hist["actions"][live, -1] = act.float()
     r = step_envs(act.float().cpu().numpy())
     r = torch.as_tensor(r, device=agent.device, dtype=torch.float32)
     rtg = hist["rtg"][:, -1] - r[:, None] / cfg.rtg_scale
@@ -772,7 +789,8 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
     lengths = np.zeros(E, int)
     active = np.ones(E, bool)
     reached = np.full(E, -1)
-    chosen = np.zeros(T + 1)  # picks per base target, then the critic's row
+    # picks per base target, then the critic's row
+    chosen = np.zeros(T + 1)
     success_seen = False
     q_est = None
 
@@ -810,7 +828,8 @@ def rollout(agent: QDC, make_env, stats, episodes: int, seed: int) -> dict:
         t += 1
     for env in envs:
         env.close()
-    actor.train(was_training)  # the online actor goes back to training, dropout on
+    # the online actor goes back to training, dropout on
+    actor.train(was_training)
     reached = reached if success_seen else None
     return dict(returns=returns, lengths=lengths, reached=reached, chosen=chosen)
 
@@ -874,7 +893,8 @@ def check_config(cfg: Config):
         if getattr(cfg, k) < 1:
             bad.append(f"{flag(cfg, k)}: must be a positive integer")
     for k in NOT_NEGATIVE.split():
-        if getattr(cfg, k) is not None and getattr(cfg, k) < 0:  # None: from the tables
+        # None: from the tables
+        if getattr(cfg, k) is not None and getattr(cfg, k) < 0:
             bad.append(f"{flag(cfg, k)}: must be 0 or more")
     for k in ("lr", "critic_lr", "rtg_scale", "lr_period"):
         if getattr(cfg, k) is not None and getattr(cfg, k) <= 0:
@@ -948,7 +968,8 @@ class Run:
     """One training run: data, agent, folder, the losses summed since the last row, the last
     evaluation. scripts/durable.py and scripts/qt_code.py subclass it."""
 
-    LOSSES = ("critic", "bc", "q", "alpha", "q_mean", "q_pi")  # a subclass may add columns
+    # a subclass may add columns
+    LOSSES = ("critic", "bc", "q", "alpha", "q_mean", "q_pi")
 
     def __init__(self, cfg: Config):
         check_config(cfg)
@@ -1006,14 +1027,16 @@ class Run:
         ev = evaluate(self.agent, self.source, stats, n, eval_seed(self.cfg.seed))
         seconds = time.time() - t0
         self.eval_seconds += seconds
-        self.t_row += seconds  # steps/s counts training only
+        # steps/s counts training only
+        self.t_row += seconds
         self.last_eval = dict(ev, step=step, seconds=round(seconds, 1))
         return self.last_eval
 
     def write_row(self, step: int, ev: dict | None, **extra):
         """A progress line and a log.csv row: the mean losses since the last row, `extra`
         columns, evaluation `ev`."""
-        losses = {k: float(v) / self.n_sum for k, v in self.sums.items()} | extra  # the one sync
+        # the one sync
+        losses = {k: float(v) / self.n_sum for k, v in self.sums.items()} | extra
         now = time.time()
         sps = self.n_sum / max(now - self.t_row, 1e-9)
         shown = " ".join(
@@ -1021,7 +1044,8 @@ class Run:
         )
         # the time left at this run's pace so far, evaluations included
         left = (now - self.t_start) / max(step - self.start, 1) * (self.cfg.steps - step)
-        line = f"step {step:>7}/{self.cfg.steps} | {shown} | {sps:6.1f} steps/s | {duration(left)} left"
+        line = f"step {step:>7}/{self.cfg.steps} | {shown} | {sps:6.1f} steps/s"
+        line += f" | {duration(left)} left"
         print(line + last_score(self.last_eval), flush=True)
         row = {c: "" if (ev or {}).get(k) is None else ev[k] for c, k in EVAL_COLUMNS.items()}
         row["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in (row["eval_chosen"] or {}).items())
@@ -1090,9 +1114,10 @@ def last_score(e: dict | None) -> str:
 
 
 def final_score(e: dict) -> str:
-    """'normalized score 61.2 ± 3.4 | return 2001.5', or 'return 2001.5' without reference scores."""
+    """'normalized score 61.2 ± 3.4 | return 2001.5' ('return 2001.5' without reference scores)."""
     if "score" in e:
-        return f"normalized score {e['score']:.1f} ± {e['score_se']:.1f} | return {e['return_mean']:.1f}"
+        score = f"normalized score {e['score']:.1f} ± {e['score_se']:.1f}"
+        return f"{score} | return {e['return_mean']:.1f}"
     return f"return {e['return_mean']:.1f}"
 
 
@@ -1148,7 +1173,8 @@ def parse_config(argv=None) -> Config:
     given = vars(Config.arg_parser().parse_args(argv))
     cfg = method_config(given.pop("method", "qdc"), **given)
     if not cfg.dataset:
-        cfg.env = data.canonical(cfg.env)  # unknown names fail here, with the closest matches
+        # unknown names fail here, with the closest matches
+        cfg.env = data.canonical(cfg.env)
     return cfg
 
 
