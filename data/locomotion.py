@@ -13,7 +13,8 @@ What is done here, and what differs:
     Dynamics and rewards differ slightly (e.g. Walker2d-v5 foot friction), so normalized scores
     computed with D4RL's constants are approximate on v5 and labelled so.
   * `train` runs SAC and every CKPT_EVERY env steps evaluates the stochastic and deterministic
-    policy (10 episodes each), logs data/behaviour_curves.csv and stores the actor (float16) in
+    policy (10 episodes each), logs data/behaviour_curves.csv (which `python scripts/report.py
+    figures` draws into data/behaviour_curves.svg and .png) and stores the actor (float16) in
     data/policies/<env>/step_<N>.pt. "medium" is the first checkpoint whose stochastic mean return
     falls in D4RL's band (MEDIUM_BAND); "expert" is the best checkpoint so far. Both are recorded
     in data/policies/<env>/chosen.json.
@@ -489,38 +490,6 @@ def status():
               f"expert step {ch.get('expert_step')} ({ch.get('expert_return')})\n")
 
 
-def plot_svg(path: str = os.path.join(HERE, "behaviour_curves.svg")) -> str:
-    """Learning curves (stochastic-policy return vs env steps, one panel per env) as an SVG file,
-    with the medium band shaded; plain text, so no plotting package is needed."""
-    W, H, pad = 300, 220, 40
-    colours = {"hopper": "#1f77b4", "halfcheetah": "#d62728", "walker2d": "#2ca02c"}
-    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{3 * W}" height="{H}" font-family="sans-serif" '
-           'font-size="11">', f'<rect width="{3 * W}" height="{H}" fill="white"/>']
-    for i, env in enumerate(ENV_IDS):
-        rows = curves(env)
-        x0, y0, w, h = i * W + pad, 20, W - pad - 10, H - 20 - pad
-        xs = [int(r["env_steps"]) for r in rows] or [0]
-        ys = [float(r["stochastic_mean"]) for r in rows] or [0.0]
-        lo_band, hi_band = MEDIUM_BAND[env]
-        xmax = max(max(xs), 1)
-        ymin, ymax = min(min(ys), 0.0), max(max(ys), hi_band) * 1.1
-        X = lambda v: x0 + w * v / xmax
-        Y = lambda v: y0 + h * (1 - (v - ymin) / (ymax - ymin))
-        out.append(f'<rect x="{x0}" y="{Y(hi_band):.1f}" width="{w}" height="{Y(lo_band) - Y(hi_band):.1f}" '
-                   'fill="#eeeeee"/>')
-        out.append(f'<rect x="{x0}" y="{y0}" width="{w}" height="{h}" fill="none" stroke="black"/>')
-        pts = " ".join(f"{X(a):.1f},{Y(b):.1f}" for a, b in zip(xs, ys))
-        out.append(f'<polyline points="{pts}" fill="none" stroke="{colours[env]}" stroke-width="2"/>')
-        for v in (ymin, (ymin + ymax) / 2, ymax):
-            out.append(f'<text x="{x0 - 4}" y="{Y(v) + 4:.1f}" text-anchor="end">{v:.0f}</text>')
-        out.append(f'<text x="{x0}" y="{y0 + h + 14}">0</text>')
-        out.append(f'<text x="{x0 + w}" y="{y0 + h + 14}" text-anchor="end">{xmax / 1000:.0f}k env steps</text>')
-        out.append(f'<text x="{x0 + w / 2}" y="{y0 - 6}" text-anchor="middle">{ENV_IDS[env]}: sampled-action '
-                   'return (grey: medium band)</text>')
-    out.append("</svg>")
-    return write_atomic(path, "\n".join(out) + "\n")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -531,7 +500,6 @@ def main(argv=None):
     p = sub.add_parser("table", help="README table of built datasets (default: data/*.hdf5, data/cache/**/*.hdf5)")
     p.add_argument("paths", nargs="*")
     sub.add_parser("status")
-    sub.add_parser("plot", help="write data/behaviour_curves.svg from data/behaviour_curves.csv")
     a = ap.parse_args(argv)
     if a.cmd == "train":
         train(a.env, a.steps, a.seed)
@@ -540,8 +508,6 @@ def main(argv=None):
     elif a.cmd == "table":
         found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(os.path.join(HERE, "cache", "**", "*.hdf5"), recursive=True)
         print(table(a.paths or sorted(found)))
-    elif a.cmd == "plot":
-        print(plot_svg())
     else:
         status()
 

@@ -164,16 +164,3 @@ def test_curves_rows_replace_same_step(tmp_path, monkeypatch):
     L.append_curve(row | {"stochastic_mean": 7.0})  # a resumed run re-evaluating the same step replaces its row
     rows = L.curves("hopper")
     assert len(rows) == 1 and float(rows[0]["stochastic_mean"]) == 7.0 and len(L.curves("walker2d")) == 1
-
-
-def test_plot_svg_draws_one_curve_per_env(tmp_path, monkeypatch):
-    """Two rows for hopper and one each for the others: three polylines, with 2, 1 and 1 points."""
-    curves = tmp_path / "curves.csv"
-    curves.write_text("env,env_steps,wall_s,stochastic_mean,stochastic_std,deterministic_mean\n"
-                      "hopper,10000,1,100,1,100\nhopper,20000,2,900,1,900\n"
-                      "halfcheetah,10000,1,2000,1,2000\nwalker2d,10000,1,300,1,300\n")
-    monkeypatch.setattr(L, "CURVES", str(curves))
-    svg = open(L.plot_svg(str(tmp_path / "c.svg"))).read()
-    lines = [l for l in svg.splitlines() if l.startswith("<polyline")]
-    assert len(lines) == 3
-    assert [l.split('"')[1].count(",") for l in lines] == [2, 1, 1]

@@ -2,7 +2,7 @@
 
     python scripts/experiments.py run A              # one qdc.py process per core, one thread each
     python scripts/experiments.py status A           # done / running / waiting, with an ETA
-    python scripts/experiments.py collect A          # results/A.csv and results/A.svg
+    python scripts/experiments.py collect A          # results/A.csv (report.py figures draws A.svg)
     python scripts/experiments.py verdicts           # the README's table, from results/A.csv and B.csv
     python scripts/experiments.py final A --episodes 50   # finished runs' last checkpoints, evaluated again
     python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
@@ -22,8 +22,9 @@ still rises (`rises`). Several drivers may run one grid at once
 SIGINT / SIGTERM are passed on to the
 running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
 continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
-(one row per evaluation, with the run's settings) and draws results/<grid>.svg: normalized
-score against steps, mean ± standard error over seeds, one line per method.
+(one row per evaluation, with the run's settings), from which `python scripts/report.py figures`
+draws results/<grid>.svg and .png: normalized score against steps, mean ± standard error over
+seeds, one line per method and dataset.
 """
 from __future__ import annotations
 
@@ -454,7 +455,7 @@ def add_row(path, fields, row, key):
 
 
 def collect(root, grid, entries):
-    """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg.
+    """results/<grid>.csv (every evaluation of every run, with its settings), drawn by report.py.
     A run's rows are replaced only by its own log on disk: the committed rows of runs not among
     `entries`, or whose folders are gone, are kept, and so are those past the reach of a rerun
     that has reproduced the committed scores before them."""
@@ -508,64 +509,10 @@ def collect(root, grid, entries):
             kept += [o for o in rows if o["step"] > max(mine, default=-1)]
     out += kept
     write_rows(path, fields, out)
-    svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
     print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
           + (f" (committed rows kept for {len({o['run'] for o in kept})} runs past where their logs here reach)"
              if kept else ""))
-
-
-def curves(rows):
-    """{line label: [(step, mean, standard error, n seeds)]} over seeds, one line per method and options."""
-    by = defaultdict(lambda: defaultdict(list))
-    for o in rows:
-        by[(o["env"], o["label"])][o["step"]].append(o["score"])
-    out = {}
-    for key, steps in by.items():
-        pts = []
-        for step in sorted(steps):
-            m, se = mean_se(steps[step])
-            pts.append((step, m, 0.0 if math.isnan(se) else se, len(steps[step])))
-        out[key] = pts
-    return out
-
-
-def svg(rows, path, grid):
-    """Score against steps, mean ± standard error (shaded) over seeds; plain SVG, no plotting package."""
-    lines = curves(rows)
-    W, H, pad = 640, 360, 50
-    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f"]
-    xs = [p[0] for pts in lines.values() for p in pts] or [1]
-    ys = [v for pts in lines.values() for p in pts for v in (p[1] - p[2], p[1] + p[2])] or [0.0, 1.0]
-    xmax, ymin, ymax = max(xs), min(min(ys), 0.0), max(max(ys), 1.0)
-    X = lambda v: pad + (W - pad - 150) * v / xmax
-    Y = lambda v: 20 + (H - 20 - pad) * (1 - (v - ymin) / (ymax - ymin))
-    s = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="11">',
-         f'<rect width="{W}" height="{H}" fill="white"/>',
-         f'<rect x="{pad}" y="20" width="{W - pad - 150}" height="{H - 20 - pad}" fill="none" stroke="black"/>']
-    for v in sorted({ymin, 0.0, ymax / 2, ymax}):
-        s.append(f'<line x1="{pad}" x2="{W - 150}" y1="{Y(v):.1f}" y2="{Y(v):.1f}" stroke="#ddd"/>')
-        s.append(f'<text x="{pad - 4}" y="{Y(v) + 4:.1f}" text-anchor="end">{v:.0f}</text>')
-    for i in range(5):
-        v = xmax * i / 4
-        s.append(f'<text x="{X(v):.1f}" y="{H - pad + 14}" text-anchor="middle">{v / 1000:g}k</text>')
-    s.append(f'<text x="{(pad + W - 150) / 2:.0f}" y="{H - pad + 30}" text-anchor="middle">gradient steps</text>')
-    s.append(f'<text x="12" y="{(20 + H - pad) / 2:.0f}" text-anchor="middle" '
-             f'transform="rotate(-90 12 {(20 + H - pad) / 2:.0f})">normalized score</text>')
-    envs = sorted({e for e, _ in lines})
-    s.append(f'<text x="{pad}" y="14">grid {grid}: normalized score on {", ".join(envs)} (rebuilt data), '
-             'mean ± s.e. over seeds</text>')
-    for i, ((env, label), pts) in enumerate(sorted(lines.items())):
-        c = colours[i % len(colours)]
-        band = [(X(p[0]), Y(p[1] + p[2])) for p in pts] + [(X(p[0]), Y(p[1] - p[2])) for p in reversed(pts)]
-        s.append(f'<polygon points="{" ".join(f"{a:.1f},{b:.1f}" for a, b in band)}" fill="{c}" opacity="0.15"/>')
-        s.append(f'<polyline points="{" ".join(f"{X(p[0]):.1f},{Y(p[1]):.1f}" for p in pts)}" fill="none" '
-                 f'stroke="{c}" stroke-width="2"/>')
-        n = max(p[3] for p in pts)
-        s.append(f'<text x="{W - 140}" y="{30 + 14 * i}" fill="{c}">{label} ({n} seed{"s" * (n > 1)})</text>')
-    s.append("</svg>")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(s) + "\n")
-    os.replace(path + ".tmp", path)
+    print(f"python scripts/report.py figures draws results/{grid}.svg and .png from it")
 
 
 # `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state, and
@@ -803,38 +750,6 @@ def verdicts(final_evals=False):
               + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
 
 
-def maze_svg(maze, panels, path):
-    """The maze's walls and goal, and each panel's evaluation paths (xy in PointMaze's frame: cell (r, c)
-    centred at (c + 0.5 - W/2, H/2 - r - 0.5)), the panels side by side. panels: [(title, [xy [T, 2]])]."""
-    H, W = maze.shape
-    S, pad = 36, 30                                  # pixels per cell, margin
-    pw = W * S + 2 * pad
-    X = lambda x, i: i * pw + pad + (x + W / 2) * S
-    Y = lambda y: pad + 20 + (H / 2 - y) * S
-    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
-               "#17becf"]
-    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{pw * len(panels)}" height="{H * S + 2 * pad + 20}" '
-           'font-family="sans-serif" font-size="11">', f'<rect width="100%" height="100%" fill="white"/>']
-    gx, gy = maze.eval_goal
-    for i, (title, paths) in enumerate(panels):
-        out.append(f'<text x="{i * pw + pad}" y="{pad}">{title}</text>')
-        for r, row in enumerate(maze.rows):
-            for c, ch in enumerate(row):
-                if ch == "#":
-                    out.append(f'<rect x="{i * pw + pad + c * S}" y="{pad + 20 + r * S}" width="{S}" height="{S}" '
-                               'fill="#888"/>')
-        out.append(f'<circle cx="{X(gx, i):.1f}" cy="{Y(gy):.1f}" r="{0.5 * S:.1f}" fill="#2ca02c" opacity="0.25"/>')
-        for j, xy in enumerate(paths):
-            c = colours[j % len(colours)]
-            pts = " ".join(f"{X(x, i):.1f},{Y(y):.1f}" for x, y in xy)
-            out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-width="1.2" opacity="0.8"/>')
-            out.append(f'<circle cx="{X(xy[0][0], i):.1f}" cy="{Y(xy[0][1]):.1f}" r="3" fill="{c}"/>')
-    out.append("</svg>")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(out) + "\n")
-    os.replace(path + ".tmp", path)
-
-
 class Recorder:
     """An env that keeps every observation it returns (reset's, then each step's)."""
 
@@ -856,21 +771,36 @@ class Recorder:
 
 
 def paths_file(grid, env, seed):
-    """results/<grid>-paths-<env>.svg for seed 0 (the README's pictures), -s<seed>.svg for another seed."""
-    return os.path.join(RESULTS, f"{grid}-paths-{env}{f'-s{seed}' if seed else ''}.svg")
+    """results/<grid>-paths-<env>.jsonl for seed 0 (the README's pictures), -s<seed>.jsonl for another
+    seed; report.py draws each beside it (same name, .svg and .png)."""
+    return os.path.join(RESULTS, f"{grid}-paths-{env}{f'-s{seed}' if seed else ''}.jsonl")
+
+
+def write_paths(path, panels):
+    """A paths file, atomically: a JSON line per evaluation episode, its panel's fields (grid, env,
+    label, seed, step, score, success_rate, origin), its index and its xy ([[x, y]] in PointMaze's
+    frame, to 0.001). panels: [(fields, [xy [T, 2]])]."""
+    lines = []
+    for head, episodes in panels:
+        for i, xy in enumerate(episodes):
+            points = [[round(float(x), 3), round(float(y), 3)] for x, y in xy]
+            lines.append(json.dumps(dict(head, episode=i, xy=points)))
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(tmp, path)
 
 
 def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
-    """results/<grid>-paths-<maze>.svg (-s<seed>.svg for a seed other than 0): the evaluation paths of
+    """results/<grid>-paths-<maze>.jsonl (-s<seed>.jsonl for a seed other than 0): the evaluation paths of
     `labels`' last checkpoints at `seed`, on the run's own evaluation start states, for each Maze2D
-    dataset of the grid."""
+    dataset of the grid; `python scripts/report.py figures` draws them on the maze."""
     import torch
     sys.path.insert(0, REPO)
     sys.path.insert(0, os.path.join(REPO, "scripts"))
     import durable
     import numpy as np
     import qdc
-    from data import maze2d
     torch.set_num_threads(1)
     for env in sorted({r["env"] for r in entries if r["env"].startswith("maze2d")}):
         panels = []
@@ -888,13 +818,23 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
                 return envs[-1]
             out = qdc.rollout(agent, recorded, stats, r["eval_episodes"], qdc.eval_seed(seed))
             ev = qdc.score(out, source, agent.cfg.targets)
-            reach = "" if ev.get("success_rate") is None else f", {100 * ev['success_rate']:.0f} % reach the goal"
-            panels.append((f"{label}, step {ckpt['step']}, seed {seed}: score {ev.get('score', float('nan')):.1f}"
-                           f"{reach} ({source.origin} data)", [np.stack(e.seen)[:, :2] for e in envs]))
+            reach = ev.get("success_rate")
+            head = dict(
+                grid=grid,
+                env=env,
+                label=label,
+                seed=seed,
+                step=int(ckpt["step"]),
+                score=float(ev.get("score", float("nan"))),
+                success_rate=None if reach is None else float(reach),
+                origin=source.origin,
+            )
+            panels.append((head, [np.stack(e.seen)[:, :2] for e in envs]))
         if panels:
             target = paths_file(grid, env, seed)
-            maze_svg(maze2d.parse_name(env)[0], panels, target)
-            print(f"{target}: {', '.join(t for t, _ in panels)}")
+            write_paths(target, panels)
+            names = ", ".join(h["label"] for h, _ in panels)
+            print(f"{target}: {names}; python scripts/report.py figures draws it")
 
 
 def holds(text, fragments) -> bool:

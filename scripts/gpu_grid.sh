@@ -2,7 +2,7 @@
 # A grid at QT's budget (batch 256, 51k steps, evaluation every 5k; bf16) on one GPU: M-gpu
 # (maze2d-medium, qdc and dc at three seeds) by default, or A-gpu (maze2d-umaze). As many runs at once
 # as JOBS, stopped after MINUTES: the runs checkpoint on the signal, so running this again continues
-# them. Collects whatever was evaluated into results/GRID.csv/.svg.
+# them. Collects whatever was evaluated into results/GRID.csv (scripts/report.py figures draws it).
 # Usage: bash scripts/gpu_grid.sh [GRID] [JOBS] [MINUTES] [ROOT]     (defaults: M-gpu 6 9 runs/gpu)
 set -euo pipefail
 cd "$(dirname "$0")/.."

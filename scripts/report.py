@@ -1,7 +1,9 @@
 """The tables of the READMEs, generated: from results/*.csv, and from the datasets built on disk.
 
     python scripts/report.py                 # rewrite the result blocks of README.md and results/README.md
-    python scripts/report.py --check         # exit 1 where a block is out of date (writes nothing)
+                                             # and draw the figures (below)
+    python scripts/report.py figures         # only the figures: SVG and PNG, drawn by matplotlib
+    python scripts/report.py --check         # exit 1 where a block or figure is out of date (writes nothing)
     python scripts/report.py data [FILE ...] # data/README.md's tables, from built data/*.hdf5 files
     python scripts/report.py show "scores A" # print one block
 
@@ -10,6 +12,13 @@ NAME says what goes there (BLOCKS below), e.g. `scores A` (grid A's scores at it
 `curve A seed=0 labels=qdc,dc-select` (scores against steps). Text outside the blocks is never touched.
 The data tables read the hdf5 files themselves; a dataset whose file is not on disk keeps the row
 an earlier build wrote, or says it has not been built.
+
+The figures (`figures` below): each grid's score against steps (results/<grid>.svg and .png, from
+results/<grid>.csv), its score against context length K where a line has runs at several K
+(results/<grid>-K), the Maze2D evaluation paths that `experiments.py paths` wrote
+(results/<grid>-paths-<maze>.jsonl, drawn beside it), and the SAC runs behind the locomotion
+datasets (data/behaviour_curves, from its .csv). One input gives the same bytes, so drawing again
+changes no file that git holds unless its input changed.
 """
 from __future__ import annotations
 
@@ -408,9 +417,309 @@ def data_doc(paths):
     return rewrite(text, one)
 
 
+# ---- figures: matplotlib on Agg, from results/*.csv, results/*-paths-*.jsonl and the SAC curves --
+BEHAVIOUR = os.path.join(REPO, "data", "behaviour_curves")  # .svg and .png, from its .csv
+FIGURE_DPI = 110
+# A fixed salt for the SVG's ids and no date or version in either file: one input, the same bytes.
+# Glyphs drawn as paths: the SVG shows the fonts used here in every viewer, so text that clears its
+# neighbours here clears them there.
+STYLE = {
+    "svg.hashsalt": "qdc",
+    "svg.fonttype": "path",
+    "font.size": 9,
+    "axes.titlesize": 9,
+    "figure.titlesize": 10,
+    "legend.fontsize": 8,
+}
+K_TAG = re.compile(r"-K\d+")
+
+
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no display), in STYLE."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update(STYLE)
+    return plt
+
+
+def picture_bytes(fig):
+    """(SVG, PNG) bytes of `fig`, without the date and version that would change them; closes `fig`."""
+    plt = pyplot()
+    out = []
+    for kind, metadata in (("svg", {"Date": None, "Creator": None}), ("png", {"Software": None})):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=kind, dpi=FIGURE_DPI, metadata=metadata)
+        out.append(buf.getvalue())
+    plt.close(fig)
+    return out[0], out[1]
+
+
+def drawn_texts(fig):
+    """The texts that drawing `fig` shows: visible and not empty, tick labels only those of ticks in
+    their axis' view, and no text of an axes drawn without its axes (set_axis_off)."""
+    from matplotlib.text import Text
+
+    fig.canvas.draw()
+    hidden = set()
+    for ax in fig.axes:
+        for axis, limits in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            lo, hi = min(limits), max(limits)
+            slack = 1e-9 * (hi - lo)
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                if not ax.axison or not lo - slack <= tick.get_loc() <= hi + slack:
+                    hidden.update((tick.label1, tick.label2))
+            if not ax.axison:
+                hidden.update((axis.label, axis.get_offset_text()))
+    shown_texts = []
+    for t in fig.findobj(Text):
+        if t.get_visible() and t.get_text().strip() and t not in hidden:
+            shown_texts.append(t)
+    return shown_texts
+
+
+def text_overlaps(fig):
+    """[(text, text)] of the pairs of drawn texts of `fig` whose boxes overlap by more than a pixel."""
+    renderer = fig.canvas.get_renderer()
+    texts = drawn_texts(fig)
+    boxes = [t.get_window_extent(renderer) for t in texts]
+    out = []
+    for i in range(len(texts)):
+        for j in range(i + 1, len(texts)):
+            a, b = boxes[i], boxes[j]
+            wide = min(a.x1, b.x1) - max(a.x0, b.x0)
+            high = min(a.y1, b.y1) - max(a.y0, b.y0)
+            if wide > 1 and high > 1:
+                out.append((texts[i].get_text(), texts[j].get_text()))
+    return out
+
+
+def kilo(value, _position=None):
+    """A tick label of steps: 5000 -> 5k."""
+    return f"{value / 1000:g}k"
+
+
+def line_label(grid, label, env, seeds):
+    """A line's name in a legend: its method (with its options), its dataset and its number of seeds."""
+    return f"{shown(grid, label)} on {env} ({seeds} seed{'s' * (seeds > 1)})"
+
+
+def mean_curves(rows):
+    """{(env, label): [(step, mean, s.e., seeds)]}: each line's scores at each step, their mean and
+    standard error over the seeds that reached it (s.e. 0 for one seed)."""
+    at = defaultdict(lambda: defaultdict(list))
+    for o in rows:
+        at[(o["env"], o["label"])][int(o["step"])].append(float(o["score"]))
+    out = {}
+    for key, steps in at.items():
+        points = []
+        for step in sorted(steps):
+            m, se = ex.mean_se(steps[step])
+            points.append((step, m, 0.0 if math.isnan(se) else se, len(steps[step])))
+        out[key] = points
+    return out
+
+
+def k_points(rows):
+    """{(env, label less its -K<n> tag): [(K, mean, s.e., seeds)]}: each K's scores as the scores table
+    reads them (the last step that two seeds reached), their mean and standard error over seeds."""
+    out = defaultdict(list)
+    for env, label, k in dict.fromkeys((o["env"], o["label"], o["K"]) for o in rows if o.get("K")):
+        mine = [o for o in rows if o["K"] == k]
+        by, _ = ex.scores_at(mine, env, label)
+        m, se = ex.mean_se(list(by.values()))
+        out[(env, K_TAG.sub("", label))].append((int(k), m, 0.0 if math.isnan(se) else se, len(by)))
+    return {key: sorted(points) for key, points in out.items()}
+
+
+def panels(plt, n, width, height, across=False):
+    """A figure of n panels, one under another (or side by side), laid out so that no text overlaps."""
+    shape = (1, n) if across else (n, 1)
+    size = (width * n, height) if across else (width, height * n + 0.5)
+    fig, axes = plt.subplots(*shape, figsize=size, squeeze=False, layout="constrained")
+    return fig, list(axes.flat)
+
+
+def curves_figure(grid, rows):
+    """Score against gradient steps: a panel per dataset, a line per label with its mean over seeds
+    and a band of ± one standard error, each named in the legend by method, dataset and seeds."""
+    plt = pyplot()
+    lines = mean_curves(rows)
+    envs = list(dict.fromkeys(o["env"] for o in rows))
+    colour = {label: f"C{i % 10}" for i, label in enumerate(labels_in(rows))}
+    fig, axes = panels(plt, len(envs), 7.5, 2.8)
+    for ax, env in zip(axes, envs):
+        here = [o for o in rows if o["env"] == env]
+        for label in labels_in(here):
+            step, mean, se, seeds = zip(*lines[(env, label)])
+            low = [m - e for m, e in zip(mean, se)]
+            high = [m + e for m, e in zip(mean, se)]
+            c = colour[label]
+            ax.fill_between(step, low, high, color=c, alpha=0.2, linewidth=0)
+            name = line_label(grid, label, env, max(seeds))
+            ax.plot(step, mean, color=c, linewidth=1.6, marker="o", markersize=2.5, label=name)
+        ax.set_title(f"{env} ({here[0].get('origin') or '?'} data)")
+        ax.set_xlabel("gradient steps")
+        ax.set_ylabel("normalized score")
+        ax.xaxis.set_major_formatter(kilo)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.suptitle(f"grid {grid}: normalized score against gradient steps, mean ± s.e. over seeds")
+    return fig
+
+
+def k_figure(grid, rows):
+    """Score against the context length K: a panel per dataset, a line per label (less its -K<n> tag),
+    mean ± s.e. over seeds at each K (k_points), each named by method, dataset and seeds."""
+    plt = pyplot()
+    lines = k_points(rows)
+    envs = list(dict.fromkeys(env for env, _ in lines))
+    fig, axes = panels(plt, len(envs), 7.0, 2.8)
+    for ax, env in zip(axes, envs):
+        ks = set()
+        for i, label in enumerate(label for e, label in lines if e == env):
+            k, mean, se, seeds = zip(*lines[(env, label)])
+            ks.update(k)
+            name = line_label(grid, label, env, max(seeds))
+            ax.errorbar(k, mean, yerr=se, color=f"C{i % 10}", marker="o", capsize=3, label=name)
+        ax.set_xticks(sorted(ks))
+        ax.set_title(f"{env}: each K's score at the last step that two seeds reached")
+        ax.set_xlabel("context length K")
+        ax.set_ylabel("normalized score")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.suptitle(f"grid {grid}: normalized score against context length K, mean ± s.e. over seeds")
+    return fig
+
+
+def read_paths(path):
+    """A results/<grid>-paths-<maze>.jsonl file's panels in its order, [(head, [xy])]: its lines are one
+    evaluation episode each (label, seed, step, score, success_rate, origin, episode; xy: [[x, y]])."""
+    out = {}
+    with open(path) as f:
+        for n, line in enumerate(f, 1):
+            try:
+                o = json.loads(line)
+                key = (o["env"], o["label"], o["seed"], o["step"])
+                out.setdefault(key, (o, []))[1].append(o["xy"])
+            except (ValueError, KeyError) as e:
+                fix = "write it again with python scripts/experiments.py paths"
+                sys.exit(f"{path}:{n}: not a path line ({type(e).__name__}: {e}); {fix}")
+    return list(out.values())
+
+
+def maze_figure(paths):
+    """The maze's walls and goal, and each panel's evaluation paths from their starts (dots), panels
+    side by side; xy in PointMaze's frame, cell (r, c) centred at (c + 0.5 - W/2, H/2 - r - 0.5)."""
+    from matplotlib.patches import Circle, Rectangle
+
+    from data import maze2d
+
+    plt = pyplot()
+    env = paths[0][0]["env"]
+    maze = maze2d.parse_name(env)[0]
+    h, w = maze.shape
+    fig, axes = panels(plt, len(paths), 3.8, 0.8 + 3.8 * h / w, across=True)
+    for ax, (o, episodes) in zip(axes, paths):
+        for r, row in enumerate(maze.rows):
+            for c, ch in enumerate(row):
+                if ch == "#":
+                    wall = Rectangle((c - w / 2, h / 2 - r - 1), 1, 1, color="0.6", linewidth=0)
+                    ax.add_patch(wall)
+        goal = Circle(tuple(maze.eval_goal), 0.5, facecolor="C2", alpha=0.3, edgecolor="black")
+        ax.add_patch(goal)
+        for j, xy in enumerate(episodes):
+            x = [p[0] for p in xy]
+            y = [p[1] for p in xy]
+            ax.plot(x, y, color=f"C{j % 10}", linewidth=0.9, alpha=0.85)
+            ax.plot(x[:1], y[:1], "o", color=f"C{j % 10}", markersize=3.5)
+        ax.set_xlim(-w / 2, w / 2)
+        ax.set_ylim(-h / 2, h / 2)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        reach = o.get("success_rate")
+        reach = "" if reach is None else f", {100 * reach:.0f} % reach the goal"
+        ax.set_title(
+            f"{o['label']} on {env}, step {o['step']}, seed {o['seed']}\n"
+            f"score {o['score']:.1f}{reach}"
+        )
+    n = max(len(episodes) for _, episodes in paths)
+    origin = paths[0][0].get("origin") or "?"
+    what = f"{n} evaluation paths of each run, from the dots; the goal circled"
+    fig.suptitle(f"{env} ({origin} data): {what}")
+    return fig
+
+
+def behaviour_figure():
+    """The SAC runs that the locomotion datasets come from: the return of sampled actions against env
+    steps (data/behaviour_curves.csv), a panel per env, with D4RL's medium band shaded."""
+    from data import locomotion
+
+    plt = pyplot()
+    with open(BEHAVIOUR + ".csv") as f:
+        every = list(csv.DictReader(f))
+    fig, axes = panels(plt, len(locomotion.ENV_IDS), 3.6, 3.4, across=True)
+    for ax, (env, env_id) in zip(axes, locomotion.ENV_IDS.items()):
+        rows = sorted((o for o in every if o["env"] == env), key=lambda o: int(o["env_steps"]))
+        steps = [int(o["env_steps"]) for o in rows]
+        returns = [float(o["stochastic_mean"]) for o in rows]
+        lo, hi = locomotion.MEDIUM_BAND[env]
+        ax.axhspan(lo, hi, color="0.85", linewidth=0, label=f"medium band, {lo}–{hi}")
+        name = f"SAC on {env_id}, sampled actions"
+        ax.plot(steps, returns, color="C0", marker="o", markersize=2.5, label=name)
+        ax.set_title(env_id)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("return, mean of 10 episodes")
+        ax.xaxis.set_major_formatter(kilo)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
+    fig.suptitle("the behaviour policies' training: return of sampled actions against env steps")
+    return fig
+
+
+def figure_files(base, fig):
+    """{base.svg: its bytes, base.png: its bytes} of `fig`; a line on stderr for each pair of texts that
+    overlap (text_overlaps), which a person must then fix."""
+    for a, b in text_overlaps(fig):
+        print(f"{os.path.relpath(base, REPO)}: {a!r} overlaps {b!r}", file=sys.stderr)
+    svg, png = picture_bytes(fig)
+    return {base + ".svg": svg, base + ".png": png}
+
+
+def figures():
+    """{file: bytes} of every figure: each grid's curves (results/<grid>.svg and .png, from its .csv),
+    its K picture (results/<grid>-K) where a line has runs at two or more K, each
+    results/<grid>-paths-<maze>.jsonl's maze (same name, .svg and .png), and data/behaviour_curves."""
+    out = {}
+    for grid in sorted(ex.GRIDS):
+        rows = rows_of(grid)
+        if not rows:
+            continue
+        out.update(figure_files(os.path.join(ex.RESULTS, grid), curves_figure(grid, rows)))
+        if any(len(points) > 1 for points in k_points(rows).values()):
+            out.update(figure_files(os.path.join(ex.RESULTS, f"{grid}-K"), k_figure(grid, rows)))
+    for path in sorted(glob.glob(os.path.join(ex.RESULTS, "*-paths-*.jsonl"))):
+        out.update(figure_files(path.removesuffix(".jsonl"), maze_figure(read_paths(path))))
+    if os.path.isfile(BEHAVIOUR + ".csv"):
+        out.update(figure_files(BEHAVIOUR, behaviour_figure()))
+    return out
+
+
+def holds_already(path, new):
+    """Whether the file at `path` holds `new` (text or bytes) already."""
+    if not os.path.isfile(path):
+        return False
+    with open(path, "rb" if isinstance(new, bytes) else "r") as f:
+        return f.read() == new
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", nargs="?", default="results", choices=("results", "data", "show"))
+    ap.add_argument(
+        "action", nargs="?", default="results", choices=("results", "figures", "data", "show")
+    )
     ap.add_argument("args", nargs="*", help="data: hdf5 files (default: data/*.hdf5); show: a block's name")
     ap.add_argument("--check", action="store_true", help="only report which files are out of date")
     a = ap.parse_args(argv)
@@ -421,13 +730,17 @@ def main(argv=None):
         paths = a.args or sorted(glob.glob(os.path.join(REPO, "data", "*.hdf5")))
         todo = {DATA_DOC: data_doc(paths)}
     else:
-        todo = {p: rewrite(open(p).read()) for p in DOCS if os.path.isfile(p)}
-    stale = [p for p, new in todo.items() if open(p).read() != new]
+        todo = {}
+        if a.action == "results":
+            todo = {p: rewrite(open(p).read()) for p in DOCS if os.path.isfile(p)}
+        todo.update(figures())
+    stale = [p for p, new in todo.items() if not holds_already(p, new)]
     for p in stale:
         if a.check:
             print(f"{os.path.relpath(p, REPO)} is out of date: run python scripts/report.py {a.action}")
         else:
-            with open(p + ".tmp", "w") as f:
+            binary = isinstance(todo[p], bytes)
+            with open(p + ".tmp", "wb" if binary else "w") as f:
                 f.write(todo[p])
             os.replace(p + ".tmp", p)
             print(f"rewrote {os.path.relpath(p, REPO)}")

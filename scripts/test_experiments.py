@@ -93,9 +93,9 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
         ("maze2d-umaze-qdc-s0", "2000", "10.0"), ("maze2d-umaze-qdc-s0", "4000", "30.0"),
         ("maze2d-umaze-qdc-s1", "2000", "20.0")]
     assert rows[0]["eta"] == "5.0" and rows[0]["origin"] == "rebuilt" and rows[2]["eta"] == ""
-    pts = ex.curves([dict(r, score=float(r["score"]), step=int(r["step"])) for r in rows])[("maze2d-umaze", "qdc")]
+    import report
+    pts = report.mean_curves(rows)[("maze2d-umaze", "qdc")]       # what report.py draws as results/A.svg
     assert pts[0][:2] == (2000, 15.0) and abs(pts[0][2] - 5.0) < 1e-9 and pts[1] == (4000, 30.0, 0.0, 1)
-    assert (tmp_path / "results" / "A.svg").read_text().startswith("<svg")
 
 
 def test_a_running_runs_rows_name_its_data_as_a_finished_runs_do(tmp_path):
@@ -478,26 +478,6 @@ def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
     assert old in table.splitlines() and "| maze2d-large | not built when this table was made | | | | | |" in table.splitlines()
 
 
-def test_maze_picture_draws_walls_goal_and_each_path_in_pointmazes_frame(tmp_path):
-    """maze2d-medium is 8 × 8 cells with 38 walls ('#'); at 36 px a cell and a 30 px margin (+20 for the
-    title), PointMaze's origin (the maze's centre) is pixel (30 + 4·36, 50 + 4·36) = (174, 194) in the
-    first panel and 8·36 + 60 = 348 px further right in the second; y points up, so (1, 1) is at (210, 158). Each
-    path is a polyline from a marked start; the goal is a disc of the sparse reward's radius 0.5 (18 px)."""
-    import re
-    import numpy as np
-    from data import maze2d
-    maze = maze2d.parse_name("maze2d-medium")[0]
-    out = str(tmp_path / "m.svg")
-    ex.maze_svg(maze, [("qdc", [np.array([[0.0, 0.0], [1.0, 1.0]])] * 3), ("dc", [np.array([[0.0, 0.0]])])], out)
-    text = open(out).read()
-    assert text.count('fill="#888"') == 2 * 38 == 2 * sum(row.count("#") for row in maze.rows)
-    assert text.count("<polyline") == 4
-    assert '<polyline points="174.0,194.0 210.0,158.0"' in text and '<polyline points="522.0,194.0"' in text
-    gx, gy = maze.eval_goal
-    goal = re.findall(r'<circle cx="([\d.]+)" cy="([\d.]+)" r="18.0"', text)
-    assert goal[0] == (f"{174 + 36 * gx:.1f}", f"{194 - 36 * gy:.1f}") and len(goal) == 2
-
-
 def test_paths_draws_the_seed_it_is_given_into_a_file_of_that_seeds_name(monkeypatch, tmp_path):
     """`paths M --seed 2` draws seed 2's checkpoints, beside (not over) seed 0's pictures."""
     got = []
@@ -505,8 +485,8 @@ def test_paths_draws_the_seed_it_is_given_into_a_file_of_that_seeds_name(monkeyp
     ex.main(["paths", "M", "--seed", "2", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
     ex.main(["paths", "M", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
     assert got == [("M", 2, 1), ("M", 0, 1)]
-    assert ex.paths_file("M", "maze2d-large", 0) == os.path.join(ex.RESULTS, "M-paths-maze2d-large.svg")
-    assert ex.paths_file("M", "maze2d-large", 2) == os.path.join(ex.RESULTS, "M-paths-maze2d-large-s2.svg")
+    assert ex.paths_file("M", "maze2d-large", 0) == os.path.join(ex.RESULTS, "M-paths-maze2d-large.jsonl")
+    assert ex.paths_file("M", "maze2d-large", 2) == os.path.join(ex.RESULTS, "M-paths-maze2d-large-s2.jsonl")
 
 
 def test_trend_is_the_least_squares_slope_of_the_second_half():
