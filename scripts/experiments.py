@@ -520,6 +520,15 @@ def collect(root, grid, entries):
 # seed + 10000 + step, where seeds s and s + 1 share 9 of 10 start states at each step; from grid M
 # on they use 10000 + 1000·seed at every step.)
 FINAL_SEED = 1_000_000
+
+
+def final_reset_seed(seed: int, episode: int = 0) -> int:
+    """The env seed that episode `episode` of `final`'s evaluation of a run at training seed
+    `seed` resets from, whichever program evaluates it: 1e6·(seed + 1) + episode. This file's
+    `final` passes episode 0's to qdc.py's --eval-only --seed, which resets episode i from it + i;
+    scripts/peers.py's `final` resets each episode from it. A -final.csv row's eval_seed is its
+    episode 0's."""
+    return FINAL_SEED * (seed + 1) + episode
 FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
                 "return", "length", "success_rate", "steps_to_goal", "origin"]
 
@@ -547,7 +556,8 @@ def eval_row(grid, r, ev, episodes, seed, **extra):
 
 def final(root, grid, entries, episodes):
     """results/<grid>-final.csv: each finished run's last checkpoint evaluated again on `episodes`
-    episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
+    episodes, episode i from env seed final_reset_seed(seed, i). Runs already there (at that episode
+    count) are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-final.csv")
     key = lambda o: (o["run"], int(o["episodes"]))                  # one row per run and episode count
@@ -556,7 +566,7 @@ def final(root, grid, entries, episodes):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
             continue                      # unfinished, evaluated already, or finished on a machine that is gone
-        seed = FINAL_SEED * (r["seed"] + 1)
+        seed = final_reset_seed(r["seed"])        # episode 0's; --eval-only adds i for episode i
         ev = eval_only(ckpt, episodes, seed)
         add_row(path, FINAL_FIELDS, eval_row(grid, r, ev, episodes, seed), key)
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
@@ -629,7 +639,7 @@ def alone(root, grid, entries, episodes, rules=()):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if r.get("extends") or state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        own, fresh, bc = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1), bc_rule(r["env"])
+        own, fresh, bc = qdc.eval_seed(r["seed"]), final_reset_seed(r["seed"]), bc_rule(r["env"])
         q_term = preset.get("eta", -1.0) != 0 and preset.get("critic") is not False
         plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [(x, r["eval_episodes"], own) for x in rules]
         for rule, n, seed in plan:
@@ -692,6 +702,83 @@ def mean_se(v):
     return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
 
 
+# The verdicts' test, stated over their tables.
+ALPHA = 0.05
+RULE = (
+    "Each verdict is Welch's t-test (unequal variances) of the two methods' scores over seeds, "
+    "two or more a side, at 5 %, two-sided: a claim \"a > b\" holds when the difference of the "
+    "means is significant and positive, goes the other way when it is significant and negative, "
+    "and is not shown at this budget otherwise; \"a ≈ b\" holds when the test finds no difference "
+    "(which does not show that there is none). ± is the standard error over seeds; t, its "
+    "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
+    "difference beyond twice its standard error as shown; a verdict where the two disagree says so."
+)
+
+
+def welch(a, b):
+    """Welch's t-test of mean(a) − mean(b), two-sided (scipy.stats.ttest_ind, equal_var=False):
+    (t, df, p). t = (m_a − m_b) / sqrt(v_a/n_a + v_b/n_b), v the sample variances (over n − 1);
+    df = (v_a/n_a + v_b/n_b)² / ((v_a/n_a)² / (n_a − 1) + (v_b/n_b)² / (n_b − 1)), Welch and
+    Satterthwaite's. None when neither side has any spread (t is not defined)."""
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"welch: {len(a)} and {len(b)} values; the test needs two or more a side")
+    if len(set(a)) == 1 and len(set(b)) == 1:
+        return None
+    import warnings
+
+    from scipy import stats
+
+    with warnings.catch_warnings():       # scipy warns of precision loss if a side has no spread
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = stats.ttest_ind(a, b, equal_var=False)
+    return float(r.statistic), float(r.df), float(r.pvalue)
+
+
+def verdict_text(rel, d, ed, na, nb, test):
+    """The verdict of a finished comparison of na seeds against nb: `rel` the claim's relation
+    (">" or "≈"), d ± ed the difference of the means and its standard error, `test` welch's
+    (t, df, p) or None. Where the earlier rule (|d| > 2·ed) and the test disagree, it says so."""
+    if min(na, nb) < 2:
+        return "too few seeds for the test (one seed): no verdict"
+    if test is None:
+        return "no spread over seeds: no test, no verdict"
+    p = test[2]
+    beyond = abs(d) > 2 * ed
+    if rel == "≈":
+        if p < ALPHA:
+            return "does not hold at this budget"
+        if beyond:
+            return "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+        return "holds"
+    if p < ALPHA:
+        return "holds" if d > 0 else "goes the other way"
+    if beyond:
+        old = "holds" if d > 0 else "goes the other way"
+        return f"not shown at this budget (it {old} by the earlier rule, 2 s.e., not by the test)"
+    return "not shown at this budget"
+
+
+def welch_cell(test):
+    """Welch's t, df and p for the table; empty where there is no test."""
+    if test is None:
+        return ""
+    t, df, p = test
+    return f"t = {t:.2f}, df {df:.1f}, " + ("p < 0.001" if p < 0.001 else f"p = {p:.3f}")
+
+
+def on_final_states(rows):
+    """-final.csv rows in two lists: those whose episode 0 started from final_reset_seed(seed)
+    (their eval_seed), and those that started elsewhere (an earlier rule's), which verdicts pairs
+    with none."""
+    same, elsewhere = [], []
+    for o in rows:
+        if int(o["eval_seed"]) == final_reset_seed(int(o["seed"])):
+            same.append(o)
+        else:
+            elsewhere.append(o)
+    return same, elsewhere
+
+
 def alone_rows(grid, final_evals=False):
     """results/<grid>-alone.csv's evaluations by bc's rule, as verdicts reads rows: labelled "<label> by
     bc's rule", with the run's batch size and length from results/<grid>.csv; those from the run's own
@@ -707,23 +794,38 @@ def alone_rows(grid, final_evals=False):
 
 def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation
-    (of the seeds that reach it: scores_at),
-    mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
-    (or goes the other way); within it, the claim is not shown at this budget. No verdict before
-    the runs' last step (their `steps` column). final_evals: from results/<grid>-final.csv
-    (`final`) instead of the runs' own evaluations."""
-    print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
+    (of the seeds that reach it: scores_at), mean ± s.e. over seeds, Welch's test of the difference
+    and the verdict by it (RULE, printed over the table; verdict_text). No verdict before the runs'
+    last step (their `steps` column). final_evals: from results/<grid>-final.csv (`final`) instead
+    of the runs' own evaluations, and of those only the rows whose episodes started from
+    final_reset_seed (on_final_states): rows from other start states are set beside no others."""
+    print(RULE + "\n")
+    print("| claim (paper) | measured here | difference | Welch's test | verdict |")
+    print("|---|---|---|---|---|")
     for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
         read = lambda g: alone_rows(g[:-len("-alone")], final_evals) if g.endswith("-alone") else \
             list(csv.DictReader(open(p))) if os.path.isfile(
                 p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
         rows = read(grid) + (read(other[0]) if other else [])
+        elsewhere = []
+        if final_evals:
+            rows, elsewhere = on_final_states(rows)
+        apart = {}                                # label: the seeds whose `final` started elsewhere
+        for m in (a, b):
+            seeds = {int(o["seed"]) for o in elsewhere if o["env"] == env and o["label"] == m}
+            if seeds:
+                apart[m] = sorted(seeds)
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
             missing = a if not sa else b
             what = "no finished run re-evaluated (`final`)" if final_evals else "not run yet"
+            if missing in apart:
+                seeds = ", ".join(str(s) for s in apart[missing])
+                beside = b if missing == a else a
+                what = (f"its `final` rows (seeds {seeds}) started from other start states than "
+                        f"{beside}'s (an earlier rule), so they are set beside none")
             where = other[0] if other and missing == b else f"grid {grid}"
-            print(f"| {paper} | {where}: {missing}: {what} | | not measured |")
+            print(f"| {paper} | {where}: {missing}: {what} | | | not measured |")
             continue
         step = min(step_a, step_b)
         planned = max((int(o["steps"]) for o in rows if o["env"] == env and o["label"] in (a, b) and o.get("steps")),
@@ -733,21 +835,27 @@ def verdicts(final_evals=False):
         sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
         d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
+        test = None
+        if min(len(sa), len(sb)) > 1 and step >= planned:
+            test = welch(list(sa.values()), list(sb.values()))
         if step < planned:
             verdict = f"running: no verdict before {planned // 1000}k"
-        elif math.isnan(ed):
-            verdict = "one seed: no verdict"
-        elif rel == ">":
-            verdict = "holds" if d > 2 * ed else "goes the other way" if d < -2 * ed else "not shown at this budget"
         else:
-            verdict = "holds" if abs(d) <= 2 * ed else "does not hold at this budget"
+            verdict = verdict_text(rel, d, ed, len(sa), len(sb), test)
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
         pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
         how = (f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
                if final_evals else f"{step // 1000}k steps of batch {o['batch_size']}")
-        print(f"| {paper} | {env} ({o['origin']} data), {how}: "
-              f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))} | "
-              + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
+        left = "; ".join(
+            f"{m} seed {', '.join(str(s) for s in seeds)} started elsewhere, left out"
+            for m, seeds in apart.items()
+        )
+        measured = f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))}"
+        if left:
+            measured += f" ({left})"
+        diff = f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}"
+        print(f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "
+              f"{welch_cell(test)} | {verdict} |")
 
 
 class Recorder:

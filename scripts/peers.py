@@ -28,7 +28,9 @@ Evaluation, the project's rule: at training seed s, every evaluation runs episod
 from env.reset(seed=10000 + 1000*s + i), all in lockstep, greedy; score = 100 (R - ref_min) /
 (ref_max - ref_min), mean and standard error over the E episodes.
 `final` scores a finished run's last checkpoint again, as scripts/experiments.py's `final` does the
-grids' runs: 50 episodes from env seeds 10000 + 1000*FINAL_SEED*(s + 1) + i, into results/peers-final.csv.
+grids' runs and from the same start states: 50 episodes, episode i of training seed s from env seed
+1e6*(s + 1) + i (experiments.final_reset_seed), into results/peers-final.csv. (Rows made before that
+rule reset from 10000 + 1000*1e6*(s + 1) + i; their eval_seed, episode 0's seed, says so.)
 DT's target return: the top inference target of QT's table (qdc.py ENV_SETTINGS): maze2d 300,
 hopper 3600, halfcheetah 12000, walker2d 5000, in raw reward units (d3rlpy's DT has no reward scaler
 by default); --dt-target NUMBER or --dt-target best (the dataset's best episode return) override it.
@@ -141,17 +143,26 @@ def settings(algo: str) -> str:
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
 EPISODES = 10
 # `final` (scripts/experiments.py's, and this file's): a finished run's last checkpoint scored again on
-# 50 episodes, episode i of training seed s from env seed 10000 + 1000 * FINAL_SEED * (s + 1) + i:
-# the start states grid M's own final checkpoints were scored on, and no other seed's
+# 50 episodes, episode i of training seed s from env seed experiments.final_reset_seed(s, i): the
+# start states grid M's own final checkpoints were scored on, and no other seed's (final_resets)
 FINAL_CSV = os.path.join(REPO, "results", "peers-final.csv")
 FINAL_EPISODES = 50
-FINAL_SEED = 1_000_000
 CHECKPOINT_S = 600      # a worker checkpoints after each evaluation and at least this often (seconds)
 
 
 def eval_seed(seed: int, i: int) -> int:
     """The env seed of episode i of every evaluation of a run at training seed `seed`."""
     return 10000 + 1000 * seed + i
+
+
+def final_resets(seed: int, episodes: int) -> list[int]:
+    """The env seeds of `final`'s `episodes` episodes at training seed `seed`, one per episode: the
+    rule of scripts/experiments.py's `final` (final_reset_seed), imported from it, not copied."""
+    if HERE not in sys.path:
+        sys.path.insert(0, HERE)
+    import experiments
+
+    return [experiments.final_reset_seed(seed, i) for i in range(episodes)]
 
 
 # The planned set: (env, algo, seed, steps, eval_every), in the order run-all runs it.
@@ -501,13 +512,13 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
 # ---------------------------------------------------------------------------------------------
 # the parent (project side): evaluation and rows
 # ---------------------------------------------------------------------------------------------
-def evaluate(to_w, from_w, source, seed: int, episodes: int) -> dict:
-    """`episodes` greedy episodes in lockstep, actions from the worker; the project's metrics."""
+def evaluate(to_w, from_w, source, resets: list[int]) -> dict:
+    """One greedy episode per env seed of `resets` (episode i resets from resets[i]), in lockstep,
+    actions from the worker; the project's metrics."""
     import numpy as np
-    envs = [source.make_env() for _ in range(episodes)]
-    obs = np.stack([np.asarray(env.reset(seed=eval_seed(seed, i))[0], np.float32)
-                    for i, env in enumerate(envs)])
-    E = episodes
+    envs = [source.make_env() for _ in resets]
+    obs = np.stack([np.asarray(env.reset(seed=r)[0], np.float32) for r, env in zip(resets, envs)])
+    E = len(resets)
     rew, first = np.zeros(E), np.ones(E, bool)
     returns, lengths, active = np.zeros(E), np.zeros(E, int), np.ones(E, bool)
     reached, success_seen = np.full(E, -1), False
@@ -646,7 +657,7 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
               + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
         def on_eval(h, hello, target, to_w, from_w):
             t = time.time()
-            res = evaluate(to_w, from_w, src, seed, episodes)
+            res = evaluate(to_w, from_w, src, [eval_seed(seed, i) for i in range(episodes)])
             eval_s = time.time() - t
             row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
             add_rows(csv_path, [row])
@@ -774,15 +785,23 @@ def final_key(row: dict):
 def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_EPISODES, csv_path: str = CSV_PATH,
               final_csv: str = FINAL_CSV, venv: str = VENV, log_dir: str = LOG_DIR) -> None:
     """A finished run's last checkpoint evaluated again on `episodes` episodes from `final`'s start
-    states (FINAL_SEED), into `final_csv`, as experiments.py's `final` scores the grids' runs. DT acts
-    on the target its run was evaluated with (the CSV's target_return). A run already in `final_csv`
-    at that step and episode count is skipped; one without its last evaluation in `csv_path`, or whose
-    checkpoint is not at its last step, is refused before anything is built."""
+    states (final_resets), into `final_csv`, as experiments.py's `final` scores the grids' runs. DT
+    acts on the target its run was evaluated with (the CSV's target_return). A run already in
+    `final_csv` at that step and episode count from those start states is skipped (a row from other
+    start states, made by an earlier rule, is evaluated again and replaced); one without its last
+    evaluation in `csv_path`, or whose checkpoint is not at its last step, is refused before
+    anything is built."""
     check_args(algo, seed, steps, 1, episodes, None)
     name = run_name(canonical_env(env), algo, seed)
-    if (name, steps, episodes) in {final_key(r) for r in read_rows(final_csv)}:
+    resets = final_resets(seed, episodes)
+    there = [r for r in read_rows(final_csv) if final_key(r) == (name, steps, episodes)]
+    if any(int(r["eval_seed"]) == resets[0] for r in there):
         print(f"peers: {name}: {episodes} final episodes are in {final_csv}; nothing to do", flush=True)
         return
+    if there:
+        print(f"peers: {name}: its row in {final_csv} started from env seed "
+              f"{there[0]['eval_seed']} (an earlier rule), not {resets[0]}: evaluating it again",
+              flush=True)
     last = [r for r in read_rows(csv_path) if r["run"] == name and str(r.get("steps")) == str(steps)
             and int(r["step"]) == steps and r.get("score", "") != ""]
     if not last:
@@ -800,23 +819,23 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
                              f"was trained again; run it again to make its checkpoint")
         py = ensure_venv(venv)
         log_path = os.path.join(log_dir, f"{name}.log")
-        fseed = FINAL_SEED * (seed + 1)
         spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=[steps],
                     checkpoint=ckpt, key=key, start=steps, checkpoint_s=CHECKPOINT_S, eval_only=True,
                     changes=CHANGES.get(algo, {}))
         print(f"peers: {name}: its checkpoint at step {steps}, {episodes} episodes from env seeds "
-              f"10000 + 1000*{fseed} + i; worker log {log_path}", flush=True)
+              f"{resets[0]} + i; worker log {log_path}", flush=True)
 
         def on_eval(h, hello, target, to_w, from_w):
             t = time.time()
-            res = evaluate(to_w, from_w, src, fseed, episodes)
+            res = evaluate(to_w, from_w, src, resets)
             row = {"grid": "peers", "run": name, "label": label(algo), "method": label(algo), "env": src.name,
-                   "seed": seed, "step": h["step"], "episodes": episodes, "eval_seed": fseed, "score": res["score"],
-                   "score_se": res["score_se"], "return": res["return_mean"], "length": res["length"],
+                   "seed": seed, "step": h["step"], "episodes": episodes, "eval_seed": resets[0],
+                   "score": res["score"], "score_se": res["score_se"], "return": res["return_mean"],
+                   "length": res["length"],
                    "success_rate": res.get("success_rate", ""), "steps_to_goal": res.get("steps_to_goal", ""),
                    "origin": src.origin, "target_return": target if is_dt(algo) else "", "library": LIBRARY,
                    "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
-                            f"episodes, env seeds 10000+1000*{fseed}+i"}
+                            f"episodes, env seeds {resets[0]}+i"}
             add_rows(final_csv, [row], FINAL_FIELDS, final_key)
             return res, time.time() - t
         drive(name, spec, py, log_path, algo, None, target, "the run's own target", on_eval, time.time())

@@ -156,9 +156,12 @@ def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monke
 
 def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys):
     """qdc seeds score 10, 12, 14 and dc 1, 2, 3 at step 4000 (qdc s0 also has 6000, unused: dc
-    stops at 4000). Means 12 and 2, standard errors 2/√3 = 1.155 and 1/√3 = 0.577, so the
-    difference is +10.0 ± √(4/3 + 1/3) = ±1.291, beyond twice its error: holds. On B, qdc
-    (50, 60) against dc (52, 58): +0.0 ± √(25 + 9) = 5.8, so QDC ≈ DC holds."""
+    stops at 4000). Means 12 and 2, variances 4 and 1, standard errors 2/√3 = 1.155 and
+    1/√3 = 0.577, so the difference is +10.0 ± √(4/3 + 1/3) = ±1.291; Welch's t = 10 / 1.291 =
+    7.75 on df (5/3)² / ((4/3)²/2 + (1/3)²/2) = 50/17 = 2.94, beyond the 5 % two-sided critical
+    t at df 2 (4.30), so far beyond it at 2.94: holds. On B, qdc (50, 60) against dc (52, 58):
+    +0.0 ± √(25 + 9) = 5.8, t = 0 (p = 1) on df 34² / (25² + 9²) = 1156/706 = 1.64: QDC ≈ DC
+    holds."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
     rows = [("A", "maze2d-umaze", m, seed, step, score) for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
             for seed, score in enumerate(scores) for step in (2000, 4000)]
@@ -178,13 +181,24 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
                     w.writerow(dict(env=env, label=m, seed=seed, step=step, score=score, origin="rebuilt", batch_size=64))
     ex.verdicts()
     lines = capsys.readouterr().out.splitlines()
-    assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 | holds |" in lines[2]
-    assert "4k steps of batch 64" in lines[2]
-    assert lines[3].endswith("qdc 12.0 ± 1.2 (3 seeds), qt 5.0 (1 seed) | +7.0 | one seed: no verdict |")
+    assert lines[0] == ex.RULE and lines[0].startswith("Each verdict is Welch's t-test")
+    assert lines[2] == "| claim (paper) | measured here | difference | Welch's test | verdict |"
+    lines = lines[2:]                      # the table, its header first
+    assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 " \
+        "| t = 7.75, df 2.9, p = " in lines[2]
+    assert lines[2].endswith(" | holds |") and "4k steps of batch 64" in lines[2]
+    assert lines[3].endswith("qdc 12.0 ± 1.2 (3 seeds), qt 5.0 (1 seed) | +7.0 |  "
+                             "| too few seeds for the test (one seed): no verdict |")
     # the η sweep's row: seed 2 has only reached 2000, so seeds 0 and 1 are compared at 4000:
-    # (20 + 30)/2 = 25 ± 5 against dc-select's 5 ± 1 is +20 ± √26 = 5.1, beyond twice its error
-    assert lines[5].endswith("qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 | holds |")
-    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 | holds |" in lines[6]
+    # (20 + 30)/2 = 25 ± 5 against dc-select's 5 ± 1 is +20 ± √26 = 5.1, beyond twice its error,
+    # the earlier rule's "holds"; t = 20/√26 = 3.92 on df 26² / (25² + 1²) = 676/626 = 1.08, below
+    # the critical t at df 1 (12.7) and far below it at df 1.08's: not shown by the test
+    assert "qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 " \
+        "| t = 3.92, df 1.1, p = " in lines[5]
+    assert lines[5].endswith("| not shown at this budget (it holds by the earlier rule, 2 s.e., "
+                             "not by the test) |")
+    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 " \
+        "| t = 0.00, df 1.6, p = 1.000 | holds |" in lines[6]
     # grid M still running, both methods planned for 20k: two seeds at 4k, and qdc s0 also at 8k. The row
     # shows the furthest evaluation both methods have (4k: dc has no 8k), and no verdict
     with open(tmp_path / "M.csv", "w", newline="") as f:
@@ -196,18 +210,20 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
         w.writerow(dict(env="maze2d-medium", label="bc", seed=0, step=8000, score=30, origin="rebuilt",
                         batch_size=64, steps=20000))
     ex.verdicts()
-    lines = capsys.readouterr().out.splitlines()
+    lines = capsys.readouterr().out.splitlines()[2:]
     assert lines[7].endswith("4k steps of batch 64: qdc 91.0 ± 1.0 (2 seeds), dc 11.0 ± 1.0 (2 seeds) | +80.0 ± 1.4 "
-                             "| running: no verdict before 20k |")
+                             "|  | running: no verdict before 20k |")    # no test before 20k
     # qdc against bc: bc's one seed is at 8k, where qdc has seed 0 (90): one seed each, still no verdict
     assert lines[8].endswith("8k steps of batch 64: qdc 90.0 (1 seed), bc 30.0 (1 seed) | +60.0 "
-                             "| running: no verdict before 20k |")
+                             "|  | running: no verdict before 20k |")
     ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
-    lines = capsys.readouterr().out.splitlines()
-    assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) | | not measured |")
+    lines = capsys.readouterr().out.splitlines()[2:]
+    assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) "
+                             "| | | not measured |")
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "none"))
     ex.verdicts()
-    assert capsys.readouterr().out.splitlines()[2].endswith("| grid A: qdc: not run yet | | not measured |")
+    line = capsys.readouterr().out.splitlines()[4]
+    assert line.endswith("| grid A: qdc: not run yet | | | not measured |")
 
 
 def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
@@ -276,7 +292,8 @@ def test_a_stopped_driver_passes_the_signal_on_and_reports_it(tmp_path, monkeypa
 def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, monkeypatch, capsys):
     """`final`: finished runs only, each evaluated once from seed 1e6·(seed + 1), the same for
     both methods of a seed; a second call evaluates nothing new. qdc 40, 50 and dc 45, 45 on seeds
-    0, 1: means 45 and 45, s.e. 7.071/√2 = 5 and 0, so +0.0 ± 5.0, within twice its error."""
+    0, 1: means 45 and 45, s.e. 7.071/√2 = 5 and 0, so +0.0 ± 5.0; Welch's t = 0 (p = 1) on
+    df 25² / (25²/1 + 0) = 1."""
     root = str(tmp_path)
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
@@ -304,9 +321,94 @@ def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, mo
     assert len(rows) == 4 and {r["episodes"] for r in rows} == {"30"} and rows[0]["length"] == "300.0"
     capsys.readouterr()
     ex.verdicts(final_evals=True)
-    line = capsys.readouterr().out.splitlines()[2]
+    line = capsys.readouterr().out.splitlines()[4]
     assert "20k steps, final checkpoints, 30 episodes each" in line
-    assert "qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 | not shown at this budget |" in line
+    assert ("qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 "
+            "| t = 0.00, df 1.0, p = 1.000 | not shown at this budget |") in line
+
+
+def test_welch_t_and_df_by_hand():
+    """a = (1, 3, 5), b = (0, 2): means 3 and 1, variances (4 + 0 + 4)/2 = 4 and (1 + 1)/1 = 2, so
+    v_a/n_a = 4/3 and v_b/n_b = 1: t = 2 / √(7/3) = 1.309307 and df = (7/3)² / ((4/3)²/2 + 1²/1)
+    = (49/9) / (17/9) = 49/17 = 2.882353. a = (4, 6), b = (0, 2): variances 2 and 2, v/n = 1 a
+    side: t = 4 / √2 = 2√2 = 2.828427 and df = 2² / (1²/1 + 1²/1) = 2; with 2 degrees of freedom
+    the two-sided p of t is 1 − t/√(2 + t²) = 1 − 2√2/√10 = 1 − 2/√5 = 0.105573."""
+    t, df, p = ex.welch([1.0, 3.0, 5.0], [0.0, 2.0])
+    assert t == pytest.approx(1.309307, abs=1e-6)
+    assert df == pytest.approx(2.882353, abs=1e-6)
+    t, df, p = ex.welch([4.0, 6.0], [0.0, 2.0])
+    assert t == pytest.approx(2.828427, abs=1e-6)
+    assert df == pytest.approx(2.0, abs=1e-9)
+    assert p == pytest.approx(0.105573, abs=1e-6)
+    assert ex.welch([0.0, 2.0], [4.0, 6.0])[0] == pytest.approx(-2.828427, abs=1e-6)   # a − b
+    assert ex.welch([3.0, 3.0], [1.0, 1.0]) is None        # no spread on either side: no t
+    with pytest.raises(ValueError, match="two or more a side"):
+        ex.welch([3.0], [1.0, 2.0])
+
+
+def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
+    """(4, 6) against (0, 2): d = 4 ± √2, 2.83 standard errors, which the earlier rule (beyond 2
+    s.e.) called "holds"; Welch's p is 0.106 (test_welch_t_and_df_by_hand): not shown, and the text
+    says so, either way round. An "≈" claim on them holds by the test and not by the earlier rule.
+    (10, 12, 14) against (1, 2, 3): t = 7.75 on df 50/17 = 2.94, beyond the 5 % critical t at df 2
+    (4.30), which falls as df grows: the claim holds. One seed a side: no test."""
+    test = ex.welch([4.0, 6.0], [0.0, 2.0])
+    assert ex.verdict_text(">", 4.0, 2 ** 0.5, 2, 2, test) == \
+        "not shown at this budget (it holds by the earlier rule, 2 s.e., not by the test)"
+    back = ex.welch([0.0, 2.0], [4.0, 6.0])
+    assert ex.verdict_text(">", -4.0, 2 ** 0.5, 2, 2, back) == (
+        "not shown at this budget (it goes the other way by the earlier rule, 2 s.e., "
+        "not by the test)"
+    )
+    assert ex.verdict_text("≈", 4.0, 2 ** 0.5, 2, 2, test) == \
+        "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+    far = ex.welch([10.0, 12.0, 14.0], [1.0, 2.0, 3.0])
+    se = (5 / 3) ** 0.5
+    assert far[0] == pytest.approx(7.745967, abs=1e-6)
+    assert far[1] == pytest.approx(50 / 17, abs=1e-9)
+    assert ex.verdict_text(">", 10.0, se, 3, 3, far) == "holds"
+    assert ex.verdict_text("≈", 10.0, se, 3, 3, far) == "does not hold at this budget"
+    near = ex.welch([11.0, 12.0, 13.0], [10.0, 11.0, 12.0])     # d = 1 ± √(2/3), within 2 s.e.
+    assert ex.verdict_text(">", 1.0, (2 / 3) ** 0.5, 3, 3, near) == "not shown at this budget"
+    assert ex.verdict_text(">", 7.0, float("nan"), 3, 1, None) == \
+        "too few seeds for the test (one seed): no verdict"
+
+
+def test_final_verdicts_pair_only_rows_from_the_same_start_states(tmp_path, monkeypatch, capsys):
+    """M-final.csv: qdc on maze2d-medium at seeds 0 and 1 (90, 94) from final_reset_seed,
+    1e6·(s + 1). peers-final.csv: d3rlpy's DT at both seeds from 10000 + 1000·1e6·(s + 1), the
+    seeds peers.py's `final` used before the rule was one: set beside nothing. Seed 0 evaluated
+    again by the rule (20.0) and seed 1 not: seed 0 alone is compared (92 ± 2 against 20, one
+    seed: no test), and the row says seed 1 was left out."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
+    base = dict(grid="M", env="maze2d-medium", step=20000, episodes=50, origin="rebuilt")
+    qdc = [
+        dict(base, run=f"qdc-s{s}", label="qdc", seed=s, eval_seed=(s + 1) * 10**6, score=sc)
+        for s, sc in ((0, 90.0), (1, 94.0))
+    ]
+    ex.write_rows(str(tmp_path / "M-final.csv"), ex.FINAL_FIELDS, qdc)
+    old = [
+        dict(base, grid="peers", run=f"dt-s{s}", label="d3rlpy-dt", seed=s,
+             eval_seed=10000 + 1000 * (s + 1) * 10**6, score=sc)
+        for s, sc in ((0, 22.5), (1, 9.4))
+    ]
+    peers_final = str(tmp_path / "peers-final.csv")
+    ex.write_rows(peers_final, ex.FINAL_FIELDS, old)
+    claim = "d3rlpy's own code and defaults"
+    ex.verdicts(final_evals=True)
+    line = next(x for x in capsys.readouterr().out.splitlines() if claim in x)
+    assert line.endswith(
+        "| peers: d3rlpy-dt: its `final` rows (seeds 0, 1) started from other start states than "
+        "qdc's (an earlier rule), so they are set beside none | | | not measured |"
+    )
+    again = dict(old[0], eval_seed=1_000_000, score=20.0)
+    ex.write_rows(peers_final, ex.FINAL_FIELDS, [again, old[1]])
+    ex.verdicts(final_evals=True)
+    line = next(x for x in capsys.readouterr().out.splitlines() if claim in x)
+    assert line.endswith(
+        "qdc 92.0 ± 2.0 (2 seeds), d3rlpy-dt 20.0 (1 seed) (d3rlpy-dt seed 1 started elsewhere, "
+        "left out) | +72.0 |  | too few seeds for the test (one seed): no verdict |"
+    )
 
 
 def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_path, monkeypatch):
@@ -418,7 +520,8 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     ex.verdicts()
     line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
     assert line.endswith("maze2d-medium (rebuilt data), 20k steps of batch 64: qdc by bc's rule 80.0 (1 seed), "
-                         "bc 12.0 (1 seed) | +68.0 | one seed: no verdict |")
+                         "bc 12.0 (1 seed) | +68.0 |  "
+                         "| too few seeds for the test (one seed): no verdict |")
     ex.verdicts(final_evals=True)          # and on final's start states: 81.0 against bc's 10.0
     line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
     assert "30 episodes each on seeds no other seed shares: qdc by bc's rule 81.0 (1 seed), bc 10.0 (1 seed) | +71.0 |" in line

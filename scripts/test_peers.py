@@ -284,16 +284,110 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
         assert next(csv.reader(f)) == peers.FINAL_FIELDS
 
 
-def test_final_start_states_are_the_grids_and_no_other_seeds():
-    """final's env seeds, 10000 + 1000 * 1e6 * (s + 1) + i, are those of experiments.py's `final` (which
-    passes 1e6 * (s + 1) as --seed to qdc.py's rule 10000 + 1000 * seed + i), and its columns begin as
-    the grids' -final.csv columns, so `verdicts --final` reads peers-final.csv beside M-final.csv."""
+def test_evaluate_resets_episode_i_from_the_ith_env_seed(monkeypatch):
+    """evaluate plays one episode per env seed given, episode i reset from the i-th: here final's
+    at training seed 2 (3000000, 3000001, 3000002), each episode one step long, returns 1, 2, 3
+    (normalized over ref 0 to 10: scores 10, 20, 30, mean 20)."""
+    import types
+
+    import numpy as np
+
+    seen = []
+
+    class Env:
+        def reset(self, seed):
+            seen.append(seed)
+            self.r = float(len(seen))
+            return np.zeros(2), {}
+
+        def step(self, action):
+            return np.zeros(2), self.r, True, False, {}
+
+        def close(self):
+            pass
+
+    src = types.SimpleNamespace(make_env=Env, ref_min=0.0, ref_max=10.0)
+    monkeypatch.setattr(peers, "send", lambda conn, header, arr=None: None)
+    actions = np.zeros((3, 1), np.float32)
+    monkeypatch.setattr(peers, "recv", lambda conn: ({"type": "actions"}, actions))
+    out = peers.evaluate(None, None, src, peers.final_resets(2, 3))
+    assert seen == [3000000, 3000001, 3000002]
+    assert out["score"] == 20.0 and out["length"] == 1.0
+
+
+def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp_path, monkeypatch):
+    """Episode i of `final` at training seed s starts from env seed 1e6·(s + 1) + i whichever
+    program evaluates it, by hand: s = 0, i = 3 → 1000003; s = 2, i = 0 → 3000000; s = 2, i = 49 →
+    3000049. experiments.py's `final` passes episode 0's to qdc.py's --eval-only --seed, which
+    resets episode i from it + i (qdc.rollout); peers.py's `final` resets episode i from
+    final_resets' i-th, and its row's eval_seed is episode 0's, as in M-final.csv. A row from the
+    earlier rule's seeds (10000 + 1000·1e6·(s + 1) + i) is evaluated again. peers-final.csv's
+    columns begin as the grids' -final.csv's, so `verdicts --final` reads both files alike."""
+    import types
+
     import experiments
-    assert peers.FINAL_SEED == experiments.FINAL_SEED
+    import torch
+
+    # experiments.py's final, at seeds 0 and 2 of grid M's qdc on maze2d-medium
+    monkeypatch.setattr(experiments, "RESULTS", str(tmp_path / "results"))
+    monkeypatch.setattr(experiments, "state", lambda root, grid, r: ("done", 20000))
+    monkeypatch.setattr(experiments, "run_dir", lambda root, grid, r: str(tmp_path / r["name"]))
+    passed = {}
+
+    def fake_eval(checkpoint, episodes, seed):
+        passed[os.path.basename(os.path.dirname(checkpoint))] = seed
+        return dict(step=20000, score=1.0, score_se=0.0, return_mean=1.0, length_mean=600.0,
+                    origin="rebuilt")
+
+    monkeypatch.setattr(experiments, "eval_only", fake_eval)
+    names = ("maze2d-medium-qdc-s0", "maze2d-medium-qdc-s2")
+    entries = [r for r in experiments.GRIDS["M"] if r["name"] in names]
+    for r in entries:
+        os.makedirs(tmp_path / r["name"])
+        open(tmp_path / r["name"] / "checkpoint.pt", "w").close()
+    experiments.final(str(tmp_path), "M", entries, 50)
+    first = [passed[n] for n in names]          # episode 0's seed; --eval-only adds i
+    grid_reset = {(0, 3): first[0] + 3, (2, 0): first[1] + 0, (2, 49): first[1] + 49}
+    assert grid_reset == {(0, 3): 1000003, (2, 0): 3000000, (2, 49): 3000049}
+
+    # peers.py's final, at seeds 0 and 2 of d3rlpy's DT: no worker, its episodes' env seeds kept
+    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5",
+                                origin="rebuilt")
+    monkeypatch.setattr(peers, "resolve_source", lambda env: src)
+    monkeypatch.setattr(peers, "ensure_venv", lambda venv: "python")
+    resets = {}
+
+    def fake_evaluate(to_w, from_w, source, seeds):
+        resets[len(resets)] = list(seeds)
+        return dict(score=5.0, score_se=1.0, return_mean=20.0, length=600.0)
+
+    def fake_drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0):
+        on_eval(dict(step=spec["start"], train_s=0.0), {}, target, None, None)
+
+    monkeypatch.setattr(peers, "evaluate", fake_evaluate)
+    monkeypatch.setattr(peers, "drive", fake_drive)
+    csv_path, final_csv, log = (str(tmp_path / x) for x in ("peers.csv", "peers-final.csv", "log"))
+    os.makedirs(log)
+    for s in (0, 2):
+        name = peers.run_name("maze2d-medium", "dt", s)
+        last = dict(row(name, 20000, 4.0), seed=s, label="d3rlpy-dt", target_return=300.0)
+        peers.add_rows(csv_path, [last])
+        key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+        torch.save(dict(step=20000, key=key), os.path.join(log, f"{name}.ckpt.pt"))
+    old = dict(grid="peers", run=peers.run_name("maze2d-medium", "dt", 2), step=20000, episodes=50,
+               eval_seed=3_000_010_000, score=9.0)      # seed 2's row by the earlier rule
+    peers.add_rows(final_csv, [old], peers.FINAL_FIELDS, peers.final_key)
+    for s in (0, 2):
+        venv = str(tmp_path / "venv")
+        peers.final_one("maze2d-medium", "dt", s, 20000, 50, csv_path, final_csv, venv, log)
+    peer_reset = {(0, 3): resets[0][3], (2, 0): resets[1][0], (2, 49): resets[1][49]}
+    assert peer_reset == grid_reset
+    assert len(resets[0]) == 50 and resets[0] == list(range(1_000_000, 1_000_050))
+    rows = {int(r["seed"]): r for r in peers.read_rows(final_csv)}
+    assert (rows[0]["eval_seed"], rows[2]["eval_seed"]) == ("1000000", "3000000")
+    assert rows[2]["score"] == "5.0"                    # the earlier rule's row replaced
+    assert rows[2]["notes"].endswith("env seeds 3000000+i")
     assert peers.FINAL_FIELDS[:len(experiments.FINAL_FIELDS)] == experiments.FINAL_FIELDS
-    seeds = {peers.eval_seed(peers.FINAL_SEED * (s + 1), i) for s in (0, 1, 2) for i in range(50)}
-    assert len(seeds) == 150 and min(seeds) == 10000 + 10 ** 9
-    assert not seeds & {peers.eval_seed(s, i) for s in range(3) for i in range(1000)}
 
 
 def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tmp_path):
