@@ -88,3 +88,21 @@ def test_maze_cells_puts_each_state_in_its_cell_and_counts_moves_across_a_region
     assert maze_cells.crossings(cells, {(1, 2)}) == (1, 1)
     assert maze_cells.crossings(cells, {(1, 1), (2, 3)}) == (1, 1)
     assert maze_cells.crossings(cells, {(3, 3)}) == (0, 0)
+
+
+def test_maze_cells_start_cells_reset_episode_i_from_seed_plus_i():
+    """--starts 100 2: episodes 0 and 1 reset from env seeds 100 and 101; a stand-in env starts them
+    at (−1.2, 1.3) and (0.9, 0.1), umaze's cells (1, 1) and (2, 3) (the test above)."""
+    from data import maze2d
+
+    seen = []
+    xy = {100: [-1.2, 1.3, 0.0, 0.0], 101: [0.9, 0.1, 0.0, 0.0]}
+
+    class Env:
+        def reset(self, seed):
+            seen.append(seed)
+            return np.array(xy[seed]), {}
+
+    shape = maze2d.MAZES["umaze"].shape
+    assert maze_cells.start_cells(Env(), 100, 2, shape) == [(1, 1), (2, 3)]
+    assert seen == [100, 101]
