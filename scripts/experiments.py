@@ -2,7 +2,7 @@
 
     python scripts/experiments.py run A              # one qdc.py process per core, one thread each
     python scripts/experiments.py status A           # done / running / waiting, with an ETA
-    python scripts/experiments.py collect A          # results/A.csv and results/A.svg
+    python scripts/experiments.py collect A          # results/A.csv (report.py figures draws A.svg)
     python scripts/experiments.py verdicts           # the README's table, from results/A.csv and B.csv
     python scripts/experiments.py final A --episodes 50   # finished runs' last checkpoints, evaluated again
     python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
@@ -22,8 +22,9 @@ still rises (`rises`). Several drivers may run one grid at once
 SIGINT / SIGTERM are passed on to the
 running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
 continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
-(one row per evaluation, with the run's settings) and draws results/<grid>.svg: normalized
-score against steps, mean ± standard error over seeds, one line per method.
+(one row per evaluation, with the run's settings), from which `python scripts/report.py figures`
+draws results/<grid>.svg and .png: normalized score against steps, mean ± standard error over
+seeds, one line per method and dataset.
 """
 from __future__ import annotations
 
@@ -454,7 +455,7 @@ def add_row(path, fields, row, key):
 
 
 def collect(root, grid, entries):
-    """results/<grid>.csv (every evaluation of every run, with its settings) and results/<grid>.svg.
+    """results/<grid>.csv (every evaluation of every run, with its settings), drawn by report.py.
     A run's rows are replaced only by its own log on disk: the committed rows of runs not among
     `entries`, or whose folders are gone, are kept, and so are those past the reach of a rerun
     that has reproduced the committed scores before them."""
@@ -508,64 +509,10 @@ def collect(root, grid, entries):
             kept += [o for o in rows if o["step"] > max(mine, default=-1)]
     out += kept
     write_rows(path, fields, out)
-    svg(out, os.path.join(RESULTS, f"{grid}.svg"), grid)
     print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
           + (f" (committed rows kept for {len({o['run'] for o in kept})} runs past where their logs here reach)"
              if kept else ""))
-
-
-def curves(rows):
-    """{line label: [(step, mean, standard error, n seeds)]} over seeds, one line per method and options."""
-    by = defaultdict(lambda: defaultdict(list))
-    for o in rows:
-        by[(o["env"], o["label"])][o["step"]].append(o["score"])
-    out = {}
-    for key, steps in by.items():
-        pts = []
-        for step in sorted(steps):
-            m, se = mean_se(steps[step])
-            pts.append((step, m, 0.0 if math.isnan(se) else se, len(steps[step])))
-        out[key] = pts
-    return out
-
-
-def svg(rows, path, grid):
-    """Score against steps, mean ± standard error (shaded) over seeds; plain SVG, no plotting package."""
-    lines = curves(rows)
-    W, H, pad = 640, 360, 50
-    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f"]
-    xs = [p[0] for pts in lines.values() for p in pts] or [1]
-    ys = [v for pts in lines.values() for p in pts for v in (p[1] - p[2], p[1] + p[2])] or [0.0, 1.0]
-    xmax, ymin, ymax = max(xs), min(min(ys), 0.0), max(max(ys), 1.0)
-    X = lambda v: pad + (W - pad - 150) * v / xmax
-    Y = lambda v: 20 + (H - 20 - pad) * (1 - (v - ymin) / (ymax - ymin))
-    s = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="11">',
-         f'<rect width="{W}" height="{H}" fill="white"/>',
-         f'<rect x="{pad}" y="20" width="{W - pad - 150}" height="{H - 20 - pad}" fill="none" stroke="black"/>']
-    for v in sorted({ymin, 0.0, ymax / 2, ymax}):
-        s.append(f'<line x1="{pad}" x2="{W - 150}" y1="{Y(v):.1f}" y2="{Y(v):.1f}" stroke="#ddd"/>')
-        s.append(f'<text x="{pad - 4}" y="{Y(v) + 4:.1f}" text-anchor="end">{v:.0f}</text>')
-    for i in range(5):
-        v = xmax * i / 4
-        s.append(f'<text x="{X(v):.1f}" y="{H - pad + 14}" text-anchor="middle">{v / 1000:g}k</text>')
-    s.append(f'<text x="{(pad + W - 150) / 2:.0f}" y="{H - pad + 30}" text-anchor="middle">gradient steps</text>')
-    s.append(f'<text x="12" y="{(20 + H - pad) / 2:.0f}" text-anchor="middle" '
-             f'transform="rotate(-90 12 {(20 + H - pad) / 2:.0f})">normalized score</text>')
-    envs = sorted({e for e, _ in lines})
-    s.append(f'<text x="{pad}" y="14">grid {grid}: normalized score on {", ".join(envs)} (rebuilt data), '
-             'mean ± s.e. over seeds</text>')
-    for i, ((env, label), pts) in enumerate(sorted(lines.items())):
-        c = colours[i % len(colours)]
-        band = [(X(p[0]), Y(p[1] + p[2])) for p in pts] + [(X(p[0]), Y(p[1] - p[2])) for p in reversed(pts)]
-        s.append(f'<polygon points="{" ".join(f"{a:.1f},{b:.1f}" for a, b in band)}" fill="{c}" opacity="0.15"/>')
-        s.append(f'<polyline points="{" ".join(f"{X(p[0]):.1f},{Y(p[1]):.1f}" for p in pts)}" fill="none" '
-                 f'stroke="{c}" stroke-width="2"/>')
-        n = max(p[3] for p in pts)
-        s.append(f'<text x="{W - 140}" y="{30 + 14 * i}" fill="{c}">{label} ({n} seed{"s" * (n > 1)})</text>')
-    s.append("</svg>")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(s) + "\n")
-    os.replace(path + ".tmp", path)
+    print(f"python scripts/report.py figures draws results/{grid}.svg and .png from it")
 
 
 # `final`'s evaluation seeds: 1e6·(seed + 1), so no two training seeds share a start state, and
@@ -573,6 +520,15 @@ def svg(rows, path, grid):
 # seed + 10000 + step, where seeds s and s + 1 share 9 of 10 start states at each step; from grid M
 # on they use 10000 + 1000·seed at every step.)
 FINAL_SEED = 1_000_000
+
+
+def final_reset_seed(seed: int, episode: int = 0) -> int:
+    """The env seed that episode `episode` of `final`'s evaluation of a run at training seed
+    `seed` resets from, whichever program evaluates it: 1e6·(seed + 1) + episode. This file's
+    `final` passes episode 0's to qdc.py's --eval-only --seed, which resets episode i from it + i;
+    scripts/peers.py's `final` resets each episode from it. A -final.csv row's eval_seed is its
+    episode 0's."""
+    return FINAL_SEED * (seed + 1) + episode
 FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
                 "return", "length", "success_rate", "steps_to_goal", "origin"]
 
@@ -600,7 +556,8 @@ def eval_row(grid, r, ev, episodes, seed, **extra):
 
 def final(root, grid, entries, episodes):
     """results/<grid>-final.csv: each finished run's last checkpoint evaluated again on `episodes`
-    episodes from seed FINAL_SEED·(seed + 1). Runs already there (at that episode count) are kept."""
+    episodes, episode i from env seed final_reset_seed(seed, i). Runs already there (at that episode
+    count) are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-final.csv")
     key = lambda o: (o["run"], int(o["episodes"]))                  # one row per run and episode count
@@ -609,7 +566,7 @@ def final(root, grid, entries, episodes):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
             continue                      # unfinished, evaluated already, or finished on a machine that is gone
-        seed = FINAL_SEED * (r["seed"] + 1)
+        seed = final_reset_seed(r["seed"])        # episode 0's; --eval-only adds i for episode i
         ev = eval_only(ckpt, episodes, seed)
         add_row(path, FINAL_FIELDS, eval_row(grid, r, ev, episodes, seed), key)
         print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
@@ -682,7 +639,7 @@ def alone(root, grid, entries, episodes, rules=()):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if r.get("extends") or state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        own, fresh, bc = qdc.eval_seed(r["seed"]), FINAL_SEED * (r["seed"] + 1), bc_rule(r["env"])
+        own, fresh, bc = qdc.eval_seed(r["seed"]), final_reset_seed(r["seed"]), bc_rule(r["env"])
         q_term = preset.get("eta", -1.0) != 0 and preset.get("critic") is not False
         plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [(x, r["eval_episodes"], own) for x in rules]
         for rule, n, seed in plan:
@@ -745,6 +702,83 @@ def mean_se(v):
     return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
 
 
+# The verdicts' test, stated over their tables.
+ALPHA = 0.05
+RULE = (
+    "Each verdict is Welch's t-test (unequal variances) of the two methods' scores over seeds, "
+    "two or more a side, at 5 %, two-sided: a claim \"a > b\" holds when the difference of the "
+    "means is significant and positive, goes the other way when it is significant and negative, "
+    "and is not shown at this budget otherwise; \"a ≈ b\" holds when the test finds no difference "
+    "(which does not show that there is none). ± is the standard error over seeds; t, its "
+    "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
+    "difference beyond twice its standard error as shown; a verdict where the two disagree says so."
+)
+
+
+def welch(a, b):
+    """Welch's t-test of mean(a) − mean(b), two-sided (scipy.stats.ttest_ind, equal_var=False):
+    (t, df, p). t = (m_a − m_b) / sqrt(v_a/n_a + v_b/n_b), v the sample variances (over n − 1);
+    df = (v_a/n_a + v_b/n_b)² / ((v_a/n_a)² / (n_a − 1) + (v_b/n_b)² / (n_b − 1)), Welch and
+    Satterthwaite's. None when neither side has any spread (t is not defined)."""
+    if len(a) < 2 or len(b) < 2:
+        raise ValueError(f"welch: {len(a)} and {len(b)} values; the test needs two or more a side")
+    if len(set(a)) == 1 and len(set(b)) == 1:
+        return None
+    import warnings
+
+    from scipy import stats
+
+    with warnings.catch_warnings():       # scipy warns of precision loss if a side has no spread
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = stats.ttest_ind(a, b, equal_var=False)
+    return float(r.statistic), float(r.df), float(r.pvalue)
+
+
+def verdict_text(rel, d, ed, na, nb, test):
+    """The verdict of a finished comparison of na seeds against nb: `rel` the claim's relation
+    (">" or "≈"), d ± ed the difference of the means and its standard error, `test` welch's
+    (t, df, p) or None. Where the earlier rule (|d| > 2·ed) and the test disagree, it says so."""
+    if min(na, nb) < 2:
+        return "too few seeds for the test (one seed): no verdict"
+    if test is None:
+        return "no spread over seeds: no test, no verdict"
+    p = test[2]
+    beyond = abs(d) > 2 * ed
+    if rel == "≈":
+        if p < ALPHA:
+            return "does not hold at this budget"
+        if beyond:
+            return "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+        return "holds"
+    if p < ALPHA:
+        return "holds" if d > 0 else "goes the other way"
+    if beyond:
+        old = "holds" if d > 0 else "goes the other way"
+        return f"not shown at this budget (it {old} by the earlier rule, 2 s.e., not by the test)"
+    return "not shown at this budget"
+
+
+def welch_cell(test):
+    """Welch's t, df and p for the table; empty where there is no test."""
+    if test is None:
+        return ""
+    t, df, p = test
+    return f"t = {t:.2f}, df {df:.1f}, " + ("p < 0.001" if p < 0.001 else f"p = {p:.3f}")
+
+
+def on_final_states(rows):
+    """-final.csv rows in two lists: those whose episode 0 started from final_reset_seed(seed)
+    (their eval_seed), and those that started elsewhere (an earlier rule's), which verdicts pairs
+    with none."""
+    same, elsewhere = [], []
+    for o in rows:
+        if int(o["eval_seed"]) == final_reset_seed(int(o["seed"])):
+            same.append(o)
+        else:
+            elsewhere.append(o)
+    return same, elsewhere
+
+
 def alone_rows(grid, final_evals=False):
     """results/<grid>-alone.csv's evaluations by bc's rule, as verdicts reads rows: labelled "<label> by
     bc's rule", with the run's batch size and length from results/<grid>.csv; those from the run's own
@@ -760,23 +794,38 @@ def alone_rows(grid, final_evals=False):
 
 def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation
-    (of the seeds that reach it: scores_at),
-    mean ± s.e. over seeds, and the verdict: a difference beyond twice its standard error holds
-    (or goes the other way); within it, the claim is not shown at this budget. No verdict before
-    the runs' last step (their `steps` column). final_evals: from results/<grid>-final.csv
-    (`final`) instead of the runs' own evaluations."""
-    print("| claim (paper) | measured here | difference | verdict |\n|---|---|---|---|")
+    (of the seeds that reach it: scores_at), mean ± s.e. over seeds, Welch's test of the difference
+    and the verdict by it (RULE, printed over the table; verdict_text). No verdict before the runs'
+    last step (their `steps` column). final_evals: from results/<grid>-final.csv (`final`) instead
+    of the runs' own evaluations, and of those only the rows whose episodes started from
+    final_reset_seed (on_final_states): rows from other start states are set beside no others."""
+    print(RULE + "\n")
+    print("| claim (paper) | measured here | difference | Welch's test | verdict |")
+    print("|---|---|---|---|---|")
     for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
         read = lambda g: alone_rows(g[:-len("-alone")], final_evals) if g.endswith("-alone") else \
             list(csv.DictReader(open(p))) if os.path.isfile(
                 p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
         rows = read(grid) + (read(other[0]) if other else [])
+        elsewhere = []
+        if final_evals:
+            rows, elsewhere = on_final_states(rows)
+        apart = {}                                # label: the seeds whose `final` started elsewhere
+        for m in (a, b):
+            seeds = {int(o["seed"]) for o in elsewhere if o["env"] == env and o["label"] == m}
+            if seeds:
+                apart[m] = sorted(seeds)
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
             missing = a if not sa else b
             what = "no finished run re-evaluated (`final`)" if final_evals else "not run yet"
+            if missing in apart:
+                seeds = ", ".join(str(s) for s in apart[missing])
+                beside = b if missing == a else a
+                what = (f"its `final` rows (seeds {seeds}) started from other start states than "
+                        f"{beside}'s (an earlier rule), so they are set beside none")
             where = other[0] if other and missing == b else f"grid {grid}"
-            print(f"| {paper} | {where}: {missing}: {what} | | not measured |")
+            print(f"| {paper} | {where}: {missing}: {what} | | | not measured |")
             continue
         step = min(step_a, step_b)
         planned = max((int(o["steps"]) for o in rows if o["env"] == env and o["label"] in (a, b) and o.get("steps")),
@@ -786,53 +835,27 @@ def verdicts(final_evals=False):
         sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
         d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
+        test = None
+        if min(len(sa), len(sb)) > 1 and step >= planned:
+            test = welch(list(sa.values()), list(sb.values()))
         if step < planned:
             verdict = f"running: no verdict before {planned // 1000}k"
-        elif math.isnan(ed):
-            verdict = "one seed: no verdict"
-        elif rel == ">":
-            verdict = "holds" if d > 2 * ed else "goes the other way" if d < -2 * ed else "not shown at this budget"
         else:
-            verdict = "holds" if abs(d) <= 2 * ed else "does not hold at this budget"
+            verdict = verdict_text(rel, d, ed, len(sa), len(sb), test)
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
         pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
         how = (f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
                if final_evals else f"{step // 1000}k steps of batch {o['batch_size']}")
-        print(f"| {paper} | {env} ({o['origin']} data), {how}: "
-              f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))} | "
-              + (f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}") + f" | {verdict} |")
-
-
-def maze_svg(maze, panels, path):
-    """The maze's walls and goal, and each panel's evaluation paths (xy in PointMaze's frame: cell (r, c)
-    centred at (c + 0.5 - W/2, H/2 - r - 0.5)), the panels side by side. panels: [(title, [xy [T, 2]])]."""
-    H, W = maze.shape
-    S, pad = 36, 30                                  # pixels per cell, margin
-    pw = W * S + 2 * pad
-    X = lambda x, i: i * pw + pad + (x + W / 2) * S
-    Y = lambda y: pad + 20 + (H / 2 - y) * S
-    colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
-               "#17becf"]
-    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{pw * len(panels)}" height="{H * S + 2 * pad + 20}" '
-           'font-family="sans-serif" font-size="11">', f'<rect width="100%" height="100%" fill="white"/>']
-    gx, gy = maze.eval_goal
-    for i, (title, paths) in enumerate(panels):
-        out.append(f'<text x="{i * pw + pad}" y="{pad}">{title}</text>')
-        for r, row in enumerate(maze.rows):
-            for c, ch in enumerate(row):
-                if ch == "#":
-                    out.append(f'<rect x="{i * pw + pad + c * S}" y="{pad + 20 + r * S}" width="{S}" height="{S}" '
-                               'fill="#888"/>')
-        out.append(f'<circle cx="{X(gx, i):.1f}" cy="{Y(gy):.1f}" r="{0.5 * S:.1f}" fill="#2ca02c" opacity="0.25"/>')
-        for j, xy in enumerate(paths):
-            c = colours[j % len(colours)]
-            pts = " ".join(f"{X(x, i):.1f},{Y(y):.1f}" for x, y in xy)
-            out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-width="1.2" opacity="0.8"/>')
-            out.append(f'<circle cx="{X(xy[0][0], i):.1f}" cy="{Y(xy[0][1]):.1f}" r="3" fill="{c}"/>')
-    out.append("</svg>")
-    with open(path + ".tmp", "w") as f:
-        f.write("\n".join(out) + "\n")
-    os.replace(path + ".tmp", path)
+        left = "; ".join(
+            f"{m} seed {', '.join(str(s) for s in seeds)} started elsewhere, left out"
+            for m, seeds in apart.items()
+        )
+        measured = f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))}"
+        if left:
+            measured += f" ({left})"
+        diff = f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}"
+        print(f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "
+              f"{welch_cell(test)} | {verdict} |")
 
 
 class Recorder:
@@ -856,21 +879,36 @@ class Recorder:
 
 
 def paths_file(grid, env, seed):
-    """results/<grid>-paths-<env>.svg for seed 0 (the README's pictures), -s<seed>.svg for another seed."""
-    return os.path.join(RESULTS, f"{grid}-paths-{env}{f'-s{seed}' if seed else ''}.svg")
+    """results/<grid>-paths-<env>.jsonl for seed 0 (the README's pictures), -s<seed>.jsonl for another
+    seed; report.py draws each beside it (same name, .svg and .png)."""
+    return os.path.join(RESULTS, f"{grid}-paths-{env}{f'-s{seed}' if seed else ''}.jsonl")
+
+
+def write_paths(path, panels):
+    """A paths file, atomically: a JSON line per evaluation episode, its panel's fields (grid, env,
+    label, seed, step, score, success_rate, origin), its index and its xy ([[x, y]] in PointMaze's
+    frame, to 0.001). panels: [(fields, [xy [T, 2]])]."""
+    lines = []
+    for head, episodes in panels:
+        for i, xy in enumerate(episodes):
+            points = [[round(float(x), 3), round(float(y), 3)] for x, y in xy]
+            lines.append(json.dumps(dict(head, episode=i, xy=points)))
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(tmp, path)
 
 
 def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
-    """results/<grid>-paths-<maze>.svg (-s<seed>.svg for a seed other than 0): the evaluation paths of
+    """results/<grid>-paths-<maze>.jsonl (-s<seed>.jsonl for a seed other than 0): the evaluation paths of
     `labels`' last checkpoints at `seed`, on the run's own evaluation start states, for each Maze2D
-    dataset of the grid."""
+    dataset of the grid; `python scripts/report.py figures` draws them on the maze."""
     import torch
     sys.path.insert(0, REPO)
     sys.path.insert(0, os.path.join(REPO, "scripts"))
     import durable
     import numpy as np
     import qdc
-    from data import maze2d
     torch.set_num_threads(1)
     for env in sorted({r["env"] for r in entries if r["env"].startswith("maze2d")}):
         panels = []
@@ -888,13 +926,23 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
                 return envs[-1]
             out = qdc.rollout(agent, recorded, stats, r["eval_episodes"], qdc.eval_seed(seed))
             ev = qdc.score(out, source, agent.cfg.targets)
-            reach = "" if ev.get("success_rate") is None else f", {100 * ev['success_rate']:.0f} % reach the goal"
-            panels.append((f"{label}, step {ckpt['step']}, seed {seed}: score {ev.get('score', float('nan')):.1f}"
-                           f"{reach} ({source.origin} data)", [np.stack(e.seen)[:, :2] for e in envs]))
+            reach = ev.get("success_rate")
+            head = dict(
+                grid=grid,
+                env=env,
+                label=label,
+                seed=seed,
+                step=int(ckpt["step"]),
+                score=float(ev.get("score", float("nan"))),
+                success_rate=None if reach is None else float(reach),
+                origin=source.origin,
+            )
+            panels.append((head, [np.stack(e.seen)[:, :2] for e in envs]))
         if panels:
             target = paths_file(grid, env, seed)
-            maze_svg(maze2d.parse_name(env)[0], panels, target)
-            print(f"{target}: {', '.join(t for t, _ in panels)}")
+            write_paths(target, panels)
+            names = ", ".join(h["label"] for h, _ in panels)
+            print(f"{target}: {names}; python scripts/report.py figures draws it")
 
 
 def holds(text, fragments) -> bool:
