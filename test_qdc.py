@@ -6,7 +6,6 @@ folders, checkpoints, resume) is checked in test_run.py.
 Run: pytest -q test_qdc.py
 """
 import copy
-import dataclasses
 import math
 import os
 import re
@@ -35,6 +34,30 @@ def tiny_arrays(rewards, ends, state_dim=2, act_dim=1, timeouts=()):
     term[list(ends)], tout[list(timeouts)] = True, True
     return dict(observations=obs, actions=np.arange(n, dtype=np.float32)[:, None] / 10 * np.ones(act_dim, np.float32),
                 rewards=np.asarray(rewards, np.float32), terminals=term, timeouts=tout)
+
+
+def make_agent(eta=1.0, seed=0, critic_seed=None, method="qdc", dims=(2, 1, 50), config_type=qdc.Config,
+               agent_type=qdc.QDC, **fields):
+    """The one tiny agent of every test suite, on the CPU, its weights drawn after torch.manual_seed(seed).
+    Its config, each layer over the one before: a width-16 actor of 2 blocks of window 3, K 4, dropout
+    off; what resolve() would take from the tables, set here (η = eta, clip 9, QT's period, R̂ scale 10,
+    one target 5); `method`'s preset (qdc.preset: bc's and dc's η 0, dc's clip 0.25, ...); `fields`.
+    dims: (state_dim, act_dim, max_ep_len). critic_seed: the online critics drawn afresh from that seed.
+    config_type, agent_type: a subclass's (scripts/qt_code.py's)."""
+    tiny = dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, K=4)
+    table = dict(eta=eta, grad_clip=9.0, lr_period=qdc.T_QT, rtg_scale=10.0, targets=(5.0,))
+    cfg = config_type(**(tiny | table | qdc.preset(method, "") | fields))
+    cfg = qdc.resolve(cfg, "tiny", 0.0)          # only the targets change: cut to one without the critic
+    torch.manual_seed(seed)
+    agent = agent_type(cfg, *dims, torch.device("cpu"))
+    if critic_seed is not None:
+        torch.manual_seed(critic_seed)
+        agent.critic.load_state_dict(qdc.TwinQ(dims[0], dims[1]).state_dict())
+    return agent
+
+
+# the agent of the 1-d test envs below (CountingEnv, SeedRewardEnv, HalfSuccessEnv)
+ONE_D = dict(dims=(1, 1, 10), n_layers=1, conv_window=2)
 
 
 # --------------------------------------------------------------------------
@@ -422,10 +445,7 @@ def test_critic_learns_that_a_terminal_ends_the_episode():
     ds = qdc.Dataset(dict(observations=np.eye(n, dtype=np.float32), actions=np.zeros((n, 1), np.float32),
                           rewards=np.ones(n, np.float32), terminals=np.arange(n) == n - 1,
                           timeouts=np.zeros(n, bool)))
-    torch.manual_seed(0)
-    cfg = qdc.Config(dropout=0.0, embed_dim=16, n_layers=1, conv_window=2, critic_lr=3e-3)
-    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT)
-    agent = qdc.QDC(cfg, n, 1, 50, torch.device("cpu"))
+    agent = make_agent(1.0, dims=(n, 1, 50), n_layers=1, conv_window=2, critic_lr=3e-3)
     g = torch.Generator().manual_seed(0)
     for _ in range(150):
         agent.critic_update(ds.sample(32, 4, g))
@@ -491,15 +511,6 @@ def test_twin_critics_are_two_independent_mlps():
 # --------------------------------------------------------------------------
 # Training properties
 # --------------------------------------------------------------------------
-def make_agent(eta, seed=0, critic_seed=None, **kw):
-    cfg = qdc.Config(**(dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, eta=eta, grad_clip=9.0,
-                             K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT) | kw))
-    torch.manual_seed(seed)
-    agent = qdc.QDC(cfg, 2, 1, 50, torch.device("cpu"))
-    if critic_seed is not None:
-        torch.manual_seed(critic_seed)
-        agent.critic.load_state_dict(qdc.TwinQ(2, 1).state_dict())
-    return agent
 
 
 def test_eta_zero_is_pure_behaviour_cloning():
@@ -530,8 +541,7 @@ def test_gradient_norm_clipping_applies_to_actor_and_critic():
     1e-3·lr; with clipping off (0) the largest move is lr."""
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     for clip, small in ((1e-12, True), (0.0, False)):
-        agent = make_agent(1.0, lr=1e-3, critic_lr=1e-3)
-        agent.cfg = dataclasses.replace(agent.cfg, grad_clip=clip)
+        agent = make_agent(1.0, lr=1e-3, critic_lr=1e-3, grad_clip=clip)
         before = {k: params(getattr(agent, k)) for k in ("actor", "critic")}
         agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
         for k in ("actor", "critic"):
@@ -558,22 +568,49 @@ def test_methods_are_presets_that_explicit_options_override():
     assert qdc.resolve(qdc.method_config("dc"), "maze2d-umaze", 0.0).targets == (300.0,)
 
 
+# DC's recipe as beanie00/Decision-ConvFormer (commit 3db9b9e) writes it, in its folder gym/:
+# (field, value, file:line). walkthrough.md and qdc.py's comments cite the same lines.
+DC_RECIPE = (
+    ("lr", 1e-4, "readme-gym.md:30, the dc command's --learning_rate 0.0001 (experiment.py:222's 1e-3 "
+     "is the argparse default)"),
+    ("weight_decay", 1e-4, "experiment.py:223 --weight_decay 1e-4, handed to AdamW at utils.py:96-100"),
+    ("lr_schedule", "warmup", "utils.py:101-104, LambdaLR with min((steps+1)/warmup_steps, 1)"),
+    ("warmup_steps", 10_000, "experiment.py:224 --warmup_steps 10000"),
+    ("grad_clip", 0.25, "training/dc_trainer.py:23, clip_grad_norm_(..., .25)"),
+    ("init", "dc", "models/decision_convformer.py:49-52 (nn.Conv1d mixers), 123-133 (_init_weights)"),
+    ("eval_actor", "online", "training/trainer.py:43-46, self.model.eval() before the eval fns"),
+    ("batch_size", 64, "experiment.py:215 --batch_size 64"),
+    ("mixer", "conv", "experiment.py:216 --model_type dc"),
+    ("embed_dim", 128, "experiment.py:217 --embed_dim 128"),
+    ("n_layers", 3, "experiment.py:218 --n_layer 3"),
+    ("dropout", 0.1, "experiment.py:221 --dropout 0.1"),
+    ("conv_window", 6, "experiment.py:234 --conv_window_size 6"),
+    ("eta", 0.0, "training/dc_trainer.py:19, the loss is the action error alone: no Q term"),
+    ("critic", False, "training/dc_trainer.py:19, the loss is the action error alone: no critic"),
+)
+# readme-gym.md:30, the dc command on hopper-medium: --K 8 --embed_dim 256
+DC_HOPPER_MEDIUM = (("K", 8), ("embed_dim", 256))
+# experiment.py:213 --K 20, DC's context elsewhere
+DC_K = 20
+
+
 def test_dc_is_trained_with_dc_repositorys_recipe():
-    """DC's gym/ code: lr 1e-4, AdamW wd 1e-4, 10k-step linear warmup then constant, clip 0.25, its init,
-    the online model at evaluation, batch 64, 3 layers, width 128, window 6, dropout 0.1, K 20; on
-    hopper-medium its README's K 8 and width 256. No critic, one target. An explicit option still wins."""
+    """--method dc's every setting equals the value DC's repository gives at the line DC_RECIPE
+    cites; K is its default 20 (also the table's for maze2d-medium) except on hopper-medium, where
+    its README's command takes K 8 and width 256. Without a critic nothing scores candidates: one
+    candidate, the first target, no critic row. An explicit option still wins; bc keeps the table's K."""
     dc = qdc.method_config("dc", env="maze2d-medium")
-    assert (dc.eta, dc.critic, dc.n_candidates, dc.critic_rtg) == (0.0, False, 1, False)
-    assert (dc.lr, dc.weight_decay, dc.lr_schedule, dc.warmup_steps, dc.grad_clip) == (1e-4, 1e-4, "warmup", 10_000, 0.25)
-    assert (dc.init, dc.eval_actor, dc.batch_size, dc.n_layers, dc.embed_dim) == ("dc", "online", 64, 3, 128)
-    assert (dc.conv_window, dc.dropout, dc.mixer) == (6, 0.1, "conv")
     s = qdc.resolve(dc, "maze2d-medium", 0.0)
-    assert (s.K, s.grad_clip, s.eta) == (20, 0.25, 0.0)
+    for field, value, where in DC_RECIPE:
+        assert getattr(s, field) == value, f"{field}: {getattr(s, field)!r}, DC's {value!r} ({where})"
+    assert s.K == DC_K
+    assert (s.n_candidates, s.critic_rtg, s.targets) == (1, False, (300.0,))
     hop = qdc.method_config("dc", env="hopper-medium")
-    assert (hop.K, hop.embed_dim) == (8, 256) and qdc.resolve(hop, "hopper-medium", 0.0).K == 8
+    for field, value in DC_HOPPER_MEDIUM:
+        assert getattr(qdc.resolve(hop, "hopper-medium", 0.0), field) == value, field
     assert qdc.method_config("dc", env="hopper-medium", K=20).K == 20
-    assert qdc.method_config("bc", env="hopper-medium").K is None and \
-        qdc.resolve(qdc.method_config("bc", env="hopper-medium"), "hopper-medium", 0.0).K == 20   # bc keeps the table
+    bc = qdc.method_config("bc", env="hopper-medium")
+    assert bc.K is None and qdc.resolve(bc, "hopper-medium", 0.0).K == 20
     qdc.check_config(dc)
 
 
@@ -612,9 +649,7 @@ def test_dc_trains_no_critic_at_all():
     """--method dc: a step leaves both critics and their targets untouched and reports no critic loss,
     while the actor learns; its α and Q term are 0."""
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
-    cfg = qdc.method_config("dc", steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3)
-    torch.manual_seed(0)
-    agent = qdc.QDC(dataclasses.replace(qdc.resolve(cfg, "maze2d-umaze", 0.0), K=4), 2, 1, 50, torch.device("cpu"))
+    agent = make_agent(method="dc")
     before = {k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor")}
     out = agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
     assert (out["critic"].item(), out["q"].item(), out["alpha"].item()) == (0.0, 0.0, 0.0)
@@ -630,10 +665,7 @@ def test_dc_select_trains_the_same_actor_as_bc():
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     actors = {}
     for method in ("bc", "dc-select", "qdc"):
-        cfg = qdc.method_config(method, steps=10, dropout=0.1, embed_dim=16, n_layers=2, conv_window=3, ema_start=2)
-        torch.manual_seed(0)
-        agent = qdc.QDC(dataclasses.replace(qdc.resolve(cfg, "maze2d-umaze", 0.0), K=4), 2, 1, 50,
-                        torch.device("cpu"))
+        agent = make_agent(5.0, method=method, dropout=0.1, ema_start=2)
         g = torch.Generator().manual_seed(0)
         for _ in range(4):
             agent.train_step(ds.sample(8, 4, g))
@@ -930,9 +962,8 @@ def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout
     import types
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     for who in ("target", "online"):
-        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False, eval_actor=who)
-        cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
-        agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+        agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=False, eval_actor=who, rtg_scale=5.0,
+                           targets=(10.0,))
         agent.actor, agent.actor_target = RecordingActor(), RecordingActor()
         modes = []
         agent.actor.register_forward_hook(lambda m, i, o: modes.append(m.training))
@@ -951,9 +982,7 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     last context_needed = 2 steps, so step 2 shows the history (1.8, 1.2) and (1.5, 2)."""
     import types
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
-    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=False)
-    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
-    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=False, rtg_scale=5.0, targets=(10.0,))
     agent.actor_target = RecordingActor()
     out = qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
     assert out["return_mean"] == 1 + 3 + 5
@@ -973,13 +1002,70 @@ def test_critic_candidate_is_q_minus_the_reward_just_received():
     (min Q'(s_{t-1}, a_{t-1}) - r_{t-1}) / scale = (7 - 1)/5 = 1.2 at step 1 and (7 - 3)/5 = 0.8 at step 2."""
     import types
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
-    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=3, critic_rtg=True)
-    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=5.0, targets=(10.0,), lr_period=qdc.T_QT)
-    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=True, rtg_scale=5.0, targets=(10.0,))
     agent.actor_target = RecordingActor()
     constant_critic(agent.critic_target, 7.0, 9.0)
     qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
     assert [round(r[-1, -1].item(), 5) for r, *_ in agent.actor_target.seen[1:]] == [1.2, 0.8]
+
+
+class StateCritic(nn.Module):
+    """Q1(s, a) = 10·s + a, Q2 = Q1 + 1: min(Q1, Q2) = 10·s + a."""
+
+    def forward(self, s, a):
+        q1 = 10 * s[..., 0] + a[..., 0]
+        return torch.stack([q1, q1 + 1])
+
+
+def inference_history():
+    """Two envs, k = 2 steps, two base targets. States (1, 3) and (2, 4), the current step last;
+    env 0's previous action 0.5; the base targets' R̂ (2, 1) at the previous step, (1.8, 0.8) now."""
+    rtg = torch.tensor([[2.0, 1.0], [1.8, 0.8]])
+    return dict(states=torch.tensor([[[1.0], [3.0]], [[2.0], [4.0]]]),
+                actions=torch.tensor([[[0.5], [0.0]], [[0.0], [0.0]]]),
+                timesteps=torch.tensor([[0, 1], [0, 1]]), mask=torch.ones(2, 2),
+                rtg=torch.stack([rtg, rtg]))
+
+
+def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go():
+    """One step of the rule at t = 1 for env 0 (env 1 has finished), 4 candidates, scale 5, critic
+    row estimate 0.7, the stub actor proposing 0.25 for every candidate (so the first row wins):
+      candidates (R̂ history): (2, 1.8), (1, 0.8), (2, 1.8 + noise), and the critic's row (1, 0.7);
+      action 0.25 into env 0's a_t slot, env 1's left at 0; env 0 earns r = 3;
+      new base R̂: (1.8 - 3/5, 0.8 - 3/5) = (1.2, 0.2) for env 0, (1.8, 0.8) for env 1 (r = 0);
+      new critic estimate (min Q'(s_t, a_t) - r) / 5: env 0 (10·3 + 0.25 - 3)/5 = 5.45,
+      env 1 (10·4 + 0)/5 = 8.
+    At t = 0 nothing has been earned yet: no critic row, the last row a noisy copy of target 2."""
+    agent = make_agent(**ONE_D, n_candidates=4, rtg_scale=5.0, targets=(10.0, 5.0))
+    agent.critic_target = StateCritic()
+    actor = RecordingActor()
+    taken = []
+
+    def step_envs(actions):
+        taken.append(actions.tolist())
+        return np.array([3.0, 0.0])
+
+    hist = inference_history()
+    gen = torch.Generator().manual_seed(0)
+    rtg, q_est, best, critic_row = qdc.inference_step(
+        agent, actor, hist, torch.tensor([0.7, 0.9]), 1, torch.tensor([0]), step_envs, gen
+    )
+    seen_rtg, seen_states, seen_t, seen_actions = actor.seen[0]
+    assert torch.allclose(seen_rtg[[0, 1, 3]], torch.tensor([[2, 1.8], [1, 0.8], [1, 0.7]]))
+    assert seen_rtg.shape == (4, 2) and seen_rtg[2, 0] == 2 and 0 < abs(seen_rtg[2, 1] - 1.8) < 0.5
+    assert seen_states[:, :, 0].tolist() == [[1, 3]] * 4 and seen_t.tolist() == [[0, 1]] * 4
+    assert seen_actions[:, :, 0].tolist() == [[0.5, 0]] * 4
+    assert taken == [[[0.25]]] and hist["actions"][:, -1, 0].tolist() == [0.25, 0]
+    assert torch.allclose(rtg, torch.tensor([[1.2, 0.2], [1.8, 0.8]]))
+    assert torch.allclose(q_est, torch.tensor([5.45, 8.0]))
+    assert best.tolist() == [0] and critic_row
+    actor.seen.clear()
+    gen = torch.Generator().manual_seed(0)
+    out = qdc.inference_step(
+        agent, actor, inference_history(), torch.tensor([0.7, 0.9]), 0, torch.tensor([0]), step_envs, gen
+    )
+    last = actor.seen[0][0][3].tolist()
+    assert not out[3] and last[0] == 1 and last[1] != pytest.approx(0.7) and 0 < abs(last[1] - 0.8) < 0.5
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():
@@ -987,9 +1073,7 @@ def test_evaluation_normalized_score_mean_and_standard_error():
     scores 100·(R + 2)/(4 + 2) are 33.33 and 66.67: mean 50, standard error std/√n = 23.57/√2 = 16.67."""
     import types
     source = types.SimpleNamespace(make_env=SeedRewardEnv, ref_min=-2.0, ref_max=4.0)
-    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=4)
-    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,), lr_period=qdc.T_QT)
-    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    agent = make_agent(**ONE_D, n_candidates=4, rtg_scale=1.0, targets=(1.0,))
     out = qdc.evaluate(agent, source, (np.zeros(1), np.ones(1)), episodes=2, seed=0)
     assert out["return_mean"] == 1.0 and out["length_mean"] == 2
     assert math.isclose(out["score"], 50.0) and math.isclose(out["score_se"], 100 / 6, rel_tol=1e-9)
@@ -1029,11 +1113,23 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
 
 
 def test_walkthrough_cites_only_names_that_exist():
+    """Every qdc.py::NAME in walkthrough.md is defined in qdc.py, and every test_NAME it cites is a
+    test function of the repository's test files (test_*.py here, in scripts/ and in data/)."""
     text = open(os.path.join(HERE, "walkthrough.md")).read()
     names = set(re.findall(r"qdc\.py::([A-Za-z_][A-Za-z_0-9]*)", text))
     assert names, "walkthrough.md cites no qdc.py names"
     missing = sorted(n for n in names if not hasattr(qdc, n))
     assert not missing, f"walkthrough.md cites {missing}, which qdc.py does not define"
+    cited = set(re.findall(r"\btest_\w+\b(?!\.py)", text))
+    assert cited, "walkthrough.md cites no tests"
+    tests = set()
+    for folder in (HERE, os.path.join(HERE, "scripts"), os.path.join(HERE, "data")):
+        for name in os.listdir(folder):
+            if name.startswith("test_") and name.endswith(".py"):
+                with open(os.path.join(folder, name)) as f:
+                    tests |= set(re.findall(r"(?m)^def (test_\w+)\(", f.read()))
+    missing = sorted(cited - tests)
+    assert not missing, f"walkthrough.md cites {missing}, which no test file defines"
 
 
 
@@ -1079,9 +1175,7 @@ def test_rollout_records_success_only_where_the_env_reports_it_and_score_summari
       return mean 4, s.e. std(1, 3, 5, 7)/√4 = 2.5820/2 = 1.2910;  success 2/4 = 0.5;  steps to goal
       (2 + 4)/2 = 3 (the failures' -1 left out);  shares 6/12, 2/12, 4/12;  normalized (0, 25, 50, 75):
       mean 37.5, s.e. 32.275/2 = 16.137. Without success (reached None) score has no success keys."""
-    cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=2, n_candidates=4)
-    cfg = dataclasses.replace(cfg, eta=1.0, grad_clip=9.0, K=4, rtg_scale=1.0, targets=(1.0,), lr_period=qdc.T_QT)
-    agent = qdc.QDC(cfg, 1, 1, 10, torch.device("cpu"))
+    agent = make_agent(**ONE_D, n_candidates=4, rtg_scale=1.0, targets=(1.0,))
     stats = (np.zeros(1), np.ones(1))
     out = qdc.rollout(agent, HalfSuccessEnv, stats, episodes=2, seed=0)
     assert out["reached"].tolist() == [2, -1] and out["returns"].tolist() == [3.0, 3.0]

@@ -4,6 +4,7 @@ signals, which live in scripts/durable.py, are tested in scripts/test_durable.py
 
 Run: pytest -q test_run.py
 """
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -151,6 +152,49 @@ def test_a_run_folder_is_never_overwritten(tmp_path, tiny_maze, capsys):
     assert (tmp_path / "x" / "log.csv").read_text() == before
 
 
+def test_the_progress_line_gives_the_time_left_at_the_runs_own_pace(tmp_path, tiny_maze, monkeypatch,
+                                                                   capsys):
+    """A run of 50 steps continued from step 10 reaches step 20 100 s (its clock's) later: 10 steps
+    in 100 s, so the 30 steps left take 300 s, '5m00s left' (from step 0 it would say 20 steps in
+    100 s, 150 s; for all 50 steps, 500 s). Its row: 10 steps whose bc losses sum to 2, 0.2 each, at
+    0.1 steps/s."""
+    run = qdc.Run(tiny_config(tmp_path, tiny_maze, steps=50, eval_episodes=0))
+    os.makedirs(tmp_path / "r")
+    run.begin(str(tmp_path / "r"))
+    run.start = 10
+    clock = [1000.0]
+    monkeypatch.setattr(qdc.time, "time", lambda: clock[0])
+    run.start_clock()
+    clock[0] = 1100.0
+    run.sums = {"bc": torch.tensor(2.0)}
+    run.n_sum = 10
+    capsys.readouterr()
+    run.write_row(20, None)
+    line = capsys.readouterr().out.strip()
+    assert line == "step      20/50 | bc 0.2 |    0.1 steps/s | 5m00s left", line
+    row = (tmp_path / "r" / "log.csv").read_text().splitlines()[-1].split(",")
+    assert (row[0], row[2], row[7]) == ("20", "0.2", "0.1")
+
+
+def test_a_row_that_fails_to_reach_the_disk_is_cut_back_off(tmp_path, monkeypatch):
+    """A full disk lets a write put down 3 bytes of a row: data.append_line cuts the file back to
+    the whole lines it held and raises an error naming the file; the next write appends as usual.
+    A log removed under its writer is an error, not a file made anew."""
+    log = tmp_path / "log.csv"
+    log.write_text("step,bc\n1,0.5\n")
+    real = os.write
+    monkeypatch.setattr(os, "write", lambda fd, b: real(fd, b[:3]))
+    with pytest.raises(OSError, match="No space left on device") as e:
+        data.append_line(str(log), "2,0.25\n")
+    monkeypatch.undo()
+    assert e.value.filename == str(log) and log.read_text() == "step,bc\n1,0.5\n"
+    data.append_line(str(log), "2,0.25\n")
+    assert log.read_text() == "step,bc\n1,0.5\n2,0.25\n"
+    with pytest.raises(FileNotFoundError, match="was removed while the run wrote it"):
+        data.append_line(str(tmp_path / "gone.csv"), "2,0.25\n")
+    assert not (tmp_path / "gone.csv").exists()
+
+
 def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze):
     """Copied into an empty folder with data/ (its Python files only), qdc.py imports and trains
     and evaluates from its own CLI: it reaches into nothing else of the repository."""
@@ -171,3 +215,148 @@ def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze)
     assert {"log.csv", "checkpoint.pt", "summary.json"} <= set(os.listdir(tmp_path / "runs" / "r"))
 
 
+
+
+# --------------------------------------------------------------------------
+# OS errors: a full disk, a read-only folder, a file removed under a run
+# --------------------------------------------------------------------------
+@contextlib.contextmanager
+def tmpfs(path, size: str):
+    """A real small filesystem at `path` (a tmpfs; needs root), unmounted afterwards."""
+    os.makedirs(path, exist_ok=True)
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    if p.returncode:
+        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.decode().strip()}); the write-failure tests "
+                    "below cover the same code by making the write fail")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def remount(path, options: str):
+    subprocess.run(["mount", "-o", f"remount,{options}", str(path)], check=True)
+
+
+TINY_RUN = ["--steps", "20", "--eval-every", "10", "--eval-episodes", "1", "--log-every", "5",
+            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--n-candidates", "8"]
+
+
+def rows_without_timing(path):
+    import csv
+    skip = ("steps_per_s", "eval_seconds", "td_heldout")
+    return [{k: v for k, v in r.items() if k not in skip} for r in csv.DictReader(open(path))]
+
+
+def test_a_full_disk_ends_in_one_line_and_loses_nothing(tmp_path, tiny_maze):
+    """The run folder on an 8 MB tmpfs: the checkpoints of step 0 (1.7 MB: no optimizer state yet)
+    and step 10 (5 MB) fit, the one of step 20 (another 5 MB beside it) does not. qdc.py ends with
+    one line naming checkpoint.pt and the problem, exit status 1; no temporary file is left;
+    checkpoint.pt is step 10's, whole. With the disk grown, durable.py --resume ends with the rows
+    of a run that never stopped."""
+    code, _, err = qdc_cli("--dataset", tiny_maze, *TINY_RUN, "--out-dir", str(tmp_path), "--run-name", "a")
+    assert code == 0, err
+    small = tmp_path / "small"
+    with tmpfs(small, "8m"):
+        code, out, err = qdc_cli("--dataset", tiny_maze, *TINY_RUN, "--out-dir", str(small), "--run-name", "r")
+        last = err.strip().splitlines()[-1]
+        assert code == 1 and "Traceback" not in err, err
+        assert last == (f"error: {small / 'r' / 'checkpoint.pt'}: cannot write: No space left on device "
+                        "(free some space, then continue the run with scripts/durable.py --resume)")
+        assert sorted(os.listdir(small / "r")) == ["checkpoint.pt", "log.csv"]
+        assert torch.load(small / "r" / "checkpoint.pt", weights_only=True)["step"] == 10
+        remount(small, "size=64m")
+        p = subprocess.run([sys.executable, os.path.join(HERE, "scripts", "durable.py"), "--resume",
+                            str(small / "r")], capture_output=True, text=True, timeout=300,
+                           env=dict(os.environ, OMP_NUM_THREADS="1"))
+        assert p.returncode == 0, p.stderr
+        assert rows_without_timing(small / "r" / "log.csv") == rows_without_timing(tmp_path / "a" / "log.csv")
+
+
+@pytest.mark.parametrize("problem", ["read-only", "removed"])
+def test_a_read_only_folder_or_a_removed_log_ends_in_one_line(tmp_path, tiny_maze, monkeypatch, capsys, problem):
+    """After step 7 the run folder turns read-only (a tmpfs remounted ro), or its log.csv is
+    deleted; the row of step 10 cannot be written. The run ends with one line naming log.csv and
+    the problem, exit status 1, no temporary file; checkpoint.pt still holds step 0, and once the
+    folder is writable again durable.py --resume gives the rows of a run that never stopped."""
+    sys.path.insert(0, os.path.join(HERE, "scripts"))
+    import durable
+
+    qdc.main(tiny_config(tmp_path, tiny_maze, run_name="a", steps=20, eval_every=10, log_every=5))
+    disk = tmp_path / "disk"
+    with tmpfs(disk, "64m"):
+        real_step = qdc.QDC.train_step
+
+        def breaks_at_step_7(self, batch):
+            out = real_step(self, batch)
+            if self.step_count == 7 and problem == "read-only":
+                remount(disk, "ro")
+            elif self.step_count == 7:
+                os.remove(disk / "r" / "log.csv")
+            return out
+
+        monkeypatch.setattr(qdc.QDC, "train_step", breaks_at_step_7)
+        conf = tiny_config(disk, tiny_maze, run_name="r", steps=20, eval_every=10, log_every=5)
+        with pytest.raises(SystemExit) as stop:
+            qdc.run_cli(lambda: qdc.main(conf))
+        why = "cannot write: Read-only file system" if problem == "read-only" else "was removed while the run wrote it"
+        assert stop.value.code == f"error: {disk / 'r' / 'log.csv'}: {why}"
+        monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+        remount(disk, "rw")
+        assert not [f for f in os.listdir(disk / "r") if ".tmp-" in f]
+        assert torch.load(disk / "r" / "checkpoint.pt", weights_only=True)["step"] == 0
+        durable.main(conf, resume=str(disk / "r"))
+        assert rows_without_timing(disk / "r" / "log.csv") == rows_without_timing(tmp_path / "a" / "log.csv")
+
+
+def test_a_dataset_build_on_a_full_disk_keeps_the_old_file(tmp_path):
+    """A 1000-step maze file (about 60 KB) on a 200 KB tmpfs; rebuilding it with 3000 steps (about
+    170 KB more beside it) fills the disk. The build fails with an OSError naming the file, leaves
+    no temporary file, and the old dataset still loads as it was."""
+    from data import maze2d
+    disk = tmp_path / "disk"
+    with tmpfs(disk, "200k"):
+        path = str(disk / "maze2d-umaze-dense-rebuilt.hdf5")
+        maze2d.build("maze2d-umaze-dense", path, n_steps=1000, seed=0, progress=False, ref_episodes=1)
+        before = data.load_d4rl(path)["rewards"].copy()
+        with pytest.raises(OSError) as e:
+            maze2d.build("maze2d-umaze-dense", path, n_steps=3000, seed=0, progress=False, ref_episodes=1)
+        assert e.value.filename == path and "cannot write" in e.value.strerror
+        assert os.listdir(disk) == ["maze2d-umaze-dense-rebuilt.hdf5"]
+        assert np.array_equal(data.load_d4rl(path)["rewards"], before)
+
+
+def test_write_atomic_keeps_the_old_file_when_the_write_fails(tmp_path, monkeypatch):
+    """Without a small filesystem: fsync raising ENOSPC mid-write leaves the old content, no
+    temporary file, and an error naming the file (not its temporary copy)."""
+    import errno
+    from data import _io
+    path = tmp_path / "f.txt"
+    path.write_text("old")
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_io.os, "fsync", full)
+    with pytest.raises(OSError) as e:
+        data.write_atomic(str(path), "new content")
+    assert e.value.filename == str(path) and e.value.strerror.startswith("cannot write: No space left")
+    assert path.read_text() == "old" and os.listdir(tmp_path) == ["f.txt"]
+
+
+def test_append_line_cuts_a_partial_write_back_off(tmp_path, monkeypatch):
+    """A row of 10 bytes of which the disk takes 4: the file is cut back to its 6 bytes before the
+    row, and the error names the file; a file that is gone is an error, not created anew."""
+    from data import _io
+    path = tmp_path / "log.csv"
+    path.write_text("a,b,c\n")
+    real_write = _io.os.write
+    monkeypatch.setattr(_io.os, "write", lambda fd, b: real_write(fd, b[:4]))
+    with pytest.raises(OSError, match="partial write") as e:
+        data.append_line(str(path), "1,2,3,4,5\n")
+    assert e.value.filename == str(path) and path.read_text() == "a,b,c\n"
+    monkeypatch.setattr(_io.os, "write", real_write)
+    os.remove(path)
+    with pytest.raises(FileNotFoundError, match="was removed while the run wrote it"):
+        data.append_line(str(path), "1,2,3\n")
+    assert not path.exists()

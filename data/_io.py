@@ -11,6 +11,7 @@ behaviour-policy trainers' weights and curves. This module imports no torch.
 """
 from __future__ import annotations
 
+import errno
 import os
 import re
 
@@ -73,29 +74,58 @@ def write_atomic(path: str, content: bytes | str) -> str:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        # a full disk, a read-only or vanished folder: the old file stays as it was, no
+        # temporary copy is left beside it, and the error names the file it was writing
+        remove_quietly(tmp)
+        raise named(e, path) from None
     except BaseException:
-        # a full disk, a read-only or vanished folder, a kill: the old file stays as it was
-        # and no temporary copy is left beside it
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        remove_quietly(tmp)
         raise
     return path
+
+
+def named(e: Exception, path: str) -> OSError:
+    """e as an OSError that names `path` (a failed write() names no file) and the fix to try.
+    h5py reports a failed write as a RuntimeError whose text holds the errno."""
+    code = getattr(e, "errno", None)
+    what = getattr(e, "strerror", None) or " ".join(str(e).split())
+    found = re.search(r"errno = (\d+)", what)
+    if code is None and found:
+        code = int(found.group(1))
+        what = os.strerror(code)
+    if code == errno.ENOSPC:
+        what += " (free some space, then continue the run with scripts/durable.py --resume)"
+    return OSError(code, f"cannot write: {what}", path)
+
+
+def remove_quietly(path: str):
+    """Remove `path` if it is there; a folder that vanished or turned read-only leaves it be."""
+    try:
+        os.remove(path)
+    except OSError:
+        pass
 
 
 def append_line(path: str, text: str) -> str:
     """Append `text` to the existing file `path` in one write; a write that fails (a full disk)
     is cut back off, so the file holds whole lines only. A missing file is an error (it was
     removed under its writer), not created anew."""
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    except FileNotFoundError:
+        raise FileNotFoundError(errno.ENOENT, "was removed while the run wrote it", path) from None
+    except OSError as e:  # a read-only folder
+        raise named(e, path) from None
     try:
         size = os.fstat(fd).st_size
+        content = text.encode()
         try:
-            written = os.write(fd, text.encode())
-            if written != len(text.encode()):
-                raise OSError(28, "No space left on device (a partial write)", path)
-        except BaseException:
+            if os.write(fd, content) != len(content):
+                raise OSError(errno.ENOSPC, "No space left on device (a partial write)", path)
+        except OSError as e:
             os.ftruncate(fd, size)
-            raise
+            raise named(e, path) from None
     finally:
         os.close(fd)
     return path
@@ -139,9 +169,10 @@ def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # h5py: a RuntimeError for a failed write
+        raise named(e, path) from None
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        remove_quietly(tmp)
     return path
 
 

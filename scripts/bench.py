@@ -201,5 +201,5 @@ if __name__ == "__main__":
         suite()
         sys.exit()
     args = [a for a in sys.argv[1:] if a != "--devices"]
-    given = {k: v for k, v in vars(qdc.parser(Config).parse_args(args)).items() if k not in ("resume", "eval_only")}
+    given = vars(Config.arg_parser().parse_args(args))
     devices(Config(**given)) if "--devices" in sys.argv else bench(Config(**given))

@@ -108,7 +108,7 @@ def main(argv=None):
     ap.add_argument("--per-episode", action="store_true", help="also a line per episode: its start, when it "
                     "reaches the goal, G_0, and the critic's Q1 and min Q' at its first step")
     a = ap.parse_args(argv)
-    ckpt, agent, source, (mean, std) = qdc.load_agent(a.checkpoint, "cpu", ckpt=durable.load(a.checkpoint))
+    ckpt, agent, source, (mean, std) = durable.load_agent(a.checkpoint, "cpu")
     cfg = agent.cfg
     seed = qdc.eval_seed(cfg.seed) if a.seed is None else a.seed
     rec = RecordingSource(source)

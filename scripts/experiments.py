@@ -104,7 +104,7 @@ GRIDS = {
     # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
     # Issue 9's probe of QT's training code: QDC at seed 0 for 4k steps with QT code's ways of training
-    # (qdc.QT_CODE) all on, then each alone; the last run is QDC as it is (A's qdc-s0 to 4k, again).
+    # (qt_code.QT_CODE) all on, then each alone; the last run is QDC as it is (A's qdc-s0 to 4k, again).
     # QT's transformer with all of them on is the nearest this repo comes to QT's own trainer.
     "qt-code": runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
     + runs("qt", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
@@ -616,7 +616,7 @@ def bc_rule(env):
     if family not in qdc.ENV_SETTINGS:
         raise ValueError(f"alone: {env} has no target returns in qdc.ENV_SETTINGS, so bc's one target is not "
                          f"defined for it; leave its runs out with --skip {env}")
-    return f"--n-candidates 1 --no-critic-rtg --targets {qdc.ENV_SETTINGS[family][1][0]:g}"
+    return f"--n-candidates 1 --no-critic-rtg --targets {qdc.ENV_SETTINGS[family].targets[0]:g}"
 
 
 def alone(root, grid, entries, episodes, rules=()):
@@ -918,7 +918,7 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
             if not r or not os.path.isfile(ckpt_path):
                 print(f"{env} {label} seed {seed}: no checkpoint here; its panel is left out")
                 continue
-            ckpt, agent, source, stats = qdc.load_agent(ckpt_path, "cpu", ckpt=durable.load(ckpt_path))
+            ckpt, agent, source, stats = durable.load_agent(ckpt_path, "cpu")
             envs = []
 
             def recorded():   # each env's observations, the reset's first (what rollout feeds the actor)

@@ -66,8 +66,11 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args(argv)
-    ckpt = durable.load(a.checkpoint)
-    ds, cfg, agent = qdc.build(qdc.config_from(ckpt["config"]), data.Source(**ckpt["source"]), torch.device("cpu"))
+    ckpt = durable.load_checkpoint(a.checkpoint)
+    cfg = durable.config_from(ckpt["config"], qdc.Config)
+    device = torch.device("cpu")
+    ds, cfg = qdc.load_dataset(cfg, data.Source(**ckpt["source"]), device)
+    agent = qdc.QDC(cfg, ds.state_dim, ds.act_dim, ckpt["max_ep_len"], device)
     agent.load_state_dict(ckpt["agent"])
     pol, dat = saturation(agent, ds, cfg, cfg.batch_size, a.batches, a.seed)
     print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): action components at |a| > 0.99 on the data's "

@@ -295,6 +295,29 @@ def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze
     assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
 
 
+def test_a_stop_asked_during_an_evaluation_step_keeps_that_evaluation(tmp_path, tiny_maze, monkeypatch):
+    """SIGINT arrives during step 10, which the loop follows with its row, evaluation and checkpoint:
+    those are made as scheduled and the run stops before step 11, at step 10. Resumed, it logs what
+    uninterrupted run a logs, step 10's evaluation included."""
+    import signal
+    durable.cli(args(tiny_maze, tmp_path, "a"))
+    real_step = qdc.QDC.train_step
+
+    def step_then_interrupt(self, batch):
+        out = real_step(self, batch)
+        if self.step_count == 10:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
+    stopped = durable.cli(args(tiny_maze, tmp_path, "b"))
+    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    assert stopped["interrupted"] and stopped["step"] == 10
+    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1]["eval_score"] != ""
+    durable.cli(["--resume", str(tmp_path / "b")])
+    assert rows(tmp_path / "b") == rows(tmp_path / "a")
+
+
 def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
     """The first SIGINT asks the loop to stop after its step; a second raises KeyboardInterrupt there and
     then. Outside the block, the handlers that were there before are back."""

@@ -1,5 +1,6 @@
 """scripts/qt_code.py: each of QT's code's departures from the paper's equations does what it says,
 and none of them is on in qdc.py (the paper)."""
+import functools
 import math
 import os
 import sys
@@ -13,14 +14,13 @@ sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
 import qdc  # noqa: E402
 import qt_code  # noqa: E402
+import test_qdc  # noqa: E402
 from test_qdc import constant_critic, params, tiny_arrays, window_batch  # noqa: E402
 
-
-def make_agent(eta, seed=0, **kw):
-    cfg = qt_code.QTCodeConfig(**(dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, eta=eta,
-                                       grad_clip=9.0, K=4, rtg_scale=10.0, targets=(5.0,), lr_period=qdc.T_QT) | kw))
-    torch.manual_seed(seed)
-    return qt_code.QTCodeQDC(cfg, 2, 1, 50, torch.device("cpu"))
+# test_qdc's tiny agent, with QT code's config and agent
+make_agent = functools.partial(
+    test_qdc.make_agent, config_type=qt_code.QTCodeConfig, agent_type=qt_code.QTCodeQDC
+)
 
 
 def test_qt_code_names_parse_and_unknown_ones_are_refused():
