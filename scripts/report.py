@@ -299,6 +299,81 @@ def qt_official():
     return "\n".join(out)
 
 
+# ---- calibration: a peer's own code on the rebuilt data beside its scores on D4RL's files ---------
+TABLE1 = [f"{env}-{kind}" for env in ("halfcheetah", "hopper", "walker2d")
+          for kind in ("medium", "medium-replay", "medium-expert")]
+# (peer label, dataset, step): d3rlpy's DT at 20k on Table 1's nine; TD3+BC and IQL at 100k on three
+CALIBRATION = [("d3rlpy-dt-repro", env, 20_000) for env in TABLE1]
+CALIBRATION += [(label, env, 100_000) for label in ("d3rlpy-td3bc-repro", "d3rlpy-iql-repro")
+                for env in ("hopper-medium", "hopper-medium-replay", "walker2d-medium-replay")]
+CALIBRATION_FIELDS = ["label", "dataset", "step", "seeds", "rebuilt", "rebuilt_se", "anchor_file",
+                      "anchor", "anchor_se", "difference", "threshold", "verdict", "data"]
+
+
+def calibrated(diff, se_rebuilt, se_anchor):
+    """(threshold, verdict): a rebuilt dataset agrees with D4RL's when |difference| is within
+    max(15, 2 × the combined standard error), the error combining both sides."""
+    threshold = max(15.0, 2 * math.sqrt(se_rebuilt ** 2 + se_anchor ** 2))
+    return threshold, ("calibrated" if abs(diff) <= threshold else "not calibrated")
+
+
+def calibration_rows(peer_rows=None, anchor_rows=None):
+    """One row per CALIBRATION entry: the peer's mean score over its seeds at that step on the
+    rebuilt file (the s.e. over seeds; with one seed, that evaluation's own s.e. over episodes),
+    beside the anchor at the same step on D4RL's file, and the verdict."""
+    peer_rows = rows_of("peers") if peer_rows is None else peer_rows
+    anchor_rows = rows_of("anchors") if anchor_rows is None else anchor_rows
+    out = []
+    for label, env, step in CALIBRATION:
+        anchor = [a for a in anchor_rows if (a["label"], a["dataset"], int(a["step"])) == (label, env, step)]
+        here = [o for o in peer_rows if (o["label"], o["env"], int(o["step"])) == (label, env, step)
+                and int(o.get("episodes") or 10) == 10]
+        row = dict(label=label, dataset=env, step=step, seeds=len(here))
+        if anchor:
+            row.update(anchor_file=anchor[0]["d4rl_file"], anchor=float(anchor[0]["score"]),
+                       anchor_se=float(anchor[0]["score_se"]))
+        if not here or not anchor:
+            out.append(row | dict(verdict="not measured yet" if anchor else "no anchor"))
+            continue
+        scores = [float(o["score"]) for o in here]
+        mean, se = ex.mean_se(scores)
+        if len(scores) == 1:
+            se = float(here[0]["score_se"])
+        diff = mean - row["anchor"]
+        threshold, verdict = calibrated(diff, se, row["anchor_se"])
+        if row["anchor_file"] == "v0":
+            verdict += " (anchor on D4RL's v0 file)"
+        data = sorted({o["data"] for o in here})
+        out.append(row | dict(rebuilt=mean, rebuilt_se=se, difference=diff, threshold=threshold,
+                              verdict=verdict, data=" / ".join(data)))
+    return out
+
+
+def calibration_csv():
+    text = io.StringIO()
+    writer = csv.DictWriter(text, CALIBRATION_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for r in calibration_rows():
+        writer.writerow({k: (f"{v:.2f}" if isinstance(v, float) else v) for k, v in r.items()})
+    return text.getvalue()
+
+
+def calibration():
+    """The calibration table (results/calibration.csv as text)."""
+    out = ["| peer, step | dataset | rebuilt file: mean ± s.e. (seeds) | D4RL's file (10 seeds) | "
+           "difference | within | verdict |", "|---|---|---|---|---|---|---|"]
+    for r in calibration_rows():
+        peer = f"{r['label'].removeprefix('d3rlpy-')}, {r['step'] // 1000}k"
+        anchor = f"{r['anchor']:.1f} ± {r['anchor_se']:.1f} ({r['anchor_file']})" if "anchor" in r else "–"
+        if "rebuilt" not in r:
+            out.append(f"| {peer} | {r['dataset']} | – | {anchor} | | | {r['verdict']} |")
+            continue
+        rebuilt = f"{r['rebuilt']:.1f} ± {r['rebuilt_se']:.1f} ({r['seeds']})"
+        out.append(f"| {peer} | {r['dataset']} | {rebuilt} | {anchor} | {r['difference']:+.1f} | "
+                   f"±{r['threshold']:.1f} | {r['verdict']} |")
+    return "\n".join(out)
+
+
 def render(name):
     """The text of the block called `name`: a kind, then a grid and key=value options."""
     kind, *args = name.split()
@@ -310,6 +385,8 @@ def render(name):
         return scores(pos[0])
     if kind == "peers":
         return peers()
+    if kind == "calibration":
+        return calibration()
     if kind == "curve":
         return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
                      opts.get("by") == "seed", opts.get("skip", ""), opts.get("only", ""))
@@ -733,6 +810,7 @@ def main(argv=None):
         todo = {}
         if a.action == "results":
             todo = {p: rewrite(open(p).read()) for p in DOCS if os.path.isfile(p)}
+            todo[os.path.join(ex.RESULTS, "calibration.csv")] = calibration_csv()
         todo.update(figures())
     stale = [p for p, new in todo.items() if not holds_already(p, new)]
     for p in stale:
