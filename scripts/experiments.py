@@ -1,12 +1,14 @@
 """Experiment grids: run them, resume them, collect them into results/.
 
-    python scripts/experiments.py run A              # one qdc.py process per core, one thread each
+    python scripts/experiments.py run A              # a Ray task per run: one per core, one thread each
     python scripts/experiments.py status A           # done / running / waiting, with an ETA
     python scripts/experiments.py collect A          # results/A.csv (report.py figures draws A.svg)
     python scripts/experiments.py verdicts           # the README's table, from results/A.csv and B.csv
     python scripts/experiments.py final A --episodes 50   # finished runs' last checkpoints, evaluated again
     python scripts/experiments.py verdicts --final   # the table from those: results/A-final.csv, B-final.csv
     python scripts/experiments.py run A --only qdc --root ~/qdc-runs -j 2
+    python scripts/experiments.py run A-gpu --gpus-per-run 0.125    # eight runs on each GPU
+    python scripts/experiments.py run M --address HEAD:6379 --root /shared/qdc-runs   # on a Ray cluster
     python scripts/experiments.py run M --skip=-50k,-eta1,-qt   # M's lines (a) and (b) alone
     python scripts/experiments.py paths M --seed 2   # seed 2's evaluation paths, qdc's and dc's, per maze
     python scripts/experiments.py cross M --only large-qdc-s   # each seed's checkpoint on each seed's start states
@@ -17,11 +19,10 @@ started, resumes from its checkpoint every run that stopped before its last step
 interrupted one), skips finished ones (summary.json with the run's step count) and extends
 finished runs whose grid entry now asks for more steps. An extension entry (`extended`) continues a
 finished run in a folder of its own, once its method's seeds have all finished, if their mean curve
-still rises (`rises`). Several drivers may run one grid at once
-(say one per machine core, started at different times): a lock file per run keeps them apart.
-SIGINT / SIGTERM are passed on to the
-running qdc.py processes, which finish their step, save a checkpoint and exit; `run` again
-continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
+still rises (`rises`). Each run is a Ray task (one CPU, or --gpus-per-run of a GPU) on a local Ray or
+on the cluster at --address; a task whose worker dies is retried and its run resumes from its
+checkpoint. One driver per grid at a time. SIGINT / SIGTERM are passed on to the running runs,
+which finish their step, save a checkpoint and exit; `run` again continues them. `collect` turns every run's evaluations (log.csv) into results/<grid>.csv
 (one row per evaluation, with the run's settings), from which `python scripts/report.py figures`
 draws results/<grid>.svg and .png: normalized score against steps, mean ± standard error over
 seeds, one line per method and dataset.
@@ -30,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import ctypes
 import fcntl
+import functools
 import json
 import math
 import os
@@ -244,7 +247,7 @@ def command(root, grid, r):
         kind = "partial"
     if kind == "partial":
         return args + ["--resume", d, "--steps", str(r["steps"])]
-    if os.path.isdir(d):          # started but stopped before its first checkpoint: start it again
+    if kind == "new" and os.path.isdir(d):     # started but stopped before its first checkpoint: again
         for name in os.listdir(d):
             os.remove(os.path.join(d, name))
     args += ["--method", r["method"], "--env", r["env"], "--seed", str(r["seed"]), "--steps", str(r["steps"]),
@@ -305,18 +308,23 @@ def seconds_per_step(root, grid, entries):
     return {k: sec / steps for k, (sec, steps) in tot.items() if steps}
 
 
-def status(root, grid, entries, running=None, jobs=1):
+def running(root, grid, r) -> bool:
+    """Whether a task runs r now: its NAME.out moved in the last 4 heartbeats (a live task touches
+    it every HEARTBEAT seconds, and its run prints there)."""
+    out = os.path.join(root, grid, r["name"] + ".out")
+    return os.path.isfile(out) and time.time() - os.path.getmtime(out) < 4 * HEARTBEAT
+
+
+def status(root, grid, entries, jobs=1):
     """Print done / running / waiting and an ETA, `jobs` runs at a time, each run's steps left at
     the cost a step measured so far of its method on its env (seconds_per_step, evaluations included).
-    A run counts as running when this driver runs it, a live driver holds its lock, or its
-    output moved in the last 2 minutes. An extension whose line is still running is shown as
-    'if rising' and left out of the ETA; one its line's trend ruled out, as 'not run'."""
+    A run not done counts as running while its task lives (running: from its folder's NAME.out, so
+    any machine that sees the run folders can tell). An extension whose line is still running is
+    shown as 'if rising' and left out of the ETA; one its line's trend ruled out, as 'not run'."""
     counts, left, maybe, cost = defaultdict(int), [0, 0.0], [0, 0.0], seconds_per_step(root, grid, entries)
     for r in entries:
         kind, step = state(root, grid, r)
-        out = os.path.join(root, grid, r["name"] + ".out")
-        busy = r["name"] in (running or {}) or locked(root, grid, r) or \
-            (kind != "done" and os.path.isfile(out) and time.time() - os.path.getmtime(out) < 120)
+        busy = kind != "done" and running(root, grid, r)
         kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting", "wait": "if rising",
                                        "flat": "not run", "gone": "not run"}[kind]
         counts[kind] += 1
@@ -343,93 +351,201 @@ def status(root, grid, entries, running=None, jobs=1):
           + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
 
 
-def lock_path(root, grid, r):
-    return os.path.join(root, grid, r["name"] + ".lock")
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+HEARTBEAT = 30  # seconds between a live task's touches of its run's NAME.out (status reads them)
 
 
-def locked(root, grid, r) -> bool:
-    """Whether a live driver holds the run's lock."""
+def linux_prctl():
+    """libc's prctl on Linux, None elsewhere; found before a fork, so the child only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    return ctypes.CDLL(None, use_errno=True).prctl
+
+
+def child_setup(prctl, parent):
+    """A training process's preexec_fn (in the child, before exec). It unblocks every signal: a Ray
+    worker blocks SIGINT, and a child inherits the mask, so qdc.py would never hear the stop. With
+    `prctl` (Linux) it asks for SIGKILL when the thread that started it exits, so a Ray worker
+    killed mid-run leaves no process writing into the run folder while its retry starts; a parent
+    gone before the request was made is not waited for."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, ())
+    if prctl is None:
+        return
+    prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def train_one(root, grid, r):
+    """One run as a Ray task: its training process (command(): a new run, or --resume from its
+    checkpoint, which is what a retry after a lost worker does), its output appended to
+    ROOT/<grid>/<name>.out, which the task touches every HEARTBEAT seconds while the run lives.
+    A cancel (the driver stopped) passes SIGINT on: the run finishes its step, checkpoints and
+    exits. Returns the run's exit status; 0 for a run found finished (a retry after it ended).
+    The run dies with the task: by PR_SET_PDEATHSIG on Linux, by the `finally` on an exception."""
+    if state(root, grid, r)[0] == "done":
+        return 0
+    # Python's SIGINT handler, which a worker of start_ray's Ray lacks: a cancel raises through it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    cmd = command(root, grid, r)
+    out = os.path.join(root, grid, r["name"] + ".out")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    setup = functools.partial(child_setup, linux_prctl(), os.getpid())
+    with open(out, "a") as log:
+        p = subprocess.Popen(
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=REPO,
+            preexec_fn=setup,
+        )
     try:
-        os.kill(int(open(lock_path(root, grid, r)).read().strip()), 0)   # raises if no such process
-        return True
-    except PermissionError:                  # alive, another user's
-        return True
-    except (OSError, ValueError):
-        return False
+        beat = time.time()
+        while p.poll() is None:
+            time.sleep(1)
+            if time.time() - beat >= HEARTBEAT:
+                os.utime(out)
+                beat = time.time()
+        return p.returncode
+    except KeyboardInterrupt:  # ray.cancel: the driver was stopped
+        p.send_signal(signal.SIGINT)  # qdc.py: finish the step, checkpoint, exit 130
+        return p.wait()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
-def claim(root, grid, r) -> bool:
-    """Take the run's lock file (ROOT/grid/NAME.lock, holding this driver's PID), so that two
-    drivers of one grid never run the same run; a lock whose process is gone is taken over."""
-    os.makedirs(os.path.join(root, grid), exist_ok=True)
-    path = lock_path(root, grid, r)
+def outcome(ray, ref):
+    """How a finished task ended, in words."""
     try:
-        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        if locked(root, grid, r):
-            return False
-        os.remove(path)                      # a dead driver's lock
-        return claim(root, grid, r)
-    os.write(fd, str(os.getpid()).encode())
-    os.close(fd)
-    return True
+        code = ray.get(ref)
+        return f"exit {code}" + (" (stopped; `run` again continues it)" if code == 130 else "")
+    except ray.exceptions.TaskCancelledError:
+        return "stopped (its checkpoint continues it)"
+    except ray.exceptions.RayError as e:
+        why = str(e).strip().splitlines()[0]
+        return f"failed ({why}); run again to continue it from its checkpoint"
 
 
-def release(root, grid, r):
-    if os.path.isfile(lock_path(root, grid, r)):
-        os.remove(lock_path(root, grid, r))
+def start_ray(ray, address, cpus):
+    """Join the Ray cluster at `address` (else $RAY_ADDRESS), or start a local Ray with `cpus` CPUs.
+    The local Ray's processes start with SIGINT ignored, so a Ctrl-C (or `timeout`'s signal to its
+    process group) reaches the driver alone, which stops the runs in order; its workers inherit
+    that, and train_one gives its worker Python's handler back, through which ray.cancel works."""
+    address = address or os.environ.get("RAY_ADDRESS", "")
+    if address:
+        ray.init(address=address)
+        return
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ray.init(address="local", num_cpus=cpus, include_dashboard=False)
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
-def run(root, grid, entries, jobs):
-    """Run the grid's unfinished runs, `jobs` at a time, until every one is done (or a signal
-    stops them; then False). A run that another driver holds is retried when its lock frees:
-    that driver may stop, or exit, before the run is finished. An extension waits for its line;
-    one whose line this driver will not finish is left for a later `run`."""
+def run(root, grid, entries, gpus_per_run=0.0, address="", cpus=None, retries=3):
+    """Run the grid's unfinished runs as Ray tasks (train_one), each on one CPU and `gpus_per_run`
+    of a GPU, until every one is done (True) or a signal stops them (False). Ray is the one already
+    started in this process, the cluster at `address` (or $RAY_ADDRESS), or a local Ray of `cpus`
+    CPUs (all cores if None). A task whose worker dies is retried up to `retries` times; its run
+    resumes from its checkpoint. Finished runs are skipped, so a driver started again resumes the
+    rest. An extension waits for its line; one whose line this driver will not finish is left for
+    a later `run`. SIGINT / SIGTERM cancel the tasks: each passes SIGINT on to its run, which
+    checkpoints and exits; a second signal stops the driver at once (its runs are killed and
+    resume from their last checkpoints)."""
+    if not 0 <= gpus_per_run <= 1:
+        raise ValueError(
+            f"--gpus-per-run {gpus_per_run:g}: a run takes a share of one GPU, in [0, 1]"
+        )
+    cuda = [r["name"] for r in entries if str(r["options"].get("device", "")).startswith("cuda")]
+    if cuda and not gpus_per_run:
+        raise ValueError(
+            f"grid {grid}'s runs train on cuda ({cuda[0]}, ...): give --gpus-per-run F, the share "
+            "of a GPU each run takes (0.125: eight runs a GPU)"
+        )
     todo = [r for r in entries if state(root, grid, r)[0] not in ("done",) + NOT_RUN]
-    procs, stop, held, waiting = {}, [], [], []
+    if not todo:
+        collect(root, grid, entries)
+        return True
+    import ray
 
-    def forward(signum, frame):
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    started = not ray.is_initialized()
+    if started:
+        start_ray(ray, address, cpus)
+    stop = []
+
+    def request(signum, frame):
+        if stop:
+            raise KeyboardInterrupt
+        print("stopping: each run checkpoints and exits (again to stop at once)", flush=True)
         stop.append(signum)
-        for _, p in procs.values():
-            p.send_signal(signal.SIGINT)          # qdc.py: finish the step, checkpoint, exit 130
 
-    before = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    t_status = 0.0
-    while (todo or procs or held or waiting) and not (stop and not procs):
-        if not todo and (held or waiting) and len(procs) < jobs:   # held runs now free; extensions again
-            todo = [r for r in held if not locked(root, grid, r)] + waiting
-            held, waiting = [r for r in held if r not in todo], []
-        while todo and len(procs) < jobs and not stop:
-            r = todo.pop(0)
-            kind = state(root, grid, r)[0]
-            if kind in NOT_RUN:
-                print(f"{r['name']}: not run ({kind})", flush=True)
-            if kind in ("done",) + NOT_RUN:       # finished meanwhile, or an extension ruled out
-                continue
-            if kind == "wait":
+    try:
+        have = ray.cluster_resources()
+        if gpus_per_run and not have.get("GPU"):
+            raise ValueError(
+                f"--gpus-per-run {gpus_per_run:g}: the Ray cluster has no GPU; "
+                "join one that has with --address, or run a CPU grid without it"
+            )
+        slots = int(have.get("CPU", 1))
+        if gpus_per_run:
+            slots = min(slots, int(have["GPU"] / gpus_per_run + 1e-9))
+        # imported (by a test), not run: the workers get this module's code as the driver has it
+        if __name__ != "__main__":
+            ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        task = ray.remote(
+            num_cpus=1, num_gpus=gpus_per_run, max_retries=retries, retry_exceptions=False
+        )
+        task = task(train_one)
+        os.makedirs(os.path.join(root, grid), exist_ok=True)
+        for sig in before:
+            signal.signal(sig, request)
+        pending, waiting = {}, []
+
+        def submit(r):
+            pending[task.options(name=r["name"]).remote(root, grid, r)] = r
+
+        for r in todo:
+            if state(root, grid, r)[0] == "wait":
                 waiting.append(r)
-                continue
-            if not claim(root, grid, r):
-                held.append(r)                    # another driver runs it
-                continue
-            log = open(os.path.join(root, grid, r["name"] + ".out"), "a")
-            procs[r["name"]] = (r, subprocess.Popen(command(root, grid, r), stdout=log, stderr=subprocess.STDOUT,
-                                                    env=env, cwd=REPO, start_new_session=True))  # signals: ours only
-        if waiting and not (todo or procs or held):    # nothing left here that could finish their lines
-            print("not run, their lines unfinished: " + ", ".join(r["name"] for r in waiting), flush=True)
-            break
-        for name, (r, p) in list(procs.items()):
-            if p.poll() is not None:
-                del procs[name]
-                release(root, grid, r)
-                print(f"{name}: exit {p.returncode}", flush=True)
-        if time.time() - t_status > 600:
-            status(root, grid, entries, running=procs, jobs=jobs)
-            t_status = time.time()
-        time.sleep(2)
-    for sig, h in before.items():
-        signal.signal(sig, h)
+            else:
+                submit(r)
+        print(f"grid {grid}: {len(pending)} runs submitted, {slots} at a time", flush=True)
+        t_status, cancelled = time.time(), False
+        while pending:
+            if stop and not cancelled:
+                for ref in pending:
+                    ray.cancel(ref)
+                cancelled = True
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+            for ref in ready:
+                r = pending.pop(ref)
+                print(f"{r['name']}: {outcome(ray, ref)}", flush=True)
+            rechecked = waiting if ready and not stop else []
+            for r in list(rechecked):
+                kind = state(root, grid, r)[0]  # an extension whose line may have finished now
+                if kind == "wait":
+                    continue
+                waiting.remove(r)
+                if kind in NOT_RUN:
+                    print(f"{r['name']}: not run ({kind})", flush=True)
+                elif kind != "done":
+                    submit(r)
+            if time.time() - t_status > 600:
+                status(root, grid, entries, jobs=slots)
+                t_status = time.time()
+        if waiting and not stop:  # nothing left here that could finish their lines
+            names = ", ".join(r["name"] for r in waiting)
+            print(f"not run, their lines unfinished: {names}", flush=True)
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+        if started:
+            ray.shutdown()
     collect(root, grid, entries)
     return not stop
 
@@ -961,7 +1077,30 @@ def main(argv=None):
                                            "alone"))
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
     ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
-    ap.add_argument("-j", type=int, default=os.cpu_count() or 1, help="qdc.py processes at once (one thread each)")
+    ap.add_argument(
+        "-j",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="run: the CPUs of the local Ray, one run each (a cluster's own decide); "
+        "status: runs at once, for the ETA",
+    )
+    ap.add_argument(
+        "--gpus-per-run",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="run: the share of a GPU each run takes (0.125: eight runs a GPU; Ray counts in "
+        "units of 0.0001, so 1/6 is 0.1666); 0: CPU runs",
+    )
+    ap.add_argument(
+        "--address",
+        default="",
+        help="run: join the Ray cluster there (default $RAY_ADDRESS, else start a local Ray); "
+        "--root must then be storage every node sees",
+    )
+    ap.add_argument(
+        "--retries", type=int, default=3, help="run: times a run whose worker died is retried"
+    )
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
     ap.add_argument("--skip", default="", help="comma-separated run-name fragments to leave out (after --only)")
     ap.add_argument("--episodes", type=int, default=50, help="final, alone: episodes per checkpoint")
@@ -988,8 +1127,13 @@ def main(argv=None):
         status(a.root, a.grid, entries, jobs=a.j)
     elif a.action == "collect":
         collect(a.root, a.grid, entries)
-    elif not run(a.root, a.grid, entries, a.j):
-        sys.exit(130)     # stopped by a signal: a chain `run B && run A` stops here too
+    else:
+        try:
+            finished = run(a.root, a.grid, entries, a.gpus_per_run, a.address, a.j, a.retries)
+        except ValueError as e:
+            sys.exit(f"error: {e}")
+        if not finished:
+            sys.exit(130)  # stopped by a signal: a chain `run B && run A` stops here too
 
 
 if __name__ == "__main__":

@@ -1,10 +1,8 @@
 """The experiment driver's bookkeeping, on run folders written by hand (no training)."""
-import contextlib
 import csv
 import json
 import os
 import shutil
-import signal
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -36,34 +34,6 @@ def fake_run(root, name, evals, steps=None, checkpoint=True, grid="A"):
         with open(os.path.join(d, "summary.json"), "w") as f:
             json.dump(dict(steps=steps, settings=dict(eta=5.0, K=20, lr_period=100000),
                            config=dict(mixer="conv", batch_size=64), origin="rebuilt", source="maze2d-umaze"), f)
-
-
-def finishing(order, evals=lambda r: {}):
-    """A stand-in for experiments.command: each "run" is a process that writes the log (the
-    evaluations evals(r), {step: score}) and summary.json of a finished run, in the order given."""
-    def command(root, grid, r):
-        order.append(r["name"])
-        d = ex.run_dir(root, grid, r)
-        code = (f"import json, os, csv; os.makedirs({d!r}, exist_ok=True); "
-                f"w = csv.writer(open(os.path.join({d!r}, 'log.csv'), 'w')); w.writerow(['step', 'eval_score']); "
-                f"w.writerows({sorted(evals(r).items())!r}); "
-                f"json.dump(dict(steps={r['steps']}), open(os.path.join({d!r}, 'summary.json'), 'w'))")
-        return [sys.executable, "-c", code]
-    return command
-
-
-@contextlib.contextmanager
-def within(seconds, why):
-    """Fail with `why` after `seconds` (SIGALRM), so a driver that waits forever fails here."""
-    def too_long(signum, frame):
-        raise TimeoutError(f"after {seconds} s the driver still waits: {why}")
-    old = signal.signal(signal.SIGALRM, too_long)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def test_states_commands_and_collected_means(tmp_path, monkeypatch):
@@ -236,57 +206,6 @@ def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
     hours, untimed = ex.core_hours(str(tmp_path), "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]])
     assert abs(hours * 3600 - (175 + 500)) < 1e-6 and untimed == 1
-
-
-def test_a_run_is_claimed_by_one_driver_at_a_time(tmp_path):
-    """The first claim takes the lock (this process's PID); a second claim while this process
-    lives fails; a lock left by a dead process is taken over; release frees it."""
-    r = ex.GRIDS["A"][0]
-    root = str(tmp_path)
-    assert ex.claim(root, "A", r) and ex.locked(root, "A", r)
-    assert not ex.claim(root, "A", r)
-    ex.release(root, "A", r)
-    assert not ex.locked(root, "A", r) and ex.claim(root, "A", r)
-    dead = __import__("subprocess").Popen(["true"])
-    dead.wait()
-    (tmp_path / "A" / (r["name"] + ".lock")).write_text(str(dead.pid))
-    assert not ex.locked(root, "A", r) and ex.claim(root, "A", r)
-    assert (tmp_path / "A" / (r["name"] + ".lock")).read_text() == str(os.getpid())
-
-
-def test_a_run_held_by_another_driver_is_run_once_that_driver_lets_go(tmp_path, monkeypatch):
-    """Two runs, the first locked by another live driver (a process that exits after 3 s without
-    finishing it). The driver runs the second at once, then the first when its lock frees, and
-    returns with both done. Each "run" here writes the summary.json of a finished run."""
-    import subprocess
-    import threading
-    root, (r1, r2) = str(tmp_path), ex.GRIDS["A"][:2]
-    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(3)"])
-    threading.Thread(target=other.wait, daemon=True).start()    # reaped when it exits, as its shell would
-    os.makedirs(tmp_path / "A")
-    (tmp_path / "A" / (r1["name"] + ".lock")).write_text(str(other.pid))
-    order = []
-    monkeypatch.setattr(ex, "command", finishing(order))
-    monkeypatch.setattr(ex, "collect", lambda *a: None)
-    with within(60, "the run the other driver let go was never taken up"):
-        assert ex.run(root, "A", [r1, r2], jobs=1)    # True: not stopped
-    assert order == [r2["name"], r1["name"]]
-    assert [ex.state(root, "A", r)[0] for r in (r1, r2)] == ["done", "done"]
-
-
-def test_a_stopped_driver_passes_the_signal_on_and_reports_it(tmp_path, monkeypatch):
-    """SIGTERM to the driver: its run gets SIGINT (qdc.py's cue to checkpoint and exit), and run()
-    returns False, so `experiments.py run` exits 130 and a chain `run B && run A` stops there."""
-    import signal
-    import threading
-    monkeypatch.setattr(ex, "command", lambda *a: [sys.executable, "-c", "import time; time.sleep(60)"])
-    monkeypatch.setattr(ex, "collect", lambda *a: None)
-    before = signal.getsignal(signal.SIGTERM)
-    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
-    t0 = __import__("time").time()
-    assert ex.run(str(tmp_path), "A", ex.GRIDS["A"][:1], jobs=1) is False
-    assert __import__("time").time() - t0 < 30
-    assert signal.getsignal(signal.SIGTERM) == before      # the driver's handlers are given back
 
 
 def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, monkeypatch, capsys):
@@ -668,28 +587,6 @@ def test_an_extension_waits_for_its_line_then_runs_only_if_the_line_still_rises(
     assert ex.state(root, "A", ext) == ("gone", 0)
 
 
-def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_one(tmp_path, monkeypatch):
-    """One job: seed 1 of a rising line runs first (the extension waits behind it), then the
-    extension. A flat line's extension is never started, and the driver returns with nothing
-    left. An extension whose line this driver does not run is left, not waited on forever."""
-    root = str(tmp_path)
-    line, ext = dc_line()
-    write_run(root, line[0], {10_000: 0.0, 20_000: 10.0}, steps=20_000)
-    write_run(root, line[1], {10_000: 4.0})
-    order = []
-    monkeypatch.setattr(ex, "command", finishing(order, lambda r: {10_000: 4.0, 20_000: 8.0} if r is line[1] else {}))
-    monkeypatch.setattr(ex, "collect", lambda *a: None)
-    with within(60, "for an extension whose line it does not run"):
-        assert ex.run(root, "A", [ext] + line, jobs=1)
-        assert order == [line[1]["name"], ext["name"]]
-        shutil.rmtree(ex.run_dir(root, "A", ext))
-        write_run(root, line[1], {10_000: 20.0, 20_000: 0.0}, steps=20_000)      # now the line falls
-        order.clear()
-        assert ex.run(root, "A", [ext] + line, jobs=1) and order == []
-        write_run(root, line[1], {10_000: 4.0})                                  # unfinished, not in `entries`
-        assert ex.run(root, "A", [ext], jobs=1) and order == []
-
-
 def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path, capsys):
     """qdc's seed 0 took 100/4 + 200/2 + 50 = 175 s for 300 steps (evaluation included): 7/12 s a
     step; bc's seed 1 (grid A's "dc") 200 steps at 10 steps/s: 0.1 s. Left: qdc 19700 + 20000
@@ -707,6 +604,38 @@ def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path
     assert cost[("maze2d-umaze", "qdc")] == pytest.approx(7 / 12) and cost[("maze2d-umaze", "bc")] == pytest.approx(0.1)
     ex.status(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1], jobs=2)
     assert f"{19700 + 20000 + 19800 + 20000} steps left, about 3.8 h of 2 process(es)" in capsys.readouterr().out
+
+
+def test_status_counts_a_run_as_running_while_its_task_touches_its_output(tmp_path, capsys):
+    """Three unfinished runs: one whose NAME.out moved 10 s ago (a live task touches it every 30 s)
+    runs; one whose .out last moved 3 minutes ago (its task is gone) waits, as does one with none.
+    A finished run with a fresh .out is done."""
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    live, gone, new, done = (grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "dc-s0", "qt-s0", "qdc-s1"))
+    for r in (live, gone):
+        fake_run(str(tmp_path), r["name"], {2000: 1.0})
+    fake_run(str(tmp_path), done["name"], {20000: 1.0}, steps=20_000)
+    now = __import__("time").time()
+    for r, age in ((live, 10), (gone, 180), (done, 10)):
+        out = tmp_path / "A" / (r["name"] + ".out")
+        out.write_text("step 2000\n")
+        os.utime(out, (now - age, now - age))
+    assert [ex.running(str(tmp_path), "A", r) for r in (live, gone, new, done)] == [True, False, False, True]
+    ex.status(str(tmp_path), "A", [live, gone, new, done], jobs=2)
+    out = capsys.readouterr().out
+    assert "grid A: 1 done, 1 running, 2 waiting;" in out
+    assert f"running   {live['name']}" in out and f"waiting   {gone['name']}" in out
+
+
+def test_list_leaves_a_finished_runs_folder_as_it_is(tmp_path):
+    """`list` prints each run's command; for a finished run that must not clear its folder (only a
+    run that stopped before its first checkpoint starts again from an empty one)."""
+    (r,) = ex.select(ex.GRIDS["A"], only="maze2d-umaze-qdc-s0")
+    fake_run(str(tmp_path), r["name"], {20000: 1.0}, steps=20_000)
+    d = tmp_path / "A" / r["name"]
+    ex.main(["list", "A", "--root", str(tmp_path), "--only", "maze2d-umaze-qdc-s0"])
+    assert sorted(os.listdir(d)) == ["checkpoint.pt", "log.csv", "summary.json"]
+    assert ex.state(str(tmp_path), "A", r) == ("done", 20_000)
 
 
 def test_skip_leaves_out_grid_ms_extensions_and_line_c():
