@@ -21,14 +21,15 @@ no environment. Everything heavy is imported inside the function that needs it.
 
 A file the user names by path bypasses all this: `resolve(path)` / `from_path(path)`.
 """
+
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
+import math
 import os
 import re
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -48,15 +49,15 @@ FAMILIES = ("locomotion", "maze2d", "adroit")
 
 
 class DatasetInfo(NamedTuple):
-    name: str          # canonical name, no version: "hopper-medium-replay"
-    family: str        # "locomotion" | "maze2d" | "adroit"
-    env_id: str        # gymnasium id of the eval env (PointMaze: the built env fixes the goal)
-    horizon: int       # D4RL's max_episode_steps for evaluation
-    d4rl_id: str       # D4RL's dataset / env id, with version
-    d4rl_file: str     # D4RL's file name (basename of the URL; what d4rl itself saves)
+    name: str  # canonical name, no version: "hopper-medium-replay"
+    family: str  # "locomotion" | "maze2d" | "adroit"
+    env_id: str  # gymnasium id of the eval env (PointMaze: the built env fixes the goal)
+    horizon: int  # D4RL's max_episode_steps for evaluation
+    d4rl_id: str  # D4RL's dataset / env id, with version
+    d4rl_file: str  # D4RL's file name (basename of the URL; what d4rl itself saves)
     d4rl_url: str
-    ref_min: float     # D4RL REF_MIN_SCORE (d4rl/infos.py)
-    ref_max: float     # D4RL REF_MAX_SCORE
+    ref_min: float  # D4RL REF_MIN_SCORE (d4rl/infos.py)
+    ref_max: float  # D4RL REF_MAX_SCORE
     minari_id: str | None  # Minari dataset id, or None where Minari has none
     rebuildable: bool  # can the project rebuild it offline by a recipe?
 
@@ -83,74 +84,272 @@ _DOOR = (-56.512833, 2880.5693087298737)
 
 _ROWS = {
     "locomotion": [
-        ("halfcheetah-medium", "HalfCheetah-v5", 1000, "halfcheetah-medium-v2",
-         "gym_mujoco_v2/halfcheetah_medium-v2.hdf5", *_HALFCHEETAH, "mujoco/halfcheetah/medium-v0"),
-        ("halfcheetah-medium-replay", "HalfCheetah-v5", 1000, "halfcheetah-medium-replay-v2",
-         "gym_mujoco_v2/halfcheetah_medium_replay-v2.hdf5", *_HALFCHEETAH, None),
-        ("halfcheetah-medium-expert", "HalfCheetah-v5", 1000, "halfcheetah-medium-expert-v2",
-         "gym_mujoco_v2/halfcheetah_medium_expert-v2.hdf5", *_HALFCHEETAH, None),
-        ("halfcheetah-expert", "HalfCheetah-v5", 1000, "halfcheetah-expert-v2",
-         "gym_mujoco_v2/halfcheetah_expert-v2.hdf5", *_HALFCHEETAH, "mujoco/halfcheetah/expert-v0"),
-        ("hopper-medium", "Hopper-v5", 1000, "hopper-medium-v2",
-         "gym_mujoco_v2/hopper_medium-v2.hdf5", *_HOPPER, "mujoco/hopper/medium-v0"),
-        ("hopper-medium-replay", "Hopper-v5", 1000, "hopper-medium-replay-v2",
-         "gym_mujoco_v2/hopper_medium_replay-v2.hdf5", *_HOPPER, None),
-        ("hopper-medium-expert", "Hopper-v5", 1000, "hopper-medium-expert-v2",
-         "gym_mujoco_v2/hopper_medium_expert-v2.hdf5", *_HOPPER, None),
-        ("hopper-expert", "Hopper-v5", 1000, "hopper-expert-v2",
-         "gym_mujoco_v2/hopper_expert-v2.hdf5", *_HOPPER, "mujoco/hopper/expert-v0"),
-        ("walker2d-medium", "Walker2d-v5", 1000, "walker2d-medium-v2",
-         "gym_mujoco_v2/walker2d_medium-v2.hdf5", *_WALKER2D, "mujoco/walker2d/medium-v0"),
-        ("walker2d-medium-replay", "Walker2d-v5", 1000, "walker2d-medium-replay-v2",
-         "gym_mujoco_v2/walker2d_medium_replay-v2.hdf5", *_WALKER2D, None),
-        ("walker2d-medium-expert", "Walker2d-v5", 1000, "walker2d-medium-expert-v2",
-         "gym_mujoco_v2/walker2d_medium_expert-v2.hdf5", *_WALKER2D, None),
-        ("walker2d-expert", "Walker2d-v5", 1000, "walker2d-expert-v2",
-         "gym_mujoco_v2/walker2d_expert-v2.hdf5", *_WALKER2D, "mujoco/walker2d/expert-v0"),
+        (
+            "halfcheetah-medium",
+            "HalfCheetah-v5",
+            1000,
+            "halfcheetah-medium-v2",
+            "gym_mujoco_v2/halfcheetah_medium-v2.hdf5",
+            *_HALFCHEETAH,
+            "mujoco/halfcheetah/medium-v0",
+        ),
+        (
+            "halfcheetah-medium-replay",
+            "HalfCheetah-v5",
+            1000,
+            "halfcheetah-medium-replay-v2",
+            "gym_mujoco_v2/halfcheetah_medium_replay-v2.hdf5",
+            *_HALFCHEETAH,
+            None,
+        ),
+        (
+            "halfcheetah-medium-expert",
+            "HalfCheetah-v5",
+            1000,
+            "halfcheetah-medium-expert-v2",
+            "gym_mujoco_v2/halfcheetah_medium_expert-v2.hdf5",
+            *_HALFCHEETAH,
+            None,
+        ),
+        (
+            "halfcheetah-expert",
+            "HalfCheetah-v5",
+            1000,
+            "halfcheetah-expert-v2",
+            "gym_mujoco_v2/halfcheetah_expert-v2.hdf5",
+            *_HALFCHEETAH,
+            "mujoco/halfcheetah/expert-v0",
+        ),
+        (
+            "hopper-medium",
+            "Hopper-v5",
+            1000,
+            "hopper-medium-v2",
+            "gym_mujoco_v2/hopper_medium-v2.hdf5",
+            *_HOPPER,
+            "mujoco/hopper/medium-v0",
+        ),
+        (
+            "hopper-medium-replay",
+            "Hopper-v5",
+            1000,
+            "hopper-medium-replay-v2",
+            "gym_mujoco_v2/hopper_medium_replay-v2.hdf5",
+            *_HOPPER,
+            None,
+        ),
+        (
+            "hopper-medium-expert",
+            "Hopper-v5",
+            1000,
+            "hopper-medium-expert-v2",
+            "gym_mujoco_v2/hopper_medium_expert-v2.hdf5",
+            *_HOPPER,
+            None,
+        ),
+        (
+            "hopper-expert",
+            "Hopper-v5",
+            1000,
+            "hopper-expert-v2",
+            "gym_mujoco_v2/hopper_expert-v2.hdf5",
+            *_HOPPER,
+            "mujoco/hopper/expert-v0",
+        ),
+        (
+            "walker2d-medium",
+            "Walker2d-v5",
+            1000,
+            "walker2d-medium-v2",
+            "gym_mujoco_v2/walker2d_medium-v2.hdf5",
+            *_WALKER2D,
+            "mujoco/walker2d/medium-v0",
+        ),
+        (
+            "walker2d-medium-replay",
+            "Walker2d-v5",
+            1000,
+            "walker2d-medium-replay-v2",
+            "gym_mujoco_v2/walker2d_medium_replay-v2.hdf5",
+            *_WALKER2D,
+            None,
+        ),
+        (
+            "walker2d-medium-expert",
+            "Walker2d-v5",
+            1000,
+            "walker2d-medium-expert-v2",
+            "gym_mujoco_v2/walker2d_medium_expert-v2.hdf5",
+            *_WALKER2D,
+            None,
+        ),
+        (
+            "walker2d-expert",
+            "Walker2d-v5",
+            1000,
+            "walker2d-expert-v2",
+            "gym_mujoco_v2/walker2d_expert-v2.hdf5",
+            *_WALKER2D,
+            "mujoco/walker2d/expert-v0",
+        ),
     ],
     "maze2d": [
         # open exists only as v0 in D4RL, whose files carry no "-v0" in their names.
-        ("maze2d-open", "PointMaze_Open-v3", 150, "maze2d-open-v0",
-         "maze2d/maze2d-open-sparse.hdf5", 0.01, 20.66, "D4RL/pointmaze/open-v2"),
-        ("maze2d-open-dense", "PointMaze_OpenDense-v3", 150, "maze2d-open-dense-v0",
-         "maze2d/maze2d-open-dense.hdf5", 11.17817, 27.166538620695782, "D4RL/pointmaze/open-dense-v2"),
-        ("maze2d-umaze", "PointMaze_UMaze-v3", 300, "maze2d-umaze-v1",
-         "maze2d/maze2d-umaze-sparse-v1.hdf5", 23.85, 161.86, "D4RL/pointmaze/umaze-v2"),
-        ("maze2d-umaze-dense", "PointMaze_UMazeDense-v3", 300, "maze2d-umaze-dense-v1",
-         "maze2d/maze2d-umaze-dense-v1.hdf5", 68.537689, 193.66285642381482, "D4RL/pointmaze/umaze-dense-v2"),
-        ("maze2d-medium", "PointMaze_Medium-v3", 600, "maze2d-medium-v1",
-         "maze2d/maze2d-medium-sparse-v1.hdf5", 13.13, 277.39, "D4RL/pointmaze/medium-v2"),
-        ("maze2d-medium-dense", "PointMaze_MediumDense-v3", 600, "maze2d-medium-dense-v1",
-         "maze2d/maze2d-medium-dense-v1.hdf5", 44.264742, 297.4552547777125, "D4RL/pointmaze/medium-dense-v2"),
-        ("maze2d-large", "PointMaze_Large-v3", 800, "maze2d-large-v1",
-         "maze2d/maze2d-large-sparse-v1.hdf5", 6.7, 273.99, "D4RL/pointmaze/large-v2"),
-        ("maze2d-large-dense", "PointMaze_LargeDense-v3", 800, "maze2d-large-dense-v1",
-         "maze2d/maze2d-large-dense-v1.hdf5", 30.569041, 303.4857382709002, "D4RL/pointmaze/large-dense-v2"),
+        (
+            "maze2d-open",
+            "PointMaze_Open-v3",
+            150,
+            "maze2d-open-v0",
+            "maze2d/maze2d-open-sparse.hdf5",
+            0.01,
+            20.66,
+            "D4RL/pointmaze/open-v2",
+        ),
+        (
+            "maze2d-open-dense",
+            "PointMaze_OpenDense-v3",
+            150,
+            "maze2d-open-dense-v0",
+            "maze2d/maze2d-open-dense.hdf5",
+            11.17817,
+            27.166538620695782,
+            "D4RL/pointmaze/open-dense-v2",
+        ),
+        (
+            "maze2d-umaze",
+            "PointMaze_UMaze-v3",
+            300,
+            "maze2d-umaze-v1",
+            "maze2d/maze2d-umaze-sparse-v1.hdf5",
+            23.85,
+            161.86,
+            "D4RL/pointmaze/umaze-v2",
+        ),
+        (
+            "maze2d-umaze-dense",
+            "PointMaze_UMazeDense-v3",
+            300,
+            "maze2d-umaze-dense-v1",
+            "maze2d/maze2d-umaze-dense-v1.hdf5",
+            68.537689,
+            193.66285642381482,
+            "D4RL/pointmaze/umaze-dense-v2",
+        ),
+        (
+            "maze2d-medium",
+            "PointMaze_Medium-v3",
+            600,
+            "maze2d-medium-v1",
+            "maze2d/maze2d-medium-sparse-v1.hdf5",
+            13.13,
+            277.39,
+            "D4RL/pointmaze/medium-v2",
+        ),
+        (
+            "maze2d-medium-dense",
+            "PointMaze_MediumDense-v3",
+            600,
+            "maze2d-medium-dense-v1",
+            "maze2d/maze2d-medium-dense-v1.hdf5",
+            44.264742,
+            297.4552547777125,
+            "D4RL/pointmaze/medium-dense-v2",
+        ),
+        (
+            "maze2d-large",
+            "PointMaze_Large-v3",
+            800,
+            "maze2d-large-v1",
+            "maze2d/maze2d-large-sparse-v1.hdf5",
+            6.7,
+            273.99,
+            "D4RL/pointmaze/large-v2",
+        ),
+        (
+            "maze2d-large-dense",
+            "PointMaze_LargeDense-v3",
+            800,
+            "maze2d-large-dense-v1",
+            "maze2d/maze2d-large-dense-v1.hdf5",
+            30.569041,
+            303.4857382709002,
+            "D4RL/pointmaze/large-dense-v2",
+        ),
     ],
     "adroit": [
-        ("pen-human", "AdroitHandPen-v1", 100, "pen-human-v1",
-         "hand_dapg_v1/pen-human-v1.hdf5", *_PEN, "D4RL/pen/human-v2"),
-        ("pen-cloned", "AdroitHandPen-v1", 100, "pen-cloned-v1",
-         "hand_dapg_v1/pen-cloned-v1.hdf5", *_PEN, "D4RL/pen/cloned-v2"),
-        ("hammer-human", "AdroitHandHammer-v1", 200, "hammer-human-v1",
-         "hand_dapg_v1/hammer-human-v1.hdf5", *_HAMMER, "D4RL/hammer/human-v2"),
-        ("hammer-cloned", "AdroitHandHammer-v1", 200, "hammer-cloned-v1",
-         "hand_dapg_v1/hammer-cloned-v1.hdf5", *_HAMMER, "D4RL/hammer/cloned-v2"),
-        ("door-human", "AdroitHandDoor-v1", 200, "door-human-v1",
-         "hand_dapg_v1/door-human-v1.hdf5", *_DOOR, "D4RL/door/human-v2"),
-        ("door-cloned", "AdroitHandDoor-v1", 200, "door-cloned-v1",
-         "hand_dapg_v1/door-cloned-v1.hdf5", *_DOOR, "D4RL/door/cloned-v2"),
+        (
+            "pen-human",
+            "AdroitHandPen-v1",
+            100,
+            "pen-human-v1",
+            "hand_dapg_v1/pen-human-v1.hdf5",
+            *_PEN,
+            "D4RL/pen/human-v2",
+        ),
+        (
+            "pen-cloned",
+            "AdroitHandPen-v1",
+            100,
+            "pen-cloned-v1",
+            "hand_dapg_v1/pen-cloned-v1.hdf5",
+            *_PEN,
+            "D4RL/pen/cloned-v2",
+        ),
+        (
+            "hammer-human",
+            "AdroitHandHammer-v1",
+            200,
+            "hammer-human-v1",
+            "hand_dapg_v1/hammer-human-v1.hdf5",
+            *_HAMMER,
+            "D4RL/hammer/human-v2",
+        ),
+        (
+            "hammer-cloned",
+            "AdroitHandHammer-v1",
+            200,
+            "hammer-cloned-v1",
+            "hand_dapg_v1/hammer-cloned-v1.hdf5",
+            *_HAMMER,
+            "D4RL/hammer/cloned-v2",
+        ),
+        (
+            "door-human",
+            "AdroitHandDoor-v1",
+            200,
+            "door-human-v1",
+            "hand_dapg_v1/door-human-v1.hdf5",
+            *_DOOR,
+            "D4RL/door/human-v2",
+        ),
+        (
+            "door-cloned",
+            "AdroitHandDoor-v1",
+            200,
+            "door-cloned-v1",
+            "hand_dapg_v1/door-cloned-v1.hdf5",
+            *_DOOR,
+            "D4RL/door/cloned-v2",
+        ),
     ],
 }
 
 TABLE: dict[str, DatasetInfo] = {}
 for _family, _rows in _ROWS.items():
-    for (_name, _env, _h, _id, _rel, _lo, _hi, _minari) in _rows:
+    for _name, _env, _h, _id, _rel, _lo, _hi, _minari in _rows:
         TABLE[_name] = DatasetInfo(
-            name=_name, family=_family, env_id=_env, horizon=_h, d4rl_id=_id,
-            d4rl_file=_rel.split("/")[-1], d4rl_url=D4RL_BASE_URL + _rel,
-            ref_min=_lo, ref_max=_hi, minari_id=_minari,
-            rebuildable=_family in ("locomotion", "maze2d"))
+            name=_name,
+            family=_family,
+            env_id=_env,
+            horizon=_h,
+            d4rl_id=_id,
+            d4rl_file=_rel.split("/")[-1],
+            d4rl_url=D4RL_BASE_URL + _rel,
+            ref_min=_lo,
+            ref_max=_hi,
+            minari_id=_minari,
+            rebuildable=_family in ("locomotion", "maze2d"),
+        )
 del _family, _rows, _name, _env, _h, _id, _rel, _lo, _hi, _minari
 
 NAMES: tuple[str, ...] = tuple(TABLE)
@@ -182,7 +381,8 @@ def canonical(name: str) -> str:
         + (f"Closest known names: {', '.join(close)}. " if close else "")
         + f"Known names: {', '.join(NAMES)} (a version suffix such as -v2 is optional). "
         "To train on any other D4RL-layout HDF5 file (keys observations, actions, "
-        "rewards, terminals, timeouts), pass its path instead: --dataset PATH.")
+        "rewards, terminals, timeouts), pass its path instead: --dataset PATH."
+    )
 
 
 def info(name: str) -> DatasetInfo:
@@ -211,9 +411,14 @@ def _fix_hint(path: str) -> str:
         return f"fix: delete {path}; it is converted again from the Minari dataset on the next run"
     if base in _BY_D4RL_FILE:
         i = _BY_D4RL_FILE[base]
-        return (f"fix: delete {path} and download it again (--download, or fetch {i.d4rl_url} "
-                f"by hand)" + ("; or delete it and let the recipe rebuild the data" if i.rebuildable else ""))
-    return f"fix: replace {path} with a complete D4RL-layout HDF5 file (or re-download / rebuild it)"
+        return (
+            f"fix: delete {path} and download it again (--download, or fetch {i.d4rl_url} "
+            f"by hand)"
+            + ("; or delete it and let the recipe rebuild the data" if i.rebuildable else "")
+        )
+    return (
+        f"fix: replace {path} with a complete D4RL-layout HDF5 file (or re-download / rebuild it)"
+    )
 
 
 def validate_h5(path: str) -> dict:
@@ -225,23 +430,29 @@ def validate_h5(path: str) -> dict:
     the problem and the fix. (NaN / inf checks are the reader's job.)
     """
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such file; check the path, or use --env NAME to have data/ "
-                                "rebuild or fetch a named dataset")
+        raise FileNotFoundError(
+            f"{path}: no such file; check the path, or use --env NAME to have data/ "
+            "rebuild or fetch a named dataset"
+        )
     import h5py
 
     def bad(problem: str):
         return ValueError(f"{path}: {problem}; {_fix_hint(path)}")
 
     from data._io import open_h5
+
     with open_h5(path, bad) as f:
         if "observations" not in f and any(k.startswith("episode_") for k in f):
             raise ValueError(
                 f"{path}: this is a Minari main_data.hdf5 (episode groups), not a D4RL-layout file; "
                 "fix: place the Minari dataset under $MINARI_DATASETS_PATH so resolve() converts it, "
-                "or convert it with data.sources.minari_to_d4rl(dataset_dir, out_path)")
+                "or convert it with data.sources.minari_to_d4rl(dataset_dir, out_path)"
+            )
         for k in REQUIRED_KEYS:
             if k not in f:
-                raise bad(f"missing key '{k}' (a D4RL file needs {', '.join(REQUIRED_KEYS)}, timeouts)")
+                raise bad(
+                    f"missing key '{k}' (a D4RL file needs {', '.join(REQUIRED_KEYS)}, timeouts)"
+                )
             if not isinstance(f[k], h5py.Dataset):
                 raise bad(f"'{k}' is a group, not an array")
         n = f["observations"].shape[0] if f["observations"].ndim else 0
@@ -254,8 +465,12 @@ def validate_h5(path: str) -> dict:
                     raise bad(f"key '{k}' has {m} rows, observations has {n}")
         obs_shape, act_shape = f["observations"].shape, f["actions"].shape
         keys = sorted(k for k in f if isinstance(f[k], h5py.Dataset))
-    return {"n": int(n), "obs_dim": int(obs_shape[1]) if len(obs_shape) > 1 else 1,
-            "act_dim": int(act_shape[1]) if len(act_shape) > 1 else 1, "keys": keys}
+    return {
+        "n": int(n),
+        "obs_dim": int(obs_shape[1]) if len(obs_shape) > 1 else 1,
+        "act_dim": int(act_shape[1]) if len(act_shape) > 1 else 1,
+        "keys": keys,
+    }
 
 
 def load_d4rl(path: str) -> dict:
@@ -264,6 +479,7 @@ def load_d4rl(path: str) -> dict:
     NaN or inf in the float arrays is refused, naming the first bad row."""
     import h5py
     import numpy as np
+
     validate_h5(path)
     with h5py.File(path, "r") as f:
         out = {k: f[k][()] for k in REQUIRED_KEYS + ("timeouts",) if k in f}
@@ -271,16 +487,23 @@ def load_d4rl(path: str) -> dict:
     out["timeouts"] = out.get("timeouts", np.zeros(n, bool)).astype(bool).reshape(n)
     out["terminals"] = out["terminals"].astype(bool).reshape(n)
     for k in ("observations", "actions", "rewards"):
-        out[k] = out[k].astype(np.float32).reshape(n, -1) if k != "rewards" else out[k].astype(np.float32).reshape(n)
+        out[k] = (
+            out[k].astype(np.float32).reshape(n, -1)
+            if k != "rewards"
+            else out[k].astype(np.float32).reshape(n)
+        )
         bad = ~np.isfinite(out[k])
         if bad.any():
-            raise ValueError(f"{path}: '{k}' holds {int(bad.sum())} NaN/inf value(s), first at row "
-                             f"{int(np.argwhere(bad)[0][0])}; {_fix_hint(path)}")
+            raise ValueError(
+                f"{path}: '{k}' holds {int(bad.sum())} NaN/inf value(s), first at row "
+                f"{int(np.argwhere(bad)[0][0])}; {_fix_hint(path)}"
+            )
     return out
 
 
 def _read_attrs(path: str) -> dict:
     import h5py
+
     out = {}
     with h5py.File(path, "r") as f:
         for k, v in f.attrs.items():
@@ -306,14 +529,14 @@ def _refs_from_attrs(attrs: dict):
 class Source:
     """Where a dataset's transitions come from, and how to evaluate a policy trained on them."""
 
-    name: str              # canonical name, or the file's stem for origin "file"
-    path: str              # a D4RL-layout HDF5 file
-    origin: str            # "d4rl" | "minari" | "rebuilt" | "file"
-    family: str            # "locomotion" | "maze2d" | "adroit" | "unknown"
+    name: str  # canonical name, or the file's stem for origin "file"
+    path: str  # a D4RL-layout HDF5 file
+    origin: str  # "d4rl" | "minari" | "rebuilt" | "file"
+    family: str  # "locomotion" | "maze2d" | "adroit" | "unknown"
     ref_min: float | None  # normalisation: 100 * (R - ref_min) / (ref_max - ref_min)
     ref_max: float | None
-    ref_note: str          # where ref_min / ref_max come from, and how exact they are
-    env_id: str | None     # eval env id (None: no eval env)
+    ref_note: str  # where ref_min / ref_max come from, and how exact they are
+    env_id: str | None  # eval env id (None: no eval env)
     n_transitions: int | None = None
     obs_keys: tuple | None = None  # origin "file": which Dict-observation keys to concatenate
 
@@ -323,9 +546,11 @@ class Source:
             return None
         if self.origin == "file" or self.family not in FAMILIES:
             from data import sources
+
             return sources.make_flat_env(self.env_id, self.obs_keys)
         if self.family == "adroit":
             from data import sources
+
             return sources.adroit_env(self.name)  # D4RL's reward and horizon, for any origin
         recipe = _recipe(self.family)
         if self.family == "maze2d" and self.origin == "d4rl":
@@ -339,13 +564,19 @@ class Source:
         return 100.0 * (ret - self.ref_min) / (self.ref_max - self.ref_min)
 
     def describe(self) -> str:
-        n = f"{self.n_transitions:,} transitions" if self.n_transitions is not None else "? transitions"
+        n = (
+            f"{self.n_transitions:,} transitions"
+            if self.n_transitions is not None
+            else "? transitions"
+        )
         if self.ref_min is None or self.ref_max is None:
             ref = f"no reference scores ({self.ref_note})"
         else:
             ref = f"ref [{self.ref_min:g}, {self.ref_max:g}] ({self.ref_note})"
-        return (f"dataset {self.name}: origin {self.origin}, {self.path}, {n}, family {self.family}, "
-                f"eval env {self.env_id or 'none'}, {ref}")
+        return (
+            f"dataset {self.name}: origin {self.origin}, {self.path}, {n}, family {self.family}, "
+            f"eval env {self.env_id or 'none'}, {ref}"
+        )
 
 
 def _recipe(family: str):
@@ -355,8 +586,10 @@ def _recipe(family: str):
     except ModuleNotFoundError as e:
         if e.name != mod:
             raise
-        raise RuntimeError(f"the {family} recipe ({mod.replace('.', '/')}.py) is not available in this "
-                           "checkout; it is needed to rebuild the dataset or to build its eval env") from None
+        raise RuntimeError(
+            f"the {family} recipe ({mod.replace('.', '/')}.py) is not available in this "
+            "checkout; it is needed to rebuild the dataset or to build its eval env"
+        ) from None
 
 
 def _d4rl_note(i: DatasetInfo) -> str:
@@ -374,13 +607,25 @@ def _is_d4rl_refs(i: DatasetInfo, refs) -> bool:
 
 def _source_from_d4rl(i: DatasetInfo, path: str) -> Source:
     n = validate_h5(path)["n"]
-    return Source(i.name, os.path.abspath(path), "d4rl", i.family, i.ref_min, i.ref_max,
-                  _d4rl_note(i), i.env_id, n)
+    return Source(
+        i.name,
+        os.path.abspath(path),
+        "d4rl",
+        i.family,
+        i.ref_min,
+        i.ref_max,
+        _d4rl_note(i),
+        i.env_id,
+        n,
+    )
 
 
 def _find_d4rl_file(i: DatasetInfo, data_dir: str) -> str | None:
-    candidates = [os.path.join(data_dir, i.d4rl_file), os.path.join(data_dir, i.d4rl_id + ".hdf5"),
-                  os.path.join(d4rl_download_dir(), i.d4rl_file)]
+    candidates = [
+        os.path.join(data_dir, i.d4rl_file),
+        os.path.join(data_dir, i.d4rl_id + ".hdf5"),
+        os.path.join(d4rl_download_dir(), i.d4rl_file),
+    ]
     for p in candidates:
         if os.path.isfile(p):
             return p
@@ -420,6 +665,7 @@ def _cached_key(cache: str) -> str | None:
 
 def _source_from_minari(i: DatasetInfo, dataset_dir: str, data_dir: str, progress: bool) -> Source:
     from data import sources
+
     ns = os.path.relpath(os.path.dirname(dataset_dir), minari_root()).replace(os.sep, "/")
     minari_id = f"{ns}/{os.path.basename(dataset_dir)}"
     cache = os.path.join(data_dir, "cache", minari_id.replace("/", "_") + ".hdf5")
@@ -430,7 +676,9 @@ def _source_from_minari(i: DatasetInfo, dataset_dir: str, data_dir: str, progres
     if _cached_key(cache) != key:
         if progress:
             why = "the cache is not from this source" if os.path.exists(cache) else "no cache yet"
-            print(f"converting Minari dataset {minari_id} to D4RL layout ({why}): {cache}", flush=True)
+            print(
+                f"converting Minari dataset {minari_id} to D4RL layout ({why}): {cache}", flush=True
+            )
         try:
             sources.minari_to_d4rl(dataset_dir, cache)
         except Exception:
@@ -451,15 +699,26 @@ def _source_from_minari(i: DatasetInfo, dataset_dir: str, data_dir: str, progres
         lo, hi, note = i.ref_min, i.ref_max, f"D4RL constants; approximate on {i.env_id}"
     if i.family == "locomotion":
         note += "; Minari's mujoco data is not D4RL's"
-    return Source(i.name, os.path.abspath(cache), "minari", i.family, lo, hi, note,
-                  attrs.get("env_id") or i.env_id, n)
+    return Source(
+        i.name,
+        os.path.abspath(cache),
+        "minari",
+        i.family,
+        lo,
+        hi,
+        note,
+        attrs.get("env_id") or i.env_id,
+        n,
+    )
 
 
 def _source_from_rebuilt(i: DatasetInfo, path: str, progress: bool) -> Source:
     if not os.path.exists(path):
         recipe = _recipe(i.family)
-        print(f"building {i.name} with the {i.family} recipe (no D4RL or Minari copy found): {path}",
-              flush=True)
+        print(
+            f"building {i.name} with the {i.family} recipe (no D4RL or Minari copy found): {path}",
+            flush=True,
+        )
         recipe.build(i.name, path, seed=0, progress=progress)
         if not os.path.exists(path):
             raise RuntimeError(f"the {i.family} recipe returned without writing {path}")
@@ -468,12 +727,24 @@ def _source_from_rebuilt(i: DatasetInfo, path: str, progress: bool) -> Source:
     refs = _refs_from_attrs(attrs)
     if refs and not _is_d4rl_refs(i, refs):
         (lo, hi) = refs
-        note = attrs.get("ref_note") or ("measured on the rebuilt eval env" if i.family == "maze2d"
-                                          else "from the rebuilt file's attributes")
+        note = attrs.get("ref_note") or (
+            "measured on the rebuilt eval env"
+            if i.family == "maze2d"
+            else "from the rebuilt file's attributes"
+        )
     else:
         lo, hi, note = i.ref_min, i.ref_max, f"D4RL constants; approximate on {i.env_id}"
-    return Source(i.name, os.path.abspath(path), "rebuilt", i.family, lo, hi, note,
-                  attrs.get("env_id") or i.env_id, n)
+    return Source(
+        i.name,
+        os.path.abspath(path),
+        "rebuilt",
+        i.family,
+        lo,
+        hi,
+        note,
+        attrs.get("env_id") or i.env_id,
+        n,
+    )
 
 
 def _adroit_missing(i: DatasetInfo, data_dir: str) -> FileNotFoundError:
@@ -485,10 +756,13 @@ def _adroit_missing(i: DatasetInfo, data_dir: str) -> FileNotFoundError:
         f"that URL by hand and place the file as {os.path.join(data_dir, i.d4rl_file)}; "
         f"(2) a Minari dataset {i.minari_id} under $MINARI_DATASETS_PATH "
         f"(here: {minari_dir}, with data/main_data.hdf5), e.g. from `minari download {i.minari_id}` "
-        "on a networked machine, copied over.")
+        "on a networked machine, copied over."
+    )
 
 
-def resolve(name: str, data_dir: str = DATA_DIR, download: bool = False, progress: bool = True) -> Source:
+def resolve(
+    name: str, data_dir: str = DATA_DIR, download: bool = False, progress: bool = True
+) -> Source:
     """Find (or make) the data for `name`; see the module docstring for the order.
 
     `name` may also be the path of an existing file: a file with an official D4RL
@@ -508,6 +782,7 @@ def resolve(name: str, data_dir: str = DATA_DIR, download: bool = False, progres
         return _source_from_d4rl(i, p)
     if download:
         from data import sources
+
         return _source_from_d4rl(i, sources.download(i.name, data_dir, progress=progress))
     m = _find_minari(i)
     if m:
@@ -533,7 +808,9 @@ def from_path(path: str, env_id: str | None = None) -> Source:
         env_id = None
     refs = _refs_from_attrs(attrs)
     lo, hi = refs if refs else (None, None)
-    note = attrs.get("ref_note") or ("from the file's attributes" if refs else "none in the file: raw returns only")
+    note = attrs.get("ref_note") or (
+        "from the file's attributes" if refs else "none in the file: raw returns only"
+    )
     stem = os.path.splitext(os.path.basename(path))[0]
     name = str(attrs.get("name") or stem)
     family = str(attrs.get("family") or "unknown")
@@ -542,8 +819,22 @@ def from_path(path: str, env_id: str | None = None) -> Source:
     return Source(name, os.path.abspath(path), "file", family, lo, hi, note, env_id, n, obs_keys)
 
 
-__all__ = ["NAMES", "TABLE", "DatasetInfo", "Source", "canonical", "info", "resolve", "from_path",
-           "validate_h5", "load_d4rl", "minari_root", "d4rl_download_dir", "DATA_DIR", "D4RL_BASE_URL"]
+__all__ = [
+    "NAMES",
+    "TABLE",
+    "DatasetInfo",
+    "Source",
+    "canonical",
+    "info",
+    "resolve",
+    "from_path",
+    "validate_h5",
+    "load_d4rl",
+    "minari_root",
+    "d4rl_download_dir",
+    "DATA_DIR",
+    "D4RL_BASE_URL",
+]
 
 
 def open_source(env: str, dataset: str = "", eval_env: str = "", download: bool = False) -> Source:
@@ -552,7 +843,9 @@ def open_source(env: str, dataset: str = "", eval_env: str = "", download: bool 
     settings; `eval_env` then may only say 'none' (no evaluation). A plain file is evaluated in `eval_env`."""
     if not dataset:
         if eval_env:
-            raise ValueError("--eval-env is for --dataset FILE; a named --env brings its own eval env")
+            raise ValueError(
+                "--eval-env is for --dataset FILE; a named --env brings its own eval env"
+            )
         return resolve(env, download=download)
     source = resolve(dataset)
     if source.origin == "file":
@@ -560,9 +853,11 @@ def open_source(env: str, dataset: str = "", eval_env: str = "", download: bool 
     if eval_env.lower() == "none":
         return dataclasses.replace(source, env_id=None)
     if eval_env and eval_env != source.env_id:
-        raise ValueError(f"{dataset} is the {source.origin} file of {source.name}, evaluated in "
-                         f"{source.env_id} against its reference scores; drop --eval-env {eval_env} "
-                         "(or rename the file to train on it as a plain file)")
+        raise ValueError(
+            f"{dataset} is the {source.origin} file of {source.name}, evaluated in "
+            f"{source.env_id} against its reference scores; drop --eval-env {eval_env} "
+            "(or rename the file to train on it as a plain file)"
+        )
     return source
 
 
@@ -571,31 +866,38 @@ def check_env(source: Source, state_dim: int, act_dim: int) -> None:
     try:
         env = source.make_env()
     except Exception as e:
-        raise ValueError(f"cannot build the eval env {source.env_id!r} ({type(e).__name__}: {e}); give a "
-                         "gymnasium id with --eval-env, or --eval-env none to train without evaluation") from None
+        raise ValueError(
+            f"cannot build the eval env {source.env_id!r} ({type(e).__name__}: {e}); give a "
+            "gymnasium id with --eval-env, or --eval-env none to train without evaluation"
+        ) from None
     if env is None:
         return
     sizes = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
     env.close()
     if sizes != (state_dim, act_dim):
-        raise ValueError(f"the eval env {source.env_id} has observations of size {sizes[0]} and actions of size "
-                         f"{sizes[1]}, the data {state_dim} and {act_dim}; pass the env the data came "
-                         "from with --eval-env (or --eval-env none)")
+        raise ValueError(
+            f"the eval env {source.env_id} has observations of size {sizes[0]} and actions of size "
+            f"{sizes[1]}, the data {state_dim} and {act_dim}; pass the env the data came "
+            "from with --eval-env (or --eval-env none)"
+        )
 
 
 def remove_stale_tmp(path: str) -> list:
     """Leftover temporary copies of `path` from killed writers (see data/_io.py), removed."""
     from data._io import remove_stale_tmp as remove
+
     return remove(path)
 
 
 def write_atomic(path: str, content: bytes | str) -> str:
     """`content` written to `path` at once: no reader sees half a file (see data/_io.py)."""
     from data._io import write_atomic as write
+
     return write(path, content)
 
 
 def append_line(path: str, text: str) -> str:
     """`text` appended to the existing file `path` whole or not at all (see data/_io.py)."""
     from data._io import append_line as append
+
     return append(path, text)

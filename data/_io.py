@@ -9,6 +9,7 @@ of every such write, deletes those whose process is gone.
 write_atomic does the same for any other file: qdc.py's checkpoints, logs and summaries, the
 behaviour-policy trainers' weights and curves. This module imports no torch.
 """
+
 from __future__ import annotations
 
 import errno
@@ -50,7 +51,7 @@ def remove_stale_tmp(path: str) -> list[str]:
         return []
     removed = []
     for name in sorted(names):
-        suffix = name[len(prefix):]
+        suffix = name[len(prefix) :]
         if not name.startswith(prefix) or not re.fullmatch(r"[0-9]+", suffix):
             continue
         tmp = os.path.join(folder, name)
@@ -134,7 +135,9 @@ def append_line(path: str, text: str) -> str:
 def open_h5(path: str, bad) -> h5py.File:
     """Open an HDF5 file for reading; bad(problem) builds the error for a file that is not one."""
     if not h5py.is_hdf5(path):
-        raise bad("not an HDF5 file (a partial download or copy, or an error page saved as the file?)")
+        raise bad(
+            "not an HDF5 file (a partial download or copy, or an error page saved as the file?)"
+        )
     try:
         return h5py.File(path, "r")
     except OSError as e:
@@ -182,10 +185,12 @@ def import_robotics():
     Only that one notice is dropped; any other stays."""
     try:
         from farama_notifications import notifications
+
         for version, text in list(notifications.get("gymnasium_robotics", {}).items()):
             if "Adroit" in text and "reward functions were updated" in text:
                 del notifications["gymnasium_robotics"][version]
     except ImportError:
         pass
     import gymnasium_robotics
+
     return gymnasium_robotics

@@ -33,9 +33,18 @@ What is done here, and what differs:
     data/policies/<env>/resume.pt (float16 actor + critics, log-alpha, step) is committed so that a
     new machine resumes from it with an empty buffer.
 """
+
 from __future__ import annotations
 
-import argparse, csv, fcntl, glob, io, json, os, sys, time
+import argparse
+import csv
+import fcntl
+import glob
+import io
+import json
+import os
+import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -52,14 +61,24 @@ STATE_DIR = os.path.join(HERE, "train_state")
 CURVES = os.path.join(HERE, "behaviour_curves.csv")
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 MEDIUM_BAND = {"hopper": (1300, 1700), "halfcheetah": (4400, 5200), "walker2d": (2800, 3600)}
-REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
-D4RL_SIZES = {"medium": 1_000_000, "expert": 1_000_000, "medium-expert": 2_000_000,
-              "medium-replay": {"hopper": 402_000, "halfcheetah": 202_000, "walker2d": 302_000}}
+REF_SCORES = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+}
+D4RL_SIZES = {
+    "medium": 1_000_000,
+    "expert": 1_000_000,
+    "medium-expert": 2_000_000,
+    "medium-replay": {"hopper": 402_000, "halfcheetah": 202_000, "walker2d": 302_000},
+}
 MAX_STEPS, WARMUP, CKPT_EVERY, SAVE_EVERY, BUFFER = 1000, 10_000, 20_000, 10_000, 1_000_000
 N_ENVS, LOG_STD = 16, (-20.0, 2.0)
-TRAIN_HINT = ("train it with `python data/locomotion.py train --env {env}` (resumable; on one core SAC makes "
-              "~50-100 env steps/s and typically reaches the medium band within 100k-500k env steps, "
-              "i.e. about 0.5-3 hours; expert level needs ~1M+ steps, several hours)")
+TRAIN_HINT = (
+    "train it with `python data/locomotion.py train --env {env}` (resumable; on one core SAC makes "
+    "~50-100 env steps/s and typically reaches the medium band within 100k-500k env steps, "
+    "i.e. about 0.5-3 hours; expert level needs ~1M+ steps, several hours)"
+)
 
 
 def make_env(name: str) -> gym.Env:
@@ -71,8 +90,13 @@ def make_env(name: str) -> gym.Env:
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, 2 * act_dim))
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2 * act_dim),
+        )
 
     def forward(self, obs):
         """Sampled tanh-Gaussian action and its log-probability."""
@@ -110,7 +134,10 @@ class TwinQ(nn.Module):
 
 def actor_layers(state: dict):
     """Float32 [(W^T, b), ...] tensors from an actor state_dict (any dtype), for `act`."""
-    return [(state[f"net.{i}.weight"].float().T.contiguous(), state[f"net.{i}.bias"].float()) for i in (0, 2, 4)]
+    return [
+        (state[f"net.{i}.weight"].float().T.contiguous(), state[f"net.{i}.bias"].float())
+        for i in (0, 2, 4)
+    ]
 
 
 def act(layers, obs, noise=None):
@@ -153,19 +180,27 @@ class SAC:
             y = r + self.gamma * (1 - d) * (q2 - alpha * logp2)
         q = self.q(torch.cat([o, a], -1))
         loss_q = (q - y).pow(2).mean(1).sum()
-        self.opt_q.zero_grad(set_to_none=True); loss_q.backward(); self.opt_q.step()
+        self.opt_q.zero_grad(set_to_none=True)
+        loss_q.backward()
+        self.opt_q.step()
         pa, logp = self.actor(o)
         loss_a = (alpha * logp - self.q(torch.cat([o, pa], -1), detach=True).min(0).values).mean()
-        self.opt_a.zero_grad(set_to_none=True); loss_a.backward(); self.opt_a.step()
+        self.opt_a.zero_grad(set_to_none=True)
+        loss_a.backward()
+        self.opt_a.step()
         loss_alpha = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        self.opt_alpha.zero_grad(set_to_none=True); loss_alpha.backward(); self.opt_alpha.step()
+        self.opt_alpha.zero_grad(set_to_none=True)
+        loss_alpha.backward()
+        self.opt_alpha.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._dst, self._src, self.tau)
         return loss_q, loss_a
 
     def state(self):
-        return {k: getattr(self, k).state_dict() for k in ("actor", "q", "q_targ", "opt_a", "opt_q", "opt_alpha")} | {
-            "log_alpha": self.log_alpha.detach().clone()}
+        return {
+            k: getattr(self, k).state_dict()
+            for k in ("actor", "q", "q_targ", "opt_a", "opt_q", "opt_alpha")
+        } | {"log_alpha": self.log_alpha.detach().clone()}
 
     def load(self, st):
         for k in ("actor", "q", "q_targ", "opt_a", "opt_q", "opt_alpha"):
@@ -178,8 +213,15 @@ class SAC:
 # ----------------------------------------------------------------------------- evaluation and bookkeeping
 def evaluate(env: str, layers, episodes=10, seed=0):
     """Mean/std return of the stochastic and the mean return of the deterministic policy."""
-    out = rollout(env, [(0, layers)], episodes * 2 * MAX_STEPS, seed=seed, n_envs=2 * episodes, episodes=1,
-                  deterministic_envs=episodes)
+    out = rollout(
+        env,
+        [(0, layers)],
+        episodes * 2 * MAX_STEPS,
+        seed=seed,
+        n_envs=2 * episodes,
+        episodes=1,
+        deterministic_envs=episodes,
+    )
     stoch, det = out["ep_returns"][:episodes], out["ep_returns"][episodes:]
     return float(np.mean(stoch)), float(np.std(stoch)), float(np.mean(det))
 
@@ -197,9 +239,14 @@ def append_curve(row: dict):
         rows = []
         if os.path.exists(CURVES):
             with open(CURVES) as f:
-                rows = [r for r in csv.DictReader(f) if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])]
+                rows = [
+                    r
+                    for r in csv.DictReader(f)
+                    if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])
+                ]
         w = csv.DictWriter(text := io.StringIO(), fieldnames=list(row))
-        w.writeheader(); w.writerows(rows + [row])
+        w.writeheader()
+        w.writerows(rows + [row])
         write_atomic(CURVES, text.getvalue())
 
 
@@ -214,8 +261,16 @@ def update_choice(env: str, step: int, stoch: float, det: float):
     """Update chosen.json after an evaluation; prune checkpoints no longer needed. Returns the choice."""
     d = os.path.join(POLICY_DIR, env)
     path = os.path.join(d, "chosen.json")
-    ch = json.load(open(path)) if os.path.exists(path) else {"env_id": ENV_IDS[env], "warmup": WARMUP,
-                                                            "ckpt_every": CKPT_EVERY, "medium_band": MEDIUM_BAND[env]}
+    ch = (
+        json.load(open(path))
+        if os.path.exists(path)
+        else {
+            "env_id": ENV_IDS[env],
+            "warmup": WARMUP,
+            "ckpt_every": CKPT_EVERY,
+            "medium_band": MEDIUM_BAND[env],
+        }
+    )
     lo, hi = MEDIUM_BAND[env]
     if ch.get("medium_step") is None and lo <= stoch <= hi:
         ch.update(medium_step=step, medium_return=stoch, medium_det_return=det)
@@ -223,7 +278,9 @@ def update_choice(env: str, step: int, stoch: float, det: float):
         ch.update(expert_step=step, expert_return=stoch, expert_det_return=det)
     ch["last_step"] = step
     write_atomic(path, json.dumps(ch, indent=1))
-    for f in glob.glob(os.path.join(d, "step_*.pt")):  # keep: all up to medium (for medium-replay), the expert
+    for f in glob.glob(
+        os.path.join(d, "step_*.pt")
+    ):  # keep: all up to medium (for medium-replay), the expert
         s = int(os.path.basename(f)[5:-3])
         if ch.get("medium_step") is not None and s > ch["medium_step"] and s != ch["expert_step"]:
             os.remove(f)
@@ -234,39 +291,60 @@ def update_choice(env: str, step: int, stoch: float, det: float):
 def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
     torch.set_num_threads(1)
     sdir, pdir = os.path.join(STATE_DIR, env_name), os.path.join(POLICY_DIR, env_name)
-    os.makedirs(sdir, exist_ok=True); os.makedirs(pdir, exist_ok=True)
+    os.makedirs(sdir, exist_ok=True)
+    os.makedirs(pdir, exist_ok=True)
     logf = open(os.path.join(sdir, "train.log"), "a")
 
     def log(msg):
-        logf.write(f"{time.strftime('%H:%M:%S')} {msg}\n"); logf.flush()
+        logf.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+        logf.flush()
 
     env = make_env(env_name)
     od, ad = env.observation_space.shape[0], env.action_space.shape[0]
     sac = SAC(od, ad)
     bufp = {k: os.path.join(sdir, f"buf_{k}.npy") for k in ("o", "a", "r", "o2", "d")}
-    shapes = {"o": (BUFFER, od), "a": (BUFFER, ad), "r": (BUFFER,), "o2": (BUFFER, od), "d": (BUFFER,)}
+    shapes = {
+        "o": (BUFFER, od),
+        "a": (BUFFER, ad),
+        "r": (BUFFER,),
+        "o2": (BUFFER, od),
+        "d": (BUFFER,),
+    }
     st_path, t, size, wall0, warm_until = os.path.join(sdir, "state.pt"), 0, 0, 0.0, WARMUP
     have_buf = all(os.path.exists(p) for p in bufp.values())
-    buf = {k: np.lib.format.open_memmap(bufp[k], mode="r+" if have_buf else "w+", dtype=np.float32, shape=shapes[k])
-           for k in bufp}
+    buf = {
+        k: np.lib.format.open_memmap(
+            bufp[k], mode="r+" if have_buf else "w+", dtype=np.float32, shape=shapes[k]
+        )
+        for k in bufp
+    }
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     if os.path.exists(st_path) and have_buf:
         st = torch.load(st_path, weights_only=False)
-        sac.load(st["sac"]); t, size, wall0 = st["t"], st["size"], st["wall"]
-        rng.bit_generator.state = st["np_rng"]; torch.set_rng_state(st["torch_rng"])
+        sac.load(st["sac"])
+        t, size, wall0 = st["t"], st["size"], st["wall"]
+        rng.bit_generator.state = st["np_rng"]
+        torch.set_rng_state(st["torch_rng"])
         log(f"resumed {env_name} from {st_path} at env step {t} (buffer {size} transitions)")
     elif os.path.exists(os.path.join(pdir, "resume.pt")):
         st = torch.load(os.path.join(pdir, "resume.pt"), weights_only=True)
-        sac.load({k: {n: v.float() for n, v in st[k].items()} for k in ("actor", "q")} | {"log_alpha": st["log_alpha"]})
+        sac.load(
+            {k: {n: v.float() for n, v in st[k].items()} for k in ("actor", "q")}
+            | {"log_alpha": st["log_alpha"]}
+        )
         sac.q_targ.load_state_dict(sac.q.state_dict())
         t, wall0, warm_until = st["t"], float(st["wall"]), st["t"] + WARMUP
-        log(f"NO replay buffer/state in {sdir}: resuming {env_name} from committed weights {pdir}/resume.pt at "
+        log(
+            f"NO replay buffer/state in {sdir}: resuming {env_name} from committed weights {pdir}/resume.pt at "
             f"env step {t} with an EMPTY buffer and fresh optimizers; collecting {WARMUP} steps with the current "
-            f"policy before updates restart")
+            f"policy before updates restart"
+        )
     else:
         log(f"starting {env_name} from scratch (seed {seed})")
-    layers = [(m.weight.detach().T, m.bias.detach()) for m in sac.actor.net if isinstance(m, nn.Linear)]  # live views
+    layers = [
+        (m.weight.detach().T, m.bias.detach()) for m in sac.actor.net if isinstance(m, nn.Linear)
+    ]  # live views
     ptr = size % BUFFER if size < BUFFER else t % BUFFER
     o, _ = env.reset(seed=seed + t)
     ep_ret, ep_len, ep_rets, t0, t_start = 0.0, 0, [], time.time(), t
@@ -278,12 +356,21 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
         else:
             a = act(layers, o, rng.standard_normal(ad, dtype=np.float32))
         o2, r, term, trunc, _ = env.step(a)
-        buf["o"][ptr], buf["a"][ptr], buf["r"][ptr], buf["o2"][ptr], buf["d"][ptr] = o, a, r, o2, term
+        buf["o"][ptr], buf["a"][ptr], buf["r"][ptr], buf["o2"][ptr], buf["d"][ptr] = (
+            o,
+            a,
+            r,
+            o2,
+            term,
+        )
         ptr, size, t = (ptr + 1) % BUFFER, min(size + 1, BUFFER), t + 1
-        ep_ret += r; ep_len += 1
+        ep_ret += r
+        ep_len += 1
         o = o2
         if term or trunc:
-            ep_rets.append(ep_ret); o, _ = env.reset(); ep_ret, ep_len = 0.0, 0
+            ep_rets.append(ep_ret)
+            o, _ = env.reset()
+            ep_ret, ep_len = 0.0, 0
         if t >= warm_until:
             idx = rng.integers(0, size, 256)
             sac.update(*(torch.from_numpy(buf[k][idx]) for k in ("o", "a", "r", "o2", "d")))
@@ -291,43 +378,85 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
             save_actor(sac.actor, os.path.join(pdir, f"step_{t}.pt"))
         if t % CKPT_EVERY == 0:
             te = time.time()
-            s_mean, s_std, d_mean = evaluate(env_name, actor_layers(sac.actor.state_dict()), seed=10_000 + t)
+            s_mean, s_std, d_mean = evaluate(
+                env_name, actor_layers(sac.actor.state_dict()), seed=10_000 + t
+            )
             wall = wall0 + time.time() - t0
-            append_curve({"env": env_name, "env_steps": t, "wall_s": round(wall, 1), "stochastic_mean": round(s_mean, 1),
-                          "stochastic_std": round(s_std, 1), "deterministic_mean": round(d_mean, 1)})
+            append_curve(
+                {
+                    "env": env_name,
+                    "env_steps": t,
+                    "wall_s": round(wall, 1),
+                    "stochastic_mean": round(s_mean, 1),
+                    "stochastic_std": round(s_std, 1),
+                    "deterministic_mean": round(d_mean, 1),
+                }
+            )
             ch = update_choice(env_name, t, s_mean, d_mean)
             tmp = os.path.join(pdir, "resume.pt.tmp")
-            torch.save({"actor": {k: v.half() for k, v in sac.actor.state_dict().items()},
-                        "q": {k: v.half() for k, v in sac.q.state_dict().items()},
-                        "log_alpha": sac.log_alpha.detach().clone(), "t": t, "wall": wall}, tmp)
+            torch.save(
+                {
+                    "actor": {k: v.half() for k, v in sac.actor.state_dict().items()},
+                    "q": {k: v.half() for k, v in sac.q.state_dict().items()},
+                    "log_alpha": sac.log_alpha.detach().clone(),
+                    "t": t,
+                    "wall": wall,
+                },
+                tmp,
+            )
             os.replace(tmp, os.path.join(pdir, "resume.pt"))
-            log(f"step {t}: eval stochastic {s_mean:.0f}±{s_std:.0f} deterministic {d_mean:.0f} "
+            log(
+                f"step {t}: eval stochastic {s_mean:.0f}±{s_std:.0f} deterministic {d_mean:.0f} "
                 f"(eval {time.time() - te:.0f}s) alpha {sac.log_alpha.exp().item():.3f} "
                 f"train-ep {np.mean(ep_rets[-10:]) if ep_rets else float('nan'):.0f} "
-                f"medium@{ch.get('medium_step')} expert@{ch.get('expert_step')}")
+                f"medium@{ch.get('medium_step')} expert@{ch.get('expert_step')}"
+            )
         if t % SAVE_EVERY == 0:
             for m in buf.values():
                 m.flush()
             wall = wall0 + time.time() - t0
-            torch.save({"sac": sac.state(), "t": t, "size": size, "wall": wall, "np_rng": rng.bit_generator.state,
-                        "torch_rng": torch.get_rng_state()}, st_path + ".tmp")
+            torch.save(
+                {
+                    "sac": sac.state(),
+                    "t": t,
+                    "size": size,
+                    "wall": wall,
+                    "np_rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(),
+                },
+                st_path + ".tmp",
+            )
             os.replace(st_path + ".tmp", st_path)
-            log(f"step {t}: saved state; {SAVE_EVERY / (time.time() - t_last):.1f} env steps/s over the last "
-                f"{SAVE_EVERY} (incl. evaluation), {(t - t_start) / (time.time() - t0):.1f} since start")
+            log(
+                f"step {t}: saved state; {SAVE_EVERY / (time.time() - t_last):.1f} env steps/s over the last "
+                f"{SAVE_EVERY} (incl. evaluation), {(t - t_start) / (time.time() - t0):.1f} since start"
+            )
             t_last = time.time()
     log(f"reached {steps} steps")
 
 
 # ----------------------------------------------------------------------------- dataset building
-def rollout(env_name, schedule, n, *, seed=0, n_envs=N_ENVS, episodes=None, deterministic_envs=0, progress=False,
-            record=False):
+def rollout(
+    env_name,
+    schedule,
+    n,
+    *,
+    seed=0,
+    n_envs=N_ENVS,
+    episodes=None,
+    deterministic_envs=0,
+    progress=False,
+    record=False,
+):
     """Roll out n transitions over n_envs lockstep envs. schedule = [(start_step, layers or None=uniform random)]
     sorted by start; the policy used at global transition count c is the last entry with start <= c.
     episodes=k stops each env after k episodes (evaluation). Envs >= n_envs - deterministic_envs act greedily."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matmuls: threads only cost; restored for the caller
     try:
-        return _rollout(env_name, schedule, n, seed, n_envs, episodes, deterministic_envs, progress, record)
+        return _rollout(
+            env_name, schedule, n, seed, n_envs, episodes, deterministic_envs, progress, record
+        )
     finally:
         torch.set_num_threads(threads)
 
@@ -336,54 +465,96 @@ def _rollout(env_name, schedule, n, seed, n_envs, episodes, deterministic_envs, 
     envs = [make_env(env_name) for _ in range(n_envs)]
     rng = np.random.default_rng(seed)
     ad = envs[0].action_space.shape[0]
-    blocks, rem = divmod(n, MAX_STEPS)  # per-env quotas in whole 1000-step blocks: fewer cut-off episodes
-    quota = [MAX_STEPS * (blocks // n_envs + (i < blocks % n_envs)) + rem * (i == blocks % n_envs)
-             for i in range(n_envs)]
+    blocks, rem = divmod(
+        n, MAX_STEPS
+    )  # per-env quotas in whole 1000-step blocks: fewer cut-off episodes
+    quota = [
+        MAX_STEPS * (blocks // n_envs + (i < blocks % n_envs)) + rem * (i == blocks % n_envs)
+        for i in range(n_envs)
+    ]
     obs = np.stack([e.reset(seed=seed * 1000 + i)[0] for i, e in enumerate(envs)])
     od = obs.shape[1]
-    keys = {"observations": od, "actions": ad, "next_observations": od, "rewards": 0, "terminals": 0, "timeouts": 0}
+    keys = {
+        "observations": od,
+        "actions": ad,
+        "next_observations": od,
+        "rewards": 0,
+        "terminals": 0,
+        "timeouts": 0,
+    }
     if record:
-        keys |= {"infos/qpos": envs[0].unwrapped.data.qpos.size, "infos/qvel": envs[0].unwrapped.data.qvel.size}
-        buf = {k: np.zeros((n_envs, max(quota)) + ((d,) if d else ()), np.bool_ if k in ("terminals", "timeouts")
-                           else np.float32) for k, d in keys.items()}
+        keys |= {
+            "infos/qpos": envs[0].unwrapped.data.qpos.size,
+            "infos/qvel": envs[0].unwrapped.data.qvel.size,
+        }
+        buf = {
+            k: np.zeros(
+                (n_envs, max(quota)) + ((d,) if d else ()),
+                np.bool_ if k in ("terminals", "timeouts") else np.float32,
+            )
+            for k, d in keys.items()
+        }
     count, done_eps = np.zeros(n_envs, int), np.zeros(n_envs, int)
     ep_ret, ep_rets = np.zeros(n_envs), [[] for _ in range(n_envs)]
     seg, c, t0, next_print = 0, 0, time.time(), 100_000
     while True:
-        live = [i for i in range(n_envs) if count[i] < quota[i] and (episodes is None or done_eps[i] < episodes)]
+        live = [
+            i
+            for i in range(n_envs)
+            if count[i] < quota[i] and (episodes is None or done_eps[i] < episodes)
+        ]
         if not live:
             break
         while seg + 1 < len(schedule) and schedule[seg + 1][0] <= c:
             seg += 1
         layers = schedule[seg][1]
-        noise = rng.standard_normal((n_envs, ad), dtype=np.float32)  # drawn for all envs: keeps streams aligned
+        noise = rng.standard_normal(
+            (n_envs, ad), dtype=np.float32
+        )  # drawn for all envs: keeps streams aligned
         if layers is None:
             acts = rng.uniform(-1, 1, (n_envs, ad)).astype(np.float32)
         else:
             acts = act(layers, obs, noise)
             if deterministic_envs:
-                acts[n_envs - deterministic_envs:] = act(layers, obs[n_envs - deterministic_envs:])
+                acts[n_envs - deterministic_envs :] = act(
+                    layers, obs[n_envs - deterministic_envs :]
+                )
         for i in live:
             e, k = envs[i], count[i]
             if record:
-                buf["infos/qpos"][i, k], buf["infos/qvel"][i, k] = e.unwrapped.data.qpos, e.unwrapped.data.qvel
+                buf["infos/qpos"][i, k], buf["infos/qvel"][i, k] = (
+                    e.unwrapped.data.qpos,
+                    e.unwrapped.data.qvel,
+                )
             o2, r, term, trunc, _ = e.step(acts[i])
             if record:
-                buf["observations"][i, k], buf["actions"][i, k], buf["next_observations"][i, k] = obs[i], acts[i], o2
+                buf["observations"][i, k], buf["actions"][i, k], buf["next_observations"][i, k] = (
+                    obs[i],
+                    acts[i],
+                    o2,
+                )
                 buf["rewards"][i, k], buf["terminals"][i, k] = r, term
                 buf["timeouts"][i, k] = (trunc or k == quota[i] - 1) and not term
-            ep_ret[i] += r; count[i] += 1
+            ep_ret[i] += r
+            count[i] += 1
             if term or trunc:
-                ep_rets[i].append(ep_ret[i]); ep_ret[i] = 0.0; done_eps[i] += 1
+                ep_rets[i].append(ep_ret[i])
+                ep_ret[i] = 0.0
+                done_eps[i] += 1
                 o2, _ = e.reset()
             obs[i] = o2
         c += len(live)
         if progress and c >= next_print:
-            print(f"  {env_name}: {c}/{n} transitions, {c / (time.time() - t0):.0f} steps/s", flush=True)
+            print(
+                f"  {env_name}: {c}/{n} transitions, {c / (time.time() - t0):.0f} steps/s",
+                flush=True,
+            )
             next_print += 100_000
     out = {"ep_returns": [x for r in ep_rets for x in r]}
     if record:
-        out |= {k: np.concatenate([v[i, :count[i]] for i in range(n_envs)]) for k, v in buf.items()}
+        out |= {
+            k: np.concatenate([v[i, : count[i]] for i in range(n_envs)]) for k, v in buf.items()
+        }
     return out
 
 
@@ -394,8 +565,10 @@ def _load_choice(name, env, kind, pdir):
     f = os.path.join(pdir, f"step_{step}.pt")
     if step is None or not os.path.exists(f):
         what = f"{pdir}/step_{step}.pt" if step is not None else f"a {kind} checkpoint in {path}"
-        raise RuntimeError(f"{name}: the {kind} behaviour policy is missing ({what} does not exist; "
-                           f"training has not reached it yet) -- " + TRAIN_HINT.format(env=env))
+        raise RuntimeError(
+            f"{name}: the {kind} behaviour policy is missing ({what} does not exist; "
+            f"training has not reached it yet) -- " + TRAIN_HINT.format(env=env)
+        )
     return ch, step
 
 
@@ -403,8 +576,16 @@ def _layers(pdir, step):
     return actor_layers(torch.load(os.path.join(pdir, f"step_{step}.pt"), weights_only=True))
 
 
-def build(name: str, path: str, *, seed: int = 0, progress: bool = True, n_transitions: int | None = None,
-          policy_dir: str | None = None, n_envs: int = N_ENVS) -> str:
+def build(
+    name: str,
+    path: str,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    n_transitions: int | None = None,
+    policy_dir: str | None = None,
+    n_envs: int = N_ENVS,
+) -> str:
     """Build <env>-{medium,medium-replay,expert,medium-expert} in D4RL layout at `path`; returns path.
 
     policy_dir (default data/policies/<env>) and n_envs (lockstep envs) are for tests and experiments;
@@ -422,11 +603,15 @@ def build(name: str, path: str, *, seed: int = 0, progress: bool = True, n_trans
     for k, s in parts:
         ch, step = _load_choice(name, env, "medium" if k == "medium-replay" else k, pdir)
         if k == "medium-replay":
-            ckpts = sorted(int(os.path.basename(f)[5:-3]) for f in glob.glob(os.path.join(pdir, "step_*.pt")))
+            ckpts = sorted(
+                int(os.path.basename(f)[5:-3]) for f in glob.glob(os.path.join(pdir, "step_*.pt"))
+            )
             ckpts = [c for c in ckpts if ch.get("warmup", WARMUP) <= c < step]
             if not ckpts or ckpts[0] != ch.get("warmup", WARMUP):
-                raise RuntimeError(f"{name}: checkpoints before step {step} are missing in {pdir} -- "
-                                   + TRAIN_HINT.format(env=env))
+                raise RuntimeError(
+                    f"{name}: checkpoints before step {step} are missing in {pdir} -- "
+                    + TRAIN_HINT.format(env=env)
+                )
             schedule = [(0, None)] + [(c, _layers(pdir, c)) for c in ckpts]
             n, steps["policy_steps"] = n_transitions or step, json.dumps(ckpts)
         else:
@@ -434,19 +619,32 @@ def build(name: str, path: str, *, seed: int = 0, progress: bool = True, n_trans
             steps[f"{k}_policy_step"] = step
         if progress:
             print(f"building {name} ({k}, {n} transitions, seed {s}) from {pdir}", flush=True)
-        chunks.append(rollout(env, schedule, n, seed=s, n_envs=n_envs, progress=progress, record=True))
+        chunks.append(
+            rollout(env, schedule, n, seed=s, n_envs=n_envs, progress=progress, record=True)
+        )
     arrays = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0] if k != "ep_returns"}
-    recipe = {"medium": "1M sampled-action transitions from the first SAC checkpoint in D4RL's medium band",
-              "expert": "1M sampled-action transitions from the best SAC checkpoint",
-              "medium-expert": "medium then expert, concatenated",
-              "medium-replay": "SAC training stream re-generated: uniform random warm-up, then each checkpoint "
-                               "(sampling) for the env steps it was trained over, up to the medium checkpoint"}[kind]
-    attrs = {"source": "rebuilt", "recipe": f"D4RL-style SAC on gymnasium v5: {recipe}", "seed": seed,
-             "env_id": ENV_IDS[env], "dataset": name, "ref_min_score": REF_SCORES[env][0],
-             "ref_max_score": REF_SCORES[env][1]} | steps
+    recipe = {
+        "medium": "1M sampled-action transitions from the first SAC checkpoint in D4RL's medium band",
+        "expert": "1M sampled-action transitions from the best SAC checkpoint",
+        "medium-expert": "medium then expert, concatenated",
+        "medium-replay": "SAC training stream re-generated: uniform random warm-up, then each checkpoint "
+        "(sampling) for the env steps it was trained over, up to the medium checkpoint",
+    }[kind]
+    attrs = {
+        "source": "rebuilt",
+        "recipe": f"D4RL-style SAC on gymnasium v5: {recipe}",
+        "seed": seed,
+        "env_id": ENV_IDS[env],
+        "dataset": name,
+        "ref_min_score": REF_SCORES[env][0],
+        "ref_max_score": REF_SCORES[env][1],
+    } | steps
     write_d4rl(path, arrays, attrs)
     if progress:
-        print(f"wrote {path}: {len(arrays['rewards'])} transitions in {time.time() - t0:.0f}s", flush=True)
+        print(
+            f"wrote {path}: {len(arrays['rewards'])} transitions in {time.time() - t0:.0f}s",
+            flush=True,
+        )
     return path
 
 
@@ -458,8 +656,12 @@ def episode_returns(rewards, terminals, timeouts):
 def table(paths):
     """Markdown table of built datasets: size, episodes, returns, approximate normalized score."""
     import h5py
-    lines = ["| dataset (gymnasium v5) | transitions | episodes | return mean ± std | normalized, approx. on v5 "
-             "| D4RL v2 transitions |", "|---|---|---|---|---|---|"]
+
+    lines = [
+        "| dataset (gymnasium v5) | transitions | episodes | return mean ± std | normalized, approx. on v5 "
+        "| D4RL v2 transitions |",
+        "|---|---|---|---|---|---|",
+    ]
     for p in paths:
         with h5py.File(p, "r") as f:
             if f.attrs.get("source") != "rebuilt" or "dataset" not in f.attrs:
@@ -470,8 +672,10 @@ def table(paths):
         lo, hi = REF_SCORES[env]
         norm = 100 * (rets - lo) / (hi - lo)
         ref = D4RL_SIZES[kind][env] if kind == "medium-replay" else D4RL_SIZES[kind]
-        lines.append(f"| {name} | {n} | {len(rets)} | {rets.mean():.0f} ± {rets.std():.0f} | "
-                     f"{norm.mean():.1f} ± {norm.std():.1f} | {ref} |")
+        lines.append(
+            f"| {name} | {n} | {len(rets)} | {rets.mean():.0f} ± {rets.std():.0f} | "
+            f"{norm.mean():.1f} ± {norm.std():.1f} | {ref} |"
+        )
     return "\n".join(lines)
 
 
@@ -479,25 +683,44 @@ def status():
     print(f"{'env':12s} {'steps':>8s} {'wall_h':>7s} {'stoch':>14s} {'det':>7s}  checkpoint")
     for env in ENV_IDS:
         pdir = os.path.join(POLICY_DIR, env)
-        ch = json.load(open(os.path.join(pdir, "chosen.json"))) if os.path.exists(os.path.join(pdir, "chosen.json")) else {}
+        ch = (
+            json.load(open(os.path.join(pdir, "chosen.json")))
+            if os.path.exists(os.path.join(pdir, "chosen.json"))
+            else {}
+        )
         for r in curves(env):
             s = int(r["env_steps"])
-            tag = " ".join(x for x, k in (("MEDIUM", "medium_step"), ("EXPERT", "expert_step")) if ch.get(k) == s)
+            tag = " ".join(
+                x
+                for x, k in (("MEDIUM", "medium_step"), ("EXPERT", "expert_step"))
+                if ch.get(k) == s
+            )
             kept = "kept" if os.path.exists(os.path.join(pdir, f"step_{s}.pt")) else ""
-            print(f"{env:12s} {s:8d} {float(r['wall_s']) / 3600:7.2f} {float(r['stochastic_mean']):7.0f} ± "
-                  f"{float(r['stochastic_std']):4.0f} {float(r['deterministic_mean']):7.0f}  {kept} {tag}")
-        print(f"{env:12s} medium band {MEDIUM_BAND[env]}: medium step {ch.get('medium_step')}, "
-              f"expert step {ch.get('expert_step')} ({ch.get('expert_return')})\n")
+            print(
+                f"{env:12s} {s:8d} {float(r['wall_s']) / 3600:7.2f} {float(r['stochastic_mean']):7.0f} ± "
+                f"{float(r['stochastic_std']):4.0f} {float(r['deterministic_mean']):7.0f}  {kept} {tag}"
+            )
+        print(
+            f"{env:12s} medium band {MEDIUM_BAND[env]}: medium step {ch.get('medium_step')}, "
+            f"expert step {ch.get('expert_step')} ({ch.get('expert_return')})\n"
+        )
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("train"); p.add_argument("--env", required=True, choices=list(ENV_IDS))
-    p.add_argument("--steps", type=int, default=1_000_000); p.add_argument("--seed", type=int, default=0)
-    p = sub.add_parser("build"); p.add_argument("--name", required=True); p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0); p.add_argument("--n", type=int, default=None)
-    p = sub.add_parser("table", help="README table of built datasets (default: data/*.hdf5, data/cache/**/*.hdf5)")
+    p = sub.add_parser("train")
+    p.add_argument("--env", required=True, choices=list(ENV_IDS))
+    p.add_argument("--steps", type=int, default=1_000_000)
+    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("build")
+    p.add_argument("--name", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n", type=int, default=None)
+    p = sub.add_parser(
+        "table", help="README table of built datasets (default: data/*.hdf5, data/cache/**/*.hdf5)"
+    )
     p.add_argument("paths", nargs="*")
     sub.add_parser("status")
     a = ap.parse_args(argv)
@@ -506,7 +729,9 @@ def main(argv=None):
     elif a.cmd == "build":
         build(a.name, a.out, seed=a.seed, n_transitions=a.n)
     elif a.cmd == "table":
-        found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(os.path.join(HERE, "cache", "**", "*.hdf5"), recursive=True)
+        found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(
+            os.path.join(HERE, "cache", "**", "*.hdf5"), recursive=True
+        )
         print(table(a.paths or sorted(found)))
     else:
         status()

@@ -53,6 +53,7 @@ How this differs from D4RL's maze2d, and from PointMaze v3:
    (Minari's method), stored in the file attrs. D4RL's reference script kept one controller
    across episodes, so it never replanned after the first episode (same goal cell).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -78,7 +79,13 @@ SOLVE_RADIUS = 0.1  # D4RL WaypointController solve_thresh
 SPARSE_RADIUS = 0.5  # D4RL MazeEnv sparse reward radius
 NOISE_STD = 0.5  # generate_maze2d_datasets.py --noisy
 JITTER = 0.2  # waypoint jitter −U(0,1)·0.2
-MOVES = ((0, 0), (0, -1), (0, 1), (-1, 0), (1, 0))  # gridcraft NOOP, UP, DOWN, LEFT, RIGHT on (row, col)
+MOVES = (
+    (0, 0),
+    (0, -1),
+    (0, 1),
+    (-1, 0),
+    (1, 0),
+)  # gridcraft NOOP, UP, DOWN, LEFT, RIGHT on (row, col)
 
 
 @dataclass(frozen=True)
@@ -99,7 +106,9 @@ class Maze:
 
     @property
     def goal_cell(self) -> tuple:
-        return next((r, c) for r, row in enumerate(self.rows) for c, ch in enumerate(row) if ch == "G")
+        return next(
+            (r, c) for r, row in enumerate(self.rows) for c, ch in enumerate(row) if ch == "G"
+        )
 
     @property
     def free_cells(self) -> list:  # row-major, as D4RL's sorted reset locations (+ goal)
@@ -111,17 +120,56 @@ class Maze:
 
     def pm_map(self, with_goal: bool = False) -> list:
         """PointMaze map list: 1 wall, 0 free; with_goal marks the eval cell 'g' (fixed goal)."""
-        return [[1 if ch == "#" else ("g" if ch == "G" and with_goal else 0) for ch in row] for row in self.rows]
+        return [
+            [1 if ch == "#" else ("g" if ch == "G" and with_goal else 0) for ch in row]
+            for row in self.rows
+        ]
 
 
 MAZES = {  # maps: d4rl/pointmaze/maze_model.py OPEN, U_MAZE, MEDIUM_MAZE, LARGE_MAZE
-    "open": Maze("open", "PointMaze_Open-v3", ("#######", "#OOOOO#", "#OOGOO#", "#OOOOO#", "#######"), 150, 1_000_000),
-    "umaze": Maze("umaze", "PointMaze_UMaze-v3", ("#####", "#GOO#", "###O#", "#OOO#", "#####"), 300, 1_000_000),
-    "medium": Maze("medium", "PointMaze_Medium-v3", ("########", "#OO##OO#", "#OO#OOO#", "##OOO###", "#OO#OOO#",
-                                                     "#O#OO#O#", "#OOO#OG#", "########"), 600, 2_000_000),
-    "large": Maze("large", "PointMaze_Large-v3", (
-        "############", "#OOOO#OOOOO#", "#O##O#O#O#O#", "#OOOOOO#OOO#", "#O####O###O#", "#OO#O#OOOOO#",
-        "##O#O#O#O###", "#OO#OOO#OGO#", "############"), 800, 4_000_000),
+    "open": Maze(
+        "open",
+        "PointMaze_Open-v3",
+        ("#######", "#OOOOO#", "#OOGOO#", "#OOOOO#", "#######"),
+        150,
+        1_000_000,
+    ),
+    "umaze": Maze(
+        "umaze", "PointMaze_UMaze-v3", ("#####", "#GOO#", "###O#", "#OOO#", "#####"), 300, 1_000_000
+    ),
+    "medium": Maze(
+        "medium",
+        "PointMaze_Medium-v3",
+        (
+            "########",
+            "#OO##OO#",
+            "#OO#OOO#",
+            "##OOO###",
+            "#OO#OOO#",
+            "#O#OO#O#",
+            "#OOO#OG#",
+            "########",
+        ),
+        600,
+        2_000_000,
+    ),
+    "large": Maze(
+        "large",
+        "PointMaze_Large-v3",
+        (
+            "############",
+            "#OOOO#OOOOO#",
+            "#O##O#O#O#O#",
+            "#OOOOOO#OOO#",
+            "#O####O###O#",
+            "#OO#O#OOOOO#",
+            "##O#O#O#O###",
+            "#OO#OOO#OGO#",
+            "############",
+        ),
+        800,
+        4_000_000,
+    ),
 }
 NAMES = tuple(f"maze2d-{m}{d}" for m in MAZES for d in ("", "-dense"))
 
@@ -168,18 +216,24 @@ def d4rl_to_pm_vec(u) -> np.ndarray:
 def pm_to_d4rl_obs(obs, shape) -> np.ndarray:
     """(x, y, vx, vy) in PointMaze -> D4RL maze2d observation (qpos, qvel), over [..., 4]."""
     obs = np.asarray(obs, dtype=np.float64)
-    return np.concatenate([pm_to_d4rl_xy(obs[..., :2], shape), pm_to_d4rl_vec(obs[..., 2:4])], axis=-1)
+    return np.concatenate(
+        [pm_to_d4rl_xy(obs[..., :2], shape), pm_to_d4rl_vec(obs[..., 2:4])], axis=-1
+    )
 
 
 def d4rl_to_pm_obs(obs, shape) -> np.ndarray:
     """Inverse of pm_to_d4rl_obs."""
     obs = np.asarray(obs, dtype=np.float64)
-    return np.concatenate([d4rl_to_pm_xy(obs[..., :2], shape), d4rl_to_pm_vec(obs[..., 2:4])], axis=-1)
+    return np.concatenate(
+        [d4rl_to_pm_xy(obs[..., :2], shape), d4rl_to_pm_vec(obs[..., 2:4])], axis=-1
+    )
 
 
 def maze_reward(xy, goal, dense: bool) -> np.ndarray:
     """Sparse 1[‖xy − g‖ ≤ 0.5] or dense exp(−‖xy − g‖), float32 over [..., 2]."""
-    d = np.linalg.norm(np.asarray(xy, dtype=np.float64) - np.asarray(goal, dtype=np.float64), axis=-1)
+    d = np.linalg.norm(
+        np.asarray(xy, dtype=np.float64) - np.asarray(goal, dtype=np.float64), axis=-1
+    )
     return (np.exp(-d) if dense else (d <= SPARSE_RADIUS).astype(np.float64)).astype(np.float32)
 
 
@@ -208,7 +262,9 @@ def q_iteration(walls: np.ndarray, target, iters: int = 50, gamma: float = 0.99)
     return Q
 
 
-def greedy_path(Q: np.ndarray, walls: np.ndarray, start, target, max_steps: int = 100, nxt=None) -> list:
+def greedy_path(
+    Q: np.ndarray, walls: np.ndarray, start, target, max_steps: int = 100, nxt=None
+) -> list:
     """Cells visited by the greedy rollout after each move, ending at the target (≤ max_steps)."""
     W, nxt = walls.shape[1], transitions(walls) if nxt is None else nxt
     s, goal, path = start[0] * W + start[1], target[0] * W + target[1], []
@@ -267,8 +323,12 @@ class WaypointController:
         solved = math.hypot(x - tx, y - ty) < SOLVE_RADIUS and moved < SOLVE_RADIUS
         wx, wy = (tx, ty) if solved else self.wps[self.idx]
         ax, ay = pd_action(wx, wy, x, y, vx, vy)
-        if (not solved and math.hypot(x - wx, y - wy) < SOLVE_RADIUS and moved < SOLVE_RADIUS
-                and self.idx < len(self.wps) - 1):
+        if (
+            not solved
+            and math.hypot(x - wx, y - wy) < SOLVE_RADIUS
+            and moved < SOLVE_RADIUS
+            and self.idx < len(self.wps) - 1
+        ):
             self.idx += 1
         self.prev = [x, y]
         return ax, ay, solved
@@ -284,11 +344,15 @@ def physics_step(model, data, ax: float, ay: float) -> None:
     mujoco.mj_step(model, data)
 
 
-def simulate(maze: Maze, n_steps: int, seed: int = 0, progress: bool = True, label: str = "") -> dict:
+def simulate(
+    maze: Maze, n_steps: int, seed: int = 0, progress: bool = True, label: str = ""
+) -> dict:
     """Run D4RL's noisy planner + controller for n_steps on PointMaze; raw arrays (PointMaze frame)."""
     rng_plan, rng_noise = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     free, H = maze.free_cells, maze.horizon
-    env = gym.make(maze.env_id, maze_map=maze.pm_map(), continuing_task=True, reset_target=False).unwrapped
+    env = gym.make(
+        maze.env_id, maze_map=maze.pm_map(), continuing_task=True, reset_target=False
+    ).unwrapped
 
     def draw_goal():  # D4RL set_target: uniform free cell, recorded goal ± U(0.1)
         cell = free[int(rng_plan.integers(len(free)))]
@@ -328,8 +392,14 @@ def simulate(maze: Maze, n_steps: int, seed: int = 0, progress: bool = True, lab
             dt = time.time() - t0
             print(f"{label}: {t + 1}/{n_steps} steps, {(t + 1) / dt:.0f} steps/s", flush=True)
     env.close()
-    return {"observations": rec[:, :4], "actions": rec[:, 4:6], "timeouts": timeouts,
-            "infos/goal": rec[:, 6:8], "infos/qpos": rec[:, :2], "infos/qvel": rec[:, 2:4]}
+    return {
+        "observations": rec[:, :4],
+        "actions": rec[:, 4:6],
+        "timeouts": timeouts,
+        "infos/goal": rec[:, 6:8],
+        "infos/qpos": rec[:, :2],
+        "infos/qvel": rec[:, 2:4],
+    }
 
 
 _STREAM = {}  # (maze, n_steps, seed) -> raw arrays; one entry, so '-dense' after sparse is free
@@ -351,12 +421,21 @@ class Maze2DEnv(gym.Env):
 
     def __init__(self, name: str, d4rl_coords: bool = False, render_mode: str | None = None):
         self.maze, self.dense = parse_name(name)
-        self.d4rl_coords, self.horizon, self.render_mode = d4rl_coords, self.maze.horizon, render_mode
+        self.d4rl_coords, self.horizon, self.render_mode = (
+            d4rl_coords,
+            self.maze.horizon,
+            render_mode,
+        )
         self.max_episode_steps = self.horizon
         self.goal_pm = self.maze.eval_goal  # the dataset's relabelling goal, PointMaze frame
         self.goal = np.array(self.maze.goal_cell, float) if d4rl_coords else self.goal_pm.copy()
-        self._pm = gym.make(self.maze.env_id, maze_map=self.maze.pm_map(with_goal=True), continuing_task=True,
-                            reset_target=False, render_mode=render_mode).unwrapped
+        self._pm = gym.make(
+            self.maze.env_id,
+            maze_map=self.maze.pm_map(with_goal=True),
+            continuing_task=True,
+            reset_target=False,
+            render_mode=render_mode,
+        ).unwrapped
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._t = 0
@@ -378,8 +457,13 @@ class Maze2DEnv(gym.Env):
         self._t += 1
         xy = o["observation"][:2]
         info = {"success": bool(np.linalg.norm(xy - self.goal_pm) <= SPARSE_RADIUS)}
-        return self._obs(o["observation"]), float(maze_reward(xy, self.goal_pm, self.dense)), False, \
-            self._t >= self.horizon, info
+        return (
+            self._obs(o["observation"]),
+            float(maze_reward(xy, self.goal_pm, self.dense)),
+            False,
+            self._t >= self.horizon,
+            info,
+        )
 
     def render(self):
         return self._pm.render()
@@ -411,11 +495,19 @@ def _ref_returns(maze: Maze, episodes: int, seed: int) -> dict:
             ctrl.set_goal(maze.goal_cell, *data.qpos.tolist())
             for _ in range(maze.horizon):
                 x, y, vx, vy = data.qpos.tolist() + data.qvel.tolist()
-                env.step(rng.uniform(-1.0, 1.0, 2) if policy == "random" else ctrl.act(x, y, vx, vy)[:2])
-                totals[ep] += (maze_reward(data.qpos, env.goal_pm, False), maze_reward(data.qpos, env.goal_pm, True))
+                env.step(
+                    rng.uniform(-1.0, 1.0, 2) if policy == "random" else ctrl.act(x, y, vx, vy)[:2]
+                )
+                totals[ep] += (
+                    maze_reward(data.qpos, env.goal_pm, False),
+                    maze_reward(data.qpos, env.goal_pm, True),
+                )
         rets[policy] = totals.mean(axis=0)
     env.close()
-    _REFS[key] = {k: (float(rets["random"][i]), float(rets["planner"][i])) for i, k in enumerate(("sparse", "dense"))}
+    _REFS[key] = {
+        k: (float(rets["random"][i]), float(rets["planner"][i]))
+        for i, k in enumerate(("sparse", "dense"))
+    }
     return _REFS[key]
 
 
@@ -426,26 +518,53 @@ def reference_scores(name: str, episodes: int = 50, seed: int = 0) -> tuple:
 
 
 # ---- build ---------------------------------------------------------------------------------
-def build(name: str, path: str, *, n_steps: int | None = None, seed: int = 0, progress: bool = True,
-          ref_episodes: int = 50) -> str:
+def build(
+    name: str,
+    path: str,
+    *,
+    n_steps: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    ref_episodes: int = 50,
+) -> str:
     """Write the rebuilt dataset `name` (D4RL layout, PointMaze frame) to `path`; returns path."""
     maze, dense = parse_name(name)
     n, t0 = int(n_steps or maze.n_steps), time.time()
     raw = _stream(maze, n, seed, progress, name)
-    ref_min, ref_max = reference_scores(name, episodes=ref_episodes, seed=0)  # refs independent of data seed
-    arrays = dict(raw, rewards=maze_reward(raw["observations"][:, :2], maze.eval_goal, dense),
-                  terminals=np.zeros(n, dtype=bool))
-    attrs = dict(source="rebuilt", recipe="d4rl-maze2d-planner", name=name, seed=seed,
-                 env_id=maze.env_id.replace("-v3", "Dense-v3") if dense else maze.env_id,
-                 ref_note=f"measured on data/maze2d.py make_env ({ref_episodes} episodes each): REF_MAX "
-                          "noise-free planner + controller, REF_MIN uniform random actions",
-                 n_steps=n, eval_goal=maze.eval_goal, eval_goal_cell=np.array(maze.goal_cell),
-                 horizon=maze.horizon, reward_type="dense" if dense else "sparse", ref_min_score=ref_min,
-                 ref_max_score=ref_max, ref_episodes=ref_episodes, coords="pointmaze", d4rl_offset=OFFSET)
+    ref_min, ref_max = reference_scores(
+        name, episodes=ref_episodes, seed=0
+    )  # refs independent of data seed
+    arrays = dict(
+        raw,
+        rewards=maze_reward(raw["observations"][:, :2], maze.eval_goal, dense),
+        terminals=np.zeros(n, dtype=bool),
+    )
+    attrs = dict(
+        source="rebuilt",
+        recipe="d4rl-maze2d-planner",
+        name=name,
+        seed=seed,
+        env_id=maze.env_id.replace("-v3", "Dense-v3") if dense else maze.env_id,
+        ref_note=f"measured on data/maze2d.py make_env ({ref_episodes} episodes each): REF_MAX "
+        "noise-free planner + controller, REF_MIN uniform random actions",
+        n_steps=n,
+        eval_goal=maze.eval_goal,
+        eval_goal_cell=np.array(maze.goal_cell),
+        horizon=maze.horizon,
+        reward_type="dense" if dense else "sparse",
+        ref_min_score=ref_min,
+        ref_max_score=ref_max,
+        ref_episodes=ref_episodes,
+        coords="pointmaze",
+        d4rl_offset=OFFSET,
+    )
     write_d4rl(path, arrays, attrs)
     if progress:
-        print(f"{name}: wrote {path} ({n} steps, {time.time() - t0:.1f} s; "
-              f"REF_MIN {ref_min:.2f}, REF_MAX {ref_max:.2f})", flush=True)
+        print(
+            f"{name}: wrote {path} ({n} steps, {time.time() - t0:.1f} s; "
+            f"REF_MIN {ref_min:.2f}, REF_MAX {ref_max:.2f})",
+            flush=True,
+        )
     return path
 
 
@@ -455,7 +574,9 @@ def main(argv=None) -> None:
     b = sub.add_parser("build", help="simulate and write one dataset")
     b.add_argument("--name", required=True, help=f"one of {', '.join(NAMES)}")
     b.add_argument("--out", default=None, help="output path (default data/<name>-rebuilt.hdf5)")
-    b.add_argument("--steps", type=int, default=None, help="number of transitions (default: D4RL's)")
+    b.add_argument(
+        "--steps", type=int, default=None, help="number of transitions (default: D4RL's)"
+    )
     b.add_argument("--seed", type=int, default=0, help="data seed")
     r = sub.add_parser("refs", help="measure REF_MIN / REF_MAX")
     r.add_argument("--name", required=True, help="a dataset name, or 'all'")
@@ -463,12 +584,16 @@ def main(argv=None) -> None:
     r.add_argument("--seed", type=int, default=0, help="evaluation seed")
     args = p.parse_args(argv)
     if args.cmd == "build":
-        out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), f"{args.name}-rebuilt.hdf5")
+        out = args.out or os.path.join(
+            os.path.dirname(os.path.abspath(__file__)), f"{args.name}-rebuilt.hdf5"
+        )
         build(args.name, out, n_steps=args.steps, seed=args.seed)
     else:
         for name in NAMES if args.name == "all" else (args.name,):
             lo, hi = reference_scores(name, episodes=args.episodes, seed=args.seed)
-            print(f"{name}: REF_MIN {lo:.4f}  REF_MAX {hi:.4f}  ({args.episodes} episodes, seed {args.seed})")
+            print(
+                f"{name}: REF_MIN {lo:.4f}  REF_MAX {hi:.4f}  ({args.episodes} episodes, seed {args.seed})"
+            )
 
 
 if __name__ == "__main__":

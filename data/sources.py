@@ -5,6 +5,7 @@
 - adroit_env(name): AdroitHand*-v1 with D4RL's reward and horizon.
 - make_flat_env(env_id, obs_keys): gym.make with Dict observations concatenated.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,15 +34,20 @@ class DownloadError(RuntimeError):
 def _offline_advice(i, url: str, dest: str) -> str:
     by_hand = f"on a machine with network access, fetch {url} and copy the file to {dest}"
     if i.rebuildable:
-        return ("What to do offline: run without --download and the dataset is rebuilt here by the "
-                f"project's {i.family} recipe automatically (data/{i.name}-rebuilt.hdf5); or, to use "
-                f"D4RL's own data, {by_hand}.")
-    return (f"What to do offline: {i.name} cannot be rebuilt (human demonstrations); {by_hand}, "
-            f"or place a Minari dataset {i.minari_id} under $MINARI_DATASETS_PATH.")
+        return (
+            "What to do offline: run without --download and the dataset is rebuilt here by the "
+            f"project's {i.family} recipe automatically (data/{i.name}-rebuilt.hdf5); or, to use "
+            f"D4RL's own data, {by_hand}."
+        )
+    return (
+        f"What to do offline: {i.name} cannot be rebuilt (human demonstrations); {by_hand}, "
+        f"or place a Minari dataset {i.minari_id} under $MINARI_DATASETS_PATH."
+    )
 
 
-def download(name: str, data_dir: str, url: str | None = None, timeout: float = 60,
-             progress: bool = True) -> str:
+def download(
+    name: str, data_dir: str, url: str | None = None, timeout: float = 60, progress: bool = True
+) -> str:
     """Download D4RL's file for `name` to data_dir/<official file name>; return that path.
 
     The bytes go to a temporary file beside the destination, are checked with
@@ -60,12 +66,18 @@ def download(name: str, data_dir: str, url: str | None = None, timeout: float = 
         try:
             resp = urllib.request.urlopen(url, timeout=timeout)
         except urllib.error.HTTPError as e:
-            raise DownloadError(f"cannot download {i.name}: {url} answered HTTP {e.code} {e.reason}. "
-                                + advice) from None
-        except (urllib.error.URLError, OSError) as e:  # refused, DNS, timeout (TimeoutError is an OSError)
+            raise DownloadError(
+                f"cannot download {i.name}: {url} answered HTTP {e.code} {e.reason}. " + advice
+            ) from None
+        except (
+            urllib.error.URLError,
+            OSError,
+        ) as e:  # refused, DNS, timeout (TimeoutError is an OSError)
             reason = getattr(e, "reason", e)
-            raise DownloadError(f"cannot download {i.name}: the host of {url} is unreachable from this "
-                                f"machine ({reason}). " + advice) from None
+            raise DownloadError(
+                f"cannot download {i.name}: the host of {url} is unreachable from this "
+                f"machine ({reason}). " + advice
+            ) from None
         with resp, open(tmp, "wb") as out:
             total = int(resp.headers.get("Content-Length") or 0)
             got, last = 0, 0.0
@@ -79,19 +91,31 @@ def download(name: str, data_dir: str, url: str | None = None, timeout: float = 
                     if progress and time.monotonic() - last > 0.5:
                         last = time.monotonic()
                         of = f" / {total / 1e6:.1f}" if total else ""
-                        print(f"\rdownloading {i.d4rl_file}: {got / 1e6:.1f}{of} MB", end="",
-                              file=sys.stderr, flush=True)
+                        print(
+                            f"\rdownloading {i.d4rl_file}: {got / 1e6:.1f}{of} MB",
+                            end="",
+                            file=sys.stderr,
+                            flush=True,
+                        )
             except OSError as e:
-                raise DownloadError(f"cannot download {i.name}: the connection to {url} broke after "
-                                    f"{got} bytes ({e}). " + advice) from None
+                raise DownloadError(
+                    f"cannot download {i.name}: the connection to {url} broke after "
+                    f"{got} bytes ({e}). " + advice
+                ) from None
             if progress:
-                print(f"\rdownloaded {i.d4rl_file}: {got / 1e6:.1f} MB", file=sys.stderr, flush=True)
+                print(
+                    f"\rdownloaded {i.d4rl_file}: {got / 1e6:.1f} MB", file=sys.stderr, flush=True
+                )
         if total and got != total:
-            raise DownloadError(f"cannot download {i.name}: got {got} of {total} bytes from {url}. " + advice)
+            raise DownloadError(
+                f"cannot download {i.name}: got {got} of {total} bytes from {url}. " + advice
+            )
         try:
             _registry.validate_h5(tmp)
         except ValueError as e:
-            raise DownloadError(f"downloaded {url}, but it is not a valid D4RL file ({e}). " + advice) from None
+            raise DownloadError(
+                f"downloaded {url}, but it is not a valid D4RL file ({e}). " + advice
+            ) from None
         os.replace(tmp, dest)
     finally:
         if os.path.exists(tmp):
@@ -108,14 +132,20 @@ MINARI_EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "tr
 
 def _minari_main(dataset_dir: str) -> str:
     """The main_data.hdf5 of a local Minari dataset (data/main_data.hdf5, or beside data/)."""
-    for p in (os.path.join(dataset_dir, "data", "main_data.hdf5"), os.path.join(dataset_dir, "main_data.hdf5")):
+    for p in (
+        os.path.join(dataset_dir, "data", "main_data.hdf5"),
+        os.path.join(dataset_dir, "main_data.hdf5"),
+    ):
         if os.path.isfile(p):
             return p
     raise FileNotFoundError(f"{dataset_dir}: no data/main_data.hdf5; not a Minari dataset folder")
 
 
 def _minari_meta_path(dataset_dir: str) -> str | None:
-    for p in (os.path.join(dataset_dir, "data", "metadata.json"), os.path.join(dataset_dir, "metadata.json")):
+    for p in (
+        os.path.join(dataset_dir, "data", "metadata.json"),
+        os.path.join(dataset_dir, "metadata.json"),
+    ):
         if os.path.isfile(p):
             return p
     return None
@@ -132,8 +162,10 @@ def _minari_id(dataset_dir: str, meta: dict | None = None) -> str:
 
 
 def _minari_fix(dataset_dir: str, dataset_id: str) -> str:
-    return (f"fix: re-download it with `minari download {dataset_id}` on a networked machine and copy it "
-            f"over, or delete the folder {dataset_dir} (resolve() then uses the next source)")
+    return (
+        f"fix: re-download it with `minari download {dataset_id}` on a networked machine and copy it "
+        f"over, or delete the folder {dataset_dir} (resolve() then uses the next source)"
+    )
 
 
 def minari_source_key(dataset_dir: str) -> str:
@@ -147,7 +179,10 @@ def minari_source_key(dataset_dir: str) -> str:
     also restores the mtime to the nanosecond is not caught (delete the cache).
     """
     key = {}
-    for name, p in (("main_data.hdf5", _minari_main(dataset_dir)), ("metadata.json", _minari_meta_path(dataset_dir))):
+    for name, p in (
+        ("main_data.hdf5", _minari_main(dataset_dir)),
+        ("metadata.json", _minari_meta_path(dataset_dir)),
+    ):
         if p is not None:
             st = os.stat(p)
             p = [os.path.abspath(p), st.st_size, st.st_mtime_ns]
@@ -164,9 +199,13 @@ def read_minari_metadata(dataset_dir: str) -> dict:
         with open(p) as fh:
             meta = json.load(fh)
     except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"{p}: not valid JSON ({e}); {_minari_fix(dataset_dir, _minari_id(dataset_dir))}") from None
+        raise ValueError(
+            f"{p}: not valid JSON ({e}); {_minari_fix(dataset_dir, _minari_id(dataset_dir))}"
+        ) from None
     if not isinstance(meta, dict):
-        raise ValueError(f"{p}: not a JSON object; {_minari_fix(dataset_dir, _minari_id(dataset_dir))}")
+        raise ValueError(
+            f"{p}: not a JSON object; {_minari_fix(dataset_dir, _minari_id(dataset_dir))}"
+        )
     return meta
 
 
@@ -183,6 +222,7 @@ def _spec_id(spec) -> str | None:
 def _leaves(node, prefix=""):
     """(path, dataset) pairs under an h5py group, keys sorted at every level."""
     import h5py
+
     if isinstance(node, h5py.Dataset):
         return [(prefix, node)]
     out = []
@@ -220,7 +260,9 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
     file, the episode, the problem and the fix; nothing is written then.
     """
     main = _minari_main(dataset_dir)
-    source_key = minari_source_key(dataset_dir)  # before reading: a change meanwhile shows next time
+    source_key = minari_source_key(
+        dataset_dir
+    )  # before reading: a change meanwhile shows next time
     meta = read_minari_metadata(dataset_dir)
     fix = _minari_fix(dataset_dir, _minari_id(dataset_dir, meta))
 
@@ -228,17 +270,26 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
         return ValueError(f"{main}: {ep + ' ' if ep else ''}{problem}; {fix}")
 
     from data._io import open_h5
+
     f = open_h5(main, bad)
     try:
         with f:
-            cols, goals, obs_keys, episodes, dataset_id, env_id = _read_minari(f, meta, dataset_dir, bad)
+            cols, goals, obs_keys, episodes, dataset_id, env_id = _read_minari(
+                f, meta, dataset_dir, bad
+            )
     except OSError as e:  # h5py read errors: truncated file, corrupt chunk
         raise bad(f"cannot be read ({' '.join(str(e).split())}; a truncated copy?)") from None
     arrays = {k: np.concatenate(v) for k, v in cols.items()}
     if goals and len(goals) == len(episodes):
         arrays["infos/goal"] = np.concatenate(goals)
-    attrs = {"source": "minari", "minari_id": dataset_id, "minari_dir": os.path.abspath(dataset_dir),
-             "source_key": source_key, "total_episodes": len(episodes), "obs_keys": ",".join(obs_keys)}
+    attrs = {
+        "source": "minari",
+        "minari_id": dataset_id,
+        "minari_dir": os.path.abspath(dataset_dir),
+        "source_key": source_key,
+        "total_episodes": len(episodes),
+        "obs_keys": ",".join(obs_keys),
+    }
     if env_id:
         attrs["env_id"] = env_id
     for k in ("ref_min_score", "ref_max_score"):
@@ -250,15 +301,28 @@ def minari_to_d4rl(dataset_dir: str, out_path: str) -> str:
 def _read_minari(f, meta: dict, dataset_dir: str, bad):
     """minari_to_d4rl's reading of an open main_data.hdf5: (cols, goals, obs_keys, episodes, id, env id)."""
     import h5py
+
     if not meta:  # older Minari versions kept the metadata as root attrs
         meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     dataset_id = str(meta.get("dataset_id") or os.path.basename(dataset_dir))
     env_id = _spec_id(meta.get("eval_env_spec")) or _spec_id(meta.get("env_spec"))
     pointmaze = "pointmaze" in dataset_id.lower() or (env_id or "").startswith("PointMaze")
-    episodes = sorted((k for k in f.keys() if re.fullmatch(r"episode_\d+", k)), key=lambda k: int(k[8:]))
+    episodes = sorted(
+        (k for k in f.keys() if re.fullmatch(r"episode_\d+", k)), key=lambda k: int(k[8:])
+    )
     if not episodes:
         raise bad("has no episode_N groups; not a Minari main_data.hdf5")
-    cols = {k: [] for k in ("observations", "next_observations", "actions", "rewards", "terminals", "timeouts")}
+    cols = {
+        k: []
+        for k in (
+            "observations",
+            "next_observations",
+            "actions",
+            "rewards",
+            "terminals",
+            "timeouts",
+        )
+    }
     goals, obs_keys = [], None
     for ep in episodes:
         g = f[ep]
@@ -266,8 +330,11 @@ def _read_minari(f, meta: dict, dataset_dir: str, bad):
             raise bad("is an array, not a group", ep)
         missing = [k for k in MINARI_EPISODE_KEYS if k not in g]
         if missing:
-            raise bad(f"lacks {', '.join(repr(k) for k in missing)} (a Minari episode has "
-                      f"{', '.join(MINARI_EPISODE_KEYS)})", ep)
+            raise bad(
+                f"lacks {', '.join(repr(k) for k in missing)} (a Minari episode has "
+                f"{', '.join(MINARI_EPISODE_KEYS)})",
+                ep,
+            )
         acts = np.asarray(g["actions"])
         T = len(acts) if acts.ndim else 0
         node = g["observations"]
@@ -299,7 +366,10 @@ def _read_minari(f, meta: dict, dataset_dir: str, bad):
                 raise bad(f"has {k} of dtype {v.dtype}, not numbers", ep)
             if v.dtype.kind == "f" and not np.isfinite(v).all():
                 rows = np.flatnonzero(~np.isfinite(v.reshape(len(v), -1)).all(axis=1))
-                raise bad(f"has NaN/inf in {k} ({len(rows)} of {len(v)} rows, first at step {rows[0]})", ep)
+                raise bad(
+                    f"has NaN/inf in {k} ({len(rows)} of {len(v)} rows, first at step {rows[0]})",
+                    ep,
+                )
         term = flags["terminations"].astype(bool).reshape(T)
         trunc = flags["truncations"].astype(bool).reshape(T).copy()
         if T and not (term[-1] or trunc[-1]):
@@ -320,6 +390,7 @@ def _ensure_registered(env_id: str) -> None:
     if env_id not in gym.registry:
         try:
             from data._io import import_robotics
+
             gym.register_envs(import_robotics())
         except ImportError:
             pass
@@ -337,7 +408,9 @@ class FlattenDictObs(gym.ObservationWrapper):
         self._subs = subs
         self.observation_space = spaces.Box(
             np.concatenate([b.low for b in flat]).astype(np.float32),
-            np.concatenate([b.high for b in flat]).astype(np.float32), dtype=np.float32)
+            np.concatenate([b.high for b in flat]).astype(np.float32),
+            dtype=np.float32,
+        )
 
     @staticmethod
     def _walk(node, path):
@@ -361,8 +434,11 @@ def make_flat_env(env_id: str, obs_keys=None) -> gym.Env:
 
 # D4RL's Adroit tasks as gymnasium-robotics envs. Horizons: D4RL's registrations
 # (d4rl/hand_manipulation_suite/__init__.py): pen 100, door 200, hammer 200.
-ADROIT = {"pen": ("AdroitHandPen-v1", 100), "door": ("AdroitHandDoor-v1", 200),
-          "hammer": ("AdroitHandHammer-v1", 200)}
+ADROIT = {
+    "pen": ("AdroitHandPen-v1", 100),
+    "door": ("AdroitHandDoor-v1", 200),
+    "hammer": ("AdroitHandHammer-v1", 200),
+}
 PEN_DROP_Z = 0.075  # D4RL pen_v0.py: the pen has fallen when its body z < 0.075
 
 
@@ -390,7 +466,9 @@ class D4RLAdroit(gym.Wrapper):
         if task not in ADROIT:
             raise ValueError(f"unknown Adroit task {task!r}; expected one of {sorted(ADROIT)}")
         if getattr(env.unwrapped, "sparse_reward", False):
-            raise ValueError("D4RL's Adroit rewards are the dense ones; use the dense env (reward_type='dense')")
+            raise ValueError(
+                "D4RL's Adroit rewards are the dense ones; use the dense env (reward_type='dense')"
+            )
         self.task = task
 
     def step(self, action):
@@ -411,9 +489,9 @@ def _door_reward_d4rl(u) -> float:
     handle = u.data.site_xpos[u.handle_site_id]
     palm = u.data.site_xpos[u.grasp_site_id]
     door = float(u.data.qpos[u.door_hinge_addrs])
-    r = -0.1 * np.linalg.norm(palm - handle)            # get to handle
-    r += -0.1 * (door - 1.57) * (door - 1.57)           # open door
-    r += -1e-5 * np.sum(u.data.qvel ** 2)               # velocity cost
+    r = -0.1 * np.linalg.norm(palm - handle)  # get to handle
+    r += -0.1 * (door - 1.57) * (door - 1.57)  # open door
+    r += -1e-5 * np.sum(u.data.qvel**2)  # velocity cost
     r += 2 * (door > 0.2) + 8 * (door > 1.0) + 10 * (door > 1.35)
     return float(r)
 
@@ -426,11 +504,11 @@ def _hammer_reward_d4rl(u) -> float:
     nail = u.data.site_xpos[u.target_obj_site_id]
     goal = u.data.site_xpos[u.goal_site_id]
     nail_depth = np.linalg.norm(nail - goal)
-    r = -0.1 * np.linalg.norm(palm - hammer)            # get to hammer
-    r -= np.linalg.norm(head - nail)                    # hammer head to nail
-    r -= 10 * nail_depth                                # nail into the board
-    r -= 1e-2 * np.linalg.norm(u.data.qvel.ravel())     # velocity penalty
-    r += 2 * (hammer[2] > 0.04 and head[2] > 0.04)      # hammer lifted
+    r = -0.1 * np.linalg.norm(palm - hammer)  # get to hammer
+    r -= np.linalg.norm(head - nail)  # hammer head to nail
+    r -= 10 * nail_depth  # nail into the board
+    r -= 1e-2 * np.linalg.norm(u.data.qvel.ravel())  # velocity penalty
+    r += 2 * (hammer[2] > 0.04 and head[2] > 0.04)  # hammer lifted
     r += 25 * (nail_depth < 0.020) + 75 * (nail_depth < 0.010)
     return float(r)
 

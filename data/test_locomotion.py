@@ -1,4 +1,5 @@
 """Fast tests of data/locomotion.py: tiny datasets from random actors saved to a temporary policy folder."""
+
 import json
 import os
 import sys
@@ -23,24 +24,58 @@ def _save(pdir, step, obs_dim, act_dim, seed, log_std_bias=None):
     return L.actor_layers(actor.state_dict())
 
 
-def _policies(tmp_path, env="hopper", obs_dim=11, act_dim=3, steps=(100, 200, 300), medium=300, expert=300, **kw):
+def _policies(
+    tmp_path,
+    env="hopper",
+    obs_dim=11,
+    act_dim=3,
+    steps=(100, 200, 300),
+    medium=300,
+    expert=300,
+    **kw,
+):
     pdir = tmp_path / env
     pdir.mkdir(parents=True, exist_ok=True)
     layers = {s: _save(str(pdir), s, obs_dim, act_dim, seed=s, **kw) for s in steps}
-    json.dump({"env_id": L.ENV_IDS[env], "warmup": steps[0], "ckpt_every": 100, "medium_step": medium,
-               "expert_step": expert}, open(pdir / "chosen.json", "w"))
+    json.dump(
+        {
+            "env_id": L.ENV_IDS[env],
+            "warmup": steps[0],
+            "ckpt_every": 100,
+            "medium_step": medium,
+            "expert_step": expert,
+        },
+        open(pdir / "chosen.json", "w"),
+    )
     return str(pdir), layers
 
 
 def _read(path):
     with h5py.File(path, "r") as f:
-        return {k: f[k][:] for k in ("observations", "actions", "rewards", "terminals", "timeouts",
-                                      "next_observations", "infos/qpos", "infos/qvel")}, dict(f.attrs)
+        return {
+            k: f[k][:]
+            for k in (
+                "observations",
+                "actions",
+                "rewards",
+                "terminals",
+                "timeouts",
+                "next_observations",
+                "infos/qpos",
+                "infos/qvel",
+            )
+        }, dict(f.attrs)
 
 
 def test_layout_shapes_dtypes(tmp_path):
     pdir, _ = _policies(tmp_path)
-    out = L.build("hopper-medium", str(tmp_path / "m.hdf5"), n_transitions=300, policy_dir=pdir, progress=False)
+    out = L.build(
+        "hopper-medium",
+        str(tmp_path / "m.hdf5"),
+        n_transitions=300,
+        policy_dir=pdir,
+        progress=False,
+    )
     d, attrs = _read(out)
     assert d["observations"].shape == (300, 11) and d["next_observations"].shape == (300, 11)
     assert d["actions"].shape == (300, 3) and d["rewards"].shape == (300,)
@@ -54,15 +89,23 @@ def test_layout_shapes_dtypes(tmp_path):
     assert d["terminals"].any()
     ends = np.logical_or(d["terminals"], d["timeouts"])
     assert not (d["terminals"] & d["timeouts"]).any()
-    assert d["timeouts"][-1] or d["terminals"][-1]  # a stream's last transition always ends an episode
+    assert (
+        d["timeouts"][-1] or d["terminals"][-1]
+    )  # a stream's last transition always ends an episode
     cont = ~ends[:-1]
     np.testing.assert_array_equal(d["next_observations"][:-1][cont], d["observations"][1:][cont])
 
 
 def test_episodes_cut_at_1000_steps(tmp_path):
     pdir, _ = _policies(tmp_path, env="halfcheetah", obs_dim=17, act_dim=6)
-    out = L.build("halfcheetah-expert", str(tmp_path / "e.hdf5"), n_transitions=3300, policy_dir=pdir,
-                  progress=False, n_envs=2)
+    out = L.build(
+        "halfcheetah-expert",
+        str(tmp_path / "e.hdf5"),
+        n_transitions=3300,
+        policy_dir=pdir,
+        progress=False,
+        n_envs=2,
+    )
     d, _ = _read(out)
     assert not d["terminals"].any()  # halfcheetah never terminates
     # quotas in whole 1000-step blocks: env 0 streams 2000 steps, env 1 1000 plus the 300-step rest, stored in turn
@@ -73,12 +116,34 @@ def test_episodes_cut_at_1000_steps(tmp_path):
 
 def test_determinism(tmp_path):
     pdir, _ = _policies(tmp_path)
-    a = _read(L.build("hopper-medium-expert", str(tmp_path / "a.hdf5"), n_transitions=150, policy_dir=pdir,
-                      progress=False))[0]
-    b = _read(L.build("hopper-medium-expert", str(tmp_path / "b.hdf5"), n_transitions=150, policy_dir=pdir,
-                      progress=False))[0]
-    c = _read(L.build("hopper-medium-expert", str(tmp_path / "c.hdf5"), n_transitions=150, policy_dir=pdir,
-                      progress=False, seed=1))[0]
+    a = _read(
+        L.build(
+            "hopper-medium-expert",
+            str(tmp_path / "a.hdf5"),
+            n_transitions=150,
+            policy_dir=pdir,
+            progress=False,
+        )
+    )[0]
+    b = _read(
+        L.build(
+            "hopper-medium-expert",
+            str(tmp_path / "b.hdf5"),
+            n_transitions=150,
+            policy_dir=pdir,
+            progress=False,
+        )
+    )[0]
+    c = _read(
+        L.build(
+            "hopper-medium-expert",
+            str(tmp_path / "c.hdf5"),
+            n_transitions=150,
+            policy_dir=pdir,
+            progress=False,
+            seed=1,
+        )
+    )[0]
     assert len(a["rewards"]) == 300  # medium then expert
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
@@ -89,24 +154,44 @@ def test_determinism(tmp_path):
 
 def test_medium_replay_follows_checkpoint_schedule(tmp_path):
     pdir, layers = _policies(tmp_path, log_std_bias=-20.0)
-    d, attrs = _read(L.build("hopper-medium-replay", str(tmp_path / "r.hdf5"), policy_dir=pdir, progress=False,
-                             n_envs=1))
+    d, attrs = _read(
+        L.build(
+            "hopper-medium-replay",
+            str(tmp_path / "r.hdf5"),
+            policy_dir=pdir,
+            progress=False,
+            n_envs=1,
+        )
+    )
     assert len(d["rewards"]) == 300  # stream length = medium checkpoint step
     assert json.loads(attrs["policy_steps"]) == [100, 200]
     o, a = d["observations"], d["actions"]
     for lo, hi, step in ((100, 200, 100), (200, 300, 200)):
         np.testing.assert_allclose(a[lo:hi], L.act(layers[step], o[lo:hi]), atol=1e-4)
     assert not np.allclose(a[100:200], L.act(layers[200], o[100:200]), atol=1e-2)
-    assert not np.allclose(a[:100], L.act(layers[100], o[:100]), atol=1e-2)  # warm-up: uniform random
+    assert not np.allclose(
+        a[:100], L.act(layers[100], o[:100]), atol=1e-2
+    )  # warm-up: uniform random
 
 
 def test_missing_checkpoint_error(tmp_path):
     with pytest.raises(RuntimeError, match="python data/locomotion.py train --env walker2d"):
-        L.build("walker2d-medium", str(tmp_path / "x.hdf5"), policy_dir=str(tmp_path / "none"), progress=False)
+        L.build(
+            "walker2d-medium",
+            str(tmp_path / "x.hdf5"),
+            policy_dir=str(tmp_path / "none"),
+            progress=False,
+        )
     pdir, _ = _policies(tmp_path)
     os.remove(os.path.join(pdir, "step_300.pt"))
     with pytest.raises(RuntimeError, match="step_300.pt"):
-        L.build("hopper-expert", str(tmp_path / "x.hdf5"), n_transitions=10, policy_dir=pdir, progress=False)
+        L.build(
+            "hopper-expert",
+            str(tmp_path / "x.hdf5"),
+            n_transitions=10,
+            policy_dir=pdir,
+            progress=False,
+        )
     pdir, _ = _policies(tmp_path / "b")
     os.remove(os.path.join(pdir, "step_100.pt"))
     with pytest.raises(RuntimeError, match="checkpoints before step 300"):
@@ -117,11 +202,19 @@ def test_missing_checkpoint_error(tmp_path):
 def test_sac_update_changes_weights():
     torch.manual_seed(0)
     sac = L.SAC(5, 2)
-    before = {k: [p.detach().clone() for p in getattr(sac, k).parameters()] for k in ("actor", "q", "q_targ")}
+    before = {
+        k: [p.detach().clone() for p in getattr(sac, k).parameters()]
+        for k in ("actor", "q", "q_targ")
+    }
     alpha0 = sac.log_alpha.item()
     g = torch.Generator().manual_seed(1)
-    batch = (torch.randn(8, 5, generator=g), torch.rand(8, 2, generator=g) * 2 - 1, torch.randn(8, generator=g),
-             torch.randn(8, 5, generator=g), (torch.rand(8, generator=g) < 0.3).float())
+    batch = (
+        torch.randn(8, 5, generator=g),
+        torch.rand(8, 2, generator=g) * 2 - 1,
+        torch.randn(8, generator=g),
+        torch.randn(8, 5, generator=g),
+        (torch.rand(8, generator=g) < 0.3).float(),
+    )
     lq, la = sac.update(*batch)
     assert torch.isfinite(lq) and torch.isfinite(la)
     for k, ps in before.items():
@@ -158,9 +251,22 @@ def test_make_env_time_limit():
 def test_curves_rows_replace_same_step(tmp_path, monkeypatch):
     monkeypatch.setattr(L, "CURVES", str(tmp_path / "c.csv"))
     monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "state"))
-    row = dict(env="hopper", env_steps=20000, wall_s=1.0, stochastic_mean=5.0, stochastic_std=1.0, deterministic_mean=6.0)
+    row = dict(
+        env="hopper",
+        env_steps=20000,
+        wall_s=1.0,
+        stochastic_mean=5.0,
+        stochastic_std=1.0,
+        deterministic_mean=6.0,
+    )
     L.append_curve(row)
     L.append_curve(row | {"env": "walker2d"})
-    L.append_curve(row | {"stochastic_mean": 7.0})  # a resumed run re-evaluating the same step replaces its row
+    L.append_curve(
+        row | {"stochastic_mean": 7.0}
+    )  # a resumed run re-evaluating the same step replaces its row
     rows = L.curves("hopper")
-    assert len(rows) == 1 and float(rows[0]["stochastic_mean"]) == 7.0 and len(L.curves("walker2d")) == 1
+    assert (
+        len(rows) == 1
+        and float(rows[0]["stochastic_mean"]) == 7.0
+        and len(L.curves("walker2d")) == 1
+    )

@@ -1,4 +1,5 @@
 """Tests of data/maze2d.py: planner, controller, frames, the rebuilt stream, the eval env."""
+
 import os
 import sys
 
@@ -17,8 +18,13 @@ RING = np.array([[c == "#" for c in row] for row in ("#####", "#OOO#", "#O#O#", 
 def test_maps_are_gymnasium_robotics_maps():
     """D4RL's open/umaze/medium/large strings have the walls of gymnasium-robotics' maps."""
     from gymnasium_robotics.envs.maze import maps
-    for key, pm in (("open", maps.OPEN), ("umaze", maps.U_MAZE), ("medium", maps.MEDIUM_MAZE),
-                    ("large", maps.LARGE_MAZE)):
+
+    for key, pm in (
+        ("open", maps.OPEN),
+        ("umaze", maps.U_MAZE),
+        ("medium", maps.MEDIUM_MAZE),
+        ("large", maps.LARGE_MAZE),
+    ):
         assert np.array_equal(m.MAZES[key].walls, np.array(pm) == 1), key
     assert [m.MAZES[k].goal_cell for k in m.MAZES] == [(2, 3), (1, 1), (6, 6), (7, 9)]
     assert m.MAZES["open"].shape == (5, 7)
@@ -31,8 +37,12 @@ def test_q_iteration_hand_worked_values():
     Q = m.q_iteration(RING, (3, 3))
     assert Q[3 * 5 + 3, 0] == pytest.approx(39.49939, abs=1e-5)
     s = 1 * 5 + 1
-    assert Q[s, 2] == pytest.approx(35.55899, abs=1e-5) and Q[s, 4] == pytest.approx(35.55899, abs=1e-5)
-    assert Q[s, 0] == pytest.approx(34.59840, abs=1e-5) and Q[s, 1] == pytest.approx(34.59840, abs=1e-5)
+    assert Q[s, 2] == pytest.approx(35.55899, abs=1e-5) and Q[s, 4] == pytest.approx(
+        35.55899, abs=1e-5
+    )
+    assert Q[s, 0] == pytest.approx(34.59840, abs=1e-5) and Q[s, 1] == pytest.approx(
+        34.59840, abs=1e-5
+    )
 
 
 def test_greedy_path_hand_worked_and_jitter():
@@ -43,7 +53,9 @@ def test_greedy_path_hand_worked_and_jitter():
     j = m.plan_waypoints(RING, (1, 1), (3, 3), rng=np.random.default_rng(0))
     d = wps - j
     assert np.all((d[:-1] > 0) & (d[:-1] < 0.2)) and np.all(d[-1] == 0)
-    assert m.plan_waypoints(RING, (3, 3), (3, 3)).tolist() == [[3, 3]]  # already there: one waypoint
+    assert m.plan_waypoints(RING, (3, 3), (3, 3)).tolist() == [
+        [3, 3]
+    ]  # already there: one waypoint
 
 
 def test_pd_controller_hand_numbers():
@@ -58,14 +70,22 @@ def test_controller_advances_solves_and_keeps_plan_for_same_goal():
     Waypoint (1,2) is PointMaze (2 − 2.5 + .5 + .2, 2.5 − .5 − .2 − 1) = (0.2, 0.8);
     target (3,3) is (1.2, −1.2).
     A waypoint is passed only within 0.1 of it AND after a step that moved < 0.1 (D4RL)."""
-    ring = m.Maze("ring", "PointMaze_UMaze-v3", ("#####", "#OOO#", "#O#O#", "#OOO#", "#####"), 50, 100)
+    ring = m.Maze(
+        "ring", "PointMaze_UMaze-v3", ("#####", "#OOO#", "#O#O#", "#OOO#", "#####"), 50, 100
+    )
     c = m.WaypointController(ring, rng=None)
     c.set_goal((3, 3), -1.0, 1.0)
     assert np.allclose(c.wps, [[0.2, 0.8], [1.2, 0.8], [1.2, -0.2], [1.2, -1.2]])
-    assert c.act(0.15, 0.8, 0.0, 0.0) == pytest.approx((0.5, 0.0, False)) and c.idx == 0  # moved 0.95
+    assert (
+        c.act(0.15, 0.8, 0.0, 0.0) == pytest.approx((0.5, 0.0, False)) and c.idx == 0
+    )  # moved 0.95
     assert c.act(0.15, 0.8, 0.0, 0.0) == pytest.approx((0.5, 0.0, False)) and c.idx == 1
-    assert c.act(1.15, -1.2, 0.0, 0.0) == pytest.approx((0.5, 1.0, False))  # towards (1.2, 0.8), clipped
-    assert c.act(1.15, -1.2, 0.0, 0.0) == pytest.approx((0.5, 0.0, True))  # solved: towards the target
+    assert c.act(1.15, -1.2, 0.0, 0.0) == pytest.approx(
+        (0.5, 1.0, False)
+    )  # towards (1.2, 0.8), clipped
+    assert c.act(1.15, -1.2, 0.0, 0.0) == pytest.approx(
+        (0.5, 0.0, True)
+    )  # solved: towards the target
     wps = c.wps
     c.set_goal((3, 3), -1.0, -1.0)  # same goal cell: D4RL keeps the plan
     assert c.wps is wps and c.idx == 1
@@ -98,10 +118,14 @@ def test_fast_physics_step_equals_pointmaze_step():
     b_env.reset(seed=1)
     rng, vmax = np.random.default_rng(0), 0.0
     for t in range(300):
-        u = np.array([1.0, -1.0]) if t < 60 else rng.uniform(-1, 1, 2)  # full push first: |v| reaches 5
+        u = (
+            np.array([1.0, -1.0]) if t < 60 else rng.uniform(-1, 1, 2)
+        )  # full push first: |v| reaches 5
         m.physics_step(a_env.model, a_env.data, float(u[0]), float(u[1]))
         b_env.point_env.step(u)
-        assert np.array_equal(a_env.data.qpos, b_env.data.qpos) and np.array_equal(a_env.data.qvel, b_env.data.qvel)
+        assert np.array_equal(a_env.data.qpos, b_env.data.qpos) and np.array_equal(
+            a_env.data.qvel, b_env.data.qvel
+        )
         vmax = max(vmax, np.abs(b_env.data.qvel).max())
     assert vmax > 5.0  # the velocity clip was exercised
 
@@ -111,25 +135,49 @@ def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("maze2d")
     out = {}
     for name in ("maze2d-umaze", "maze2d-umaze-dense"):
-        path = m.build(name, str(d / f"{name}.hdf5"), n_steps=2000, seed=3, progress=False, ref_episodes=2)
+        path = m.build(
+            name, str(d / f"{name}.hdf5"), n_steps=2000, seed=3, progress=False, ref_episodes=2
+        )
         with h5py.File(path, "r") as f:
-            out[name] = ({k: f[k][()] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
-                         | {k: f["infos"][k][()] for k in ("goal", "qpos", "qvel")}, dict(f.attrs))
+            out[name] = (
+                {
+                    k: f[k][()]
+                    for k in ("observations", "actions", "rewards", "terminals", "timeouts")
+                }
+                | {k: f["infos"][k][()] for k in ("goal", "qpos", "qvel")},
+                dict(f.attrs),
+            )
     return out
 
 
 def test_tiny_build_layout(tiny):
     arr, attrs = tiny["maze2d-umaze"]
-    shapes = {"observations": (2000, 4), "actions": (2000, 2), "rewards": (2000,), "terminals": (2000,),
-              "timeouts": (2000,), "goal": (2000, 2), "qpos": (2000, 2), "qvel": (2000, 2)}
+    shapes = {
+        "observations": (2000, 4),
+        "actions": (2000, 2),
+        "rewards": (2000,),
+        "terminals": (2000,),
+        "timeouts": (2000,),
+        "goal": (2000, 2),
+        "qpos": (2000, 2),
+        "qvel": (2000, 2),
+    }
     for k, shp in shapes.items():
         assert arr[k].shape == shp, k
         assert arr[k].dtype == (np.bool_ if k in ("terminals", "timeouts") else np.float32), k
     assert not arr["terminals"].any() and arr["timeouts"].sum() >= 5
     assert np.array_equal(arr["observations"], np.concatenate([arr["qpos"], arr["qvel"]], 1))
     assert np.abs(arr["actions"]).max() <= 1.0
-    assert attrs["source"] == "rebuilt" and attrs["recipe"] == "d4rl-maze2d-planner" and attrs["coords"] == "pointmaze"
-    assert attrs["seed"] == 3 and attrs["horizon"] == 300 and attrs["ref_max_score"] > attrs["ref_min_score"]
+    assert (
+        attrs["source"] == "rebuilt"
+        and attrs["recipe"] == "d4rl-maze2d-planner"
+        and attrs["coords"] == "pointmaze"
+    )
+    assert (
+        attrs["seed"] == 3
+        and attrs["horizon"] == 300
+        and attrs["ref_max_score"] > attrs["ref_min_score"]
+    )
     assert np.allclose(attrs["eval_goal"], [-0.8, 0.8])
 
 
@@ -143,7 +191,9 @@ def test_tiny_build_goals_change_exactly_at_timeouts(tiny):
     lengths = np.diff(np.r_[-1, ends])
     assert lengths.max() <= 300
     reached = ends[lengths < 300]
-    assert len(reached) and np.all(np.linalg.norm(arr["qpos"][reached] - arr["goal"][reached], axis=1) < 0.25)
+    assert len(reached) and np.all(
+        np.linalg.norm(arr["qpos"][reached] - arr["goal"][reached], axis=1) < 0.25
+    )
 
 
 def test_tiny_build_rewards_relabelled_on_fixed_goal(tiny):
@@ -215,7 +265,9 @@ def test_reference_scores_order():
 
 def test_unknown_name_lists_valid_names():
     for bad in ("maze2d-tiny", "antmaze-umaze", "maze2d-umaze-sparse"):
-        with pytest.raises(ValueError, match="valid names: maze2d-open, maze2d-open-dense, maze2d-umaze"):
+        with pytest.raises(
+            ValueError, match="valid names: maze2d-open, maze2d-open-dense, maze2d-umaze"
+        ):
             m.make_env(bad)
     with pytest.raises(ValueError, match="maze2d-large-dense"):
         m.build("maze2d-huge", "/nonexistent/x.hdf5", n_steps=10)

@@ -3,6 +3,7 @@
 The recipes (data/locomotion.py, data/maze2d.py) are replaced by fakes that
 write tiny files, so these tests need neither the recipes nor the network.
 """
+
 from __future__ import annotations
 
 import functools
@@ -32,10 +33,13 @@ def tiny_arrays(n=10, obs_dim=3, act_dim=2, seed=0):
     rng = np.random.default_rng(seed)
     timeouts = np.zeros(n, bool)
     timeouts[n // 2 - 1] = True
-    return {"observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
-            "rewards": rng.normal(size=n).astype(np.float32),
-            "terminals": np.zeros(n, bool), "timeouts": timeouts}
+    return {
+        "observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
+        "rewards": rng.normal(size=n).astype(np.float32),
+        "terminals": np.zeros(n, bool),
+        "timeouts": timeouts,
+    }
 
 
 @pytest.fixture
@@ -76,14 +80,21 @@ def fake_recipes(monkeypatch):
 # ---------------------------------------------------------------------------
 # names and table
 # ---------------------------------------------------------------------------
-@pytest.mark.parametrize("given,expected", [
-    ("hopper-medium", "hopper-medium"), ("hopper-medium-v2", "hopper-medium"),
-    ("Hopper-Medium-V2", "hopper-medium"), ("maze2d-umaze-v1", "maze2d-umaze"),
-    ("pen-human-v1", "pen-human"), ("walker2d_medium_replay", "walker2d-medium-replay"),
-    ("halfcheetah_medium_expert-v2.hdf5", "halfcheetah-medium-expert"),
-    ("maze2d-umaze-sparse-v1", "maze2d-umaze"), ("MAZE2D-OPEN-DENSE-v0", "maze2d-open-dense"),
-    ("door_cloned", "door-cloned"),
-])
+@pytest.mark.parametrize(
+    "given,expected",
+    [
+        ("hopper-medium", "hopper-medium"),
+        ("hopper-medium-v2", "hopper-medium"),
+        ("Hopper-Medium-V2", "hopper-medium"),
+        ("maze2d-umaze-v1", "maze2d-umaze"),
+        ("pen-human-v1", "pen-human"),
+        ("walker2d_medium_replay", "walker2d-medium-replay"),
+        ("halfcheetah_medium_expert-v2.hdf5", "halfcheetah-medium-expert"),
+        ("maze2d-umaze-sparse-v1", "maze2d-umaze"),
+        ("MAZE2D-OPEN-DENSE-v0", "maze2d-open-dense"),
+        ("door_cloned", "door-cloned"),
+    ],
+)
 def test_canonical_accepts_variants(given, expected):
     assert data.canonical(given) == expected
 
@@ -99,8 +110,11 @@ def test_canonical_unknown_name_suggests_and_explains():
 
 
 def test_names_cover_the_paper_tables():
-    gym = {f"{e}-{d}" for e in ("halfcheetah", "hopper", "walker2d")
-           for d in ("medium", "medium-replay", "medium-expert", "expert")}
+    gym = {
+        f"{e}-{d}"
+        for e in ("halfcheetah", "hopper", "walker2d")
+        for d in ("medium", "medium-replay", "medium-expert", "expert")
+    }
     maze = {f"maze2d-{m}{r}" for m in ("open", "umaze", "medium", "large") for r in ("", "-dense")}
     adroit = {f"{t}-{d}" for t in ("pen", "hammer", "door") for d in ("human", "cloned")}
     assert set(data.NAMES) == gym | maze | adroit
@@ -114,7 +128,10 @@ def test_table_urls_and_scores():
         assert i.rebuildable == (i.family != "adroit")
     # spot checks against d4rl/infos.py
     base = "http://rail.eecs.berkeley.edu/datasets/offline_rl/"
-    assert data.info("hopper-medium-replay").d4rl_url == base + "gym_mujoco_v2/hopper_medium_replay-v2.hdf5"
+    assert (
+        data.info("hopper-medium-replay").d4rl_url
+        == base + "gym_mujoco_v2/hopper_medium_replay-v2.hdf5"
+    )
     assert data.info("maze2d-open").d4rl_url == base + "maze2d/maze2d-open-sparse.hdf5"
     assert data.info("maze2d-large-dense").d4rl_url == base + "maze2d/maze2d-large-dense-v1.hdf5"
     assert data.info("pen-human").d4rl_url == base + "hand_dapg_v1/pen-human-v1.hdf5"
@@ -125,8 +142,10 @@ def test_table_urls_and_scores():
 
 
 def test_import_is_light():
-    code = ("import sys, data; bad = [m for m in ('torch', 'gymnasium', 'h5py', 'mujoco') "
-            "if m in sys.modules]; assert not bad, bad")
+    code = (
+        "import sys, data; bad = [m for m in ('torch', 'gymnasium', 'h5py', 'mujoco') "
+        "if m in sys.modules]; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
 
 
@@ -135,8 +154,12 @@ def test_import_is_light():
 # ---------------------------------------------------------------------------
 def test_validate_h5_accepts_a_good_file(tmp_path):
     p = write_d4rl(str(tmp_path / "ok.hdf5"), tiny_arrays(n=7, obs_dim=4, act_dim=2))
-    assert data.validate_h5(p) == {"n": 7, "obs_dim": 4, "act_dim": 2,
-                                   "keys": ["actions", "observations", "rewards", "terminals", "timeouts"]}
+    assert data.validate_h5(p) == {
+        "n": 7,
+        "obs_dim": 4,
+        "act_dim": 2,
+        "keys": ["actions", "observations", "rewards", "terminals", "timeouts"],
+    }
 
 
 def test_validate_h5_missing_key(tmp_path):
@@ -192,7 +215,10 @@ def test_every_name_resolves(env_dirs, fake_recipes):
         if i.family == "maze2d":  # refs measured by the recipe, stored in the file
             assert (src.ref_min, src.ref_max) == (1.5, 99.0) and "measured" in src.ref_note
         else:
-            assert (src.ref_min, src.ref_max) == (i.ref_min, i.ref_max) and "approximate" in src.ref_note
+            assert (src.ref_min, src.ref_max) == (
+                i.ref_min,
+                i.ref_max,
+            ) and "approximate" in src.ref_note
     builds = [c for c in fake_recipes if c[0] == "build"]
     assert len(builds) == 20
     data.resolve("hopper-medium-v2", data_dir=str(env_dirs), progress=False)  # already built
@@ -219,8 +245,11 @@ def write_minari(root, dataset_id, episodes, meta_extra=None):
                         og[kk] = vv
                 else:
                     g[key] = v
-    meta = {"dataset_id": dataset_id, "total_episodes": len(episodes),
-            "env_spec": json.dumps({"id": "PointMaze_UMaze-v3", "max_episode_steps": 300})}
+    meta = {
+        "dataset_id": dataset_id,
+        "total_episodes": len(episodes),
+        "env_spec": json.dumps({"id": "PointMaze_UMaze-v3", "max_episode_steps": 300}),
+    }
     meta.update(meta_extra or {})
     with open(os.path.join(d, "metadata.json"), "w") as fh:
         json.dump(meta, fh)
@@ -229,22 +258,35 @@ def write_minari(root, dataset_id, episodes, meta_extra=None):
 
 def pointmaze_episodes():
     """Two episodes (T = 3 and T = 2) with Dict observations whose values are easy to read."""
+
     def ep(T, base, term_last, trunc_last):
         obs = np.arange((T + 1) * 4, dtype=np.float64).reshape(T + 1, 4) + base
         goal = np.full((T + 1, 2), base + 0.5)
         term = np.zeros(T, bool)
         trunc = np.zeros(T, bool)
         term[-1], trunc[-1] = term_last, trunc_last
-        return {"observations": {"observation": obs, "desired_goal": goal, "achieved_goal": obs[:, :2]},
-                "actions": np.full((T, 2), base / 1000), "rewards": np.arange(T) + base,
-                "terminations": term, "truncations": trunc}
+        return {
+            "observations": {"observation": obs, "desired_goal": goal, "achieved_goal": obs[:, :2]},
+            "actions": np.full((T, 2), base / 1000),
+            "rewards": np.arange(T) + base,
+            "terminations": term,
+            "truncations": trunc,
+        }
+
     return [ep(3, 0.0, False, True), ep(2, 100.0, False, False)]
 
 
 def test_minari_to_d4rl_pointmaze(tmp_path):
-    ds = write_minari(str(tmp_path / "m"), "D4RL/pointmaze/umaze-v2", pointmaze_episodes(),
-                      {"ref_min_score": 2.0, "ref_max_score": 40.0,
-                       "eval_env_spec": json.dumps({"id": "PointMaze_UMaze-v3"})})
+    ds = write_minari(
+        str(tmp_path / "m"),
+        "D4RL/pointmaze/umaze-v2",
+        pointmaze_episodes(),
+        {
+            "ref_min_score": 2.0,
+            "ref_max_score": 40.0,
+            "eval_env_spec": json.dumps({"id": "PointMaze_UMaze-v3"}),
+        },
+    )
     out = sources.minari_to_d4rl(ds, str(tmp_path / "out.hdf5"))
     with h5py.File(out, "r") as f:
         obs, nxt = f["observations"][:], f["next_observations"][:]
@@ -266,10 +308,18 @@ def test_minari_to_d4rl_pointmaze(tmp_path):
 
 
 def test_minari_to_d4rl_generic_dict_is_sorted_concat(tmp_path):
-    eps = [{"observations": {"b": np.array([[1.0], [2.0], [3.0]]),
-                             "a": np.array([[10.0, 11.0], [20.0, 21.0], [30.0, 31.0]])},
-            "actions": np.zeros((2, 1)), "rewards": np.array([1.0, 2.0]),
-            "terminations": np.array([False, True]), "truncations": np.array([False, False])}]
+    eps = [
+        {
+            "observations": {
+                "b": np.array([[1.0], [2.0], [3.0]]),
+                "a": np.array([[10.0, 11.0], [20.0, 21.0], [30.0, 31.0]]),
+            },
+            "actions": np.zeros((2, 1)),
+            "rewards": np.array([1.0, 2.0]),
+            "terminations": np.array([False, True]),
+            "truncations": np.array([False, False]),
+        }
+    ]
     ds = write_minari(str(tmp_path / "m"), "test/thing-v0", eps, {"env_spec": None})
     out = sources.minari_to_d4rl(ds, str(tmp_path / "out.hdf5"))
     with h5py.File(out, "r") as f:
@@ -285,16 +335,24 @@ def test_preference_order(env_dirs, fake_recipes, capsys):
     # only the recipe: rebuilt
     assert data.resolve("maze2d-umaze", data_dir=d, progress=False).origin == "rebuilt"
     # a local Minari dataset beats the rebuilt file; converted once to the cache
-    write_minari(os.environ["MINARI_DATASETS_PATH"], "D4RL/pointmaze/umaze-v2", pointmaze_episodes(),
-                 {"ref_min_score": 2.0, "ref_max_score": 40.0})
+    write_minari(
+        os.environ["MINARI_DATASETS_PATH"],
+        "D4RL/pointmaze/umaze-v2",
+        pointmaze_episodes(),
+        {"ref_min_score": 2.0, "ref_max_score": 40.0},
+    )
     src = data.resolve("maze2d-umaze-v1", data_dir=d, progress=False)
-    assert src.origin == "minari" and src.path == os.path.join(d, "cache", "D4RL_pointmaze_umaze-v2.hdf5")
+    assert src.origin == "minari" and src.path == os.path.join(
+        d, "cache", "D4RL_pointmaze_umaze-v2.hdf5"
+    )
     assert (src.ref_min, src.ref_max, src.n_transitions) == (2.0, 40.0, 5)
     mtime = os.path.getmtime(src.path)
     assert data.resolve("maze2d-umaze", data_dir=d, progress=False).path == src.path
     assert os.path.getmtime(src.path) == mtime  # not converted again
     # a real D4RL file beats both
-    official = write_d4rl(os.path.join(d, "maze2d-umaze-sparse-v1.hdf5"), tiny_arrays(n=12, obs_dim=4))
+    official = write_d4rl(
+        os.path.join(d, "maze2d-umaze-sparse-v1.hdf5"), tiny_arrays(n=12, obs_dim=4)
+    )
     src = data.resolve("maze2d-umaze", data_dir=d, progress=False)
     assert (src.origin, src.path, src.n_transitions) == ("d4rl", official, 12)
     assert (src.ref_min, src.ref_max) == (23.85, 161.86) and "D4RL constants" in src.ref_note
@@ -302,13 +360,20 @@ def test_preference_order(env_dirs, fake_recipes, capsys):
     # env conventions follow the origin: D4RL coordinates only for D4RL's file
     assert src.make_env() == ("env", "maze2d", "maze2d-umaze", {"d4rl_coords": True})
     rebuilt = data.resolve(os.path.join(d, "maze2d-umaze-rebuilt.hdf5"), progress=False)
-    assert rebuilt.origin == "rebuilt" and rebuilt.make_env() == ("env", "maze2d", "maze2d-umaze", {})
+    assert rebuilt.origin == "rebuilt" and rebuilt.make_env() == (
+        "env",
+        "maze2d",
+        "maze2d-umaze",
+        {},
+    )
 
 
 def test_d4rl_file_preferred_for_locomotion_and_by_id_name(env_dirs, fake_recipes):
     d = str(env_dirs)
     write_d4rl(os.path.join(d, "hopper-medium-rebuilt.hdf5"), tiny_arrays(n=10))
-    p = write_d4rl(os.path.join(d, "hopper-medium-v2.hdf5"), tiny_arrays(n=11))  # named by its D4RL id
+    p = write_d4rl(
+        os.path.join(d, "hopper-medium-v2.hdf5"), tiny_arrays(n=11)
+    )  # named by its D4RL id
     src = data.resolve("hopper_medium", data_dir=d, progress=False)
     assert (src.origin, src.path, src.n_transitions) == ("d4rl", p, 11)
     assert not [c for c in fake_recipes if c[0] == "build"]
@@ -326,21 +391,52 @@ def test_adroit_found_as_d4rl_file_and_as_minari(env_dirs):
     write_d4rl(os.path.join(d, "door-human-v1.hdf5"), tiny_arrays(n=8, obs_dim=39, act_dim=28))
     src = data.resolve("door-human-v1", data_dir=d, progress=False)
     assert (src.origin, src.family, src.env_id) == ("d4rl", "adroit", "AdroitHandDoor-v1")
-    eps = [{"observations": np.zeros((4, 45)), "actions": np.zeros((3, 24)), "rewards": np.ones(3),
-            "terminations": np.zeros(3, bool), "truncations": np.array([0, 0, 1], bool)}]
-    write_minari(os.environ["MINARI_DATASETS_PATH"], "D4RL/pen/human-v2", eps,
-                 {"env_spec": json.dumps({"id": "AdroitHandPen-v1"}), "ref_min_score": 0.0, "ref_max_score": 1.0})
+    eps = [
+        {
+            "observations": np.zeros((4, 45)),
+            "actions": np.zeros((3, 24)),
+            "rewards": np.ones(3),
+            "terminations": np.zeros(3, bool),
+            "truncations": np.array([0, 0, 1], bool),
+        }
+    ]
+    write_minari(
+        os.environ["MINARI_DATASETS_PATH"],
+        "D4RL/pen/human-v2",
+        eps,
+        {
+            "env_spec": json.dumps({"id": "AdroitHandPen-v1"}),
+            "ref_min_score": 0.0,
+            "ref_max_score": 1.0,
+        },
+    )
     src = data.resolve("pen-human", data_dir=d, progress=False)
     assert src.origin == "minari" and src.n_transitions == 3
-    assert (src.ref_min, src.ref_max) == (96.262799, 3076.8331017826877)  # D4RL's: eval uses D4RL's reward
+    assert (src.ref_min, src.ref_max) == (
+        96.262799,
+        3076.8331017826877,
+    )  # D4RL's: eval uses D4RL's reward
 
 
 def test_from_path(tmp_path):
-    p = write_d4rl(str(tmp_path / "mine.hdf5"), tiny_arrays(n=6, obs_dim=4),
-                   {"ref_min_score": -1.0, "ref_max_score": 3.0, "env_id": "PointMaze_UMaze-v3",
-                    "obs_keys": "observation"})
+    p = write_d4rl(
+        str(tmp_path / "mine.hdf5"),
+        tiny_arrays(n=6, obs_dim=4),
+        {
+            "ref_min_score": -1.0,
+            "ref_max_score": 3.0,
+            "env_id": "PointMaze_UMaze-v3",
+            "obs_keys": "observation",
+        },
+    )
     src = data.from_path(p)
-    assert (src.origin, src.name, src.ref_min, src.ref_max, src.n_transitions) == ("file", "mine", -1.0, 3.0, 6)
+    assert (src.origin, src.name, src.ref_min, src.ref_max, src.n_transitions) == (
+        "file",
+        "mine",
+        -1.0,
+        3.0,
+        6,
+    )
     assert src.normalized(1.0) == 50.0
     env = src.make_env()
     obs, _ = env.reset(seed=0)
@@ -371,11 +467,15 @@ def cache_rewards(path):
         return f["rewards"][:].tolist()
 
 
-def test_minari_cache_not_served_for_the_same_id_under_another_root(env_dirs, tmp_path, monkeypatch):
+def test_minari_cache_not_served_for_the_same_id_under_another_root(
+    env_dirs, tmp_path, monkeypatch
+):
     d = str(env_dirs)
     root_a, root_b = str(tmp_path / "minari_a"), str(tmp_path / "minari_b")
-    write_minari(root_a, UMAZE, pointmaze_episodes())        # 5 steps, rewards 0 1 2 100 101
-    ds_b = write_minari(root_b, UMAZE, pointmaze_episodes()[1:])  # 2 steps, rewards 100 101; older than A's cache
+    write_minari(root_a, UMAZE, pointmaze_episodes())  # 5 steps, rewards 0 1 2 100 101
+    ds_b = write_minari(
+        root_b, UMAZE, pointmaze_episodes()[1:]
+    )  # 2 steps, rewards 100 101; older than A's cache
     monkeypatch.setenv("MINARI_DATASETS_PATH", root_a)
     src = data.resolve("maze2d-umaze", data_dir=d, progress=False)
     assert src.n_transitions == 5 and cache_rewards(src.path) == [0, 1, 2, 100, 101]
@@ -405,12 +505,16 @@ def test_minari_cache_reconverted_when_a_copy_keeps_the_mtime(env_dirs, tmp_path
 def test_minari_cache_reused_while_the_source_is_unchanged(env_dirs, monkeypatch):
     ds = write_minari(os.environ["MINARI_DATASETS_PATH"], UMAZE, pointmaze_episodes())
     calls = count_conversions(monkeypatch)
-    paths = {data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path for _ in range(3)}
+    paths = {
+        data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path for _ in range(3)
+    }
     assert len(calls) == 1 and paths == {os.path.join(str(env_dirs), "cache", UMAZE_CACHE)}
     main, meta = (os.path.join(ds, "data", f) for f in ("main_data.hdf5", "metadata.json"))
     key = json.loads(data._read_attrs(paths.pop())["source_key"])
-    assert key == {f: [os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns]
-                   for f, p in (("main_data.hdf5", main), ("metadata.json", meta))}
+    assert key == {
+        f: [os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns]
+        for f, p in (("main_data.hdf5", main), ("metadata.json", meta))
+    }
 
 
 @pytest.mark.parametrize("damage", ["no key", "key of another file", "not HDF5"])
@@ -449,6 +553,7 @@ def _edit(path_in_file, value=None):
             else:
                 ds, idx = path_in_file
                 f[ds][idx] = value
+
     return edit
 
 
@@ -456,15 +561,26 @@ def _edit(path_in_file, value=None):
 MALFORMED = {
     "text file": (_write_text, "main_data.hdf5: not an HDF5 file"),
     "truncated": (_truncate, "main_data.hdf5: not a readable HDF5 file"),
-    **{f"no {k}": (_edit(f"episode_1/{k}"), f"episode_1 lacks '{k}'") for k in sources.MINARI_EPISODE_KEYS},
-    "NaN observation": (_edit(("episode_1/observations/observation", (1, 2)), np.nan),
-                        "episode_1 has NaN/inf in observations (1 of 3 rows, first at step 1)"),
-    "inf action": (_edit(("episode_1/actions", (0, 0)), np.inf),
-                   "episode_1 has NaN/inf in actions (1 of 2 rows, first at step 0)"),
-    "NaN reward": (_edit(("episode_1/rewards", 1), np.nan),
-                   "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 1)"),
-    "-inf reward": (_edit(("episode_1/rewards", 0), -np.inf),
-                    "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 0)"),
+    **{
+        f"no {k}": (_edit(f"episode_1/{k}"), f"episode_1 lacks '{k}'")
+        for k in sources.MINARI_EPISODE_KEYS
+    },
+    "NaN observation": (
+        _edit(("episode_1/observations/observation", (1, 2)), np.nan),
+        "episode_1 has NaN/inf in observations (1 of 3 rows, first at step 1)",
+    ),
+    "inf action": (
+        _edit(("episode_1/actions", (0, 0)), np.inf),
+        "episode_1 has NaN/inf in actions (1 of 2 rows, first at step 0)",
+    ),
+    "NaN reward": (
+        _edit(("episode_1/rewards", 1), np.nan),
+        "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 1)",
+    ),
+    "-inf reward": (
+        _edit(("episode_1/rewards", 0), -np.inf),
+        "episode_1 has NaN/inf in rewards (1 of 2 rows, first at step 0)",
+    ),
 }
 
 
@@ -479,8 +595,12 @@ def test_malformed_minari_dataset_one_clear_line_and_no_cache(env_dirs, case):
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith(main + ": ")
     assert problem in msg
-    assert f"re-download it with `minari download {UMAZE}`" in msg and f"delete the folder {ds}" in msg
-    assert [f for _, _, files in os.walk(str(env_dirs)) for f in files] == []  # no cache, no temporary file
+    assert (
+        f"re-download it with `minari download {UMAZE}`" in msg and f"delete the folder {ds}" in msg
+    )
+    assert [
+        f for _, _, files in os.walk(str(env_dirs)) for f in files
+    ] == []  # no cache, no temporary file
 
 
 def test_malformed_minari_dataset_removes_the_old_cache(env_dirs):
@@ -489,7 +609,9 @@ def test_malformed_minari_dataset_removes_the_old_cache(env_dirs):
     cache = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False).path
     _edit("episode_0/terminations")(main)
     st = os.stat(main)
-    os.utime(main, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the edit's mtime, whatever the clock's grain
+    os.utime(
+        main, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9)
+    )  # the edit's mtime, whatever the clock's grain
     with pytest.raises(ValueError, match="episode_0 lacks 'terminations'"):
         data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
     assert not os.path.exists(cache) and os.listdir(os.path.dirname(cache)) == []
@@ -530,8 +652,15 @@ def test_write_d4rl_removes_tmp_of_a_dead_writer_only(tmp_path):
     dead = dead_pid()
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        keep = [f"{p}.tmp-{live.pid}", f"{p}.tmp-abc", f"{p}.tmp-{dead}.part", f"{p}.tmp-",
-                f"{p}.tmp--{dead}", str(tmp_path / f"y.hdf5.tmp-{dead}"), str(tmp_path / "x.hdf5.bak")]
+        keep = [
+            f"{p}.tmp-{live.pid}",
+            f"{p}.tmp-abc",
+            f"{p}.tmp-{dead}.part",
+            f"{p}.tmp-",
+            f"{p}.tmp--{dead}",
+            str(tmp_path / f"y.hdf5.tmp-{dead}"),
+            str(tmp_path / "x.hdf5.bak"),
+        ]
         touch(f"{p}.tmp-{dead}", *keep)
         write_d4rl(p, tiny_arrays(n=4))
     finally:
@@ -544,8 +673,15 @@ def test_write_d4rl_removes_tmp_of_a_dead_writer_only(tmp_path):
 def test_remove_stale_tmp_keeps_a_live_process_and_unrelated_files(tmp_path):
     p = str(tmp_path / "ckpt.pt")
     dead = dead_pid()
-    keep = [p, f"{p}.tmp-{os.getpid()}", f"{p}.tmp-0", f"{p}.tmp-{dead}x", f"{p}.tmp-{10**30}",
-            str(tmp_path / f"ckpt.pt.tmp-{dead}.tmp"), str(tmp_path / f"other.pt.tmp-{dead}")]
+    keep = [
+        p,
+        f"{p}.tmp-{os.getpid()}",
+        f"{p}.tmp-0",
+        f"{p}.tmp-{dead}x",
+        f"{p}.tmp-{10**30}",
+        str(tmp_path / f"ckpt.pt.tmp-{dead}.tmp"),
+        str(tmp_path / f"other.pt.tmp-{dead}"),
+    ]
     touch(f"{p}.tmp-{dead}", *keep)
     os.mkdir(f"{p}.tmp-{dead_pid()}")  # a folder of that name is not a writer's file
     assert remove_stale_tmp(p) == [f"{p}.tmp-{dead}"]
@@ -560,6 +696,7 @@ def test_remove_stale_tmp_takes_permission_error_as_alive(tmp_path, monkeypatch)
 
     def kill(pid, sig):
         raise PermissionError(1, "Operation not permitted")
+
     monkeypatch.setattr(os, "kill", kill)
     assert remove_stale_tmp(p) == [] and os.path.exists(f"{p}.tmp-4242")
 
@@ -576,8 +713,10 @@ def test_write_atomic_replaces_the_file_whole_and_clears_a_dead_writers_copy(tmp
 
 
 def test_io_module_imports_no_torch():
-    code = ("import sys, data._io; assert callable(data._io.remove_stale_tmp); "
-            "assert 'torch' not in sys.modules")
+    code = (
+        "import sys, data._io; assert callable(data._io.remove_stale_tmp); "
+        "assert 'torch' not in sys.modules"
+    )
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
 
 
@@ -615,8 +754,11 @@ def test_resolve_download_true_uses_the_file(env_dirs, http_root, monkeypatch, f
     root, base = http_root
     write_d4rl(str(root / "x.hdf5"), tiny_arrays(n=9))
     real = sources.download
-    monkeypatch.setattr(sources, "download", lambda name, d, progress=True: real(name, d, url=base + "x.hdf5",
-                                                                                progress=False))
+    monkeypatch.setattr(
+        sources,
+        "download",
+        lambda name, d, progress=True: real(name, d, url=base + "x.hdf5", progress=False),
+    )
     src = data.resolve("hopper-medium", data_dir=str(env_dirs), download=True, progress=False)
     assert src.origin == "d4rl" and src.path == str(env_dirs / "hopper_medium-v2.hdf5")
     assert not [c for c in fake_recipes if c[0] == "build"]
@@ -650,8 +792,13 @@ def test_download_unreachable_host(tmp_path):
     s.close()  # nothing listens there now
     dest_dir = str(tmp_path / "dl")
     with pytest.raises(sources.DownloadError) as e:
-        sources.download("pen-human", dest_dir, url=f"http://127.0.0.1:{port}/pen-human-v1.hdf5",
-                         timeout=5, progress=False)
+        sources.download(
+            "pen-human",
+            dest_dir,
+            url=f"http://127.0.0.1:{port}/pen-human-v1.hdf5",
+            timeout=5,
+            progress=False,
+        )
     msg = str(e.value)
     assert "unreachable" in msg and "cannot be rebuilt" in msg and "D4RL/pen/human-v2" in msg
     assert os.path.join(dest_dir, "pen-human-v1.hdf5") in msg
@@ -678,6 +825,7 @@ def _env_has_plus_sign(env) -> bool:
 @pytest.mark.parametrize("name", ["door-human", "hammer-cloned"])
 def test_adroit_reward_correction(name):
     import gymnasium as gym
+
     wrapped = sources.adroit_env(name)
     raw = gym.make(wrapped.unwrapped.spec.id)
     wrapped.reset(seed=3)
@@ -696,7 +844,11 @@ def test_adroit_reward_correction(name):
             dist = np.linalg.norm(obs[33:36] - obs[36:39])  # palm position, hammer position
         u = raw.unwrapped
         palm = u.data.site_xpos[u.grasp_site_id if name.startswith("door") else u.S_grasp_site_id]
-        other = u.data.site_xpos[u.handle_site_id] if name.startswith("door") else u.data.xpos[u.obj_body_id]
+        other = (
+            u.data.site_xpos[u.handle_site_id]
+            if name.startswith("door")
+            else u.data.xpos[u.obj_body_id]
+        )
         assert dist == pytest.approx(np.linalg.norm(palm - other))  # the env's own distance
         assert r - r_raw == pytest.approx(factor * dist, abs=1e-9)
         assert not term
@@ -723,8 +875,11 @@ def test_pen_horizon_100_and_drop_terminates():
 
 def test_rebuilt_file_storing_d4rl_constants_is_labelled_as_such(env_dirs, fake_recipes):
     i = data.info("walker2d-expert")
-    write_d4rl(str(env_dirs / "walker2d-expert-rebuilt.hdf5"), tiny_arrays(),
-               {"ref_min_score": i.ref_min, "ref_max_score": i.ref_max, "env_id": "Walker2d-v5"})
+    write_d4rl(
+        str(env_dirs / "walker2d-expert-rebuilt.hdf5"),
+        tiny_arrays(),
+        {"ref_min_score": i.ref_min, "ref_max_score": i.ref_max, "env_id": "Walker2d-v5"},
+    )
     src = data.resolve("walker2d-expert", data_dir=str(env_dirs), progress=False)
     assert src.ref_note == "D4RL constants; approximate on Walker2d-v5"
     assert src.make_env() == ("env", "locomotion", "walker2d-expert", {})

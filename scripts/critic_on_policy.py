@@ -20,6 +20,7 @@ the mean speed |v| (the observation's last two entries) after arrival.
 
     python scripts/critic_on_policy.py RUN/checkpoint.pt [--episodes 10] [--min-tail 200] [--per-episode]
 """
+
 import argparse
 import json
 import os
@@ -31,8 +32,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import qdc  # noqa: E402
 import durable  # noqa: E402
+
+import qdc  # noqa: E402
 
 
 def discounted_tails(rewards, gamma: float) -> np.ndarray:
@@ -62,8 +64,12 @@ def after_arrival(success, actions, speeds):
         return None, float("nan"), float("nan"), float("nan")
     t = int(hit[0])
     rest = slice(t, len(success))
-    return (t, float(np.mean(np.asarray(success, bool)[rest])),
-            float(np.linalg.norm(np.asarray(actions)[rest], axis=-1).mean()), float(np.mean(np.asarray(speeds)[rest])))
+    return (
+        t,
+        float(np.mean(np.asarray(success, bool)[rest])),
+        float(np.linalg.norm(np.asarray(actions)[rest], axis=-1).mean()),
+        float(np.mean(np.asarray(speeds)[rest])),
+    )
 
 
 class Recorder(gym.Wrapper):
@@ -71,7 +77,13 @@ class Recorder(gym.Wrapper):
 
     def reset(self, **kw):
         obs, info = self.env.reset(**kw)
-        self.obs, self.actions, self.rewards, self.terminated, self.success = [obs], [], [], False, []
+        self.obs, self.actions, self.rewards, self.terminated, self.success = (
+            [obs],
+            [],
+            [],
+            False,
+            [],
+        )
         return obs, info
 
     def step(self, action):
@@ -104,9 +116,15 @@ def main(argv=None):
     ap.add_argument("checkpoint")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--min-tail", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=None, help="default: the run's own evaluation seed at that step")
-    ap.add_argument("--per-episode", action="store_true", help="also a line per episode: its start, when it "
-                    "reaches the goal, G_0, and the critic's Q1 and min Q' at its first step")
+    ap.add_argument(
+        "--seed", type=int, default=None, help="default: the run's own evaluation seed at that step"
+    )
+    ap.add_argument(
+        "--per-episode",
+        action="store_true",
+        help="also a line per episode: its start, when it "
+        "reaches the goal, G_0, and the critic's Q1 and min Q' at its first step",
+    )
     a = ap.parse_args(argv)
     ckpt, agent, source, (mean, std) = durable.load_agent(a.checkpoint, "cpu")
     cfg = agent.cfg
@@ -114,24 +132,46 @@ def main(argv=None):
     rec = RecordingSource(source)
     ev = qdc.evaluate(agent, rec, (mean, std), a.episodes, seed)
     g0 = [discounted_tails(np.asarray(env.rewards), cfg.gamma)[0] for env in rec.envs]
-    out = dict(checkpoint=a.checkpoint, step=ckpt["step"], method=cfg.method, env=source.name, seed=seed,
-               episodes=a.episodes, score=ev.get("score"), return_mean=ev["return_mean"],
-               length_mean=ev["length_mean"], g0_mean=float(np.mean(g0)),
-               terminated=sum(e.terminated for e in rec.envs))
-    line = (f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}), {a.episodes} episodes "
-            f"({out['terminated']} ended in a terminal): return {out['return_mean']:.1f} in {out['length_mean']:.1f} "
-            f"steps, discounted from the start G_0 {out['g0_mean']:.2f}")
-    if all(len(env.success) == len(env.actions) > 0 for env in rec.envs):     # Maze2D: the goal
-        per = [after_arrival(env.success, env.actions, np.linalg.norm(np.stack(env.obs[1:])[:, -2:], axis=-1))
-               for env in rec.envs]
+    out = dict(
+        checkpoint=a.checkpoint,
+        step=ckpt["step"],
+        method=cfg.method,
+        env=source.name,
+        seed=seed,
+        episodes=a.episodes,
+        score=ev.get("score"),
+        return_mean=ev["return_mean"],
+        length_mean=ev["length_mean"],
+        g0_mean=float(np.mean(g0)),
+        terminated=sum(e.terminated for e in rec.envs),
+    )
+    line = (
+        f"{a.checkpoint} (step {ckpt['step']}, {cfg.method}, {source.name}), {a.episodes} episodes "
+        f"({out['terminated']} ended in a terminal): return {out['return_mean']:.1f} in {out['length_mean']:.1f} "
+        f"steps, discounted from the start G_0 {out['g0_mean']:.2f}"
+    )
+    if all(len(env.success) == len(env.actions) > 0 for env in rec.envs):  # Maze2D: the goal
+        per = [
+            after_arrival(
+                env.success, env.actions, np.linalg.norm(np.stack(env.obs[1:])[:, -2:], axis=-1)
+            )
+            for env in rec.envs
+        ]
         got = np.array([p for p in per if p[0] is not None], float).reshape(-1, 4)
         out.update(reached=len(got), arrival=None, held=None, action_after=None, speed_after=None)
         if len(got):
             t, held, act, speed = got.mean(0)
-            out.update(arrival=float(t + 1), held=float(held), action_after=float(act), speed_after=float(speed))
-            line += (f" | {len(got)} reached the goal, after {out['arrival']:.1f} steps; from there on at the goal "
-                     f"{100 * out['held']:.0f} % of the steps, |a| {out['action_after']:.2f}, speed "
-                     f"{out['speed_after']:.2f}")
+            out.update(
+                arrival=float(t + 1),
+                held=float(held),
+                action_after=float(act),
+                speed_after=float(speed),
+            )
+            line += (
+                f" | {len(got)} reached the goal, after {out['arrival']:.1f} steps; from there on at the goal "
+                f"{100 * out['held']:.0f} % of the steps, |a| {out['action_after']:.2f}, speed "
+                f"{out['speed_after']:.2f}"
+            )
     if cfg.critic:
         q1s, qts, gs, bs = [], [], [], []
         for i, env in enumerate(rec.envs):
@@ -144,18 +184,39 @@ def main(argv=None):
             q1s.append(q1[keep]), qts.append(qt[keep]), gs.append(g), bs.append(b)
             if a.per_episode:
                 hit = np.flatnonzero(env.success) if env.success else []
-                print(f"episode {i} (env seed {seed + i}): start {np.round(env.obs[0][:2], 2).tolist()}, "
-                      + (f"at the goal from step {int(hit[0]) + 1}" if len(hit) else "never at the goal")
-                      + f", return {sum(env.rewards):.0f}, G_0 {g0[i]:.2f}, Q1 {q1[0]:.2f}, min Q' {qt[0]:.2f}")
+                print(
+                    f"episode {i} (env seed {seed + i}): start {np.round(env.obs[0][:2], 2).tolist()}, "
+                    + (
+                        f"at the goal from step {int(hit[0]) + 1}"
+                        if len(hit)
+                        else "never at the goal"
+                    )
+                    + f", return {sum(env.rewards):.0f}, G_0 {g0[i]:.2f}, Q1 {q1[0]:.2f}, min Q' {qt[0]:.2f}"
+                )
         q1, qt, g, b = (np.concatenate(x) for x in (q1s, qts, gs, bs))
-        corr = lambda x, y: (float(np.corrcoef(x, y)[0, 1]) if len(x) > 2 and x.std() > 0 and y.std() > 0
-                             else float("nan"))
-        out.update(positions=len(g), q1=float(q1.mean()), q_target_min=float(qt.mean()), g_seen=float(g.mean()),
-                   g_bootstrapped=float(b.mean()), bias_q1=float((q1 - b).mean()), corr_q1=corr(q1, b),
-                   corr_q_target=corr(qt, b))
-        line += (f" | {len(g)} positions: Q1 {out['q1']:.2f}, min Q' {out['q_target_min']:.2f}, return seen G "
-                 f"{out['g_seen']:.2f}, bootstrapped B {out['g_bootstrapped']:.2f} | Q1 - B {out['bias_q1']:+.2f}, "
-                 f"corr(Q1, B) {out['corr_q1']:.2f}, corr(min Q', B) {out['corr_q_target']:.2f}")
+
+        def corr(x, y):
+            return (
+                float(np.corrcoef(x, y)[0, 1])
+                if len(x) > 2 and x.std() > 0 and y.std() > 0
+                else float("nan")
+            )
+
+        out.update(
+            positions=len(g),
+            q1=float(q1.mean()),
+            q_target_min=float(qt.mean()),
+            g_seen=float(g.mean()),
+            g_bootstrapped=float(b.mean()),
+            bias_q1=float((q1 - b).mean()),
+            corr_q1=corr(q1, b),
+            corr_q_target=corr(qt, b),
+        )
+        line += (
+            f" | {len(g)} positions: Q1 {out['q1']:.2f}, min Q' {out['q_target_min']:.2f}, return seen G "
+            f"{out['g_seen']:.2f}, bootstrapped B {out['g_bootstrapped']:.2f} | Q1 - B {out['bias_q1']:+.2f}, "
+            f"corr(Q1, B) {out['corr_q1']:.2f}, corr(min Q', B) {out['corr_q_target']:.2f}"
+        )
     print(line)
     print(json.dumps(out))
     return out

@@ -29,7 +29,6 @@ read too, so runs started by an older copy resume or evaluate here.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import dataclasses
@@ -73,7 +72,9 @@ def upgrade(ckpt: dict) -> dict:
     c = dict(ckpt["config"])
     s = ckpt["settings"]
     if c.pop("qt_code", ""):
-        raise ValueError("this checkpoint trained with --qt-code; continue it with scripts/qt_code.py")
+        raise ValueError(
+            "this checkpoint trained with --qt-code; continue it with scripts/qt_code.py"
+        )
     c.pop("checkpoint_minutes", None)
     if "lr_schedule" not in c and c["method"] == "dc":  # before DC's own recipe, "dc" was bc
         c["method"] = "bc"
@@ -91,11 +92,15 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"{path} is not a readable qdc checkpoint ({type(e).__name__}: {e})") from None
+        raise ValueError(
+            f"{path} is not a readable qdc checkpoint ({type(e).__name__}: {e})"
+        ) from None
     if isinstance(ckpt, dict):
         ckpt = upgrade(ckpt)
     if not isinstance(ckpt, dict) or ckpt.get("format") != qdc.CKPT_FORMAT:
-        raise ValueError(f"{path} is not a {qdc.CKPT_FORMAT} checkpoint (another program or version)")
+        raise ValueError(
+            f"{path} is not a {qdc.CKPT_FORMAT} checkpoint (another program or version)"
+        )
     return ckpt
 
 
@@ -186,7 +191,9 @@ class DurableRun(qdc.Run):
         log = pathlib.Path(self.run_dir, "log.csv")
         rows = []
         if log.exists():
-            rows = [r for r in csv.DictReader(log.read_text().splitlines()) if int(r["step"]) <= last]
+            rows = [
+                r for r in csv.DictReader(log.read_text().splitlines()) if int(r["step"]) <= last
+            ]
         text = io.StringIO()
         writer = csv.DictWriter(text, self.fields)
         writer.writeheader()
@@ -242,7 +249,9 @@ def new_run_dir(cfg) -> str:
     when another run claimed it first (os.makedirs fails on a folder that exists)."""
     if cfg.run_name:
         return qdc.new_run_dir(cfg)
-    stem = os.path.join(cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}")
+    stem = os.path.join(
+        cfg.out_dir, f"{os.path.basename(cfg.dataset) or cfg.env}-{cfg.method}-s{cfg.seed}"
+    )
     stem += time.strftime("-%Y%m%d-%H%M%S")
     for path in [stem] + [f"{stem}-{i}" for i in range(2, 1000)]:
         with contextlib.suppress(FileExistsError):
@@ -259,10 +268,14 @@ def check_resumable(cfg, saved: dict, ckpt: dict, resume: str):
         if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v):
             diff.append(f"{k}={v!r} (given {getattr(cfg, k)!r})")
     if diff:
-        raise ValueError(f"the run in {resume} was trained with another config: {', '.join(sorted(diff))}; "
-                         "resume it as it was or start anew")
+        raise ValueError(
+            f"the run in {resume} was trained with another config: {', '.join(sorted(diff))}; "
+            "resume it as it was or start anew"
+        )
     if cfg.steps < ckpt["step"]:
-        raise ValueError(f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten it")
+        raise ValueError(
+            f"the run in {resume} is at step {ckpt['step']}; --steps {cfg.steps} cannot shorten it"
+        )
 
 
 def main(cfg, resume: str = "", ckpt: dict | None = None, run_type=DurableRun) -> dict:
@@ -277,8 +290,10 @@ def main(cfg, resume: str = "", ckpt: dict | None = None, run_type=DurableRun) -
     if resume:
         was = (ckpt["source"]["name"], ckpt["source"]["origin"])
         if was != (run.source.name, run.source.origin):
-            raise ValueError(f"the run in {resume} was trained on {was[0]} ({was[1]} data) but "
-                             f"{run.source.name} now resolves to {run.source.origin} data; restore that data")
+            raise ValueError(
+                f"the run in {resume} was trained on {was[0]} ({was[1]} data) but "
+                f"{run.source.name} now resolves to {run.source.origin} data; restore that data"
+            )
         run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))
         run.reopen(run_dir, ckpt)
     else:
@@ -288,7 +303,9 @@ def main(cfg, resume: str = "", ckpt: dict | None = None, run_type=DurableRun) -
             return qdc.train(run)
         except Stopped as stopped:
             step = stopped.args[0]
-    print(f"stopped at step {step}; continue with:  python scripts/durable.py --resume {run.run_dir}")
+    print(
+        f"stopped at step {step}; continue with:  python scripts/durable.py --resume {run.run_dir}"
+    )
     return dict(interrupted=True, step=step, run_dir=run.run_dir)
 
 
@@ -298,7 +315,9 @@ def load_agent(path: str, device="auto", ckpt=None, agent_type=qdc.QDC, **infere
     ckpt = ckpt or load_checkpoint(path)
     bad = sorted(set(inference) - set(INFERENCE_FIELDS))
     if bad:
-        raise ValueError(f"--eval-only can change only {', '.join(INFERENCE_FIELDS)}, not {', '.join(bad)}")
+        raise ValueError(
+            f"--eval-only can change only {', '.join(INFERENCE_FIELDS)}, not {', '.join(bad)}"
+        )
     cfg = dataclasses.replace(config_from(ckpt["config"], qdc.Config), **inference)
     sd = ckpt["agent"]["actor"]
     state_dim = sd["embed_state.weight"].shape[1]
@@ -317,11 +336,16 @@ def evaluate_checkpoint(path: str, episodes: int = 10, seed: int | None = None, 
     ckpt, agent, source, stats = load_agent(path, **load)
     if seed is None:
         seed = qdc.eval_seed(agent.cfg.seed)
-    print(f"evaluating {path} (step {ckpt['step']}) on {episodes} episodes of {source.env_id}",
-          file=sys.stderr, flush=True)
+    print(
+        f"evaluating {path} (step {ckpt['step']}) on {episodes} episodes of {source.env_id}",
+        file=sys.stderr,
+        flush=True,
+    )
     out = qdc.evaluate(agent, source, stats, episodes, seed)
     rule = {k: getattr(agent.cfg, k) for k in INFERENCE_FIELDS}
-    head = dict(checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed)
+    head = dict(
+        checkpoint=path, step=ckpt["step"], env=source.name, origin=source.origin, seed=seed
+    )
     print(json.dumps(head | dict(inference=rule) | out))
     return out
 
@@ -332,12 +356,22 @@ def cli(argv=None, config_type=DurableConfig, agent_type=qdc.QDC, run_type=Durab
     --checkpoint-minutes. A new run takes the method's preset under the flags given; --resume the
     run's saved config under them. (scripts/qt_code.py passes its own config, agent and run.)"""
     p = config_type.arg_parser()
-    p.add_argument("--resume", default="", metavar="RUN_DIR", help="continue the run in this folder")
+    p.add_argument(
+        "--resume", default="", metavar="RUN_DIR", help="continue the run in this folder"
+    )
     fields = ", ".join("--" + k.replace("_", "-") for k in INFERENCE_FIELDS)
-    p.add_argument("--eval-only", default="", metavar="CKPT",
-                   help=f"evaluate a checkpoint and exit (it may change {fields}; --seed: other start states)")
-    p.add_argument("--checkpoint-minutes", type=float, default=10.0,
-                   help="a checkpoint after a row when the last is older than this (0: only at evaluations)")
+    p.add_argument(
+        "--eval-only",
+        default="",
+        metavar="CKPT",
+        help=f"evaluate a checkpoint and exit (it may change {fields}; --seed: other start states)",
+    )
+    p.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=10.0,
+        help="a checkpoint after a row when the last is older than this (0: only at evaluations)",
+    )
     given = vars(p.parse_args(argv))
     resume = given.pop("resume")
     path = given.pop("eval_only")
@@ -350,7 +384,9 @@ def cli(argv=None, config_type=DurableConfig, agent_type=qdc.QDC, run_type=Durab
         seed = given.pop("seed", None)
         device = given.pop("device", "auto")
         ckpt = load_checkpoint(path)
-        return evaluate_checkpoint(path, episodes, seed, device=device, ckpt=ckpt, agent_type=agent_type, **given)
+        return evaluate_checkpoint(
+            path, episodes, seed, device=device, ckpt=ckpt, agent_type=agent_type, **given
+        )
     ckpt = load_checkpoint(resume) if resume else None
     if ckpt:
         cfg = config_from(ckpt["config"] | given, config_type)

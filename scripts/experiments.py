@@ -27,6 +27,7 @@ which finish their step, save a checkpoint and exit; `run` again continues them.
 draws results/<grid>.svg and .png: normalized score against steps, mean ± standard error over
 seeds, one line per method and dataset.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,10 +52,20 @@ RESULTS = os.path.join(REPO, "results")
 def runs(method, env, seeds, steps, every, episodes=10, tag="", named=None, **options):
     """`named`: the name the runs and their rows go by, when not the method's (grids A and B ran
     today's bc preset, then called dc)."""
-    return [dict(name=f"{env}-{named or method}{tag}-s{seed}", label=f"{named or method}{tag}", method=method, env=env,
-                 seed=seed,
-                 steps=steps,
-                 eval_every=every, eval_episodes=episodes, options=options) for seed in seeds]
+    return [
+        dict(
+            name=f"{env}-{named or method}{tag}-s{seed}",
+            label=f"{named or method}{tag}",
+            method=method,
+            env=env,
+            seed=seed,
+            steps=steps,
+            eval_every=every,
+            eval_episodes=episodes,
+            options=options,
+        )
+        for seed in seeds
+    ]
 
 
 def extended(line, steps, seed=0):
@@ -64,7 +75,9 @@ def extended(line, steps, seed=0):
     until every run of the line has finished, it waits."""
     r = next(r for r in line if r["seed"] == seed)
     k = f"-{steps // 1000}k"
-    return dict(r, name=r["name"] + k, label=r["label"] + k, steps=steps, extends=r, decided_by=list(line))
+    return dict(
+        r, name=r["name"] + k, label=r["label"] + k, steps=steps, extends=r, decided_by=list(line)
+    )
 
 
 def trend(points, steps):
@@ -77,33 +90,110 @@ def trend(points, steps):
     return sum((x - mx) * (y - my) for x, y in pts) / sum((x - mx) ** 2 for x, _ in pts)
 
 
-M_AB = [r for maze in ("medium", "large") for seed in (0, 1, 2) for m in ("qdc", "dc", "bc")
-        for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)]
-M_C = [r for maze in ("medium", "large") for seed in (0, 1, 2)
-       for r in runs("qdc", f"maze2d-{maze}", (seed,), 20_000, 2_000, tag="-eta1", eta=1.0, holdout=0.0)
-       + runs("qt", f"maze2d-{maze}", (seed,), 20_000, 4_000, holdout=0.0)]
-lines = lambda rs: [[r for r in rs if (r["env"], r["label"]) == key] for key in dict.fromkeys((r["env"], r["label"]) for r in rs)]
+M_AB = [
+    r
+    for maze in ("medium", "large")
+    for seed in (0, 1, 2)
+    for m in ("qdc", "dc", "bc")
+    for r in runs(m, f"maze2d-{maze}", (seed,), 20_000, 2_000, holdout=0.0)
+]
+M_C = [
+    r
+    for maze in ("medium", "large")
+    for seed in (0, 1, 2)
+    for r in runs(
+        "qdc", f"maze2d-{maze}", (seed,), 20_000, 2_000, tag="-eta1", eta=1.0, holdout=0.0
+    )
+    + runs("qt", f"maze2d-{maze}", (seed,), 20_000, 4_000, holdout=0.0)
+]
+
+
+def lines(rs):
+    return [
+        [r for r in rs if (r["env"], r["label"]) == key]
+        for key in dict.fromkeys((r["env"], r["label"]) for r in rs)
+    ]
+
 
 GRIDS = {
     # A, stitching: rebuilt maze2d-umaze, the four methods, 3 seeds, 20k steps; and QDC's η at seed 0.
     # Seed-major order, so a grid stopped early has every method at the same seeds; QDC and DC
     # (the stitching claim) come first at seeds 0 and 1.
     # Their "dc" was QDC's recipe without the critic: today's bc preset, run under its old name.
-    "A": [r for pair in (("qdc", "bc"), ("dc-select", "qt")) for seed in (0, 1) for m in pair
-          for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000, named="dc" if m == "bc" else None)]
-    + sum((runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta) for eta in (0.5, 1, 2)), [])
+    "A": [
+        r
+        for pair in (("qdc", "bc"), ("dc-select", "qt"))
+        for seed in (0, 1)
+        for m in pair
+        for r in runs(m, "maze2d-umaze", (seed,), 20_000, 2_000, named="dc" if m == "bc" else None)
+    ]
+    + sum(
+        (
+            runs("qdc", "maze2d-umaze", (0,), 20_000, 2_000, tag=f"-eta{eta:g}", eta=eta)
+            for eta in (0.5, 1, 2)
+        ),
+        [],
+    )
     # η = 1 led dc-select at every evaluation from 8k on at seed 0: its other seeds test that
     + runs("qdc", "maze2d-umaze", (1, 2), 20_000, 2_000, tag="-eta1", eta=1.0)
-    + [r for m in ("qdc", "bc", "dc-select", "qt")
-       for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000, named="dc" if m == "bc" else None)],
+    + [
+        r
+        for m in ("qdc", "bc", "dc-select", "qt")
+        for r in runs(m, "maze2d-umaze", (2,), 20_000, 2_000, named="dc" if m == "bc" else None)
+    ],
     # A at QT's budget on one GPU (scripts/gpu_grid.sh): batch 256, 51k steps, evaluation every 5k, bf16.
-    "A-gpu": sum((runs(m, "maze2d-umaze", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True)
-                  for m in ("qdc", "dc", "dc-select", "qt")), [])
-    + sum((runs("qdc", "maze2d-umaze", (0,), 51_000, 5_000, tag=f"-eta{eta:g}", eta=eta, batch_size=256,
-                device="cuda", bf16=True) for eta in (0.5, 1, 2)), []),
+    "A-gpu": sum(
+        (
+            runs(
+                m,
+                "maze2d-umaze",
+                (0, 1, 2),
+                51_000,
+                5_000,
+                batch_size=256,
+                device="cuda",
+                bf16=True,
+            )
+            for m in ("qdc", "dc", "dc-select", "qt")
+        ),
+        [],
+    )
+    + sum(
+        (
+            runs(
+                "qdc",
+                "maze2d-umaze",
+                (0,),
+                51_000,
+                5_000,
+                tag=f"-eta{eta:g}",
+                eta=eta,
+                batch_size=256,
+                device="cuda",
+                bf16=True,
+            )
+            for eta in (0.5, 1, 2)
+        ),
+        [],
+    ),
     # M's maze2d-medium at QT's budget on one GPU (scripts/gpu_grid.sh): qdc and dc, batch 256, 51k steps, bf16.
-    "M-gpu": sum((runs(m, "maze2d-medium", (0, 1, 2), 51_000, 5_000, batch_size=256, device="cuda", bf16=True,
-                       holdout=0.0) for m in ("qdc", "dc")), []),
+    "M-gpu": sum(
+        (
+            runs(
+                m,
+                "maze2d-medium",
+                (0, 1, 2),
+                51_000,
+                5_000,
+                batch_size=256,
+                device="cuda",
+                bf16=True,
+                holdout=0.0,
+            )
+            for m in ("qdc", "dc")
+        ),
+        [],
+    ),
     # Issue 9's probe (c): qdc at QT's batch 256 on as many windows as A's 20k steps of 64.
     "A-b256": runs("qdc", "maze2d-umaze", (0,), 5_000, 500, tag="-b256", batch_size=256),
     # Issue 9's probe of QT's training code: QDC at seed 0 for 4k steps with QT code's ways of training
@@ -111,32 +201,66 @@ GRIDS = {
     # QT's transformer with all of them on is the nearest this repo comes to QT's own trainer.
     "qt-code": runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
     + runs("qt", "maze2d-umaze", (0,), 4_000, 2_000, tag="-qt-all", qt_code="all")
-    + sum((runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag=f"-qt-{c}", qt_code=c)
-                    for c in ("q-norm", "state-loss", "init", "target-policy", "adam-l2")), [])
+    + sum(
+        (
+            runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag=f"-qt-{c}", qt_code=c)
+            for c in ("q-norm", "state-loss", "init", "target-policy", "adam-l2")
+        ),
+        [],
+    )
     + runs("qdc", "maze2d-umaze", (0,), 4_000, 2_000, tag="-4k"),
     # Probes of B's gap at seed 0: the inference rule alone (dc-select) and QDC with a smaller η.
     "B-probe": runs("dc-select", "hopper-medium-replay", (0,), 20_000, 4_000)
-    + sum((runs("qdc", "hopper-medium-replay", (0,), 20_000, 4_000, tag=f"-eta{eta:g}", eta=eta) for eta in (1, 0.3)), []),
+    + sum(
+        (
+            runs("qdc", "hopper-medium-replay", (0,), 20_000, 4_000, tag=f"-eta{eta:g}", eta=eta)
+            for eta in (1, 0.3)
+        ),
+        [],
+    ),
     # B, locomotion with terminals: rebuilt hopper-medium-replay, QDC and DC, 2 seeds, 20k steps.
-    "B": [r for seed in (0, 1) for m in ("qdc", "bc")
-          for r in runs(m, "hopper-medium-replay", (seed,), 20_000, 4_000, named="dc" if m == "bc" else None)],
+    "B": [
+        r
+        for seed in (0, 1)
+        for m in ("qdc", "bc")
+        for r in runs(
+            m, "hopper-medium-replay", (seed,), 20_000, 4_000, named="dc" if m == "bc" else None
+        )
+    ],
     # M, stitching where behaviour cloning fails (Table 2: DT 8.2 / 2.3, QDC 172.8 / 238.5): rebuilt
     # maze2d-medium, then maze2d-large; qdc (QT's η), dc (DC's own recipe), bc (qdc without the critic),
     # seed-major (M_AB); then qdc at η = 1 and qt on both (M_C). Evaluation start states fixed per seed
     # (qdc.eval_seed); no held-out trajectories (the paper trains on all). QT is evaluated every 4k (its
     # attention is slowest).
     # Each line still rising at 20k (rises) goes on to 50k at seed 0: (a) and (b)'s before (c) starts.
-    "M": M_AB + [extended(line, 50_000) for line in lines(M_AB)] + M_C + [extended(line, 50_000) for line in lines(M_C)],
+    "M": M_AB
+    + [extended(line, 50_000) for line in lines(M_AB)]
+    + M_C
+    + [extended(line, 50_000) for line in lines(M_C)],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
-    "stitching": [r for maze in ("open", "umaze", "medium", "large") for dense in ("", "-dense")
-                  for m in ("qdc", "qt") for r in runs(m, f"maze2d-{maze}{dense}", (0, 1, 2), 51_000, 5_000)],
+    "stitching": [
+        r
+        for maze in ("open", "umaze", "medium", "large")
+        for dense in ("", "-dense")
+        for m in ("qdc", "qt")
+        for r in runs(m, f"maze2d-{maze}{dense}", (0, 1, 2), 51_000, 5_000)
+    ],
     # Fig. 2, long horizons: K in {10, 20, 40, 60, 80} on walker2d-medium-replay, QDC and QT.
-    "horizon": [r for K in (10, 20, 40, 60, 80) for m in ("qdc", "qt")
-                for r in runs(m, "walker2d-medium-replay", (0, 1, 2), 100_000, 10_000, tag=f"-K{K}", K=K)],
+    "horizon": [
+        r
+        for K in (10, 20, 40, 60, 80)
+        for m in ("qdc", "qt")
+        for r in runs(m, "walker2d-medium-replay", (0, 1, 2), 100_000, 10_000, tag=f"-K{K}", K=K)
+    ],
     # DC against QDC (Table 1's DC column) on the Gym datasets of Table 1.
-    "gym": [r for env in ("halfcheetah", "hopper", "walker2d") for kind in ("medium", "medium-replay", "medium-expert")
-            for m in ("qdc", "dc") for r in runs(m, f"{env}-{kind}", (0, 1, 2), 100_000, 10_000)],
+    "gym": [
+        r
+        for env in ("halfcheetah", "hopper", "walker2d")
+        for kind in ("medium", "medium-replay", "medium-expert")
+        for m in ("qdc", "dc")
+        for r in runs(m, f"{env}-{kind}", (0, 1, 2), 100_000, 10_000)
+    ],
 }
 
 
@@ -163,7 +287,7 @@ def state(root, grid, r):
     rows = read_log(d)
     if os.path.isfile(os.path.join(d, "checkpoint.pt")):
         return "partial", int(rows[-1]["step"]) if rows else 0
-    if not rows:                   # no folder here: finished on a machine that is gone, its rows committed?
+    if not rows:  # no folder here: finished on a machine that is gone, its rows committed?
         reached = max((o["step"] for o in committed(grid).get(r["name"], [])), default=0)
         if reached >= r["steps"]:
             return "done", reached
@@ -175,12 +299,20 @@ def state(root, grid, r):
 def evals(root, grid, r):
     """{step: (score, its standard error over the episodes)} of a run's evaluations: its log here,
     else its committed rows (an error not recorded counts as 0)."""
-    se = lambda v: float(v) if v not in ("", None) else 0.0
+
+    def se(v):
+        return float(v) if v not in ("", None) else 0.0
+
     rows = read_log(run_dir(root, grid, r))
     if rows:
-        return {int(o["step"]): (float(o["eval_score"]), se(o.get("eval_score_se"))) for o in rows
-                if o.get("eval_score") not in ("", None)}
-    return {o["step"]: (o["score"], se(o.get("score_se"))) for o in committed(grid).get(r["name"], [])}
+        return {
+            int(o["step"]): (float(o["eval_score"]), se(o.get("eval_score_se")))
+            for o in rows
+            if o.get("eval_score") not in ("", None)
+        }
+    return {
+        o["step"]: (o["score"], se(o.get("score_se"))) for o in committed(grid).get(r["name"], [])
+    }
 
 
 def rises(curves, steps):
@@ -238,24 +370,45 @@ def command(root, grid, r):
     script = "qt_code.py" if r["options"].get("qt_code") else "durable.py"
     args = [sys.executable, os.path.join(REPO, "scripts", script)]
     kind, _ = state(root, grid, r)
-    if kind == "new" and r.get("extends"):     # continue the finished run from a copy of its folder
+    if kind == "new" and r.get("extends"):  # continue the finished run from a copy of its folder
         os.makedirs(d, exist_ok=True)
         for name in ("log.csv", "checkpoint.pt"):
             tmp = os.path.join(d, f"{name}.{os.getpid()}.tmp")
             shutil.copyfile(os.path.join(run_dir(root, grid, r["extends"]), name), tmp)
-            os.replace(tmp, os.path.join(d, name))         # the checkpoint last: a copy cut short starts again
+            os.replace(
+                tmp, os.path.join(d, name)
+            )  # the checkpoint last: a copy cut short starts again
         kind = "partial"
     if kind == "partial":
         return args + ["--resume", d, "--steps", str(r["steps"])]
-    if kind == "new" and os.path.isdir(d):     # started but stopped before its first checkpoint: again
+    if kind == "new" and os.path.isdir(d):  # started but stopped before its first checkpoint: again
         for name in os.listdir(d):
             os.remove(os.path.join(d, name))
-    args += ["--method", r["method"], "--env", r["env"], "--seed", str(r["seed"]), "--steps", str(r["steps"]),
-             "--eval-every", str(r["eval_every"]), "--eval-episodes", str(r["eval_episodes"]),
-             "--out-dir", os.path.join(root, grid), "--run-name", r["name"]]
+    args += [
+        "--method",
+        r["method"],
+        "--env",
+        r["env"],
+        "--seed",
+        str(r["seed"]),
+        "--steps",
+        str(r["steps"]),
+        "--eval-every",
+        str(r["eval_every"]),
+        "--eval-episodes",
+        str(r["eval_episodes"]),
+        "--out-dir",
+        os.path.join(root, grid),
+        "--run-name",
+        r["name"],
+    ]
     for k, v in r["options"].items():
         flag = k.replace("_", "-")
-        args += [f"--{flag}" if v is True else f"--no-{flag}"] if isinstance(v, bool) else [f"--{flag}", str(v)]
+        args += (
+            [f"--{flag}" if v is True else f"--no-{flag}"]
+            if isinstance(v, bool)
+            else [f"--{flag}", str(v)]
+        )
     return args
 
 
@@ -292,7 +445,8 @@ def core_hours(root, grid, entries):
     return sum(m[0] for m in measured) / 3600, sum(not m[2] for m in measured)
 
 
-cost_keys = lambda r: ((r["env"], r["method"]), (None, r["method"]), (None, None))   # nearest first
+def cost_keys(r):
+    return ((r["env"], r["method"]), (None, r["method"]), (None, None))  # nearest first
 
 
 def seconds_per_step(root, grid, entries):
@@ -321,12 +475,27 @@ def status(root, grid, entries, jobs=1):
     A run not done counts as running while its task lives (running: from its folder's NAME.out, so
     any machine that sees the run folders can tell). An extension whose line is still running is
     shown as 'if rising' and left out of the ETA; one its line's trend ruled out, as 'not run'."""
-    counts, left, maybe, cost = defaultdict(int), [0, 0.0], [0, 0.0], seconds_per_step(root, grid, entries)
+    counts, left, maybe, cost = (
+        defaultdict(int),
+        [0, 0.0],
+        [0, 0.0],
+        seconds_per_step(root, grid, entries),
+    )
     for r in entries:
         kind, step = state(root, grid, r)
         busy = kind != "done" and running(root, grid, r)
-        kind = "running" if busy else {"done": "done", "partial": "waiting", "new": "waiting", "wait": "if rising",
-                                       "flat": "not run", "gone": "not run"}[kind]
+        kind = (
+            "running"
+            if busy
+            else {
+                "done": "done",
+                "partial": "waiting",
+                "new": "waiting",
+                "wait": "if rising",
+                "flat": "not run",
+                "gone": "not run",
+            }[kind]
+        )
         counts[kind] += 1
         rows = [x for x in read_log(run_dir(root, grid, r)) if x.get("steps_per_s")]
         if rows:
@@ -334,21 +503,42 @@ def status(root, grid, entries, jobs=1):
         elif r.get("extends"):
             step = r["extends"]["steps"]
         spp = next((cost[k] for k in cost_keys(r) if k in cost), 0.0)
-        for total, counted in ((maybe, kind == "if rising"), (left, kind not in ("done", "not run", "if rising"))):
+        for total, counted in (
+            (maybe, kind == "if rising"),
+            (left, kind not in ("done", "not run", "if rising")),
+        ):
             if counted:
                 total[0] += r["steps"] - step
                 total[1] += (r["steps"] - step) * spp
         if kind != "done":
             print(f"  {kind:<9} {r['name']:<40} step {step:>6}/{r['steps']}")
-    h = lambda t: f"about {t[1] / 3600 / max(1, jobs):.1f} h of {jobs} process(es)" if cost else "time unknown"
-    print(f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
-          f"{left[0]} steps left, {h(left)} at the cost of a step measured so far (evaluations included)"
-          + (f"; {counts['if rising']} extension(s) await their lines ({maybe[0]} steps, {h(maybe)}, if all run)"
-             if maybe[0] else "")
-          + (f"; {counts['not run']} extension(s) not run" if counts["not run"] else ""))
+
+    def h(t):
+        return (
+            f"about {t[1] / 3600 / max(1, jobs):.1f} h of {jobs} process(es)"
+            if cost
+            else "time unknown"
+        )
+
+    print(
+        f"grid {grid}: {counts['done']} done, {counts['running']} running, {counts['waiting']} waiting; "
+        f"{left[0]} steps left, {h(left)} at the cost of a step measured so far (evaluations included)"
+        + (
+            f"; {counts['if rising']} extension(s) await their lines ({maybe[0]} steps, {h(maybe)}, if all run)"
+            if maybe[0]
+            else ""
+        )
+        + (f"; {counts['not run']} extension(s) not run" if counts["not run"] else "")
+    )
     hours, untimed = core_hours(root, grid, entries)
-    print(f"{time.strftime('%Y-%m-%d %H:%M')}: {hours:.2f} core-hours so far"
-          + (f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)" if untimed else ""))
+    print(
+        f"{time.strftime('%Y-%m-%d %H:%M')}: {hours:.2f} core-hours so far"
+        + (
+            f" ({untimed} run(s) logged no evaluation times: their evaluations are not counted)"
+            if untimed
+            else ""
+        )
+    )
 
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -394,12 +584,7 @@ def train_one(root, grid, r):
     setup = functools.partial(child_setup, linux_prctl(), os.getpid())
     with open(out, "a") as log:
         p = subprocess.Popen(
-            cmd,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-            cwd=REPO,
-            preexec_fn=setup,
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO, preexec_fn=setup
         )
     try:
         beat = time.time()
@@ -564,7 +749,7 @@ def add_row(path, fields, row, key):
     """Add `row` to the CSV at `path` (replacing a row of the same `key`), reading the file again
     under an exclusive lock: two `final` processes evaluating side by side keep each other's rows."""
     with open(path + ".lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)          # released when the file closes
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
         rows = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
         rows = [o for o in rows if key(o) != key(row)] + [row]
         write_rows(path, fields, rows)
@@ -576,9 +761,36 @@ def collect(root, grid, entries):
     `entries`, or whose folders are gone, are kept, and so are those past the reach of a rerun
     that has reproduced the committed scores before them."""
     os.makedirs(RESULTS, exist_ok=True)
-    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
-              "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
-              "eta", "mixer", "K", "batch_size", "lr_period", "qt_code", "steps", "data", "origin"]
+    fields = [
+        "grid",
+        "run",
+        "label",
+        "method",
+        "env",
+        "seed",
+        "step",
+        "score",
+        "score_se",
+        "return",
+        "success_rate",
+        "length",
+        "steps_to_goal",
+        "chosen",
+        "bc",
+        "q_data",
+        "q_pi",
+        "td_heldout",
+        "alpha",
+        "eta",
+        "mixer",
+        "K",
+        "batch_size",
+        "lr_period",
+        "qt_code",
+        "steps",
+        "data",
+        "origin",
+    ]
     out = []
     for r in entries:
         d = run_dir(root, grid, r)
@@ -586,32 +798,63 @@ def collect(root, grid, entries):
         if os.path.isfile(os.path.join(d, "summary.json")):
             with open(os.path.join(d, "summary.json")) as f:
                 summary = json.load(f)
-        elif os.path.isfile(os.path.join(d, "checkpoint.pt")):     # a run still going: its checkpoint
+        elif os.path.isfile(os.path.join(d, "checkpoint.pt")):  # a run still going: its checkpoint
             import torch
+
             data = repo_module("data")
             try:
-                ckpt = torch.load(os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True)
-                summary = dict(settings=ckpt.get("settings", {}), config=ckpt["config"], origin=ckpt["source"]["origin"],
-                               source=data.Source(**ckpt["source"]).describe())   # as its summary.json will say
-            except Exception as e:   # being replaced right now, or not a qdc checkpoint: settings unknown
+                ckpt = torch.load(
+                    os.path.join(d, "checkpoint.pt"), map_location="cpu", weights_only=True
+                )
+                summary = dict(
+                    settings=ckpt.get("settings", {}),
+                    config=ckpt["config"],
+                    origin=ckpt["source"]["origin"],
+                    source=data.Source(**ckpt["source"]).describe(),
+                )  # as its summary.json will say
+            except (
+                Exception
+            ) as e:  # being replaced right now, or not a qdc checkpoint: settings unknown
                 print(f"{d}: settings not read from its checkpoint ({type(e).__name__})")
         config = summary.get("config", {})
-        settings = summary.get("settings") or config     # one resolved config; older runs: a settings dict
+        settings = (
+            summary.get("settings") or config
+        )  # one resolved config; older runs: a settings dict
         for row in read_log(d):
             if row.get("eval_score") in ("", None) or inherited(r, int(row["step"])):
                 continue
-            out.append(dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
-                            step=int(row["step"]), score=float(row["eval_score"]),
-                            score_se=row.get("eval_score_se", ""), **{"return": float(row["eval_return"])},
-                            success_rate=row.get("eval_success", ""), length=row.get("eval_length", ""),
-                            steps_to_goal=row.get("eval_steps_to_goal", ""),
-                            chosen=row.get("eval_chosen", ""), bc=row.get("bc", ""),
-                            q_data=row.get("q_mean", ""), q_pi=row.get("q_pi", ""),
-                            td_heldout=row.get("td_heldout", ""), alpha=row.get("alpha", ""), eta=settings.get("eta", ""),
-                            mixer=config.get("mixer", ""), K=settings.get("K", ""),
-                            batch_size=config.get("batch_size", ""), lr_period=settings.get("lr_period", ""),
-                            qt_code=config.get("qt_code", ""),
-                            steps=r["steps"], data=summary.get("source", ""), origin=summary.get("origin", "")))
+            out.append(
+                dict(
+                    grid=grid,
+                    run=r["name"],
+                    label=r["label"],
+                    method=r["method"],
+                    env=r["env"],
+                    seed=r["seed"],
+                    step=int(row["step"]),
+                    score=float(row["eval_score"]),
+                    score_se=row.get("eval_score_se", ""),
+                    **{"return": float(row["eval_return"])},
+                    success_rate=row.get("eval_success", ""),
+                    length=row.get("eval_length", ""),
+                    steps_to_goal=row.get("eval_steps_to_goal", ""),
+                    chosen=row.get("eval_chosen", ""),
+                    bc=row.get("bc", ""),
+                    q_data=row.get("q_mean", ""),
+                    q_pi=row.get("q_pi", ""),
+                    td_heldout=row.get("td_heldout", ""),
+                    alpha=row.get("alpha", ""),
+                    eta=settings.get("eta", ""),
+                    mixer=config.get("mixer", ""),
+                    K=settings.get("K", ""),
+                    batch_size=config.get("batch_size", ""),
+                    lr_period=settings.get("lr_period", ""),
+                    qt_code=config.get("qt_code", ""),
+                    steps=r["steps"],
+                    data=summary.get("source", ""),
+                    origin=summary.get("origin", ""),
+                )
+            )
     path = os.path.join(RESULTS, f"{grid}.csv")
     new = defaultdict(dict)
     for o in out:
@@ -625,9 +868,14 @@ def collect(root, grid, entries):
             kept += [o for o in rows if o["step"] > max(mine, default=-1)]
     out += kept
     write_rows(path, fields, out)
-    print(f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
-          + (f" (committed rows kept for {len({o['run'] for o in kept})} runs past where their logs here reach)"
-             if kept else ""))
+    print(
+        f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
+        + (
+            f" (committed rows kept for {len({o['run'] for o in kept})} runs past where their logs here reach)"
+            if kept
+            else ""
+        )
+    )
     print(f"python scripts/report.py figures draws results/{grid}.svg and .png from it")
 
 
@@ -645,16 +893,48 @@ def final_reset_seed(seed: int, episode: int = 0) -> int:
     scripts/peers.py's `final` resets each episode from it. A -final.csv row's eval_seed is its
     episode 0's."""
     return FINAL_SEED * (seed + 1) + episode
-FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
-                "return", "length", "success_rate", "steps_to_goal", "origin"]
+
+
+FINAL_FIELDS = [
+    "grid",
+    "run",
+    "label",
+    "method",
+    "env",
+    "seed",
+    "step",
+    "episodes",
+    "eval_seed",
+    "score",
+    "score_se",
+    "return",
+    "length",
+    "success_rate",
+    "steps_to_goal",
+    "origin",
+]
 
 
 def eval_only(checkpoint, episodes, seed, inference=()) -> dict:
     """`--eval-only` (through scripts/durable.py, which reads older checkpoints too) in a one-thread
     process, with `inference`'s extra options (--n-candidates 1 …); its JSON line."""
-    p = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "durable.py"), "--eval-only", checkpoint, "--eval-episodes",
-                        str(episodes), "--seed", str(seed), *inference], capture_output=True, text=True, cwd=REPO,
-                       env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))
+    p = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(REPO, "scripts", "durable.py"),
+            "--eval-only",
+            checkpoint,
+            "--eval-episodes",
+            str(episodes),
+            "--seed",
+            str(seed),
+            *inference,
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"),
+    )
     lines = [line for line in p.stdout.splitlines() if line.startswith("{")]
     if p.returncode or not lines:
         raise RuntimeError(f"--eval-only {checkpoint} failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -663,11 +943,25 @@ def eval_only(checkpoint, episodes, seed, inference=()) -> dict:
 
 def eval_row(grid, r, ev, episodes, seed, **extra):
     """A CSV row of an --eval-only evaluation `ev` of run `r`'s checkpoint, `episodes` from env seed `seed`."""
-    return dict(grid=grid, run=r["name"], label=r["label"], method=r["method"], env=r["env"], seed=r["seed"],
-                step=ev["step"], episodes=episodes, eval_seed=seed, score=ev.get("score", ""),
-                score_se=ev.get("score_se", ""), **{"return": ev["return_mean"]}, length=ev["length_mean"],
-                success_rate=ev.get("success_rate", ""), steps_to_goal=ev.get("steps_to_goal", ""),
-                origin=ev["origin"], **extra)
+    return dict(
+        grid=grid,
+        run=r["name"],
+        label=r["label"],
+        method=r["method"],
+        env=r["env"],
+        seed=r["seed"],
+        step=ev["step"],
+        episodes=episodes,
+        eval_seed=seed,
+        score=ev.get("score", ""),
+        score_se=ev.get("score_se", ""),
+        **{"return": ev["return_mean"]},
+        length=ev["length_mean"],
+        success_rate=ev.get("success_rate", ""),
+        steps_to_goal=ev.get("steps_to_goal", ""),
+        origin=ev["origin"],
+        **extra,
+    )
 
 
 def final(root, grid, entries, episodes):
@@ -676,16 +970,26 @@ def final(root, grid, entries, episodes):
     count) are kept."""
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-final.csv")
-    key = lambda o: (o["run"], int(o["episodes"]))                  # one row per run and episode count
+
+    def key(o):
+        return (o["run"], int(o["episodes"]))  # one row per run and episode count
+
     have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
-        if state(root, grid, r)[0] != "done" or (r["name"], episodes) in have or not os.path.isfile(ckpt):
-            continue                      # unfinished, evaluated already, or finished on a machine that is gone
-        seed = final_reset_seed(r["seed"])        # episode 0's; --eval-only adds i for episode i
+        if (
+            state(root, grid, r)[0] != "done"
+            or (r["name"], episodes) in have
+            or not os.path.isfile(ckpt)
+        ):
+            continue  # unfinished, evaluated already, or finished on a machine that is gone
+        seed = final_reset_seed(r["seed"])  # episode 0's; --eval-only adds i for episode i
         ev = eval_only(ckpt, episodes, seed)
         add_row(path, FINAL_FIELDS, eval_row(grid, r, ev, episodes, seed), key)
-        print(f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}", flush=True)
+        print(
+            f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}",
+            flush=True,
+        )
 
 
 CROSS_FIELDS = FINAL_FIELDS[:7] + ["start_seed"] + FINAL_FIELDS[7:]
@@ -706,22 +1010,38 @@ def cross(root, grid, entries):
     qdc = repo_module("qdc")
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-cross.csv")
-    key = lambda o: (o["run"], int(o["start_seed"]))
+
+    def key(o):
+        return (o["run"], int(o["start_seed"]))
+
     have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     entries = [r for r in entries if not r.get("extends")]
     for r in entries:
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
-        for s in sorted({o["seed"] for o in entries if (o["env"], o["label"]) == (r["env"], r["label"])}):
+        for s in sorted(
+            {o["seed"] for o in entries if (o["env"], o["label"]) == (r["env"], r["label"])}
+        ):
             if (r["name"], s) in have:
                 continue
             ev = eval_only(ckpt, r["eval_episodes"], qdc.eval_seed(s))
-            add_row(path, CROSS_FIELDS, eval_row(grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s), key)
-            print(f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}", flush=True)
+            add_row(
+                path,
+                CROSS_FIELDS,
+                eval_row(grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s),
+                key,
+            )
+            print(
+                f"{r['name']} from seed {s}'s start states: score {ev.get('score', float('nan')):.1f}",
+                flush=True,
+            )
 
 
-RULE_FIELDS = FINAL_FIELDS + ["rule", "critic_share"]    # critic_share: steps acting on the critic's own R̂
+RULE_FIELDS = FINAL_FIELDS + [
+    "rule",
+    "critic_share",
+]  # critic_share: steps acting on the critic's own R̂
 
 
 def bc_rule(env):
@@ -730,8 +1050,10 @@ def bc_rule(env):
     qdc = repo_module("qdc")
     family = env.split("-")[0]
     if family not in qdc.ENV_SETTINGS:
-        raise ValueError(f"alone: {env} has no target returns in qdc.ENV_SETTINGS, so bc's one target is not "
-                         f"defined for it; leave its runs out with --skip {env}")
+        raise ValueError(
+            f"alone: {env} has no target returns in qdc.ENV_SETTINGS, so bc's one target is not "
+            f"defined for it; leave its runs out with --skip {env}"
+        )
     return f"--n-candidates 1 --no-critic-rtg --targets {qdc.ENV_SETTINGS[family].targets[0]:g}"
 
 
@@ -748,7 +1070,10 @@ def alone(root, grid, entries, episodes, rules=()):
     qdc = repo_module("qdc")
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"{grid}-alone.csv")
-    key = lambda o: (o["run"], int(o["eval_seed"]), int(o["episodes"]), o["rule"])
+
+    def key(o):
+        return (o["run"], int(o["eval_seed"]), int(o["episodes"]), o["rule"])
+
     have = {key(o) for o in csv.DictReader(open(path))} if os.path.isfile(path) else set()
     for r in entries:
         preset = qdc.METHODS[r["method"]] | r["options"]
@@ -757,44 +1082,159 @@ def alone(root, grid, entries, episodes, rules=()):
             continue
         own, fresh, bc = qdc.eval_seed(r["seed"]), final_reset_seed(r["seed"]), bc_rule(r["env"])
         q_term = preset.get("eta", -1.0) != 0 and preset.get("critic") is not False
-        plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [(x, r["eval_episodes"], own) for x in rules]
+        plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [
+            (x, r["eval_episodes"], own) for x in rules
+        ]
         for rule, n, seed in plan:
             if (r["name"], seed, n, rule) in have:
                 continue
             ev = eval_only(ckpt, n, seed, rule.split())
-            add_row(path, RULE_FIELDS, eval_row(grid, r, ev, n, seed, rule=rule, critic_share=ev["chosen"]["critic"]), key)
+            add_row(
+                path,
+                RULE_FIELDS,
+                eval_row(grid, r, ev, n, seed, rule=rule, critic_share=ev["chosen"]["critic"]),
+                key,
+            )
             have.add((r["name"], seed, n, rule))
-            print(f"{r['name']} by {rule}, {n} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}",
-                  flush=True)
+            print(
+                f"{r['name']} by {rule}, {n} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}",
+                flush=True,
+            )
 
 
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
-CLAIMS = [
-    ("A", "maze2d-umaze", "qdc", ">", "dc", "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
-     "DT 31.0 ± 21.3; DC not reported there)"),
-    ("A", "maze2d-umaze", "qdc", ">", "qt", "the convolution beats attention under the Q term (Table 2: QDC 160.8, QT 105.4)"),
-    ("A", "maze2d-umaze", "qdc", ">", "dc-select", "the Q term, not only the critic's choice of R̂, does the stitching "
-     "(no number in the paper; its method section claims it)"),
-    ("A", "maze2d-umaze", "qdc-eta1", ">", "dc-select", "not the paper's claim, its η sweep: QDC with η = 1 (QT's table "
-     "gives 5) beats the same actor trained without the Q term"),
-    ("B", "hopper-medium-replay", "qdc", "≈", "dc", "locomotion with terminals: QDC ≈ DC (Table 1: QDC 99.6 ± 0.6, DC 94.2)"),
-] + [row for maze, dt, qt, qdc in (("medium", "8.2", "172.0", "172.8"), ("large", "2.3", "240.1", "238.5")) for row in (
-    ("M", f"maze2d-{maze}", "qdc", ">", "dc", f"stitching where behaviour cloning fails: QDC far above DC's sequence model "
-     f"(Table 2, maze2d-{maze}: QDC {qdc}, DT {dt}; DC not reported there); dc as DC's repository trains it"),
-    ("M", f"maze2d-{maze}", "qdc", ">", "bc", f"the Q term itself: QDC above the same actor and recipe without the critic "
-     f"(maze2d-{maze})"),
-    ("M-alone", f"maze2d-{maze}", "qdc by bc's rule", ">", "bc", f"the Q term in training, not the critic's choice at "
-     f"inference: QDC's actor acting by bc's rule (one target, no critic) above bc (maze2d-{maze}; no number in the "
-     f"paper)", "M"),
-    ("M", f"maze2d-{maze}", "qdc", ">", "qt", f"the convolution beats attention under the Q term (Table 2, maze2d-{maze}: "
-     f"QDC {qdc}, QT {qt})"))
-    # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 6 core-hours a run here
-    + ((("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt", f"QDC above a peer's Decision Transformer, d3rlpy's own code "
-         f"and defaults (Table 2, maze2d-{maze}: DT {dt})", "peers"),
-        ("M", f"maze2d-{maze}", "qdc", ">", "d3rlpy-dt-repro", "the same, with d3rlpy's DT as its reproduction script "
-         "trains it", "peers")) if maze == "medium" else ())] + [
-    ("B", "hopper-medium-replay", "qdc", ">", "d3rlpy-dt-repro", "QDC above a peer's Decision Transformer, d3rlpy's DT as "
-     "its reproduction script trains it (Table 1, hopper-medium-replay: QDC 99.6 ± 0.6, DT 82.7)", "peers")]
+CLAIMS = (
+    [
+        (
+            "A",
+            "maze2d-umaze",
+            "qdc",
+            ">",
+            "dc",
+            "stitching: the Q term lifts the DC actor on Maze2D (Table 2, mean ± s.d. of 3 seeds: QDC 160.8 ± 9.1, "
+            "DT 31.0 ± 21.3; DC not reported there)",
+        ),
+        (
+            "A",
+            "maze2d-umaze",
+            "qdc",
+            ">",
+            "qt",
+            "the convolution beats attention under the Q term (Table 2: QDC 160.8, QT 105.4)",
+        ),
+        (
+            "A",
+            "maze2d-umaze",
+            "qdc",
+            ">",
+            "dc-select",
+            "the Q term, not only the critic's choice of R̂, does the stitching "
+            "(no number in the paper; its method section claims it)",
+        ),
+        (
+            "A",
+            "maze2d-umaze",
+            "qdc-eta1",
+            ">",
+            "dc-select",
+            "not the paper's claim, its η sweep: QDC with η = 1 (QT's table "
+            "gives 5) beats the same actor trained without the Q term",
+        ),
+        (
+            "B",
+            "hopper-medium-replay",
+            "qdc",
+            "≈",
+            "dc",
+            "locomotion with terminals: QDC ≈ DC (Table 1: QDC 99.6 ± 0.6, DC 94.2)",
+        ),
+    ]
+    + [
+        row
+        for maze, dt, qt, qdc in (
+            ("medium", "8.2", "172.0", "172.8"),
+            ("large", "2.3", "240.1", "238.5"),
+        )
+        for row in (
+            (
+                "M",
+                f"maze2d-{maze}",
+                "qdc",
+                ">",
+                "dc",
+                f"stitching where behaviour cloning fails: QDC far above DC's sequence model "
+                f"(Table 2, maze2d-{maze}: QDC {qdc}, DT {dt}; DC not reported there); dc as DC's repository trains it",
+            ),
+            (
+                "M",
+                f"maze2d-{maze}",
+                "qdc",
+                ">",
+                "bc",
+                f"the Q term itself: QDC above the same actor and recipe without the critic "
+                f"(maze2d-{maze})",
+            ),
+            (
+                "M-alone",
+                f"maze2d-{maze}",
+                "qdc by bc's rule",
+                ">",
+                "bc",
+                f"the Q term in training, not the critic's choice at "
+                f"inference: QDC's actor acting by bc's rule (one target, no critic) above bc (maze2d-{maze}; no number in the "
+                f"paper)",
+                "M",
+            ),
+            (
+                "M",
+                f"maze2d-{maze}",
+                "qdc",
+                ">",
+                "qt",
+                f"the convolution beats attention under the Q term (Table 2, maze2d-{maze}: "
+                f"QDC {qdc}, QT {qt})",
+            ),
+        )
+        # the peer's DT runs on maze2d-medium only (scripts/peers.py PLAN): about 6 core-hours a run here
+        + (
+            (
+                (
+                    "M",
+                    f"maze2d-{maze}",
+                    "qdc",
+                    ">",
+                    "d3rlpy-dt",
+                    f"QDC above a peer's Decision Transformer, d3rlpy's own code "
+                    f"and defaults (Table 2, maze2d-{maze}: DT {dt})",
+                    "peers",
+                ),
+                (
+                    "M",
+                    f"maze2d-{maze}",
+                    "qdc",
+                    ">",
+                    "d3rlpy-dt-repro",
+                    "the same, with d3rlpy's DT as its reproduction script trains it",
+                    "peers",
+                ),
+            )
+            if maze == "medium"
+            else ()
+        )
+    ]
+    + [
+        (
+            "B",
+            "hopper-medium-replay",
+            "qdc",
+            ">",
+            "d3rlpy-dt-repro",
+            "QDC above a peer's Decision Transformer, d3rlpy's DT as "
+            "its reproduction script trains it (Table 1, hopper-medium-replay: QDC 99.6 ± 0.6, DT 82.7)",
+            "peers",
+        )
+    ]
+)
 
 
 def scores_at(rows, env, label, step=None):
@@ -815,16 +1255,20 @@ def scores_at(rows, env, label, step=None):
 def mean_se(v):
     """Mean and standard error of the mean (nan for a single value)."""
     m = sum(v) / len(v)
-    return m, (math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v)) if len(v) > 1 else float("nan"))
+    return m, (
+        math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1) / len(v))
+        if len(v) > 1
+        else float("nan")
+    )
 
 
 # The verdicts' test, stated over their tables.
 ALPHA = 0.05
 RULE = (
     "Each verdict is Welch's t-test (unequal variances) of the two methods' scores over seeds, "
-    "two or more a side, at 5 %, two-sided: a claim \"a > b\" holds when the difference of the "
+    'two or more a side, at 5 %, two-sided: a claim "a > b" holds when the difference of the '
     "means is significant and positive, goes the other way when it is significant and negative, "
-    "and is not shown at this budget otherwise; \"a ≈ b\" holds when the test finds no difference "
+    'and is not shown at this budget otherwise; "a ≈ b" holds when the test finds no difference '
     "(which does not show that there is none). ± is the standard error over seeds; t, its "
     "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
     "difference beyond twice its standard error as shown; a verdict where the two disagree says so."
@@ -844,7 +1288,7 @@ def welch(a, b):
 
     from scipy import stats
 
-    with warnings.catch_warnings():       # scipy warns of precision loss if a side has no spread
+    with warnings.catch_warnings():  # scipy warns of precision loss if a side has no spread
         warnings.simplefilter("ignore", RuntimeWarning)
         r = stats.ttest_ind(a, b, equal_var=False)
     return float(r.statistic), float(r.df), float(r.pvalue)
@@ -903,9 +1347,18 @@ def alone_rows(grid, final_evals=False):
     if not os.path.isfile(path) or not os.path.isfile(runs_path):
         return []
     of = {o["run"]: o for o in csv.DictReader(open(runs_path))}
-    return [dict(o, label=f"{o['label']} by bc's rule", batch_size=of[o["run"]]["batch_size"], steps=of[o["run"]]["steps"])
-            for o in csv.DictReader(open(path)) if o["rule"] == bc_rule(o["env"]) and o["run"] in of
-            and (int(o["eval_seed"]) >= FINAL_SEED) == final_evals]
+    return [
+        dict(
+            o,
+            label=f"{o['label']} by bc's rule",
+            batch_size=of[o["run"]]["batch_size"],
+            steps=of[o["run"]]["steps"],
+        )
+        for o in csv.DictReader(open(path))
+        if o["rule"] == bc_rule(o["env"])
+        and o["run"] in of
+        and (int(o["eval_seed"]) >= FINAL_SEED) == final_evals
+    ]
 
 
 def verdicts(final_evals=False):
@@ -918,15 +1371,24 @@ def verdicts(final_evals=False):
     print(RULE + "\n")
     print("| claim (paper) | measured here | difference | Welch's test | verdict |")
     print("|---|---|---|---|---|")
-    for grid, env, a, rel, b, paper, *other in CLAIMS:       # other: the grid of b's rows, when not a's
-        read = lambda g: alone_rows(g[:-len("-alone")], final_evals) if g.endswith("-alone") else \
-            list(csv.DictReader(open(p))) if os.path.isfile(
-                p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")) else []
+    for grid, env, a, rel, b, paper, *other in CLAIMS:  # other: the grid of b's rows, when not a's
+
+        def read(g):
+            return (
+                alone_rows(g[: -len("-alone")], final_evals)
+                if g.endswith("-alone")
+                else list(csv.DictReader(open(p)))
+                if os.path.isfile(
+                    p := os.path.join(RESULTS, f"{g}-final.csv" if final_evals else f"{g}.csv")
+                )
+                else []
+            )
+
         rows = read(grid) + (read(other[0]) if other else [])
         elsewhere = []
         if final_evals:
             rows, elsewhere = on_final_states(rows)
-        apart = {}                                # label: the seeds whose `final` started elsewhere
+        apart = {}  # label: the seeds whose `final` started elsewhere
         for m in (a, b):
             seeds = {int(o["seed"]) for o in elsewhere if o["env"] == env and o["label"] == m}
             if seeds:
@@ -938,19 +1400,33 @@ def verdicts(final_evals=False):
             if missing in apart:
                 seeds = ", ".join(str(s) for s in apart[missing])
                 beside = b if missing == a else a
-                what = (f"its `final` rows (seeds {seeds}) started from other start states than "
-                        f"{beside}'s (an earlier rule), so they are set beside none")
+                what = (
+                    f"its `final` rows (seeds {seeds}) started from other start states than "
+                    f"{beside}'s (an earlier rule), so they are set beside none"
+                )
             where = other[0] if other and missing == b else f"grid {grid}"
             print(f"| {paper} | {where}: {missing}: {what} | | | not measured |")
             continue
         step = min(step_a, step_b)
-        planned = max((int(o["steps"]) for o in rows if o["env"] == env and o["label"] in (a, b) and o.get("steps")),
-                      default=0)                  # the runs' own length: no verdict from a grid still running
-        if step < planned:                        # running: the furthest evaluation both have, on any seeds
-            step = max(step, min(max(int(o["step"]) for o in rows if o["env"] == env and o["label"] == m) for m in (a, b)))
+        planned = max(
+            (
+                int(o["steps"])
+                for o in rows
+                if o["env"] == env and o["label"] in (a, b) and o.get("steps")
+            ),
+            default=0,
+        )  # the runs' own length: no verdict from a grid still running
+        if step < planned:  # running: the furthest evaluation both have, on any seeds
+            step = max(
+                step,
+                min(
+                    max(int(o["step"]) for o in rows if o["env"] == env and o["label"] == m)
+                    for m in (a, b)
+                ),
+            )
         sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
-        d, ed = ma - mb, math.sqrt(ea ** 2 + eb ** 2)
+        d, ed = ma - mb, math.sqrt(ea**2 + eb**2)
         test = None
         if min(len(sa), len(sb)) > 1 and step >= planned:
             test = welch(list(sa.values()), list(sb.values()))
@@ -959,9 +1435,15 @@ def verdicts(final_evals=False):
         else:
             verdict = verdict_text(rel, d, ed, len(sa), len(sb), test)
         o = next(o for o in rows if o["env"] == env and o["label"] == a)
-        pm = lambda m, e, n: f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
-        how = (f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
-               if final_evals else f"{step // 1000}k steps of batch {o['batch_size']}")
+
+        def pm(m, e, n):
+            return f"{m:.1f} ({n} seed)" if n == 1 else f"{m:.1f} ± {e:.1f} ({n} seeds)"
+
+        how = (
+            f"{step // 1000}k steps, final checkpoints, {o['episodes']} episodes each on seeds no other seed shares"
+            if final_evals
+            else f"{step // 1000}k steps of batch {o['batch_size']}"
+        )
         left = "; ".join(
             f"{m} seed {', '.join(str(s) for s in seeds)} started elsewhere, left out"
             for m, seeds in apart.items()
@@ -970,8 +1452,10 @@ def verdicts(final_evals=False):
         if left:
             measured += f" ({left})"
         diff = f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}"
-        print(f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "
-              f"{welch_cell(test)} | {verdict} |")
+        print(
+            f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "
+            f"{welch_cell(test)} | {verdict} |"
+        )
 
 
 class Recorder:
@@ -1020,16 +1504,26 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
     `labels`' last checkpoints at `seed`, on the run's own evaluation start states, for each Maze2D
     dataset of the grid; `python scripts/report.py figures` draws them on the maze."""
     import torch
+
     sys.path.insert(0, REPO)
     sys.path.insert(0, os.path.join(REPO, "scripts"))
     import durable
     import numpy as np
+
     import qdc
+
     torch.set_num_threads(1)
     for env in sorted({r["env"] for r in entries if r["env"].startswith("maze2d")}):
         panels = []
         for label in labels:
-            r = next((r for r in entries if r["env"] == env and r["label"] == label and r["seed"] == seed), None)
+            r = next(
+                (
+                    r
+                    for r in entries
+                    if r["env"] == env and r["label"] == label and r["seed"] == seed
+                ),
+                None,
+            )
             ckpt_path = r and os.path.join(run_dir(root, grid, r), "checkpoint.pt")
             if not r or not os.path.isfile(ckpt_path):
                 print(f"{env} {label} seed {seed}: no checkpoint here; its panel is left out")
@@ -1037,9 +1531,10 @@ def paths(root, grid, entries, labels=("qdc", "dc"), seed=0):
             ckpt, agent, source, stats = durable.load_agent(ckpt_path, "cpu")
             envs = []
 
-            def recorded():   # each env's observations, the reset's first (what rollout feeds the actor)
+            def recorded():  # each env's observations, the reset's first (what rollout feeds the actor)
                 envs.append(Recorder(source.make_env()))
                 return envs[-1]
+
             out = qdc.rollout(agent, recorded, stats, r["eval_episodes"], qdc.eval_seed(seed))
             ev = qdc.score(out, source, agent.cfg.targets)
             reach = ev.get("success_rate")
@@ -1068,15 +1563,31 @@ def holds(text, fragments) -> bool:
 
 def select(entries, only="", skip=""):
     """The entries whose names hold a fragment of `only` (all if empty) and none of `skip`."""
-    return [r for r in entries if (not only or holds(r["name"], only)) and not holds(r["name"], skip)]
+    return [
+        r for r in entries if (not only or holds(r["name"], only)) and not holds(r["name"], skip)
+    ]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("action", choices=("run", "status", "collect", "list", "verdicts", "final", "paths", "cross",
-                                           "alone"))
+    ap.add_argument(
+        "action",
+        choices=(
+            "run",
+            "status",
+            "collect",
+            "list",
+            "verdicts",
+            "final",
+            "paths",
+            "cross",
+            "alone",
+        ),
+    )
     ap.add_argument("grid", choices=sorted(GRIDS), nargs="?", default="A")
-    ap.add_argument("--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live")
+    ap.add_argument(
+        "--root", default=os.path.expanduser("~/qdc-runs"), help="where run folders live"
+    )
     ap.add_argument(
         "-j",
         type=int,
@@ -1102,15 +1613,26 @@ def main(argv=None):
         "--retries", type=int, default=3, help="run: times a run whose worker died is retried"
     )
     ap.add_argument("--only", default="", help="comma-separated run-name fragments to keep")
-    ap.add_argument("--skip", default="", help="comma-separated run-name fragments to leave out (after --only)")
-    ap.add_argument("--episodes", type=int, default=50, help="final, alone: episodes per checkpoint")
+    ap.add_argument(
+        "--skip", default="", help="comma-separated run-name fragments to leave out (after --only)"
+    )
+    ap.add_argument(
+        "--episodes", type=int, default=50, help="final, alone: episodes per checkpoint"
+    )
     ap.add_argument("--final", action="store_true", help="verdicts: from results/<grid>-final.csv")
-    ap.add_argument("--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw")
-    ap.add_argument("--rule", action="append", default=[], help="alone: more --eval-only options to act by, from "
-                    "each selected run's own start states (repeatable), e.g. --rule='--n-candidates 7 --critic-rtg'")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="paths: the training seed whose checkpoints to draw"
+    )
+    ap.add_argument(
+        "--rule",
+        action="append",
+        default=[],
+        help="alone: more --eval-only options to act by, from "
+        "each selected run's own start states (repeatable), e.g. --rule='--n-candidates 7 --critic-rtg'",
+    )
     a = ap.parse_args(argv)
     entries = select(GRIDS[a.grid], a.only, a.skip)
-    if a.action == "verdicts":   # from results/*.csv: the README's "Does it reproduce?" table
+    if a.action == "verdicts":  # from results/*.csv: the README's "Does it reproduce?" table
         verdicts(a.final)
     elif a.action == "paths":
         paths(a.root, a.grid, entries, seed=a.seed)
@@ -1122,7 +1644,11 @@ def main(argv=None):
         final(a.root, a.grid, entries, a.episodes)
     elif a.action == "list":
         for r in entries:
-            print(" ".join(command(a.root, a.grid, r)[1:]) if state(a.root, a.grid, r)[0] != "new" else r["name"])
+            print(
+                " ".join(command(a.root, a.grid, r)[1:])
+                if state(a.root, a.grid, r)[0] != "new"
+                else r["name"]
+            )
     elif a.action == "status":
         status(a.root, a.grid, entries, jobs=a.j)
     elif a.action == "collect":

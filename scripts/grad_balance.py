@@ -7,6 +7,7 @@ tanh head's bounds on the data's windows, against the data's own actions (any η
 
     python scripts/grad_balance.py RUN/checkpoint.pt [--batches 20] [--seed 1]
 """
+
 import argparse
 import os
 import sys
@@ -15,17 +16,21 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import durable  # noqa: E402
+
 import data  # noqa: E402
 import qdc  # noqa: E402
-import durable  # noqa: E402
 
 
 def balance(agent, ds, cfg, batch_size: int, batches: int, seed: int):
     """Per batch, |∇ Q term| / |∇ L_DC| and their cosine, on the actor's weights (dropout on, as in
     training; the online critic). Same seed, same batches and dropout draws."""
-    torch.manual_seed(seed)                    # the dropout draws
+    torch.manual_seed(seed)  # the dropout draws
     gen, params = torch.Generator().manual_seed(seed), list(agent.actor.parameters())
-    flat = lambda gs: torch.cat([g.flatten() for g in gs if g is not None])
+
+    def flat(gs):
+        return torch.cat([g.flatten() for g in gs if g is not None])
+
     ratios, cosines = [], []
     for _ in range(batches):
         b = ds.sample(batch_size, cfg.K, gen)
@@ -47,7 +52,11 @@ def saturated(actions, mask, at: float = 0.99) -> float:
 
 def saturation(agent, ds, cfg, batch_size: int, batches: int, seed: int):
     """(π_θ' in eval mode, the data): saturated() over the same batches."""
-    gen, actor, was = torch.Generator().manual_seed(seed), agent.actor_target, agent.actor_target.training
+    gen, actor, was = (
+        torch.Generator().manual_seed(seed),
+        agent.actor_target,
+        agent.actor_target.training,
+    )
     actor.eval()
     pol, dat = [], []
     with torch.no_grad():
@@ -73,15 +82,19 @@ def main(argv=None):
     agent = qdc.QDC(cfg, ds.state_dim, ds.act_dim, ckpt["max_ep_len"], device)
     agent.load_state_dict(ckpt["agent"])
     pol, dat = saturation(agent, ds, cfg, cfg.batch_size, a.batches, a.seed)
-    print(f"{a.checkpoint} (step {ckpt['step']}, η {s['eta']:g}): action components at |a| > 0.99 on the data's "
-          f"windows: π_θ' {100 * pol:.1f} %, the data {100 * dat:.1f} %")
+    print(
+        f"{a.checkpoint} (step {ckpt['step']}, η {cfg.eta:g}): action components at |a| > 0.99 on the data's "
+        f"windows: π_θ' {100 * pol:.1f} %, the data {100 * dat:.1f} %"
+    )
     if cfg.eta <= 0:
         print("η = 0: the actor has no Q term to balance")
         return
     ratios, cosines = balance(agent, ds, cfg, cfg.batch_size, a.batches, a.seed)
     n = len(ratios)
-    print(f"|∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
-          f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches")
+    print(
+        f"|∇ Q term| / |∇ L_DC| = {sum(ratios) / n:.2f} "
+        f"(min {min(ratios):.2f}, max {max(ratios):.2f}), cosine {sum(cosines) / n:.2f}, over {n} batches"
+    )
 
 
 if __name__ == "__main__":

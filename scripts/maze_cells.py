@@ -15,6 +15,7 @@ its PointMaze xy lies in: cell (r, c) spans x in [c − W/2, c + 1 − W/2) and 
 (a D4RL file's qpos is turned into PointMaze's frame first). The Maze2D data are one stream of
 physical steps (a goal change does not reset the ball), so each pair of consecutive rows is a move.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,7 +33,9 @@ def cells_of(xy, shape) -> np.ndarray:
     """[N, 2] int (row, col) of each PointMaze xy [N, 2] in a maze of shape (H, W)."""
     H, W = shape
     xy = np.asarray(xy, dtype=np.float64)
-    return np.stack([np.floor(H / 2 - xy[:, 1]).astype(int), np.floor(xy[:, 0] + W / 2).astype(int)], axis=1)
+    return np.stack(
+        [np.floor(H / 2 - xy[:, 1]).astype(int), np.floor(xy[:, 0] + W / 2).astype(int)], axis=1
+    )
 
 
 def shares(cells, shape) -> np.ndarray:
@@ -59,10 +62,22 @@ def crossings(cells, region) -> tuple:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("env", help="a Maze2D dataset name, e.g. maze2d-large")
-    ap.add_argument("--region", nargs="*", default=[], metavar="ROW,COL", help="cells whose entries and exits to count")
-    ap.add_argument("--starts", nargs=2, type=int, action="append", default=[],
-                    metavar=("SEED", "N"),
-                    help="the start cells of N episodes from env seeds SEED + i (repeatable)")
+    ap.add_argument(
+        "--region",
+        nargs="*",
+        default=[],
+        metavar="ROW,COL",
+        help="cells whose entries and exits to count",
+    )
+    ap.add_argument(
+        "--starts",
+        nargs=2,
+        type=int,
+        action="append",
+        default=[],
+        metavar=("SEED", "N"),
+        help="the start cells of N episodes from env seeds SEED + i (repeatable)",
+    )
     a = ap.parse_args(argv)
     maze, _ = maze2d.parse_name(a.env)
     source = data.resolve(a.env)
@@ -71,18 +86,28 @@ def main(argv=None):
     cells = cells_of(xy, maze.shape)
     share = shares(cells, maze.shape)
     free = len(maze.free_cells)
-    print(f"{source.name} ({source.origin} data, {len(cells):,} states): % of the states in each cell "
-          f"('#' a wall; {free} free cells, {100 / free:.2f} % each if spread evenly)")
+    print(
+        f"{source.name} ({source.origin} data, {len(cells):,} states): % of the states in each cell "
+        f"('#' a wall; {free} free cells, {100 / free:.2f} % each if spread evenly)"
+    )
     for r, row in enumerate(maze.rows):
-        print(" ".join("   #  " if ch == "#" else f"{100 * share[r, c]:6.2f}" for c, ch in enumerate(row)))
+        print(
+            " ".join(
+                "   #  " if ch == "#" else f"{100 * share[r, c]:6.2f}" for c, ch in enumerate(row)
+            )
+        )
     if a.region:
         region = {tuple(int(v) for v in cell.split(",")) for cell in a.region}
         bad = sorted(cell for cell in region if cell not in set(maze.free_cells))
         if bad:
-            raise SystemExit(f"--region: {bad} are walls or outside the {maze.key} maze; give free (row,col) cells")
+            raise SystemExit(
+                f"--region: {bad} are walls or outside the {maze.key} maze; give free (row,col) cells"
+            )
         entries, exits = crossings(cells, region)
-        print(f"region {sorted(region)}: {100 * sum(share[r, c] for r, c in region):.2f} % of the states, "
-              f"{entries} entries, {exits} exits")
+        print(
+            f"region {sorted(region)}: {100 * sum(share[r, c] for r, c in region):.2f} % of the states, "
+            f"{entries} entries, {exits} exits"
+        )
     if a.starts:
         env = source.make_env()
         for first, n in a.starts:

@@ -64,6 +64,7 @@ under a lock via a temp file and os.replace, so two peers.py processes, or a rer
 run trains under a lock of its own (on its checkpoint's path), so a second process given the same
 run waits for the first and then finds nothing left to do.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -91,9 +92,15 @@ LIBRARY = "d3rlpy 2.8.1"
 D3RLPY_VERSION = "2.8.1"
 
 # algo flag -> d3rlpy config class (created with no arguments: d3rlpy's defaults, unless CHANGES says otherwise)
-ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "IQLConfig",
-         "dt-repro": "DecisionTransformerConfig", "td3bc-repro": "TD3PlusBCConfig", "iql-repro": "IQLConfig",
-         "bc": "BCConfig"}   # plain behaviour cloning: no critic, no return-to-go (d3rlpy has no reproduction script)
+ALGOS = {
+    "dt": "DecisionTransformerConfig",
+    "td3bc": "TD3PlusBCConfig",
+    "iql": "IQLConfig",
+    "dt-repro": "DecisionTransformerConfig",
+    "td3bc-repro": "TD3PlusBCConfig",
+    "iql-repro": "IQLConfig",
+    "bc": "BCConfig",
+}  # plain behaviour cloning: no critic, no return-to-go (d3rlpy has no reproduction script)
 # algo flag -> the fields it sets on its config, in d3rlpy's own serialized form (config.serialize()), put over
 # the defaults' and read back by Config.deserialize in the worker. X-repro is X as d3rlpy's own reproduction
 # script for D4RL trains it, reproductions/offline/*.py at v2.8.1 (commit 4e7bba7); the fields equal to the
@@ -105,24 +112,56 @@ ALGOS = {"dt": "DecisionTransformerConfig", "td3bc": "TD3PlusBCConfig", "iql": "
 #  * td3bc-repro, td3_plus_bc.py lines 20-30: states standardized over the dataset (as TD3+BC's paper does).
 #  * iql-repro, iql.py lines 20-38: rewards scaled by 1000 / (the data's best - worst episode return), and a
 #    cosine schedule of the actor's learning rate over 500k steps (the script's length).
-CHANGES = {"dt-repro": {
-    "batch_size": 64, "learning_rate": 1e-4, "context_size": 20, "num_heads": 1, "num_layers": 3,
-    "max_timestep": 1000, "position_encoding_type": "simple",
-    "optim_factory": {"type": "adam_w", "params": {"weight_decay": 1e-4, "clip_grad_norm": 0.25,
-                      "lr_scheduler_factory": {"type": "warmup", "params": {"warmup_steps": 10000}}}},
-    "encoder_factory": {"type": "vector", "params": {"hidden_units": [128], "exclude_last_activation": True}},
-    "observation_scaler": {"type": "standard", "params": {}},
-    "reward_scaler": {"type": "multiply", "params": {"multiplier": 0.001}}},
-  "td3bc-repro": {
-    "actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256, "target_smoothing_sigma": 0.2,
-    "target_smoothing_clip": 0.5, "alpha": 2.5, "update_actor_interval": 2,
-    "observation_scaler": {"type": "standard", "params": {}}},
-  "iql-repro": {
-    "actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256, "weight_temp": 3.0,
-    "max_weight": 100.0, "expectile": 0.7,
-    "actor_optim_factory": {"type": "adam", "params": {
-        "lr_scheduler_factory": {"type": "cosine_annealing", "params": {"T_max": 500000}}}},
-    "reward_scaler": {"type": "return", "params": {"multiplier": 1000.0}}}}
+CHANGES = {
+    "dt-repro": {
+        "batch_size": 64,
+        "learning_rate": 1e-4,
+        "context_size": 20,
+        "num_heads": 1,
+        "num_layers": 3,
+        "max_timestep": 1000,
+        "position_encoding_type": "simple",
+        "optim_factory": {
+            "type": "adam_w",
+            "params": {
+                "weight_decay": 1e-4,
+                "clip_grad_norm": 0.25,
+                "lr_scheduler_factory": {"type": "warmup", "params": {"warmup_steps": 10000}},
+            },
+        },
+        "encoder_factory": {
+            "type": "vector",
+            "params": {"hidden_units": [128], "exclude_last_activation": True},
+        },
+        "observation_scaler": {"type": "standard", "params": {}},
+        "reward_scaler": {"type": "multiply", "params": {"multiplier": 0.001}},
+    },
+    "td3bc-repro": {
+        "actor_learning_rate": 3e-4,
+        "critic_learning_rate": 3e-4,
+        "batch_size": 256,
+        "target_smoothing_sigma": 0.2,
+        "target_smoothing_clip": 0.5,
+        "alpha": 2.5,
+        "update_actor_interval": 2,
+        "observation_scaler": {"type": "standard", "params": {}},
+    },
+    "iql-repro": {
+        "actor_learning_rate": 3e-4,
+        "critic_learning_rate": 3e-4,
+        "batch_size": 256,
+        "weight_temp": 3.0,
+        "max_weight": 100.0,
+        "expectile": 0.7,
+        "actor_optim_factory": {
+            "type": "adam",
+            "params": {
+                "lr_scheduler_factory": {"type": "cosine_annealing", "params": {"T_max": 500000}}
+            },
+        },
+        "reward_scaler": {"type": "return", "params": {"multiplier": 1000.0}},
+    },
+}
 
 
 def is_dt(algo: str) -> bool:
@@ -131,14 +170,24 @@ def is_dt(algo: str) -> bool:
 
 def settings(algo: str) -> str:
     """How a run's config was made, for its rows' notes."""
-    how = {"dt-repro": ("decision_transformer.py", "AdamW wd 1e-4, clip 0.25, 10k warmup, linear embedding 128, "
-                                               "standardized states, rewards x 0.001"),
-           "td3bc-repro": ("td3_plus_bc.py", "standardized states"),
-           "iql-repro": ("iql.py", "rewards x 1000 / (best - worst episode return), actor lr cosine over 500k")}
+    how = {
+        "dt-repro": (
+            "decision_transformer.py",
+            "AdamW wd 1e-4, clip 0.25, 10k warmup, linear embedding 128, "
+            "standardized states, rewards x 0.001",
+        ),
+        "td3bc-repro": ("td3_plus_bc.py", "standardized states"),
+        "iql-repro": (
+            "iql.py",
+            "rewards x 1000 / (best - worst episode return), actor lr cosine over 500k",
+        ),
+    }
     if algo in how:
         script, what = how[algo]
         return f"{ALGOS[algo]} as d3rlpy's reproductions/offline/{script} (v2.8.1) sets it: {what}"
     return f"{ALGOS[algo]}() defaults"
+
+
 # DT's target return: QT's table (qdc.py ENV_SETTINGS), its first (highest) target, by name prefix
 DT_TARGETS = {"maze2d": 300.0, "hopper": 3600.0, "halfcheetah": 12000.0, "walker2d": 5000.0}
 EPISODES = 10
@@ -147,7 +196,7 @@ EPISODES = 10
 # start states grid M's own final checkpoints were scored on, and no other seed's (final_resets)
 FINAL_CSV = os.path.join(REPO, "results", "peers-final.csv")
 FINAL_EPISODES = 50
-CHECKPOINT_S = 600      # a worker checkpoints after each evaluation and at least this often (seconds)
+CHECKPOINT_S = 600  # a worker checkpoints after each evaluation and at least this often (seconds)
 
 
 def eval_seed(seed: int, i: int) -> int:
@@ -167,20 +216,77 @@ def final_resets(seed: int, episodes: int) -> list[int]:
 
 # The planned set: (env, algo, seed, steps, eval_every), in the order run-all runs it.
 # The issue's set (d3rlpy's defaults) first; then the same algorithms as d3rlpy's reproduction scripts train them.
-PLAN = ([("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
-        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")]
-        + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro", "iql-repro")]
-        + [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro")]
-        + [("hopper-medium-replay", "bc", s, 20000, 4000) for s in (0, 1)])
+PLAN = (
+    [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt", "td3bc")]
+    + [("hopper-medium-replay", a, s, 20000, 4000) for s in (0, 1) for a in ("dt", "td3bc", "iql")]
+    + [
+        ("hopper-medium-replay", a, s, 20000, 4000)
+        for s in (0, 1)
+        for a in ("dt-repro", "td3bc-repro", "iql-repro")
+    ]
+    + [("maze2d-medium", a, s, 20000, 2000) for s in (0, 1) for a in ("dt-repro", "td3bc-repro")]
+    + [("hopper-medium-replay", "bc", s, 20000, 4000) for s in (0, 1)]
+)
 
 # The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
-FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "score", "score_se", "return", "success_rate",
-          "length", "steps_to_goal", "chosen", "bc", "q_data", "q_pi", "td_heldout", "alpha",
-          "eta", "mixer", "K", "batch_size", "lr_period", "qt_code", "steps", "data", "origin",
-          "episodes", "target_return", "train_s", "eval_s", "library", "notes"]
+FIELDS = [
+    "grid",
+    "run",
+    "label",
+    "method",
+    "env",
+    "seed",
+    "step",
+    "score",
+    "score_se",
+    "return",
+    "success_rate",
+    "length",
+    "steps_to_goal",
+    "chosen",
+    "bc",
+    "q_data",
+    "q_pi",
+    "td_heldout",
+    "alpha",
+    "eta",
+    "mixer",
+    "K",
+    "batch_size",
+    "lr_period",
+    "qt_code",
+    "steps",
+    "data",
+    "origin",
+    "episodes",
+    "target_return",
+    "train_s",
+    "eval_s",
+    "library",
+    "notes",
+]
 # results/peers-final.csv's: the grids' -final.csv columns (scripts/experiments.py FINAL_FIELDS), then these
-FINAL_FIELDS = ["grid", "run", "label", "method", "env", "seed", "step", "episodes", "eval_seed", "score", "score_se",
-                "return", "length", "success_rate", "steps_to_goal", "origin", "target_return", "library", "notes"]
+FINAL_FIELDS = [
+    "grid",
+    "run",
+    "label",
+    "method",
+    "env",
+    "seed",
+    "step",
+    "episodes",
+    "eval_seed",
+    "score",
+    "score_se",
+    "return",
+    "length",
+    "success_rate",
+    "steps_to_goal",
+    "origin",
+    "target_return",
+    "library",
+    "notes",
+]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,7 +316,9 @@ def check_args(algo: str, seed: int, steps: int, every: int, episodes: int, dt_t
     if every < 1:
         raise ValueError(f"--eval-every {every}: must be >= 1")
     if not 1 <= episodes <= 1000:
-        raise ValueError(f"--episodes {episodes}: must be in 1..1000 (env seeds 10000 + 1000*seed + i)")
+        raise ValueError(
+            f"--episodes {episodes}: must be in 1..1000 (env seeds 10000 + 1000*seed + i)"
+        )
     if dt_target is not None and dt_target != "best":
         try:
             float(dt_target)
@@ -221,7 +329,9 @@ def check_args(algo: str, seed: int, steps: int, every: int, episodes: int, dt_t
 def dt_target_for(env: str, dt_target, best_return: float | None = None):
     """(target return, where it comes from) for DT on `env`; None where no rule gives one."""
     if dt_target == "best":
-        return (None if best_return is None else float(best_return)), "dataset's best episode return"
+        return (
+            None if best_return is None else float(best_return)
+        ), "dataset's best episode return"
     if dt_target is not None:
         return float(dt_target), "--dt-target"
     prefix = env.split("-")[0]
@@ -257,6 +367,7 @@ def merge_rows(old: list[dict], new: list[dict], key=_key) -> list[dict]:
         except ValueError:
             seed = 0
         return r.get("env", ""), r.get("label", ""), seed, r["run"], int(r["step"])
+
     return sorted(by.values(), key=order)
 
 
@@ -319,8 +430,12 @@ def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
     """Steps of `run` already in the CSV with the same total steps and episodes per evaluation."""
     out = set()
     for r in read_rows(path):
-        if r["run"] == run and str(r.get("steps")) == str(steps) and str(r.get("episodes")) == str(episodes) \
-                and r.get("score", "") != "":
+        if (
+            r["run"] == run
+            and str(r.get("steps")) == str(steps)
+            and str(r.get("episodes")) == str(episodes)
+            and r.get("score", "") != ""
+        ):
             out.add(int(r["step"]))
     return out
 
@@ -330,9 +445,10 @@ def checkpoint_step(path: str, key: dict) -> int:
     if not os.path.exists(path):
         return 0
     import torch
+
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:       # cut short on a full disk, say: start again
+    except Exception as e:  # cut short on a full disk, say: start again
         print(f"peers: {path} unreadable ({type(e).__name__}); the run starts again", flush=True)
         return 0
     return int(state["step"]) if state.get("key") == key else 0
@@ -372,8 +488,15 @@ def ensure_venv(venv: str, requirements: str = REQUIREMENTS) -> str:
             raise RuntimeError(f"{requirements}: no torch==VERSION line")
         subprocess.run([py, "-m", "pip", "install", torch_pin[0]], check=True)
         subprocess.run([py, "-m", "pip", "install", "-r", requirements], check=True)
-        subprocess.run([py, "-c", f"import d3rlpy, torch; assert d3rlpy.__version__ == '{D3RLPY_VERSION}', "
-                        "d3rlpy.__version__"], check=True)
+        subprocess.run(
+            [
+                py,
+                "-c",
+                f"import d3rlpy, torch; assert d3rlpy.__version__ == '{D3RLPY_VERSION}', "
+                "d3rlpy.__version__",
+            ],
+            check=True,
+        )
         with open(stamp, "w") as f:
             f.write(want + "\n")
     return py
@@ -395,6 +518,7 @@ def recv(conn):
     arr = None
     if "shape" in header:
         import numpy as np
+
         arr = np.frombuffer(conn.recv_bytes(), dtype=np.float32).reshape(header["shape"]).copy()
     return header, arr
 
@@ -404,43 +528,64 @@ def recv(conn):
 # ---------------------------------------------------------------------------------------------
 def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     from multiprocessing.connection import Connection
+
+    import d3rlpy
     import h5py
     import numpy as np
     import torch
-    import d3rlpy
     from d3rlpy.logging import NoopAdapterFactory
 
     torch.set_num_threads(1)
     cin, cout = Connection(fd_in, writable=False), Connection(fd_out, readable=False)
     with h5py.File(spec["data"], "r") as f:
         n = f["observations"].shape[0]
-        arrays = dict(observations=f["observations"][()].astype(np.float32).reshape(n, -1),
-                      actions=f["actions"][()].astype(np.float32).reshape(n, -1),
-                      rewards=f["rewards"][()].astype(np.float32).reshape(n),
-                      terminals=f["terminals"][()].astype(np.float32).reshape(n),
-                      timeouts=(f["timeouts"][()] if "timeouts" in f else np.zeros(n)).astype(np.float32).reshape(n))
+        arrays = dict(
+            observations=f["observations"][()].astype(np.float32).reshape(n, -1),
+            actions=f["actions"][()].astype(np.float32).reshape(n, -1),
+            rewards=f["rewards"][()].astype(np.float32).reshape(n),
+            terminals=f["terminals"][()].astype(np.float32).reshape(n),
+            timeouts=(f["timeouts"][()] if "timeouts" in f else np.zeros(n))
+            .astype(np.float32)
+            .reshape(n),
+        )
     d3rlpy.seed(spec["seed"])
-    dataset = d3rlpy.dataset.MDPDataset(**arrays)     # (its constructor draws no random numbers)
+    dataset = d3rlpy.dataset.MDPDataset(**arrays)  # (its constructor draws no random numbers)
     returns = [float(ep.compute_return()) for ep in dataset.episodes]
     in_episodes = sum(int(ep.size()) for ep in dataset.episodes)
     cls, changes = getattr(d3rlpy.algos, spec["config_class"]), spec.get("changes") or {}
-    config = cls.deserialize(json.dumps(json.loads(cls().serialize()) | changes)) if changes else cls()
+    config = (
+        cls.deserialize(json.dumps(json.loads(cls().serialize()) | changes)) if changes else cls()
+    )
     algo = config.create(device=False)
     transformer = is_dt(spec["algo"])
     evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
     clock = dict(train=0.0, since=time.time(), saved=time.time())
-    if start:   # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
+    if (
+        start
+    ):  # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
         state = torch.load(spec["checkpoint"], map_location="cpu", weights_only=False)
         if state["step"] != start or state["key"] != spec["key"]:
-            raise RuntimeError(f"worker: {spec['checkpoint']} holds step {state['step']} of {state['key']}, "
-                               f"not step {start} of {spec['key']}")
+            raise RuntimeError(
+                f"worker: {spec['checkpoint']} holds step {state['step']} of {state['key']}, "
+                f"not step {start} of {spec['key']}"
+            )
         algo.build_with_dataset(dataset)
         algo._impl.load_model(io.BytesIO(state["modules"]))
-        if changes:   # fit() fits the scalers on the data; `final` does not call it (no random numbers drawn)
-            from d3rlpy.algos.utility import build_scalers_with_trajectory_slicer, build_scalers_with_transition_picker
-            (build_scalers_with_trajectory_slicer if transformer else build_scalers_with_transition_picker)(algo, dataset)
-        algo._grad_step = state["grad_step"]       # TD3+BC's delayed actor updates count it
-        np.random.set_state(state["numpy"])        # d3rlpy samples batches with numpy's global RNG
+        if (
+            changes
+        ):  # fit() fits the scalers on the data; `final` does not call it (no random numbers drawn)
+            from d3rlpy.algos.utility import (
+                build_scalers_with_trajectory_slicer,
+                build_scalers_with_transition_picker,
+            )
+
+            (
+                build_scalers_with_trajectory_slicer
+                if transformer
+                else build_scalers_with_transition_picker
+            )(algo, dataset)
+        algo._grad_step = state["grad_step"]  # TD3+BC's delayed actor updates count it
+        np.random.set_state(state["numpy"])  # d3rlpy samples batches with numpy's global RNG
         random.setstate(state["random"])
         torch.set_rng_state(state["torch"])
         clock["train"] = state["train_s"]
@@ -451,17 +596,39 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
         algo._impl.save_model(buf)
         train_s = clock["train"] + time.time() - clock["since"]
         tmp = f"{spec['checkpoint']}.{os.getpid()}.tmp"
-        torch.save(dict(step=step, key=spec["key"], modules=buf.getvalue(), grad_step=algo._grad_step,
-                        numpy=np.random.get_state(), random=random.getstate(), torch=torch.get_rng_state(),
-                        train_s=train_s), tmp)
+        torch.save(
+            dict(
+                step=step,
+                key=spec["key"],
+                modules=buf.getvalue(),
+                grad_step=algo._grad_step,
+                numpy=np.random.get_state(),
+                random=random.getstate(),
+                torch=torch.get_rng_state(),
+                train_s=train_s,
+            ),
+            tmp,
+        )
         os.replace(tmp, spec["checkpoint"])
         clock["saved"] = time.time()
+
     # the fields it was made from (a scaler not yet fit to the data cannot be serialized)
     fields = json.loads(cls().serialize()) | changes if changes else json.loads(config.serialize())
-    send(cout, dict(type="hello", d3rlpy=d3rlpy.__version__, torch=torch.__version__, config=fields,
-                    n_rows=int(n), n_episodes=len(returns), rows_in_episodes=in_episodes,
-                    best_return=max(returns), mean_return=float(np.mean(returns))))
-    h, _ = recv(cin)   # the parent's go, with DT's target return (it may depend on best_return)
+    send(
+        cout,
+        dict(
+            type="hello",
+            d3rlpy=d3rlpy.__version__,
+            torch=torch.__version__,
+            config=fields,
+            n_rows=int(n),
+            n_episodes=len(returns),
+            rows_in_episodes=in_episodes,
+            best_return=max(returns),
+            mean_return=float(np.mean(returns)),
+        ),
+    )
+    h, _ = recv(cin)  # the parent's go, with DT's target return (it may depend on best_return)
     target = h.get("target_return")
     clock["since"] = time.time()
 
@@ -487,7 +654,7 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     parent = os.getppid()
 
     def callback(a, epoch, step):
-        step += start                     # fit counts from 1 again after a resume
+        step += start  # fit counts from 1 again after a resume
         if step % 100 == 0 and os.getppid() != parent:
             raise SystemExit("worker: the parent peers.py has gone; stopping")
         if step not in evals:
@@ -500,12 +667,20 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
         clock["since"] = time.time()
         save(step)
 
-    if spec.get("eval_only"):     # `final`: the checkpoint's model, evaluated once, no training
+    if spec.get("eval_only"):  # `final`: the checkpoint's model, evaluated once, no training
         send(cout, dict(type="eval", step=start, train_s=clock["train"]))
         serve(algo)
     else:
-        algo.fit(dataset, n_steps=last - start, n_steps_per_epoch=last - start, experiment_name=spec["run"],
-                 with_timestamp=False, logger_adapter=NoopAdapterFactory(), show_progress=False, callback=callback)
+        algo.fit(
+            dataset,
+            n_steps=last - start,
+            n_steps_per_epoch=last - start,
+            experiment_name=spec["run"],
+            with_timestamp=False,
+            logger_adapter=NoopAdapterFactory(),
+            show_progress=False,
+            callback=callback,
+        )
     send(cout, dict(type="done", train_s=clock["train"]))
 
 
@@ -516,6 +691,7 @@ def evaluate(to_w, from_w, source, resets: list[int]) -> dict:
     """One greedy episode per env seed of `resets` (episode i resets from resets[i]), in lockstep,
     actions from the worker; the project's metrics."""
     import numpy as np
+
     envs = [source.make_env() for _ in resets]
     obs = np.stack([np.asarray(env.reset(seed=r)[0], np.float32) for r, env in zip(resets, envs)])
     E = len(resets)
@@ -524,8 +700,16 @@ def evaluate(to_w, from_w, source, resets: list[int]) -> dict:
     reached, success_seen = np.full(E, -1), False
     while active.any():
         live = np.flatnonzero(active)
-        send(to_w, dict(type="act", ids=live.tolist(), first=first[live].tolist(), rewards=rew[live].tolist()),
-             obs[live])
+        send(
+            to_w,
+            dict(
+                type="act",
+                ids=live.tolist(),
+                first=first[live].tolist(),
+                rewards=rew[live].tolist(),
+            ),
+            obs[live],
+        )
         h, acts = recv(from_w)
         if h["type"] != "actions" or acts.shape[0] != len(live):
             raise RuntimeError(f"worker answered {h} to an act message for {len(live)} episodes")
@@ -543,36 +727,71 @@ def evaluate(to_w, from_w, source, resets: list[int]) -> dict:
     send(to_w, dict(type="end_eval"))
     for env in envs:
         env.close()
-    se = lambda x: float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0
-    out = dict(return_mean=float(returns.mean()), return_se=se(returns), length=float(lengths.mean()))
+
+    def se(x):
+        return float(x.std(ddof=1) / math.sqrt(E)) if E > 1 else 0.0
+
+    out = dict(
+        return_mean=float(returns.mean()), return_se=se(returns), length=float(lengths.mean())
+    )
     if success_seen:
-        out.update(success_rate=float((reached >= 0).mean()),
-                   steps_to_goal=float(reached[reached >= 0].mean()) if (reached >= 0).any() else "")
+        out.update(
+            success_rate=float((reached >= 0).mean()),
+            steps_to_goal=float(reached[reached >= 0].mean()) if (reached >= 0).any() else "",
+        )
     norm = 100 * (returns - source.ref_min) / (source.ref_max - source.ref_min)
     out.update(score=float(norm.mean()), score_se=se(norm))
     return out
 
 
-def make_row(source, algo, seed, step, steps, episodes, res, hello, target, target_why, train_s, eval_s) -> dict:
+def make_row(
+    source, algo, seed, step, steps, episodes, res, hello, target, target_why, train_s, eval_s
+) -> dict:
     cfg = hello["config"]
-    notes = (f"{settings(algo)} (d3rlpy {hello['d3rlpy']}, torch {hello['torch']}, cpu, 1 thread); "
-             f"MDPDataset(observations, actions, rewards, terminals, timeouts): {hello['n_episodes']} episodes, "
-             f"{hello['rows_in_episodes']}/{hello['n_rows']} rows (a trailing unfinished episode is dropped); "
-             f"eval: {episodes} greedy episodes, env seeds 10000+1000*{seed}+i")
+    notes = (
+        f"{settings(algo)} (d3rlpy {hello['d3rlpy']}, torch {hello['torch']}, cpu, 1 thread); "
+        f"MDPDataset(observations, actions, rewards, terminals, timeouts): {hello['n_episodes']} episodes, "
+        f"{hello['rows_in_episodes']}/{hello['n_rows']} rows (a trailing unfinished episode is dropped); "
+        f"eval: {episodes} greedy episodes, env seeds 10000+1000*{seed}+i"
+    )
     if is_dt(algo):
-        scaled = "times 0.001 by its reward scaler" if cfg.get("reward_scaler", {}).get("type") == "multiply" else \
-            "no reward scaler"
-        notes += (f"; DT target return {target:g} ({target_why}; raw reward units, {scaled}) via "
-                  f"as_stateful_wrapper, identity action sampler; dataset best return {hello['best_return']:g}")
-    return {"grid": "peers", "run": run_name(source.name, algo, seed), "label": label(algo), "method": label(algo),
-            "env": source.name, "seed": seed, "step": step, "score": res["score"], "score_se": res["score_se"],
-            "return": res["return_mean"], "success_rate": res.get("success_rate", ""), "length": res["length"],
-            "steps_to_goal": res.get("steps_to_goal", ""),
-            "alpha": cfg.get("alpha", "") if ALGOS[algo] == "TD3PlusBCConfig" else "",
-            "mixer": "attention" if is_dt(algo) else "", "K": cfg.get("context_size", "") if is_dt(algo) else "",
-            "batch_size": cfg.get("batch_size", ""), "steps": steps, "data": source.describe(),
-            "origin": source.origin, "episodes": episodes, "target_return": target if is_dt(algo) else "",
-            "train_s": round(train_s, 1), "eval_s": round(eval_s, 1), "library": LIBRARY, "notes": notes}
+        scaled = (
+            "times 0.001 by its reward scaler"
+            if cfg.get("reward_scaler", {}).get("type") == "multiply"
+            else "no reward scaler"
+        )
+        notes += (
+            f"; DT target return {target:g} ({target_why}; raw reward units, {scaled}) via "
+            f"as_stateful_wrapper, identity action sampler; dataset best return {hello['best_return']:g}"
+        )
+    return {
+        "grid": "peers",
+        "run": run_name(source.name, algo, seed),
+        "label": label(algo),
+        "method": label(algo),
+        "env": source.name,
+        "seed": seed,
+        "step": step,
+        "score": res["score"],
+        "score_se": res["score_se"],
+        "return": res["return_mean"],
+        "success_rate": res.get("success_rate", ""),
+        "length": res["length"],
+        "steps_to_goal": res.get("steps_to_goal", ""),
+        "alpha": cfg.get("alpha", "") if ALGOS[algo] == "TD3PlusBCConfig" else "",
+        "mixer": "attention" if is_dt(algo) else "",
+        "K": cfg.get("context_size", "") if is_dt(algo) else "",
+        "batch_size": cfg.get("batch_size", ""),
+        "steps": steps,
+        "data": source.describe(),
+        "origin": source.origin,
+        "episodes": episodes,
+        "target_return": target if is_dt(algo) else "",
+        "train_s": round(train_s, 1),
+        "eval_s": round(eval_s, 1),
+        "library": LIBRARY,
+        "notes": notes,
+    }
 
 
 def canonical_env(env: str) -> str:
@@ -580,6 +799,7 @@ def canonical_env(env: str) -> str:
     if REPO not in sys.path:
         sys.path.insert(0, REPO)
     import data
+
     try:
         return data.canonical(env)
     except ValueError as e:
@@ -589,13 +809,16 @@ def canonical_env(env: str) -> str:
 def resolve_source(env: str):
     canonical_env(env)
     import data
+
     src = data.resolve(env)
     if src.env_id is None or src.ref_min is None or src.ref_max is None:
         raise ValueError(f"--env {env}: {src.describe()}: needs an eval env and reference scores")
     return src
 
 
-def must_train_again(csv_path: str, name: str, steps: int, every: int, episodes: int, ckpt: str, key: dict) -> bool:
+def must_train_again(
+    csv_path: str, name: str, steps: int, every: int, episodes: int, ckpt: str, key: dict
+) -> bool:
     """Whether the run has evaluations in the CSV and yet would train from step 0 to make the rest
     (its checkpoint is missing, of another run, or past a missing evaluation)."""
     have = done_steps(csv_path, name, steps, episodes)
@@ -603,9 +826,20 @@ def must_train_again(csv_path: str, name: str, steps: int, every: int, episodes:
     return bool(have) and bool(needed) and start_step(checkpoint_step(ckpt, key), needed) == 0
 
 
-def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: int = EPISODES,
-            csv_path: str = CSV_PATH, venv: str = VENV, log_dir: str = LOG_DIR, dt_target=None,
-            again: str = "", side_file: bool = True) -> None:
+def run_one(
+    env: str,
+    algo: str,
+    seed: int,
+    steps: int,
+    every: int,
+    episodes: int = EPISODES,
+    csv_path: str = CSV_PATH,
+    venv: str = VENV,
+    log_dir: str = LOG_DIR,
+    dt_target=None,
+    again: str = "",
+    side_file: bool = True,
+) -> None:
     """One run: train, evaluate at each step of eval_steps that the CSV lacks, write the rows. With
     `again` (a scratch CSV's path): a run that must train from step 0 over rows the CSV already has
     (must_train_again), or whose scratch CSV exists from such a training cut short, writes every
@@ -614,21 +848,40 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
     check_args(algo, seed, steps, every, episodes, dt_target)
     target, why = dt_target_for(env, dt_target)
     if is_dt(algo) and target is None and dt_target != "best":
-        raise ValueError(f"--algo {algo} on {env}: no target return in QT's table for it; give --dt-target")
+        raise ValueError(
+            f"--algo {algo} on {env}: no target return in QT's table for it; give --dt-target"
+        )
     src = resolve_source(env)
     name = run_name(src.name, algo, seed)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
-    side = os.path.join(log_dir, "rows.csv")     # every row this machine made, beside the checkpoints
+    side = os.path.join(log_dir, "rows.csv")  # every row this machine made, beside the checkpoints
     key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
     planned = eval_steps(steps, every)
     if again:
         restore_rows(csv_path, side, name)
         finished = set(planned) <= done_steps(csv_path, name, steps, episodes)
-        if not finished and (os.path.exists(again) or must_train_again(csv_path, name, steps, every, episodes,
-                                                                        ckpt, key)):
-            print(f"peers: {name}: training again from step 0, over rows that {csv_path} holds; every evaluation "
-                  f"goes to {again}, then `repeat` sets them against those rows", flush=True)
-            run_one(env, algo, seed, steps, every, episodes, again, venv, log_dir, dt_target, side_file=False)
+        if not finished and (
+            os.path.exists(again)
+            or must_train_again(csv_path, name, steps, every, episodes, ckpt, key)
+        ):
+            print(
+                f"peers: {name}: training again from step 0, over rows that {csv_path} holds; every evaluation "
+                f"goes to {again}, then `repeat` sets them against those rows",
+                flush=True,
+            )
+            run_one(
+                env,
+                algo,
+                seed,
+                steps,
+                every,
+                episodes,
+                again,
+                venv,
+                log_dir,
+                dt_target,
+                side_file=False,
+            )
             repeat_rows(again, csv_path)
             return
     # one process trains a run at a time: a second given the same run (a driver and a hand-started
@@ -640,30 +893,68 @@ def run_one(env: str, algo: str, seed: int, steps: int, every: int, episodes: in
         have = done_steps(csv_path, name, steps, episodes)
         needed = [s for s in planned if s not in have]
         if not needed:
-            print(f"peers: {name}: all {len(planned)} evaluations are in {csv_path}; nothing to do", flush=True)
+            print(
+                f"peers: {name}: all {len(planned)} evaluations are in {csv_path}; nothing to do",
+                flush=True,
+            )
             return
         py = ensure_venv(venv)
         os.makedirs(log_dir, exist_ok=True)
         log_path = os.path.join(log_dir, f"{name}.log")
         saved = checkpoint_step(ckpt, key)
         start = start_step(saved, needed)
-        spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=needed,
-                    checkpoint=ckpt, key=key, start=start, checkpoint_s=CHECKPOINT_S, changes=CHANGES.get(algo, {}))
+        spec = dict(
+            run=name,
+            algo=algo,
+            config_class=ALGOS[algo],
+            seed=seed,
+            data=src.path,
+            eval_steps=needed,
+            checkpoint=ckpt,
+            key=key,
+            start=start,
+            checkpoint_s=CHECKPOINT_S,
+            changes=CHANGES.get(algo, {}),
+        )
         t0 = time.time()
-        print(f"peers: {name}: training {steps} steps ({settings(algo)})"
-              + (f" from its checkpoint at step {start}" if start else
-                 f" from the start (its checkpoint at step {saved} is past a missing evaluation)" if saved else "")
-              + f", evaluating at {needed}"
-              + (f" (already in the CSV: {sorted(have)})" if have else "") + f"; worker log {log_path}", flush=True)
+        print(
+            f"peers: {name}: training {steps} steps ({settings(algo)})"
+            + (
+                f" from its checkpoint at step {start}"
+                if start
+                else f" from the start (its checkpoint at step {saved} is past a missing evaluation)"
+                if saved
+                else ""
+            )
+            + f", evaluating at {needed}"
+            + (f" (already in the CSV: {sorted(have)})" if have else "")
+            + f"; worker log {log_path}",
+            flush=True,
+        )
+
         def on_eval(h, hello, target, to_w, from_w):
             t = time.time()
             res = evaluate(to_w, from_w, src, [eval_seed(seed, i) for i in range(episodes)])
             eval_s = time.time() - t
-            row = make_row(src, algo, seed, h["step"], steps, episodes, res, hello, target, why, h["train_s"], eval_s)
+            row = make_row(
+                src,
+                algo,
+                seed,
+                h["step"],
+                steps,
+                episodes,
+                res,
+                hello,
+                target,
+                why,
+                h["train_s"],
+                eval_s,
+            )
             add_rows(csv_path, [row])
             if side_file:
                 add_rows(side, [row])
             return res, eval_s
+
         drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0)
 
 
@@ -672,16 +963,32 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
     on_eval(header, hello, target, to_w, from_w) at each evaluation it stops at, with the pipe's two
     ends; on_eval returns (the evaluation's metrics, its seconds)."""
     from multiprocessing.connection import Connection
+
     r1, w1 = os.pipe()
     r2, w2 = os.pipe()
     with open(log_path, "a") as log:
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {name}: {json.dumps(spec)}\n")
         log.flush()
         environ = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([py, os.path.abspath(__file__), "worker", "--fd-in", str(r1), "--fd-out", str(w2),
-                                 "--spec", json.dumps(spec)], pass_fds=(r1, w2), stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=environ,
-                                cwd=os.path.dirname(log_path))
+        proc = subprocess.Popen(
+            [
+                py,
+                os.path.abspath(__file__),
+                "worker",
+                "--fd-in",
+                str(r1),
+                "--fd-out",
+                str(w2),
+                "--spec",
+                json.dumps(spec),
+            ],
+            pass_fds=(r1, w2),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=environ,
+            cwd=os.path.dirname(log_path),
+        )
     os.close(r1)
     os.close(w2)
     to_w, from_w = Connection(w1, readable=False), Connection(r2, writable=False)
@@ -691,8 +998,10 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
         if is_dt(algo) and dt_target == "best":
             target = hello["best_return"]
         with open(log_path, "a") as log:
-            log.write(f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
-                      f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n")
+            log.write(
+                f"peers: {name}: dataset {hello['n_episodes']} episodes, best return {hello['best_return']:g}; "
+                f"config {json.dumps(hello['config'])}; DT target {target} ({why})\n"
+            )
         send(to_w, dict(type="go", target_return=target))
         while True:
             h, _ = recv(from_w)
@@ -701,10 +1010,12 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
             if h["type"] != "eval":
                 raise RuntimeError(f"worker sent {h['type']!r}")
             res, eval_s = on_eval(h, hello, target, to_w, from_w)
-            msg = (f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
-                   f"{res['return_mean']:.1f}, length {res['length']:.0f}"
-                   + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
-                   + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)")
+            msg = (
+                f"peers: {name} step {h['step']}: score {res['score']:.1f} ± {res['score_se']:.1f}, return "
+                f"{res['return_mean']:.1f}, length {res['length']:.0f}"
+                + (f", success {res['success_rate']:.2f}" if "success_rate" in res else "")
+                + f" (train {h['train_s']:.0f}s, eval {eval_s:.0f}s, wall {time.time() - t0:.0f}s)"
+            )
             print(msg, flush=True)
             with open(log_path, "a") as log:
                 log.write(msg + "\n")
@@ -712,13 +1023,15 @@ def drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0) -
     except (EOFError, BrokenPipeError) as e:
         proc.wait()
         tail = open(log_path).read()[-3000:]
-        raise RuntimeError(f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
-                           f"its log {log_path} ends:\n{tail}") from None
+        raise RuntimeError(
+            f"{name}: the worker stopped ({type(e).__name__}, exit {proc.returncode}); "
+            f"its log {log_path} ends:\n{tail}"
+        ) from None
     finally:
         to_w.close()
         from_w.close()
         if proc.poll() is None and not finished:
-            proc.kill()     # this side failed: the worker would wait on the pipe for ever
+            proc.kill()  # this side failed: the worker would wait on the pipe for ever
             proc.wait()
     rc = proc.wait()
     if rc != 0:
@@ -743,8 +1056,10 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
     new = read_rows(scratch)
     runs = {r["run"] for r in new}
     if len(runs) != 1:
-        raise ValueError(f"{scratch}: holds rows of {len(runs)} runs ({', '.join(sorted(runs)) or 'none'}); "
-                         "give the scratch CSV of one run")
+        raise ValueError(
+            f"{scratch}: holds rows of {len(runs)} runs ({', '.join(sorted(runs)) or 'none'}); "
+            "give the scratch CSV of one run"
+        )
     run = runs.pop()
     with locked(csv_path):
         rows = read_rows(csv_path)
@@ -754,27 +1069,48 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
             o = old.get(int(r["step"]))
             if o is None:
                 continue
-            keys = [k for k in ("steps", "episodes") + tuple(MEASURED) if str(o.get(k, "")) != str(r.get(k, ""))]
+            keys = [
+                k
+                for k in ("steps", "episodes") + tuple(MEASURED)
+                if str(o.get(k, "")) != str(r.get(k, ""))
+            ]
             (diff if keys else same).append((int(r["step"]), keys))
         if diff and not replace:
-            raise ValueError(f"{run}: the run trained again differs from {csv_path} at "
-                             + "; ".join(f"step {s} ({', '.join(k)})" for s, k in sorted(diff))
-                             + ". It is another training: --replace puts its rows in place of all of the old "
-                             "run's; nothing was written")
+            raise ValueError(
+                f"{run}: the run trained again differs from {csv_path} at "
+                + "; ".join(f"step {s} ({', '.join(k)})" for s, k in sorted(diff))
+                + ". It is another training: --replace puts its rows in place of all of the old "
+                "run's; nothing was written"
+            )
         if diff:
             kept = [r for r in rows if r["run"] != run]
             note = "; trained again from step 0: these rows replace the earlier training's, which differed"
-            write_rows_atomic(csv_path, merge_rows(kept, [dict(r, notes=r.get("notes", "") + note) for r in new]))
+            write_rows_atomic(
+                csv_path, merge_rows(kept, [dict(r, notes=r.get("notes", "") + note) for r in new])
+            )
             return sorted(int(r["step"]) for r in new)
         added = [r for r in new if int(r["step"]) not in old]
         note = "; trained again from step 0 (its checkpoint was lost)" + (
             f"; its evaluations at steps {', '.join(str(s) for s, _ in sorted(same))} repeated the earlier "
-            "training's to the last digit" if same else "")
+            "training's to the last digit"
+            if same
+            else ""
+        )
         if added:
-            write_rows_atomic(csv_path, merge_rows(rows, [dict(r, notes=r.get("notes", "") + note) for r in added]))
-    print(f"peers: {run}: {len(same)} evaluations agree to the last digit with {csv_path} "
-          f"(steps {', '.join(str(s) for s, _ in sorted(same)) or 'none'}); "
-          + (f"added steps {', '.join(str(int(r['step'])) for r in added)}" if added else "nothing to add"), flush=True)
+            write_rows_atomic(
+                csv_path,
+                merge_rows(rows, [dict(r, notes=r.get("notes", "") + note) for r in added]),
+            )
+    print(
+        f"peers: {run}: {len(same)} evaluations agree to the last digit with {csv_path} "
+        f"(steps {', '.join(str(s) for s, _ in sorted(same)) or 'none'}); "
+        + (
+            f"added steps {', '.join(str(int(r['step'])) for r in added)}"
+            if added
+            else "nothing to add"
+        ),
+        flush=True,
+    )
     return sorted(int(r["step"]) for r in added)
 
 
@@ -782,8 +1118,17 @@ def final_key(row: dict):
     return row["run"], int(row["step"]), int(row["episodes"])
 
 
-def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_EPISODES, csv_path: str = CSV_PATH,
-              final_csv: str = FINAL_CSV, venv: str = VENV, log_dir: str = LOG_DIR) -> None:
+def final_one(
+    env: str,
+    algo: str,
+    seed: int,
+    steps: int,
+    episodes: int = FINAL_EPISODES,
+    csv_path: str = CSV_PATH,
+    final_csv: str = FINAL_CSV,
+    venv: str = VENV,
+    log_dir: str = LOG_DIR,
+) -> None:
     """A finished run's last checkpoint evaluated again on `episodes` episodes from `final`'s start
     states (final_resets), into `final_csv`, as experiments.py's `final` scores the grids' runs. DT
     acts on the target its run was evaluated with (the CSV's target_return). A run already in
@@ -796,17 +1141,30 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
     resets = final_resets(seed, episodes)
     there = [r for r in read_rows(final_csv) if final_key(r) == (name, steps, episodes)]
     if any(int(r["eval_seed"]) == resets[0] for r in there):
-        print(f"peers: {name}: {episodes} final episodes are in {final_csv}; nothing to do", flush=True)
+        print(
+            f"peers: {name}: {episodes} final episodes are in {final_csv}; nothing to do",
+            flush=True,
+        )
         return
     if there:
-        print(f"peers: {name}: its row in {final_csv} started from env seed "
-              f"{there[0]['eval_seed']} (an earlier rule), not {resets[0]}: evaluating it again",
-              flush=True)
-    last = [r for r in read_rows(csv_path) if r["run"] == name and str(r.get("steps")) == str(steps)
-            and int(r["step"]) == steps and r.get("score", "") != ""]
+        print(
+            f"peers: {name}: its row in {final_csv} started from env seed "
+            f"{there[0]['eval_seed']} (an earlier rule), not {resets[0]}: evaluating it again",
+            flush=True,
+        )
+    last = [
+        r
+        for r in read_rows(csv_path)
+        if r["run"] == name
+        and str(r.get("steps")) == str(steps)
+        and int(r["step"]) == steps
+        and r.get("score", "") != ""
+    ]
     if not last:
-        raise ValueError(f"final: {csv_path} has no evaluation of {name} at its last step {steps}: finish the run "
-                         f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})")
+        raise ValueError(
+            f"final: {csv_path} has no evaluation of {name} at its last step {steps}: finish the run "
+            f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})"
+        )
     target = float(last[0]["target_return"]) if is_dt(algo) else None
     src = resolve_source(env)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
@@ -814,59 +1172,142 @@ def final_one(env: str, algo: str, seed: int, steps: int, episodes: int = FINAL_
         key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
         saved = checkpoint_step(ckpt, key)
         if saved != steps:
-            raise ValueError(f"final: {ckpt} " + (f"is at step {saved}" if saved else "is missing or of another run")
-                             + f", not at {name}'s last step {steps}: the run finished on another machine, or "
-                             f"was trained again; run it again to make its checkpoint")
+            raise ValueError(
+                f"final: {ckpt} "
+                + (f"is at step {saved}" if saved else "is missing or of another run")
+                + f", not at {name}'s last step {steps}: the run finished on another machine, or "
+                f"was trained again; run it again to make its checkpoint"
+            )
         py = ensure_venv(venv)
         log_path = os.path.join(log_dir, f"{name}.log")
-        spec = dict(run=name, algo=algo, config_class=ALGOS[algo], seed=seed, data=src.path, eval_steps=[steps],
-                    checkpoint=ckpt, key=key, start=steps, checkpoint_s=CHECKPOINT_S, eval_only=True,
-                    changes=CHANGES.get(algo, {}))
-        print(f"peers: {name}: its checkpoint at step {steps}, {episodes} episodes from env seeds "
-              f"{resets[0]} + i; worker log {log_path}", flush=True)
+        spec = dict(
+            run=name,
+            algo=algo,
+            config_class=ALGOS[algo],
+            seed=seed,
+            data=src.path,
+            eval_steps=[steps],
+            checkpoint=ckpt,
+            key=key,
+            start=steps,
+            checkpoint_s=CHECKPOINT_S,
+            eval_only=True,
+            changes=CHANGES.get(algo, {}),
+        )
+        print(
+            f"peers: {name}: its checkpoint at step {steps}, {episodes} episodes from env seeds "
+            f"{resets[0]} + i; worker log {log_path}",
+            flush=True,
+        )
 
         def on_eval(h, hello, target, to_w, from_w):
             t = time.time()
             res = evaluate(to_w, from_w, src, resets)
-            row = {"grid": "peers", "run": name, "label": label(algo), "method": label(algo), "env": src.name,
-                   "seed": seed, "step": h["step"], "episodes": episodes, "eval_seed": resets[0],
-                   "score": res["score"], "score_se": res["score_se"], "return": res["return_mean"],
-                   "length": res["length"],
-                   "success_rate": res.get("success_rate", ""), "steps_to_goal": res.get("steps_to_goal", ""),
-                   "origin": src.origin, "target_return": target if is_dt(algo) else "", "library": LIBRARY,
-                   "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
-                            f"episodes, env seeds {resets[0]}+i"}
+            row = {
+                "grid": "peers",
+                "run": name,
+                "label": label(algo),
+                "method": label(algo),
+                "env": src.name,
+                "seed": seed,
+                "step": h["step"],
+                "episodes": episodes,
+                "eval_seed": resets[0],
+                "score": res["score"],
+                "score_se": res["score_se"],
+                "return": res["return_mean"],
+                "length": res["length"],
+                "success_rate": res.get("success_rate", ""),
+                "steps_to_goal": res.get("steps_to_goal", ""),
+                "origin": src.origin,
+                "target_return": target if is_dt(algo) else "",
+                "library": LIBRARY,
+                "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
+                f"episodes, env seeds {resets[0]}+i",
+            }
             add_rows(final_csv, [row], FINAL_FIELDS, final_key)
             return res, time.time() - t
-        drive(name, spec, py, log_path, algo, None, target, "the run's own target", on_eval, time.time())
+
+        drive(
+            name,
+            spec,
+            py,
+            log_path,
+            algo,
+            None,
+            target,
+            "the run's own target",
+            on_eval,
+            time.time(),
+        )
 
 
-def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv: str = VENV) -> float:
+def resume_check(
+    env: str, algo: str, steps: int, every: int, kill_at: int, venv: str = VENV
+) -> float:
     """Train one run straight through, and the same run killed (SIGKILL, no warning) once its
     checkpoint reaches `kill_at`, then continued; return the largest difference between the two
     final checkpoints' tensors (d3rlpy's modules and optimizer states). 0 means exact."""
     import signal
+
     import torch
+
     work = tempfile.mkdtemp(prefix="qdc-peers-resume-")
-    cli = lambda tag: ["run", "--env", env, "--algo", algo, "--seed", "0", "--steps", str(steps), "--eval-every",
-                       str(every), "--episodes", "2", "--csv", os.path.join(work, f"{tag}.csv"), "--venv", venv,
-                       "--log-dir", os.path.join(work, tag)]
+
+    def cli(tag):
+        return [
+            "run",
+            "--env",
+            env,
+            "--algo",
+            algo,
+            "--seed",
+            "0",
+            "--steps",
+            str(steps),
+            "--eval-every",
+            str(every),
+            "--episodes",
+            "2",
+            "--csv",
+            os.path.join(work, f"{tag}.csv"),
+            "--venv",
+            venv,
+            "--log-dir",
+            os.path.join(work, tag),
+        ]
+
     main(cli("straight"))
     name = run_name(resolve_source(env).name, algo, 0)
     ckpt = os.path.join(work, "killed", f"{name}.ckpt.pt")
-    p = subprocess.Popen([sys.executable, os.path.abspath(__file__)] + cli("killed"), start_new_session=True,
-                         stdout=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, os.path.abspath(__file__)] + cli("killed"),
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+    )
     while not (os.path.exists(ckpt) and torch.load(ckpt, weights_only=False)["step"] >= kill_at):
         if p.poll() is not None:
-            raise RuntimeError(f"the run to be killed ended first (exit {p.returncode}): lower --kill-at")
+            raise RuntimeError(
+                f"the run to be killed ended first (exit {p.returncode}): lower --kill-at"
+            )
         time.sleep(1)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     main(cli("killed"))
 
     def tensors(path):
-        out, todo = {}, [("", torch.load(io.BytesIO(torch.load(path, weights_only=False)["modules"]),
-                                         weights_only=False))]
+        out, todo = (
+            {},
+            [
+                (
+                    "",
+                    torch.load(
+                        io.BytesIO(torch.load(path, weights_only=False)["modules"]),
+                        weights_only=False,
+                    ),
+                )
+            ],
+        )
         while todo:
             pre, d = todo.pop()
             for key, val in d.items():
@@ -875,11 +1316,15 @@ def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv
                 elif torch.is_tensor(val):
                     out[f"{pre}{key}"] = val.double()
         return out
+
     ta, tb = tensors(os.path.join(work, "straight", f"{name}.ckpt.pt")), tensors(ckpt)
     assert ta.keys() == tb.keys(), "the two checkpoints hold different modules"
     diff = max(float((ta[key] - tb[key]).abs().max()) for key in ta)
-    print(f"peers: {name}, {steps} steps, killed at {kill_at} and continued: {len(ta)} tensors, "
-          f"largest difference from the run straight through {diff:g} ({work})", flush=True)
+    print(
+        f"peers: {name}, {steps} steps, killed at {kill_at} and continued: {len(ta)} tensors, "
+        f"largest difference from the run straight through {diff:g} ({work})",
+        flush=True,
+    )
     return diff
 
 
@@ -887,49 +1332,84 @@ def resume_check(env: str, algo: str, steps: int, every: int, kill_at: int, venv
 # CLI
 # ---------------------------------------------------------------------------------------------
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--csv", default=CSV_PATH, help="rows go here (default results/peers.csv)")
     common.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
     common.add_argument("--log-dir", default=LOG_DIR, help="worker logs, one per run")
-    common.add_argument("--episodes", type=int, default=EPISODES, help="episodes per evaluation (default 10)")
+    common.add_argument(
+        "--episodes", type=int, default=EPISODES, help="episodes per evaluation (default 10)"
+    )
     r = sub.add_parser("run", parents=[common], help="one run")
-    r.add_argument("--env", required=True, help="dataset name, e.g. maze2d-medium, hopper-medium-replay")
+    r.add_argument(
+        "--env", required=True, help="dataset name, e.g. maze2d-medium, hopper-medium-replay"
+    )
     r.add_argument("--algo", required=True, choices=sorted(ALGOS))
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--steps", type=int, default=20000)
     r.add_argument("--eval-every", type=int, default=4000)
-    r.add_argument("--dt-target", default=None, help="DT's target return: a number or 'best' (default: QT's table)")
-    r.add_argument("--again", default="", metavar="SCRATCH.csv",
-                   help="if the run must train from step 0 over rows the CSV has, evaluate every step into this "
-                        "file, then add its new steps only if the rest agree (repeat)")
+    r.add_argument(
+        "--dt-target",
+        default=None,
+        help="DT's target return: a number or 'best' (default: QT's table)",
+    )
+    r.add_argument(
+        "--again",
+        default="",
+        metavar="SCRATCH.csv",
+        help="if the run must train from step 0 over rows the CSV has, evaluate every step into this "
+        "file, then add its new steps only if the rest agree (repeat)",
+    )
     a = sub.add_parser("run-all", parents=[common], help="the planned set, one run at a time")
-    a.add_argument("--dry-run", action="store_true", help="list the runs and what the CSV already has")
-    a.add_argument("--algos", default=",".join(ALGOS), help="only these algos of the plan, comma separated "
-                   "(default: all; on 2 busy CPU cores DT's defaults cost seconds a step)")
-    c = sub.add_parser("resume-check", help="a run killed and continued against the same run straight through")
+    a.add_argument(
+        "--dry-run", action="store_true", help="list the runs and what the CSV already has"
+    )
+    a.add_argument(
+        "--algos",
+        default=",".join(ALGOS),
+        help="only these algos of the plan, comma separated "
+        "(default: all; on 2 busy CPU cores DT's defaults cost seconds a step)",
+    )
+    c = sub.add_parser(
+        "resume-check", help="a run killed and continued against the same run straight through"
+    )
     c.add_argument("--env", default="maze2d-medium")
     c.add_argument("--algo", default="td3bc", choices=sorted(ALGOS))
     c.add_argument("--steps", type=int, default=300)
     c.add_argument("--eval-every", type=int, default=100)
-    c.add_argument("--kill-at", type=int, default=200, help="kill once the checkpoint reaches this step")
+    c.add_argument(
+        "--kill-at", type=int, default=200, help="kill once the checkpoint reaches this step"
+    )
     c.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
-    f = sub.add_parser("final", help="a finished run's last checkpoint on final's 50 fresh start states")
+    f = sub.add_parser(
+        "final", help="a finished run's last checkpoint on final's 50 fresh start states"
+    )
     f.add_argument("--env", required=True)
     f.add_argument("--algo", required=True, choices=sorted(ALGOS))
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--steps", type=int, default=20000, help="the run's length")
     f.add_argument("--episodes", type=int, default=FINAL_EPISODES, help="episodes (default 50)")
     f.add_argument("--csv", default=CSV_PATH, help="the runs' rows (default results/peers.csv)")
-    f.add_argument("--final-csv", default=FINAL_CSV, help="rows go here (default results/peers-final.csv)")
+    f.add_argument(
+        "--final-csv", default=FINAL_CSV, help="rows go here (default results/peers-final.csv)"
+    )
     f.add_argument("--venv", default=VENV, help="the d3rlpy venv (made on first use)")
     f.add_argument("--log-dir", default=LOG_DIR, help="the runs' checkpoints and worker logs")
-    e = sub.add_parser("repeat", help="a run trained again from step 0 into a scratch CSV, set against its rows")
-    e.add_argument("--from", dest="scratch", required=True, help="the scratch CSV the run trained again wrote")
+    e = sub.add_parser(
+        "repeat", help="a run trained again from step 0 into a scratch CSV, set against its rows"
+    )
+    e.add_argument(
+        "--from", dest="scratch", required=True, help="the scratch CSV the run trained again wrote"
+    )
     e.add_argument("--csv", default=CSV_PATH, help="the run's rows (default results/peers.csv)")
-    e.add_argument("--replace", action="store_true", help="where they differ, the new rows replace all of the old")
+    e.add_argument(
+        "--replace",
+        action="store_true",
+        help="where they differ, the new rows replace all of the old",
+    )
     w = sub.add_parser("worker", help=argparse.SUPPRESS)
     w.add_argument("--fd-in", type=int, required=True)
     w.add_argument("--fd-out", type=int, required=True)
@@ -942,19 +1422,50 @@ def main(argv=None) -> int:
         if args.cmd == "resume-check":
             check_args(args.algo, 0, args.steps, args.eval_every, 2, None)
             if not 0 < args.kill_at < args.steps:
-                raise ValueError(f"--kill-at {args.kill_at}: must be between 0 and --steps {args.steps}")
-            return 0 if resume_check(args.env, args.algo, args.steps, args.eval_every, args.kill_at, args.venv) == 0 else 1
+                raise ValueError(
+                    f"--kill-at {args.kill_at}: must be between 0 and --steps {args.steps}"
+                )
+            return (
+                0
+                if resume_check(
+                    args.env, args.algo, args.steps, args.eval_every, args.kill_at, args.venv
+                )
+                == 0
+                else 1
+            )
         if args.cmd == "repeat":
             repeat_rows(args.scratch, args.csv, args.replace)
             return 0
         if args.cmd == "final":
-            final_one(args.env, args.algo, args.seed, args.steps, args.episodes, args.csv, args.final_csv,
-                      args.venv, args.log_dir)
+            final_one(
+                args.env,
+                args.algo,
+                args.seed,
+                args.steps,
+                args.episodes,
+                args.csv,
+                args.final_csv,
+                args.venv,
+                args.log_dir,
+            )
             return 0
         if args.cmd == "run":
-            check_args(args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target)
-            run_one(args.env, args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.csv,
-                    args.venv, args.log_dir, args.dt_target, args.again)
+            check_args(
+                args.algo, args.seed, args.steps, args.eval_every, args.episodes, args.dt_target
+            )
+            run_one(
+                args.env,
+                args.algo,
+                args.seed,
+                args.steps,
+                args.eval_every,
+                args.episodes,
+                args.csv,
+                args.venv,
+                args.log_dir,
+                args.dt_target,
+                args.again,
+            )
         else:
             if args.episodes < 1:
                 raise ValueError(f"--episodes {args.episodes}: must be >= 1")
@@ -969,10 +1480,14 @@ def main(argv=None) -> int:
                 have = done_steps(args.csv, name, steps, args.episodes)
                 todo = [s for s in eval_steps(steps, every) if s not in have]
                 if args.dry_run:
-                    print(f"{name}: {steps} steps, eval every {every}: "
-                          + (f"to evaluate {todo}" if todo else "done"))
+                    print(
+                        f"{name}: {steps} steps, eval every {every}: "
+                        + (f"to evaluate {todo}" if todo else "done")
+                    )
                     continue
-                run_one(env, algo, seed, steps, every, args.episodes, args.csv, args.venv, args.log_dir)
+                run_one(
+                    env, algo, seed, steps, every, args.episodes, args.csv, args.venv, args.log_dir
+                )
     except ValueError as e:
         p.error(str(e))
     return 0

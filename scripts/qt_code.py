@@ -5,6 +5,7 @@ equations; this file measures what each of QT's departures (QT's ql_trainer.py, 
     python scripts/qt_code.py --qt-code all [qdc.py's options]
     python scripts/qt_code.py --qt-code q-norm,init --env maze2d-umaze --steps 4000
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -17,6 +18,7 @@ import torch.nn as nn
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import durable  # noqa: E402
+
 import qdc  # noqa: E402
 
 QT_CODE = {
@@ -36,13 +38,17 @@ def names(text: str) -> set:
 
 @dataclasses.dataclass
 class QTCodeConfig(durable.DurableConfig):
-    qt_code: str = qdc.option("", "QT code's ways of training: all, or some of " + ", ".join(QT_CODE))
+    qt_code: str = qdc.option(
+        "", "QT code's ways of training: all, or some of " + ", ".join(QT_CODE)
+    )
 
     def __post_init__(self):
         super().__post_init__()
         if unknown := names(self.qt_code) - set(QT_CODE):
-            raise ValueError(f"--qt-code {self.qt_code!r}: unknown {', '.join(sorted(unknown))}; use all or a "
-                             f"comma-separated list of {', '.join(QT_CODE)}")
+            raise ValueError(
+                f"--qt-code {self.qt_code!r}: unknown {', '.join(sorted(unknown))}; use all or a "
+                f"comma-separated list of {', '.join(QT_CODE)}"
+            )
 
 
 def next_state_loss(s_pred, states, mask) -> torch.Tensor:
@@ -60,7 +66,9 @@ class QTActor(qdc.ConvFormer):
                 if isinstance(m, nn.Linear):
                     nn.init.normal_(m.weight, 0.0, 0.02)
                     nn.init.zeros_(m.bias)
-        self.predict_state = nn.Linear(self.head.in_features, self.state_dim) if state_head else None
+        self.predict_state = (
+            nn.Linear(self.head.in_features, self.state_dim) if state_head else None
+        )
 
     def forward(self, rtg, states, actions, timesteps, mask, last_only=False, next_states=False):
         """next_states: (actions [B, K, act], the predicted s_{i+1} at each a_i token [B, K, state])."""
@@ -78,10 +86,11 @@ class QTCodeQDC(qdc.QDC):
     def __init__(self, cfg, state_dim, act_dim, max_ep_len, device):
         self.qt = names(getattr(cfg, "qt_code", ""))
         super().__init__(cfg, state_dim, act_dim, max_ep_len, device)
-        if "adam-l2" in self.qt:   # QT's code: Adam, its weight decay an L2 term in the gradient
-            factor = self.actor_sched.lr_lambdas[0]                 # the schedule qdc.QDC chose (cosine or warmup)
-            self.actor_opt = torch.optim.Adam(self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay,
-                                              foreach=True)
+        if "adam-l2" in self.qt:  # QT's code: Adam, its weight decay an L2 term in the gradient
+            factor = self.actor_sched.lr_lambdas[0]  # the schedule qdc.QDC chose (cosine or warmup)
+            self.actor_opt = torch.optim.Adam(
+                self.actor.parameters(), cfg.lr, weight_decay=cfg.weight_decay, foreach=True
+            )
             self.actor_sched = torch.optim.lr_scheduler.LambdaLR(self.actor_opt, factor)
 
     def make_actor(self, state_dim, act_dim, max_ep_len):
@@ -90,7 +99,7 @@ class QTCodeQDC(qdc.QDC):
         return QTActor(self.cfg, state_dim, act_dim, max_ep_len, gpt2=gpt2, state_head=state_head)
 
     def critic_targets(self, b):
-        self.actor_target.train("target-policy" in self.qt)       # QT's code: dropout on in π_θ'
+        self.actor_target.train("target-policy" in self.qt)  # QT's code: dropout on in π_θ'
         try:
             return super().critic_targets(b)
         finally:
@@ -100,13 +109,19 @@ class QTCodeQDC(qdc.QDC):
         if not self.qt & {"q-norm", "state-loss"}:
             return super().actor_update(b, q)
         with self.autocast:
-            pred = self.actor(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"],
-                                  next_states="state-loss" in self.qt)
+            pred = self.actor(
+                b["rtg"],
+                b["states"],
+                b["actions"],
+                b["timesteps"],
+                b["mask"],
+                next_states="state-loss" in self.qt,
+            )
         pred, s_pred = pred if isinstance(pred, tuple) else (pred, None)
         if self.cfg.eta > 0 and "q-norm" in self.qt:
             # QT's code: Q_j(s, π) of a random head j, over the other head's E|Q(s, π)|
             with self.autocast:
-                q_both = self.critic(b["states"], pred).float()                # [2, B, K]
+                q_both = self.critic(b["states"], pred).float()  # [2, B, K]
             j = int(torch.randint(2, ()))
             alpha, q_pi = qdc.q_alpha(self.cfg.eta, q_both[1 - j], b["mask"]), q_both[j]
         elif self.cfg.eta > 0:
@@ -122,7 +137,9 @@ class QTCodeQDC(qdc.QDC):
         return l_dc, l_q, alpha, qdc.masked_mean(q_pi.detach(), b["mask"])
 
     def update_targets(self):
-        if "target-policy" in self.qt and self.step_count < self.cfg.ema_start:   # QT's code: never synced
+        if (
+            "target-policy" in self.qt and self.step_count < self.cfg.ema_start
+        ):  # QT's code: never synced
             if self.cfg.critic:
                 qdc.polyak_update(self.critic_target, self.critic, self.cfg.tau)
             return

@@ -20,6 +20,7 @@ results/<grid>.csv), its score against context length K where a line has runs at
 datasets (data/behaviour_curves, from its .csv). One input gives the same bytes, so drawing again
 changes no file that git holds unless its input changed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,7 +44,9 @@ import experiments as ex  # noqa: E402
 
 DOCS = [os.path.join(REPO, "README.md"), os.path.join(REPO, "results", "README.md")]
 DATA_DOC = os.path.join(REPO, "data", "README.md")
-BLOCK = re.compile(r"^(<!-- generated: ([^\n]+?) -->\n)(.*?)^(<!-- end generated -->)$", re.S | re.M)
+BLOCK = re.compile(
+    r"^(<!-- generated: ([^\n]+?) -->\n)(.*?)^(<!-- end generated -->)$", re.S | re.M
+)
 # Grids run before grid M named today's bc preset "dc" (QDC's recipe without the critic, one target).
 OLD_DC = ("A", "A-final", "A-b256", "A-b256-final", "B", "B-final", "B-probe", "qt-code")
 
@@ -54,7 +57,7 @@ def rows_of(grid):
 
 
 def shown(grid, label):
-    return "bc (\"dc\")" if label == "dc" and grid in OLD_DC else label
+    return 'bc ("dc")' if label == "dc" and grid in OLD_DC else label
 
 
 def fmt(v, digits=1):
@@ -78,7 +81,7 @@ def rank(label):
 def labels_in(rows):
     """The labels of `rows`: the methods in ORDER, each followed by its variants (qdc-eta1, ...)."""
     seen = list(dict.fromkeys(o["label"] for o in rows))
-    return sorted(seen, key=lambda l: (rank(l), l not in ORDER, seen.index(l)))
+    return sorted(seen, key=lambda name: (rank(name), name not in ORDER, seen.index(name)))
 
 
 # ---- blocks from results/*.csv -------------------------------------------------------------------
@@ -88,7 +91,8 @@ def verdicts(final=False):
         ex.verdicts(final)
     return out.getvalue().rstrip("\n") + (
         "\n\nIn grids A and B, `dc` is today's `bc` preset (QDC's recipe without the critic, one target); "
-        "from grid M on, `dc` is DC as its authors' repository trains it.")
+        "from grid M on, `dc` is DC as its authors' repository trains it."
+    )
 
 
 def scores(grid):
@@ -97,16 +101,20 @@ def scores(grid):
     if not rows:
         return f"results/{grid}.csv does not exist yet."
     final = "episodes" in rows[0]
-    out = [f"| run | data | step | {'episodes' if final else 'batch'} | score per seed | mean ± s.e. |",
-           "|---|---|---|---|---|---|"]
+    out = [
+        f"| run | data | step | {'episodes' if final else 'batch'} | score per seed | mean ± s.e. |",
+        "|---|---|---|---|---|---|",
+    ]
     for env in dict.fromkeys(o["env"] for o in rows):
         for label in labels_in([o for o in rows if o["env"] == env]):
             by, step = ex.scores_at(rows, env, label)
             o = next(o for o in rows if o["env"] == env and o["label"] == label)
             seeds = ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by))
             how = o["episodes"] if final else o.get("batch_size") or "?"
-            out.append(f"| {shown(grid, label)} | {env} ({o.get('origin') or '?'}) | {step} | {how} | {seeds} | "
-                       f"{pm(list(by.values()))} |")
+            out.append(
+                f"| {shown(grid, label)} | {env} ({o.get('origin') or '?'}) | {step} | {how} | {seeds} | "
+                f"{pm(list(by.values()))} |"
+            )
     return "\n".join(out)
 
 
@@ -120,16 +128,25 @@ def peers():
 
     def cell(env, label):
         by, step = ex.scores_at(rows, env, label)
-        if not by:     # no run of it on any data: an algorithm with no reproduction script (bc)
+        if not by:  # no run of it on any data: an algorithm with no reproduction script (bc)
             return "not run yet" if any(o["label"] == label for o in rows) else "–"
-        return ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by)) + f" at {step // 1000}k" + (
-            f"; {pm(list(by.values()))}" if len(by) > 1 else "")
-    out = ["| algorithm | data | d3rlpy's defaults | its reproduction script's settings |", "|---|---|---|---|"]
+        return (
+            ", ".join(f"{by[s]:.1f} (s{s})" for s in sorted(by))
+            + f" at {step // 1000}k"
+            + (f"; {pm(list(by.values()))}" if len(by) > 1 else "")
+        )
+
+    out = [
+        "| algorithm | data | d3rlpy's defaults | its reproduction script's settings |",
+        "|---|---|---|---|",
+    ]
     for env in dict.fromkeys(o["env"] for o in rows):
         here = [o for o in rows if o["env"] == env]
         for base in sorted(dict.fromkeys(o["label"].removesuffix("-repro") for o in here)):
             origin = next(o["origin"] for o in here if o["label"].removesuffix("-repro") == base)
-            out.append(f"| {base} | {env} ({origin}) | {cell(env, base)} | {cell(env, base + '-repro')} |")
+            out.append(
+                f"| {base} | {env} ({origin}) | {cell(env, base)} | {cell(env, base + '-repro')} |"
+            )
     return "\n".join(out)
 
 
@@ -137,21 +154,39 @@ def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
     """Score against steps: the mean over seeds (with the number of seeds where fewer than all), one
     seed's scores (`seed`), or a row for each seed (`by_seed`); labels holding a `skip` fragment
     (comma-separated) left out with their steps, and with `only`, all labels but those holding one."""
-    rows = [o for o in rows_of(grid) if (seed is None or int(o["seed"]) == int(seed))
-            and not ex.holds(o["label"], skip) and (not only or ex.holds(o["label"], only))]
+    rows = [
+        o
+        for o in rows_of(grid)
+        if (seed is None or int(o["seed"]) == int(seed))
+        and not ex.holds(o["label"], skip)
+        and (not only or ex.holds(o["label"], only))
+    ]
     if not rows:
-        return f"results/{grid}.csv has no rows" + (f" at seed {seed}" if seed is not None else "") + (
-            f" of labels holding {only}" if only else "") + " yet."
+        return (
+            f"results/{grid}.csv has no rows"
+            + (f" at seed {seed}" if seed is not None else "")
+            + (f" of labels holding {only}" if only else "")
+            + " yet."
+        )
     steps = sorted({int(o["step"]) for o in rows})
     head = f"seed {seed}" if seed is not None else "run, seed" if by_seed else "mean over seeds"
-    out = [f"| {head} | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |", "|---" * (len(steps) + 1) + "|"]
+    out = [
+        f"| {head} | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |",
+        "|---" * (len(steps) + 1) + "|",
+    ]
     many_envs = len({o["env"] for o in rows}) > 1
     for env in dict.fromkeys(o["env"] for o in rows):
         envrows = [o for o in rows if o["env"] == env]
         for label in labels or labels_in(envrows):
             mine = [o for o in envrows if o["label"] == label]
-            groups = [(f" s{s}", [o for o in mine if int(o["seed"]) == s])
-                      for s in sorted({int(o["seed"]) for o in mine})] if by_seed else [("", mine)]
+            groups = (
+                [
+                    (f" s{s}", [o for o in mine if int(o["seed"]) == s])
+                    for s in sorted({int(o["seed"]) for o in mine})
+                ]
+                if by_seed
+                else [("", mine)]
+            )
             for tag, group in groups:
                 at = defaultdict(list)
                 for o in group:
@@ -159,8 +194,13 @@ def curve(grid, seed=None, labels=None, by_seed=False, skip="", only=""):
                 if not at:
                     continue
                 n = max(len(v) for v in at.values())
-                cells = ["" if s not in at else fmt(sum(at[s]) / len(at[s]))
-                         + (f" ({len(at[s])})" if len(at[s]) < n else "") for s in steps]
+                cells = [
+                    ""
+                    if s not in at
+                    else fmt(sum(at[s]) / len(at[s]))
+                    + (f" ({len(at[s])})" if len(at[s]) < n else "")
+                    for s in steps
+                ]
                 name = shown(grid, label) + tag + (f", {env}" if many_envs else "")
                 if seed is None and not by_seed:
                     name += f" ({n} seed{'s' * (n > 1)})"
@@ -181,12 +221,18 @@ def goal(grid, env=None):
     step at the goal, so the return summed over episodes, over the steps left after arrival summed
     over the episodes that arrive, is that share: return / (reach · (length − arrival))."""
     # a grid's rows at their run's last step (`steps`); a re-evaluation's only row
-    rows = [o for o in rows_of(grid) if env in (None, o["env"]) and int(o["step"]) == int(o.get("steps") or o["step"])]
+    rows = [
+        o
+        for o in rows_of(grid)
+        if env in (None, o["env"]) and int(o["step"]) == int(o.get("steps") or o["step"])
+    ]
     if not rows:
         return f"results/{grid}.csv has no finished {env or 'run'} yet."
     seeds = sorted({int(o["seed"]) for o in rows})
-    out = ["| run | " + " | ".join(f"seed {s}: arrives after | stays | reach" for s in seeds) + " |",
-           "|---" * (1 + 3 * len(seeds)) + "|"]
+    out = [
+        "| run | " + " | ".join(f"seed {s}: arrives after | stays | reach" for s in seeds) + " |",
+        "|---" * (1 + 3 * len(seeds)) + "|",
+    ]
     for label in labels_in(rows):
         cells = []
         for s in seeds:
@@ -194,10 +240,14 @@ def goal(grid, env=None):
             if o is None:
                 cells += ["", "", ""]
                 continue
-            if o.get("steps_to_goal") in ("", None):      # no episode arrived: nothing to average
+            if o.get("steps_to_goal") in ("", None):  # no episode arrived: nothing to average
                 cells += ["–", "–", f"{100 * float(o['success_rate']):.0f} %"]
                 continue
-            cells += [fmt(float(o["steps_to_goal"])), f"{100 * stay_share(o):.0f} %", f"{100 * float(o['success_rate']):.0f} %"]
+            cells += [
+                fmt(float(o["steps_to_goal"])),
+                f"{100 * stay_share(o):.0f} %",
+                f"{100 * float(o['success_rate']):.0f} %",
+            ]
         out.append(f"| {shown(grid, label)} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -209,13 +259,21 @@ def cross(grid, env, label):
     if not rows:
         return f"results/{grid}-cross.csv has no {label} rows on {env} yet."
     starts = sorted({int(o["start_seed"]) for o in rows})
-    out = ["| checkpoint | " + " | ".join(f"seed {s}'s start states" for s in starts) + " |", "|---" * (len(starts) + 1) + "|"]
+    out = [
+        "| checkpoint | " + " | ".join(f"seed {s}'s start states" for s in starts) + " |",
+        "|---" * (len(starts) + 1) + "|",
+    ]
     for seed in sorted({int(o["seed"]) for o in rows}):
         cells = []
         for s in starts:
-            o = next((o for o in rows if int(o["seed"]) == seed and int(o["start_seed"]) == s), None)
-            arrive = "" if o is None or o["success_rate"] in ("", None) else \
-                f" ({round(float(o['success_rate']) * int(o['episodes']))} of {o['episodes']} arrive)"
+            o = next(
+                (o for o in rows if int(o["seed"]) == seed and int(o["start_seed"]) == s), None
+            )
+            arrive = (
+                ""
+                if o is None or o["success_rate"] in ("", None)
+                else f" ({round(float(o['success_rate']) * int(o['episodes']))} of {o['episodes']} arrive)"
+            )
             cells.append("" if o is None else fmt(float(o["score"])) + arrive)
         out.append(f"| {shown(grid, label)} s{seed} | " + " | ".join(cells) + " |")
     return "\n".join(out)
@@ -223,8 +281,11 @@ def cross(grid, env, label):
 
 def last_evaluations(grid, env):
     """{(label, seed): row} of each run's evaluation at its last step in results/<grid>.csv."""
-    return {(o["label"], int(o["seed"])): o for o in rows_of(grid)
-            if o["env"] == env and int(o["step"]) == int(o.get("steps") or o["step"])}
+    return {
+        (o["label"], int(o["seed"])): o
+        for o in rows_of(grid)
+        if o["env"] == env and int(o["step"]) == int(o.get("steps") or o["step"])
+    }
 
 
 def arrive_cell(o, n):
@@ -235,7 +296,11 @@ def arrive_cell(o, n):
     if o.get("success_rate") in ("", None):
         return fmt(float(o["score"]))
     reach = float(o["success_rate"])
-    stays = "" if o.get("steps_to_goal") in ("", None) or not reach else f", stay {100 * stay_share(o):.0f} %"
+    stays = (
+        ""
+        if o.get("steps_to_goal") in ("", None) or not reach
+        else f", stay {100 * stay_share(o):.0f} %"
+    )
     return fmt(float(o["score"])) + f" ({round(reach * n)} of {n} arrive{stays})"
 
 
@@ -243,22 +308,45 @@ def rules(grid, env, label):
     """`label`'s runs on `env` by each inference rule of results/<grid>-alone.csv from their own start
     states (a row per rule, a column per seed), after the rule they ran with (their last evaluation in
     results/<grid>.csv), with the share of steps that acted on the critic's own estimate of R̂."""
-    rows = [o for o in rows_of(f"{grid}-alone") if o["env"] == env and o["label"] == label
-            and int(o["eval_seed"]) < ex.FINAL_SEED]
+    rows = [
+        o
+        for o in rows_of(f"{grid}-alone")
+        if o["env"] == env and o["label"] == label and int(o["eval_seed"]) < ex.FINAL_SEED
+    ]
     if not rows:
         return f"results/{grid}-alone.csv has no {label} rows on {env} yet."
     seeds = sorted({int(o["seed"]) for o in rows})
     own = last_evaluations(grid, env)
     n = int(rows[0]["episodes"])
-    out = ["| rule | " + " | ".join(f"seed {s}" for s in seeds) + " | critic's R̂ acted on |", "|---" * (len(seeds) + 2) + "|"]
-    out.append("| its own (the run's last evaluation) | " + " | ".join(arrive_cell(own.get((label, s)), n) for s in seeds)
-               + " | |")
+    out = [
+        "| rule | " + " | ".join(f"seed {s}" for s in seeds) + " | critic's R̂ acted on |",
+        "|---" * (len(seeds) + 2) + "|",
+    ]
+    out.append(
+        "| its own (the run's last evaluation) | "
+        + " | ".join(arrive_cell(own.get((label, s)), n) for s in seeds)
+        + " | |"
+    )
     for rule in dict.fromkeys(o["rule"] for o in rows):
         by = {int(o["seed"]): o for o in rows if o["rule"] == rule}
-        shares = [float(o["critic_share"]) for o in by.values() if o.get("critic_share") not in ("", None)]
+        shares = [
+            float(o["critic_share"]) for o in by.values() if o.get("critic_share") not in ("", None)
+        ]
         lo, hi = (f"{100 * f(shares):.0f}" for f in (min, max)) if shares else ("", "")
-        share = "" if not shares else "none" if hi == "0" else f"{lo} % of steps" if lo == hi else f"{lo}–{hi} % of steps"
-        out.append(f"| `{rule}` | " + " | ".join(arrive_cell(by.get(s), n) for s in seeds) + f" | {share} |")
+        share = (
+            ""
+            if not shares
+            else "none"
+            if hi == "0"
+            else f"{lo} % of steps"
+            if lo == hi
+            else f"{lo}–{hi} % of steps"
+        )
+        out.append(
+            f"| `{rule}` | "
+            + " | ".join(arrive_cell(by.get(s), n) for s in seeds)
+            + f" | {share} |"
+        )
     return "\n".join(out)
 
 
@@ -272,17 +360,30 @@ def alone(grid, env, base="bc"):
     if not rows:
         return f"results/{grid}-alone.csv has no rows on {env} yet."
     own = last_evaluations(grid, env)
-    fin = {(o["label"], int(o["seed"]), int(o["episodes"])): o for o in rows_of(f"{grid}-final") if o["env"] == env}
-    out = [f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
-           f"{base}'s rule | {base} |", "|---" * 7 + "|"]
+    fin = {
+        (o["label"], int(o["seed"]), int(o["episodes"])): o
+        for o in rows_of(f"{grid}-final")
+        if o["env"] == env
+    }
+    out = [
+        f"| run | own rule, its last evaluation | {base}'s rule | {base} | own rule, `final`'s episodes | "
+        f"{base}'s rule | {base} |",
+        "|---" * 7 + "|",
+    ]
     for label in labels_in(rows):
         for seed in sorted({int(o["seed"]) for o in rows if o["label"] == label}):
             mine = [o for o in rows if o["label"] == label and int(o["seed"]) == seed]
             near = next((o for o in mine if int(o["eval_seed"]) < ex.FINAL_SEED), None)
             fresh = next((o for o in mine if int(o["eval_seed"]) >= ex.FINAL_SEED), None)
             n, m = (int(o["episodes"]) if o else 0 for o in (near, fresh))
-            cells = [arrive_cell(own.get((label, seed)), n), arrive_cell(near, n), arrive_cell(own.get((base, seed)), n),
-                     arrive_cell(fin.get((label, seed, m)), m), arrive_cell(fresh, m), arrive_cell(fin.get((base, seed, m)), m)]
+            cells = [
+                arrive_cell(own.get((label, seed)), n),
+                arrive_cell(near, n),
+                arrive_cell(own.get((base, seed)), n),
+                arrive_cell(fin.get((label, seed, m)), m),
+                arrive_cell(fresh, m),
+                arrive_cell(fin.get((base, seed, m)), m),
+            ]
             out.append(f"| {shown(grid, label)} s{seed} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -292,7 +393,10 @@ def qt_official():
     if not rows:
         return "results/qt-official.csv does not exist."
     steps = sorted({int(o["step"]) for o in rows})
-    out = ["| QT's own code | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |", "|---" * (len(steps) + 1) + "|"]
+    out = [
+        "| QT's own code | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |",
+        "|---" * (len(steps) + 1) + "|",
+    ]
     for seed in sorted({int(o["seed"]) for o in rows}):
         by = {int(o["step"]): float(o["score"]) for o in rows if int(o["seed"]) == seed}
         out.append(f"| seed {seed} | " + " | ".join(fmt(by.get(s)) for s in steps) + " |")
@@ -300,20 +404,39 @@ def qt_official():
 
 
 # ---- calibration: a peer's own code on the rebuilt data beside its scores on D4RL's files ---------
-TABLE1 = [f"{env}-{kind}" for env in ("halfcheetah", "hopper", "walker2d")
-          for kind in ("medium", "medium-replay", "medium-expert")]
+TABLE1 = [
+    f"{env}-{kind}"
+    for env in ("halfcheetah", "hopper", "walker2d")
+    for kind in ("medium", "medium-replay", "medium-expert")
+]
 # (peer label, dataset, step): d3rlpy's DT at 20k on Table 1's nine; TD3+BC and IQL at 100k on three
 CALIBRATION = [("d3rlpy-dt-repro", env, 20_000) for env in TABLE1]
-CALIBRATION += [(label, env, 100_000) for label in ("d3rlpy-td3bc-repro", "d3rlpy-iql-repro")
-                for env in ("hopper-medium", "hopper-medium-replay", "walker2d-medium-replay")]
-CALIBRATION_FIELDS = ["label", "dataset", "step", "seeds", "rebuilt", "rebuilt_se", "anchor_file",
-                      "anchor", "anchor_se", "difference", "threshold", "verdict", "data"]
+CALIBRATION += [
+    (label, env, 100_000)
+    for label in ("d3rlpy-td3bc-repro", "d3rlpy-iql-repro")
+    for env in ("hopper-medium", "hopper-medium-replay", "walker2d-medium-replay")
+]
+CALIBRATION_FIELDS = [
+    "label",
+    "dataset",
+    "step",
+    "seeds",
+    "rebuilt",
+    "rebuilt_se",
+    "anchor_file",
+    "anchor",
+    "anchor_se",
+    "difference",
+    "threshold",
+    "verdict",
+    "data",
+]
 
 
 def calibrated(diff, se_rebuilt, se_anchor):
     """(threshold, verdict): a rebuilt dataset agrees with D4RL's when |difference| is within
     max(15, 2 × the combined standard error), the error combining both sides."""
-    threshold = max(15.0, 2 * math.sqrt(se_rebuilt ** 2 + se_anchor ** 2))
+    threshold = max(15.0, 2 * math.sqrt(se_rebuilt**2 + se_anchor**2))
     return threshold, ("calibrated" if abs(diff) <= threshold else "not calibrated")
 
 
@@ -325,13 +448,24 @@ def calibration_rows(peer_rows=None, anchor_rows=None):
     anchor_rows = rows_of("anchors") if anchor_rows is None else anchor_rows
     out = []
     for label, env, step in CALIBRATION:
-        anchor = [a for a in anchor_rows if (a["label"], a["dataset"], int(a["step"])) == (label, env, step)]
-        here = [o for o in peer_rows if (o["label"], o["env"], int(o["step"])) == (label, env, step)
-                and int(o.get("episodes") or 10) == 10]
+        anchor = [
+            a
+            for a in anchor_rows
+            if (a["label"], a["dataset"], int(a["step"])) == (label, env, step)
+        ]
+        here = [
+            o
+            for o in peer_rows
+            if (o["label"], o["env"], int(o["step"])) == (label, env, step)
+            and int(o.get("episodes") or 10) == 10
+        ]
         row = dict(label=label, dataset=env, step=step, seeds=len(here))
         if anchor:
-            row.update(anchor_file=anchor[0]["d4rl_file"], anchor=float(anchor[0]["score"]),
-                       anchor_se=float(anchor[0]["score_se"]))
+            row.update(
+                anchor_file=anchor[0]["d4rl_file"],
+                anchor=float(anchor[0]["score"]),
+                anchor_se=float(anchor[0]["score_se"]),
+            )
         if not here or not anchor:
             out.append(row | dict(verdict="not measured yet" if anchor else "no anchor"))
             continue
@@ -344,8 +478,17 @@ def calibration_rows(peer_rows=None, anchor_rows=None):
         if row["anchor_file"] == "v0":
             verdict += " (anchor on D4RL's v0 file)"
         data = sorted({o["data"] for o in here})
-        out.append(row | dict(rebuilt=mean, rebuilt_se=se, difference=diff, threshold=threshold,
-                              verdict=verdict, data=" / ".join(data)))
+        out.append(
+            row
+            | dict(
+                rebuilt=mean,
+                rebuilt_se=se,
+                difference=diff,
+                threshold=threshold,
+                verdict=verdict,
+                data=" / ".join(data),
+            )
+        )
     return out
 
 
@@ -360,17 +503,26 @@ def calibration_csv():
 
 def calibration():
     """The calibration table (results/calibration.csv as text)."""
-    out = ["| peer, step | dataset | rebuilt file: mean ± s.e. (seeds) | D4RL's file (10 seeds) | "
-           "difference | within | verdict |", "|---|---|---|---|---|---|---|"]
+    out = [
+        "| peer, step | dataset | rebuilt file: mean ± s.e. (seeds) | D4RL's file (10 seeds) | "
+        "difference | within | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in calibration_rows():
         peer = f"{r['label'].removeprefix('d3rlpy-')}, {r['step'] // 1000}k"
-        anchor = f"{r['anchor']:.1f} ± {r['anchor_se']:.1f} ({r['anchor_file']})" if "anchor" in r else "–"
+        anchor = (
+            f"{r['anchor']:.1f} ± {r['anchor_se']:.1f} ({r['anchor_file']})"
+            if "anchor" in r
+            else "–"
+        )
         if "rebuilt" not in r:
             out.append(f"| {peer} | {r['dataset']} | – | {anchor} | | | {r['verdict']} |")
             continue
         rebuilt = f"{r['rebuilt']:.1f} ± {r['rebuilt_se']:.1f} ({r['seeds']})"
-        out.append(f"| {peer} | {r['dataset']} | {rebuilt} | {anchor} | {r['difference']:+.1f} | "
-                   f"±{r['threshold']:.1f} | {r['verdict']} |")
+        out.append(
+            f"| {peer} | {r['dataset']} | {rebuilt} | {anchor} | {r['difference']:+.1f} | "
+            f"±{r['threshold']:.1f} | {r['verdict']} |"
+        )
     return "\n".join(out)
 
 
@@ -388,8 +540,14 @@ def render(name):
     if kind == "calibration":
         return calibration()
     if kind == "curve":
-        return curve(pos[0], opts.get("seed"), opts["labels"].split(",") if "labels" in opts else None,
-                     opts.get("by") == "seed", opts.get("skip", ""), opts.get("only", ""))
+        return curve(
+            pos[0],
+            opts.get("seed"),
+            opts["labels"].split(",") if "labels" in opts else None,
+            opts.get("by") == "seed",
+            opts.get("skip", ""),
+            opts.get("only", ""),
+        )
     if kind == "goal":
         return goal(pos[0], opts.get("env"))
     if kind == "cross":
@@ -405,7 +563,9 @@ def render(name):
 
 def rewrite(text, render=render):
     """`text` with every block's body replaced by render(its name)."""
-    return BLOCK.sub(lambda m: m.group(1) + render(m.group(2).strip()).rstrip("\n") + "\n" + m.group(4), text)
+    return BLOCK.sub(
+        lambda m: m.group(1) + render(m.group(2).strip()).rstrip("\n") + "\n" + m.group(4), text
+    )
 
 
 # ---- data/README.md: tables of the built datasets --------------------------------------------------
@@ -413,12 +573,18 @@ def dataset_row(path):
     """(name, family, cells) of one built or downloaded hdf5 file."""
     import h5py
     import numpy as np
+
     import data
+
     with h5py.File(path, "r") as f:
         a = dict(f.attrs)
         r, term = f["rewards"][:], f["terminals"][:].astype(bool)
         tout = f["timeouts"][:].astype(bool) if "timeouts" in f else np.zeros_like(term)
-    name = str(a.get("dataset") or a.get("name") or data.canonical(os.path.basename(path).replace("-rebuilt", "")))
+    name = str(
+        a.get("dataset")
+        or a.get("name")
+        or data.canonical(os.path.basename(path).replace("-rebuilt", ""))
+    )
     i = data.info(name)
     ends = np.flatnonzero(term | tout)
     rets = np.array([s.sum() for s in np.split(r, ends + 1) if len(s)])
@@ -426,23 +592,42 @@ def dataset_row(path):
     origin = str(a.get("source", "d4rl"))
     if i.family == "maze2d":
         lo, hi = float(a.get("ref_min_score", i.ref_min)), float(a.get("ref_max_score", i.ref_max))
-        cells = [f"{len(r):,}", f"{len(rets):,}", f"{rets.mean():.1f} ± {rets.std():.1f}",
-                 f"{lo:.2f} / {hi:.2f}", f"{i.ref_min:.2f} / {i.ref_max:.2f}", f"{origin}, {built}"]
+        cells = [
+            f"{len(r):,}",
+            f"{len(rets):,}",
+            f"{rets.mean():.1f} ± {rets.std():.1f}",
+            f"{lo:.2f} / {hi:.2f}",
+            f"{i.ref_min:.2f} / {i.ref_max:.2f}",
+            f"{origin}, {built}",
+        ]
     else:
         from data.locomotion import D4RL_SIZES
+
         env, _, kind = name.partition("-")
         d4rl = D4RL_SIZES[kind][env] if kind == "medium-replay" else D4RL_SIZES[kind]
         norm = 100 * (rets - i.ref_min) / (i.ref_max - i.ref_min)
-        cells = [f"{len(r):,}", f"{len(rets):,}", f"{rets.mean():.0f} ± {rets.std():.0f}",
-                 f"{norm.mean():.1f} ± {norm.std():.1f}", f"{d4rl:,}", f"{origin}, {built}"]
+        cells = [
+            f"{len(r):,}",
+            f"{len(rets):,}",
+            f"{rets.mean():.0f} ± {rets.std():.0f}",
+            f"{norm.mean():.1f} ± {norm.std():.1f}",
+            f"{d4rl:,}",
+            f"{origin}, {built}",
+        ]
     return name, i.family, cells
 
 
 DATA_HEAD = {
-    "maze2d": ["| dataset | transitions | segments | return per segment, mean ± s.d. | REF_MIN / REF_MAX of the file "
-               "| D4RL's REF_MIN / REF_MAX | source, built |", "|---|---|---|---|---|---|---|"],
-    "locomotion": ["| dataset | transitions | episodes | return, mean ± s.d. | normalized with D4RL's constants "
-                   "| D4RL's transitions | source, built |", "|---|---|---|---|---|---|---|"],
+    "maze2d": [
+        "| dataset | transitions | segments | return per segment, mean ± s.d. | REF_MIN / REF_MAX of the file "
+        "| D4RL's REF_MIN / REF_MAX | source, built |",
+        "|---|---|---|---|---|---|---|",
+    ],
+    "locomotion": [
+        "| dataset | transitions | episodes | return, mean ± s.d. | normalized with D4RL's constants "
+        "| D4RL's transitions | source, built |",
+        "|---|---|---|---|---|---|---|",
+    ],
 }
 
 
@@ -450,12 +635,13 @@ def data_table(family, paths, old=""):
     """Markdown table of one family's datasets, a row for each name of the registry: from the file in
     `paths` if there is one, else the row `old` holds for it, else 'not built'."""
     import data
+
     found = {}
     for p in paths:
         try:
             name, fam, cells = dataset_row(p)
         except (KeyError, ValueError, OSError):
-            continue                       # not a dataset of the registry
+            continue  # not a dataset of the registry
         if fam == family:
             found[name] = cells
     kept = {line.split("|")[1].strip(): line for line in old.splitlines() if line.startswith("| ")}
@@ -473,12 +659,16 @@ def data_table(family, paths, old=""):
 
 def policies():
     """The behaviour policies' chosen checkpoints (data/policies/<env>/chosen.json)."""
-    out = ["| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
-           "|---|---|---|---|"]
+    out = [
+        "| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
+        "|---|---|---|---|",
+    ]
     for p in sorted(glob.glob(os.path.join(REPO, "data", "policies", "*", "chosen.json"))):
         c = json.load(open(p))
-        out.append(f"| {c['env_id']} | {c['medium_step'] // 1000}k, {c['medium_return']:.0f} | "
-                   f"{c['expert_step'] // 1000}k, {c['expert_return']:.0f} | {c['last_step'] // 1000}k |")
+        out.append(
+            f"| {c['env_id']} | {c['medium_step'] // 1000}k, {c['medium_return']:.0f} | "
+            f"{c['expert_step'] // 1000}k, {c['expert_return']:.0f} | {c['last_step'] // 1000}k |"
+        )
     return "\n".join(out)
 
 
@@ -491,6 +681,7 @@ def data_doc(paths):
             return policies()
         old = next((m.group(3) for m in BLOCK.finditer(text) if m.group(2).strip() == name), "")
         return data_table(rest[0], paths, old)
+
     return rewrite(text, one)
 
 
@@ -797,7 +988,9 @@ def main(argv=None):
     ap.add_argument(
         "action", nargs="?", default="results", choices=("results", "figures", "data", "show")
     )
-    ap.add_argument("args", nargs="*", help="data: hdf5 files (default: data/*.hdf5); show: a block's name")
+    ap.add_argument(
+        "args", nargs="*", help="data: hdf5 files (default: data/*.hdf5); show: a block's name"
+    )
     ap.add_argument("--check", action="store_true", help="only report which files are out of date")
     a = ap.parse_args(argv)
     if a.action == "show":
@@ -815,7 +1008,9 @@ def main(argv=None):
     stale = [p for p, new in todo.items() if not holds_already(p, new)]
     for p in stale:
         if a.check:
-            print(f"{os.path.relpath(p, REPO)} is out of date: run python scripts/report.py {a.action}")
+            print(
+                f"{os.path.relpath(p, REPO)} is out of date: run python scripts/report.py {a.action}"
+            )
         else:
             binary = isinstance(todo[p], bytes)
             with open(p + ".tmp", "wb" if binary else "w") as f:

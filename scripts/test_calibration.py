@@ -10,14 +10,36 @@ import report  # noqa: E402
 
 
 def peer(seed, score, se, env="hopper-medium-replay", label="d3rlpy-dt-repro", step=20000):
-    return dict(label=label, env=env, step=str(step), seed=str(seed), score=str(score),
-                score_se=str(se), episodes="10", data="rebuilt file")
+    return dict(
+        label=label,
+        env=env,
+        step=str(step),
+        seed=str(seed),
+        score=str(score),
+        score_se=str(se),
+        episodes="10",
+        data="rebuilt file",
+    )
 
 
-ANCHORS = [dict(label="d3rlpy-dt-repro", dataset="hopper-medium-replay", step="20000", d4rl_file="v2",
-                score="65.2", score_se="8.4"),
-           dict(label="d3rlpy-td3bc-repro", dataset="hopper-medium", step="100000", d4rl_file="v0",
-                score="29.8", score_se="0.6")]
+ANCHORS = [
+    dict(
+        label="d3rlpy-dt-repro",
+        dataset="hopper-medium-replay",
+        step="20000",
+        d4rl_file="v2",
+        score="65.2",
+        score_se="8.4",
+    ),
+    dict(
+        label="d3rlpy-td3bc-repro",
+        dataset="hopper-medium",
+        step="100000",
+        d4rl_file="v0",
+        score="29.8",
+        score_se="0.6",
+    ),
+]
 
 
 def test_threshold_is_15_or_twice_the_combined_standard_error():
@@ -33,10 +55,14 @@ def test_two_seeds_give_the_mean_and_the_standard_error_over_seeds():
     """Seeds 75.4 and 44.8: mean 60.1, s.e. |75.4 - 44.8| / 2 = 15.3; against 65.2 ± 8.4 the
     difference is -5.1 and the threshold 2·√(15.3² + 8.4²) = 34.9."""
     rows = report.calibration_rows([peer(0, 75.4, 7.0), peer(1, 44.8, 7.5)], ANCHORS)
-    r = next(r for r in rows if r["dataset"] == "hopper-medium-replay" and r["label"] == "d3rlpy-dt-repro")
+    r = next(
+        r
+        for r in rows
+        if r["dataset"] == "hopper-medium-replay" and r["label"] == "d3rlpy-dt-repro"
+    )
     assert math.isclose(r["rebuilt"], 60.1) and math.isclose(r["rebuilt_se"], 15.3)
     assert math.isclose(r["difference"], -5.1, abs_tol=1e-9)
-    assert math.isclose(r["threshold"], 2 * math.sqrt(15.3 ** 2 + 8.4 ** 2))
+    assert math.isclose(r["threshold"], 2 * math.sqrt(15.3**2 + 8.4**2))
     assert r["verdict"] == "calibrated" and r["seeds"] == 2
 
 
@@ -44,10 +70,21 @@ def test_one_seed_uses_its_evaluations_error_and_a_v0_anchor_says_so():
     """One TD3+BC seed at 100k, 50.0 ± 2.0 over its episodes, against 29.8 ± 0.6 on the v0 file:
     difference 20.2 > 15: not calibrated, marked as set beside a v0 file; a dataset with no run
     is 'not measured yet', a step other than the plan's is not used."""
-    rows = report.calibration_rows([peer(0, 50.0, 2.0, "hopper-medium", "d3rlpy-td3bc-repro", 100000),
-                                    peer(0, 60.0, 1.0, step=16000)], ANCHORS)
-    r = next(r for r in rows if r["label"] == "d3rlpy-td3bc-repro" and r["dataset"] == "hopper-medium")
+    rows = report.calibration_rows(
+        [
+            peer(0, 50.0, 2.0, "hopper-medium", "d3rlpy-td3bc-repro", 100000),
+            peer(0, 60.0, 1.0, step=16000),
+        ],
+        ANCHORS,
+    )
+    r = next(
+        r for r in rows if r["label"] == "d3rlpy-td3bc-repro" and r["dataset"] == "hopper-medium"
+    )
     assert (r["rebuilt_se"], round(r["difference"], 6)) == (2.0, 20.2)
     assert r["verdict"] == "not calibrated (anchor on D4RL's v0 file)"
-    dt = next(r for r in rows if r["label"] == "d3rlpy-dt-repro" and r["dataset"] == "hopper-medium-replay")
+    dt = next(
+        r
+        for r in rows
+        if r["label"] == "d3rlpy-dt-repro" and r["dataset"] == "hopper-medium-replay"
+    )
     assert dt["verdict"] == "not measured yet" and dt["seeds"] == 0

@@ -1,6 +1,7 @@
 """The diagnostic scripts' arithmetic: grad_balance.py on a tiny agent (the Q term is α·Q̄ with
 α = η / mean|Q|, Eq. 10, so its gradient is linear in η while BC's does not depend on it), and
 critic_on_policy.py's discounted returns by hand, maze_cells.py's cells, shares and crossings by hand."""
+
 import os
 import sys
 
@@ -13,6 +14,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import critic_on_policy  # noqa: E402
 import grad_balance  # noqa: E402
 import maze_cells  # noqa: E402
+
 import qdc  # noqa: E402
 
 
@@ -22,13 +24,28 @@ def test_doubling_eta_doubles_the_gradient_ratio_and_keeps_the_cosine():
     and cosine 1 at every η.)"""
     n, ends = 24, (11, 23)
     obs = np.stack([np.arange(n), 10 * (np.arange(n) > 11)], 1).astype(np.float32)
-    ds = qdc.Dataset(dict(observations=obs, actions=(np.arange(n, dtype=np.float32)[:, None] % 7) / 10,
-                          rewards=np.ones(n, np.float32), terminals=np.isin(np.arange(n), ends),
-                          timeouts=np.zeros(n, bool)))
+    ds = qdc.Dataset(
+        dict(
+            observations=obs,
+            actions=(np.arange(n, dtype=np.float32)[:, None] % 7) / 10,
+            rewards=np.ones(n, np.float32),
+            terminals=np.isin(np.arange(n), ends),
+            timeouts=np.zeros(n, bool),
+        )
+    )
     out = {}
     for eta in (1.0, 2.0):
-        cfg = qdc.Config(embed_dim=16, n_layers=1, conv_window=3, eta=eta, grad_clip=9.0, K=4, rtg_scale=10.0,
-                         targets=(5.0,), lr_period=qdc.T_QT)
+        cfg = qdc.Config(
+            embed_dim=16,
+            n_layers=1,
+            conv_window=3,
+            eta=eta,
+            grad_clip=9.0,
+            K=4,
+            rtg_scale=10.0,
+            targets=(5.0,),
+            lr_period=qdc.T_QT,
+        )
         torch.manual_seed(0)
         agent = qdc.QDC(cfg, 2, 1, 50, torch.device("cpu"))
         out[eta] = grad_balance.balance(agent, ds, cfg, batch_size=8, batches=3, seed=1)
@@ -56,7 +73,9 @@ def test_on_policy_returns_by_hand():
     assert keep.tolist() == [0, 1, 2] and g.tolist() == [1.5, 1.0, 2.0] == b.tolist()
     keep, g, b = critic_on_policy.targets([1.0, 0.0, 2.0], False, 4.0, 0.5, 2)
     assert keep.tolist() == [0, 1] and g.tolist() == [1.5, 1.0] and b.tolist() == [2.0, 2.0]
-    keep, _, _ = critic_on_policy.targets([1.0, 0.0, 2.0], False, 4.0, 0.5, 5)   # no position has the tail
+    keep, _, _ = critic_on_policy.targets(
+        [1.0, 0.0, 2.0], False, 4.0, 0.5, 5
+    )  # no position has the tail
     assert keep.tolist() == []
 
 
@@ -68,7 +87,12 @@ def test_after_arrival_by_hand():
     actions = [[9.0, 9.0], [9.0, 9.0], [0.6, 0.8], [0.0, 0.0], [0.3, 0.4], [0.0, 1.0]]
     speeds = [9.0, 9.0, 1.0, 2.0, 3.0, 4.0]
     t, held, act, speed = critic_on_policy.after_arrival(success, actions, speeds)
-    assert t == 2 and held == pytest.approx(0.75) and act == pytest.approx(0.625) and speed == pytest.approx(2.5)
+    assert (
+        t == 2
+        and held == pytest.approx(0.75)
+        and act == pytest.approx(0.625)
+        and speed == pytest.approx(2.5)
+    )
     t, held, _, _ = critic_on_policy.after_arrival([False] * 3, actions[:3], speeds[:3])
     assert t is None and np.isnan(held)
 
@@ -80,6 +104,7 @@ def test_maze_cells_puts_each_state_in_its_cell_and_counts_moves_across_a_region
     shares 1/4, 1/2, 1/4; the region {(1, 2)} is entered once and left once, {(1, 1), (2, 3)} left
     once (row 0 to 1) and entered once (row 2 to 3)."""
     from data import maze2d
+
     shape = maze2d.MAZES["umaze"].shape
     cells = maze_cells.cells_of([[-1.2, 1.3], [-0.5, 1.5], [0.2, 0.6], [0.9, 0.1]], shape)
     assert cells.tolist() == [[1, 1], [1, 2], [1, 2], [2, 3]]

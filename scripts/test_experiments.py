@@ -1,4 +1,5 @@
 """The experiment driver's bookkeeping, on run folders written by hand (no training)."""
+
 import csv
 import json
 import os
@@ -15,7 +16,17 @@ def own_results(tmp_path, monkeypatch):
     """Every test gets its own results/: the repo's committed results must not leak in."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
 
-FIELDS = ["step", "critic", "bc", "eval_score", "eval_return", "eval_success", "eval_score_se", "steps_per_s"]
+
+FIELDS = [
+    "step",
+    "critic",
+    "bc",
+    "eval_score",
+    "eval_return",
+    "eval_success",
+    "eval_score_se",
+    "steps_per_s",
+]
 
 
 def fake_run(root, name, evals, steps=None, checkpoint=True, grid="A"):
@@ -26,14 +37,31 @@ def fake_run(root, name, evals, steps=None, checkpoint=True, grid="A"):
         w = csv.DictWriter(f, FIELDS)
         w.writeheader()
         for step, score in evals.items():
-            w.writerow(dict(step=step, critic=1, bc=1, eval_score=score, eval_return=2 * score, eval_success=0.5,
-                            steps_per_s=4.0))
+            w.writerow(
+                dict(
+                    step=step,
+                    critic=1,
+                    bc=1,
+                    eval_score=score,
+                    eval_return=2 * score,
+                    eval_success=0.5,
+                    steps_per_s=4.0,
+                )
+            )
     if checkpoint:
         open(os.path.join(d, "checkpoint.pt"), "w").close()
     if steps:
         with open(os.path.join(d, "summary.json"), "w") as f:
-            json.dump(dict(steps=steps, settings=dict(eta=5.0, K=20, lr_period=100000),
-                           config=dict(mixer="conv", batch_size=64), origin="rebuilt", source="maze2d-umaze"), f)
+            json.dump(
+                dict(
+                    steps=steps,
+                    settings=dict(eta=5.0, K=20, lr_period=100000),
+                    config=dict(mixer="conv", batch_size=64),
+                    origin="rebuilt",
+                    source="maze2d-umaze",
+                ),
+                f,
+            )
 
 
 def test_states_commands_and_collected_means(tmp_path, monkeypatch):
@@ -50,41 +78,75 @@ def test_states_commands_and_collected_means(tmp_path, monkeypatch):
     assert ex.state(root, "A", grid["maze2d-umaze-qdc-s1"]) == ("partial", 2000)
     assert ex.state(root, "A", grid["maze2d-umaze-dc-s0"]) == ("new", 0)
     cmd = ex.command(root, "A", grid["maze2d-umaze-qdc-s1"])
-    assert cmd[-4:] == ["--resume", os.path.join(root, "A", "maze2d-umaze-qdc-s1"), "--steps", "20000"]
+    assert cmd[-4:] == [
+        "--resume",
+        os.path.join(root, "A", "maze2d-umaze-qdc-s1"),
+        "--steps",
+        "20000",
+    ]
     cmd = ex.command(root, "A", grid["maze2d-umaze-dc-s0"])
-    assert "--method" in cmd and cmd[cmd.index("--method") + 1] == "bc"     # grid A's "dc" is today's bc
-    assert os.listdir(os.path.join(root, "A", "maze2d-umaze-dc-s0")) == []     # cleared for a fresh start
+    assert (
+        "--method" in cmd and cmd[cmd.index("--method") + 1] == "bc"
+    )  # grid A's "dc" is today's bc
+    assert (
+        os.listdir(os.path.join(root, "A", "maze2d-umaze-dc-s0")) == []
+    )  # cleared for a fresh start
     longer = dict(grid["maze2d-umaze-qdc-s0"], steps=50_000)
     assert ex.state(root, "A", longer) == ("partial", 20_000)
     ex.collect(root, "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]])
     with open(tmp_path / "results" / "A.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["run"], r["step"], r["score"]) for r in rows] == [
-        ("maze2d-umaze-qdc-s0", "2000", "10.0"), ("maze2d-umaze-qdc-s0", "4000", "30.0"),
-        ("maze2d-umaze-qdc-s1", "2000", "20.0")]
+        ("maze2d-umaze-qdc-s0", "2000", "10.0"),
+        ("maze2d-umaze-qdc-s0", "4000", "30.0"),
+        ("maze2d-umaze-qdc-s1", "2000", "20.0"),
+    ]
     assert rows[0]["eta"] == "5.0" and rows[0]["origin"] == "rebuilt" and rows[2]["eta"] == ""
     import report
-    pts = report.mean_curves(rows)[("maze2d-umaze", "qdc")]       # what report.py draws as results/A.svg
-    assert pts[0][:2] == (2000, 15.0) and abs(pts[0][2] - 5.0) < 1e-9 and pts[1] == (4000, 30.0, 0.0, 1)
+
+    pts = report.mean_curves(rows)[("maze2d-umaze", "qdc")]  # what report.py draws as results/A.svg
+    assert (
+        pts[0][:2] == (2000, 15.0)
+        and abs(pts[0][2] - 5.0) < 1e-9
+        and pts[1] == (4000, 30.0, 0.0, 1)
+    )
 
 
 def test_a_running_runs_rows_name_its_data_as_a_finished_runs_do(tmp_path):
     """A run still going has no summary.json: its settings and data come from its checkpoint, and
     its data column must read as the summary.json's will once it finishes (Source.describe)."""
     import torch
+
     root = str(tmp_path)
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
     fake_run(root, "maze2d-umaze-qt-s1", {2000: 5.0}, checkpoint=False)
-    source = dict(name="maze2d-umaze", path="/d/m.hdf5", origin="rebuilt", family="maze2d", ref_min=12.96,
-                  ref_max=213.3, ref_note="planner", env_id="PointMaze_UMaze-v3", n_transitions=1_000_000,
-                  obs_keys=None)
-    torch.save(dict(settings=dict(eta=5.0, K=20, lr_period=100000), config=dict(mixer="attention", batch_size=64),
-                    source=source), os.path.join(root, "A", "maze2d-umaze-qt-s1", "checkpoint.pt"))
+    source = dict(
+        name="maze2d-umaze",
+        path="/d/m.hdf5",
+        origin="rebuilt",
+        family="maze2d",
+        ref_min=12.96,
+        ref_max=213.3,
+        ref_note="planner",
+        env_id="PointMaze_UMaze-v3",
+        n_transitions=1_000_000,
+        obs_keys=None,
+    )
+    torch.save(
+        dict(
+            settings=dict(eta=5.0, K=20, lr_period=100000),
+            config=dict(mixer="attention", batch_size=64),
+            source=source,
+        ),
+        os.path.join(root, "A", "maze2d-umaze-qt-s1", "checkpoint.pt"),
+    )
     ex.collect(root, "A", [grid["maze2d-umaze-qt-s1"]])
     with open(tmp_path / "results" / "A.csv") as f:
         (row,) = list(csv.DictReader(f))
-    assert row["data"] == ("dataset maze2d-umaze: origin rebuilt, /d/m.hdf5, 1,000,000 transitions, family maze2d, "
-                           "eval env PointMaze_UMaze-v3, ref [12.96, 213.3] (planner)")
+    assert row["data"] == (
+        "dataset maze2d-umaze: origin rebuilt, /d/m.hdf5, 1,000,000 transitions, family maze2d, "
+        "eval env PointMaze_UMaze-v3, ref [12.96, 213.3] (planner)"
+    )
     assert (row["origin"], row["mixer"], row["eta"]) == ("rebuilt", "attention", "5.0")
 
 
@@ -100,7 +162,7 @@ def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monke
     fake_run(root, "maze2d-umaze-qdc-s0", {2000: 10.0, 20000: 40.0}, steps=20_000)
     fake_run(root, "maze2d-umaze-dc-s0", {2000: 20.0, 6000: 30.0})
     ex.collect(root, "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-dc-s0"]])
-    for name in ("maze2d-umaze-qdc-s0", "maze2d-umaze-dc-s0"):          # the machine is gone
+    for name in ("maze2d-umaze-qdc-s0", "maze2d-umaze-dc-s0"):  # the machine is gone
         for f in os.listdir(os.path.join(root, "A", name)):
             os.remove(os.path.join(root, "A", name, f))
         os.rmdir(os.path.join(root, "A", name))
@@ -112,16 +174,26 @@ def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monke
     def rows():
         with open(tmp_path / "results" / "A.csv") as f:
             return sorted((r["run"][13:], r["step"], r["score"]) for r in csv.DictReader(f))
-    assert rows() == [("dc-s0", "2000", "20.0"), ("dc-s0", "6000", "30.0"), ("qdc-s0", "2000", "10.0"),
-                      ("qdc-s0", "20000", "40.0"), ("qdc-s1", "2000", "5.0")]
+
+    assert rows() == [
+        ("dc-s0", "2000", "20.0"),
+        ("dc-s0", "6000", "30.0"),
+        ("qdc-s0", "2000", "10.0"),
+        ("qdc-s0", "20000", "40.0"),
+        ("qdc-s1", "2000", "5.0"),
+    ]
     fake_run(root, "maze2d-umaze-dc-s0", {2000: 20.0})
     ex.collect(root, "A", [grid["maze2d-umaze-dc-s0"]])
     assert rows()[:2] == [("dc-s0", "2000", "20.0"), ("dc-s0", "6000", "30.0")]
     shutil.rmtree(os.path.join(root, "A", "maze2d-umaze-dc-s0"))
     fake_run(root, "maze2d-umaze-dc-s0", {2000: 21.0})
     ex.collect(root, "A", [grid["maze2d-umaze-dc-s0"]])
-    assert rows() == [("dc-s0", "2000", "21.0"), ("qdc-s0", "2000", "10.0"), ("qdc-s0", "20000", "40.0"),
-                      ("qdc-s1", "2000", "5.0")]
+    assert rows() == [
+        ("dc-s0", "2000", "21.0"),
+        ("qdc-s0", "2000", "10.0"),
+        ("qdc-s0", "20000", "40.0"),
+        ("qdc-s1", "2000", "5.0"),
+    ]
 
 
 def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys):
@@ -133,63 +205,123 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     +0.0 ± √(25 + 9) = 5.8, t = 0 (p = 1) on df 34² / (25² + 9²) = 1156/706 = 1.64: QDC ≈ DC
     holds."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
-    rows = [("A", "maze2d-umaze", m, seed, step, score) for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
-            for seed, score in enumerate(scores) for step in (2000, 4000)]
+    rows = [
+        ("A", "maze2d-umaze", m, seed, step, score)
+        for m, scores in (("qdc", (10, 12, 14)), ("dc", (1, 2, 3)))
+        for seed, score in enumerate(scores)
+        for step in (2000, 4000)
+    ]
     rows += [("A", "maze2d-umaze", "qdc", 0, 6000, 99.0)]
-    rows += [("A", "maze2d-umaze", "qdc-eta1", seed, step, score)
-             for seed, step, score in ((0, 4000, 20.0), (1, 4000, 30.0), (2, 2000, 99.0))]
+    rows += [
+        ("A", "maze2d-umaze", "qdc-eta1", seed, step, score)
+        for seed, step, score in ((0, 4000, 20.0), (1, 4000, 30.0), (2, 2000, 99.0))
+    ]
     rows += [("A", "maze2d-umaze", "qt", 0, 4000, 5.0)]
-    rows += [("A", "maze2d-umaze", "dc-select", seed, 4000, score) for seed, score in enumerate((4.0, 6.0))]
-    rows += [("B", "hopper-medium-replay", m, seed, 20000, score)
-             for m, scores in (("qdc", (50, 60)), ("dc", (52, 58))) for seed, score in enumerate(scores)]
+    rows += [
+        ("A", "maze2d-umaze", "dc-select", seed, 4000, score)
+        for seed, score in enumerate((4.0, 6.0))
+    ]
+    rows += [
+        ("B", "hopper-medium-replay", m, seed, 20000, score)
+        for m, scores in (("qdc", (50, 60)), ("dc", (52, 58)))
+        for seed, score in enumerate(scores)
+    ]
     for grid in "AB":
         with open(tmp_path / f"{grid}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, ["env", "label", "seed", "step", "score", "origin", "batch_size"])
             w.writeheader()
             for g, env, m, seed, step, score in rows:
                 if g == grid:
-                    w.writerow(dict(env=env, label=m, seed=seed, step=step, score=score, origin="rebuilt", batch_size=64))
+                    w.writerow(
+                        dict(
+                            env=env,
+                            label=m,
+                            seed=seed,
+                            step=step,
+                            score=score,
+                            origin="rebuilt",
+                            batch_size=64,
+                        )
+                    )
     ex.verdicts()
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == ex.RULE and lines[0].startswith("Each verdict is Welch's t-test")
     assert lines[2] == "| claim (paper) | measured here | difference | Welch's test | verdict |"
-    lines = lines[2:]                      # the table, its header first
-    assert "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 " \
+    lines = lines[2:]  # the table, its header first
+    assert (
+        "qdc 12.0 ± 1.2 (3 seeds), dc 2.0 ± 0.6 (3 seeds) | +10.0 ± 1.3 "
         "| t = 7.75, df 2.9, p = " in lines[2]
+    )
     assert lines[2].endswith(" | holds |") and "4k steps of batch 64" in lines[2]
-    assert lines[3].endswith("qdc 12.0 ± 1.2 (3 seeds), qt 5.0 (1 seed) | +7.0 |  "
-                             "| too few seeds for the test (one seed): no verdict |")
+    assert lines[3].endswith(
+        "qdc 12.0 ± 1.2 (3 seeds), qt 5.0 (1 seed) | +7.0 |  "
+        "| too few seeds for the test (one seed): no verdict |"
+    )
     # the η sweep's row: seed 2 has only reached 2000, so seeds 0 and 1 are compared at 4000:
     # (20 + 30)/2 = 25 ± 5 against dc-select's 5 ± 1 is +20 ± √26 = 5.1, beyond twice its error,
     # the earlier rule's "holds"; t = 20/√26 = 3.92 on df 26² / (25² + 1²) = 676/626 = 1.08, below
     # the critical t at df 1 (12.7) and far below it at df 1.08's: not shown by the test
-    assert "qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 " \
+    assert (
+        "qdc-eta1 25.0 ± 5.0 (2 seeds), dc-select 5.0 ± 1.0 (2 seeds) | +20.0 ± 5.1 "
         "| t = 3.92, df 1.1, p = " in lines[5]
-    assert lines[5].endswith("| not shown at this budget (it holds by the earlier rule, 2 s.e., "
-                             "not by the test) |")
-    assert "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 " \
+    )
+    assert lines[5].endswith(
+        "| not shown at this budget (it holds by the earlier rule, 2 s.e., not by the test) |"
+    )
+    assert (
+        "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 "
         "| t = 0.00, df 1.6, p = 1.000 | holds |" in lines[6]
+    )
     # grid M still running, both methods planned for 20k: two seeds at 4k, and qdc s0 also at 8k. The row
     # shows the furthest evaluation both methods have (4k: dc has no 8k), and no verdict
     with open(tmp_path / "M.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, ["env", "label", "seed", "step", "score", "origin", "batch_size", "steps"])
+        w = csv.DictWriter(
+            f, ["env", "label", "seed", "step", "score", "origin", "batch_size", "steps"]
+        )
         w.writeheader()
-        w.writerows(dict(env="maze2d-medium", label=m, seed=seed, step=step, score=score, origin="rebuilt",
-                         batch_size=64, steps=20000) for m, base in (("qdc", 90), ("dc", 10)) for seed, score in
-                    enumerate((base, base + 2)) for step in ((4000, 8000) if (m, seed) == ("qdc", 0) else (4000,)))
-        w.writerow(dict(env="maze2d-medium", label="bc", seed=0, step=8000, score=30, origin="rebuilt",
-                        batch_size=64, steps=20000))
+        w.writerows(
+            dict(
+                env="maze2d-medium",
+                label=m,
+                seed=seed,
+                step=step,
+                score=score,
+                origin="rebuilt",
+                batch_size=64,
+                steps=20000,
+            )
+            for m, base in (("qdc", 90), ("dc", 10))
+            for seed, score in enumerate((base, base + 2))
+            for step in ((4000, 8000) if (m, seed) == ("qdc", 0) else (4000,))
+        )
+        w.writerow(
+            dict(
+                env="maze2d-medium",
+                label="bc",
+                seed=0,
+                step=8000,
+                score=30,
+                origin="rebuilt",
+                batch_size=64,
+                steps=20000,
+            )
+        )
     ex.verdicts()
     lines = capsys.readouterr().out.splitlines()[2:]
-    assert lines[7].endswith("4k steps of batch 64: qdc 91.0 ± 1.0 (2 seeds), dc 11.0 ± 1.0 (2 seeds) | +80.0 ± 1.4 "
-                             "|  | running: no verdict before 20k |")    # no test before 20k
+    assert lines[7].endswith(
+        "4k steps of batch 64: qdc 91.0 ± 1.0 (2 seeds), dc 11.0 ± 1.0 (2 seeds) | +80.0 ± 1.4 "
+        "|  | running: no verdict before 20k |"
+    )  # no test before 20k
     # qdc against bc: bc's one seed is at 8k, where qdc has seed 0 (90): one seed each, still no verdict
-    assert lines[8].endswith("8k steps of batch 64: qdc 90.0 (1 seed), bc 30.0 (1 seed) | +60.0 "
-                             "|  | running: no verdict before 20k |")
-    ex.verdicts(final_evals=True)          # no -final.csv yet: nothing re-evaluated, not "not run"
+    assert lines[8].endswith(
+        "8k steps of batch 64: qdc 90.0 (1 seed), bc 30.0 (1 seed) | +60.0 "
+        "|  | running: no verdict before 20k |"
+    )
+    ex.verdicts(final_evals=True)  # no -final.csv yet: nothing re-evaluated, not "not run"
     lines = capsys.readouterr().out.splitlines()[2:]
-    assert lines[2].endswith("| grid A: qdc: no finished run re-evaluated (`final`) "
-                             "| | | not measured |")
+    assert lines[2].endswith(
+        "| grid A: qdc: no finished run re-evaluated (`final`) | | | not measured |"
+    )
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "none"))
     ex.verdicts()
     line = capsys.readouterr().out.splitlines()[4]
@@ -201,10 +333,16 @@ def test_core_hours_add_training_intervals_and_evaluation_times(tmp_path):
     100/4 + 200/2 + 50 = 175 s. A second run's evaluation has no time: counted as untimed."""
     d = tmp_path / "A" / "maze2d-umaze-qdc-s0"
     d.mkdir(parents=True)
-    (d / "log.csv").write_text("step,steps_per_s,eval_score,eval_seconds\n100,4.0,,\n300,2.0,7.5,50\n")
-    fake_run(str(tmp_path), "maze2d-umaze-qdc-s1", {2000: 1.0})     # 2000 steps at 4 steps/s, eval untimed
+    (d / "log.csv").write_text(
+        "step,steps_per_s,eval_score,eval_seconds\n100,4.0,,\n300,2.0,7.5,50\n"
+    )
+    fake_run(
+        str(tmp_path), "maze2d-umaze-qdc-s1", {2000: 1.0}
+    )  # 2000 steps at 4 steps/s, eval untimed
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
-    hours, untimed = ex.core_hours(str(tmp_path), "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]])
+    hours, untimed = ex.core_hours(
+        str(tmp_path), "A", [grid["maze2d-umaze-qdc-s0"], grid["maze2d-umaze-qdc-s1"]]
+    )
     assert abs(hours * 3600 - (175 + 500)) < 1e-6 and untimed == 1
 
 
@@ -216,34 +354,54 @@ def test_final_evaluations_use_disjoint_seeds_and_feed_the_verdicts(tmp_path, mo
     root = str(tmp_path)
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
-    scores = {"maze2d-umaze-qdc-s0": 40.0, "maze2d-umaze-qdc-s1": 50.0, "maze2d-umaze-dc-s0": 45.0,
-              "maze2d-umaze-dc-s1": 45.0}
+    scores = {
+        "maze2d-umaze-qdc-s0": 40.0,
+        "maze2d-umaze-qdc-s1": 50.0,
+        "maze2d-umaze-dc-s0": 45.0,
+        "maze2d-umaze-dc-s1": 45.0,
+    }
     for name in scores:
         fake_run(root, name, {20000: 1.0}, steps=20_000)
-    fake_run(root, "maze2d-umaze-qt-s0", {2000: 1.0})                 # not finished: not evaluated
+    fake_run(root, "maze2d-umaze-qt-s0", {2000: 1.0})  # not finished: not evaluated
     calls = []
 
     def fake_eval(checkpoint, episodes, seed):
         name = os.path.basename(os.path.dirname(checkpoint))
         calls.append((name, episodes, seed))
-        return dict(step=20000, score=scores[name], score_se=1.0, return_mean=2 * scores[name], length_mean=300.0,
-                    success_rate=1.0, steps_to_goal=80.0, origin="rebuilt")
+        return dict(
+            step=20000,
+            score=scores[name],
+            score_se=1.0,
+            return_mean=2 * scores[name],
+            length_mean=300.0,
+            success_rate=1.0,
+            steps_to_goal=80.0,
+            origin="rebuilt",
+        )
 
     monkeypatch.setattr(ex, "eval_only", fake_eval)
     entries = [grid[n] for n in scores] + [grid["maze2d-umaze-qt-s0"]]
     ex.final(root, "A", entries, 30)
     ex.final(root, "A", entries, 30)
-    assert sorted(calls) == [("maze2d-umaze-dc-s0", 30, 1_000_000), ("maze2d-umaze-dc-s1", 30, 2_000_000),
-                             ("maze2d-umaze-qdc-s0", 30, 1_000_000), ("maze2d-umaze-qdc-s1", 30, 2_000_000)]
+    assert sorted(calls) == [
+        ("maze2d-umaze-dc-s0", 30, 1_000_000),
+        ("maze2d-umaze-dc-s1", 30, 2_000_000),
+        ("maze2d-umaze-qdc-s0", 30, 1_000_000),
+        ("maze2d-umaze-qdc-s1", 30, 2_000_000),
+    ]
     with open(tmp_path / "results" / "A-final.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 4 and {r["episodes"] for r in rows} == {"30"} and rows[0]["length"] == "300.0"
+    assert (
+        len(rows) == 4 and {r["episodes"] for r in rows} == {"30"} and rows[0]["length"] == "300.0"
+    )
     capsys.readouterr()
     ex.verdicts(final_evals=True)
     line = capsys.readouterr().out.splitlines()[4]
     assert "20k steps, final checkpoints, 30 episodes each" in line
-    assert ("qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 "
-            "| t = 0.00, df 1.0, p = 1.000 | not shown at this budget |") in line
+    assert (
+        "qdc 45.0 ± 5.0 (2 seeds), dc 45.0 ± 0.0 (2 seeds) | +0.0 ± 5.0 "
+        "| t = 0.00, df 1.0, p = 1.000 | not shown at this budget |"
+    ) in line
 
 
 def test_welch_t_and_df_by_hand():
@@ -259,8 +417,8 @@ def test_welch_t_and_df_by_hand():
     assert t == pytest.approx(2.828427, abs=1e-6)
     assert df == pytest.approx(2.0, abs=1e-9)
     assert p == pytest.approx(0.105573, abs=1e-6)
-    assert ex.welch([0.0, 2.0], [4.0, 6.0])[0] == pytest.approx(-2.828427, abs=1e-6)   # a − b
-    assert ex.welch([3.0, 3.0], [1.0, 1.0]) is None        # no spread on either side: no t
+    assert ex.welch([0.0, 2.0], [4.0, 6.0])[0] == pytest.approx(-2.828427, abs=1e-6)  # a − b
+    assert ex.welch([3.0, 3.0], [1.0, 1.0]) is None  # no spread on either side: no t
     with pytest.raises(ValueError, match="two or more a side"):
         ex.welch([3.0], [1.0, 2.0])
 
@@ -272,25 +430,31 @@ def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
     (10, 12, 14) against (1, 2, 3): t = 7.75 on df 50/17 = 2.94, beyond the 5 % critical t at df 2
     (4.30), which falls as df grows: the claim holds. One seed a side: no test."""
     test = ex.welch([4.0, 6.0], [0.0, 2.0])
-    assert ex.verdict_text(">", 4.0, 2 ** 0.5, 2, 2, test) == \
-        "not shown at this budget (it holds by the earlier rule, 2 s.e., not by the test)"
+    assert (
+        ex.verdict_text(">", 4.0, 2**0.5, 2, 2, test)
+        == "not shown at this budget (it holds by the earlier rule, 2 s.e., not by the test)"
+    )
     back = ex.welch([0.0, 2.0], [4.0, 6.0])
-    assert ex.verdict_text(">", -4.0, 2 ** 0.5, 2, 2, back) == (
+    assert ex.verdict_text(">", -4.0, 2**0.5, 2, 2, back) == (
         "not shown at this budget (it goes the other way by the earlier rule, 2 s.e., "
         "not by the test)"
     )
-    assert ex.verdict_text("≈", 4.0, 2 ** 0.5, 2, 2, test) == \
-        "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+    assert (
+        ex.verdict_text("≈", 4.0, 2**0.5, 2, 2, test)
+        == "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+    )
     far = ex.welch([10.0, 12.0, 14.0], [1.0, 2.0, 3.0])
     se = (5 / 3) ** 0.5
     assert far[0] == pytest.approx(7.745967, abs=1e-6)
     assert far[1] == pytest.approx(50 / 17, abs=1e-9)
     assert ex.verdict_text(">", 10.0, se, 3, 3, far) == "holds"
     assert ex.verdict_text("≈", 10.0, se, 3, 3, far) == "does not hold at this budget"
-    near = ex.welch([11.0, 12.0, 13.0], [10.0, 11.0, 12.0])     # d = 1 ± √(2/3), within 2 s.e.
+    near = ex.welch([11.0, 12.0, 13.0], [10.0, 11.0, 12.0])  # d = 1 ± √(2/3), within 2 s.e.
     assert ex.verdict_text(">", 1.0, (2 / 3) ** 0.5, 3, 3, near) == "not shown at this budget"
-    assert ex.verdict_text(">", 7.0, float("nan"), 3, 1, None) == \
-        "too few seeds for the test (one seed): no verdict"
+    assert (
+        ex.verdict_text(">", 7.0, float("nan"), 3, 1, None)
+        == "too few seeds for the test (one seed): no verdict"
+    )
 
 
 def test_final_verdicts_pair_only_rows_from_the_same_start_states(tmp_path, monkeypatch, capsys):
@@ -307,8 +471,15 @@ def test_final_verdicts_pair_only_rows_from_the_same_start_states(tmp_path, monk
     ]
     ex.write_rows(str(tmp_path / "M-final.csv"), ex.FINAL_FIELDS, qdc)
     old = [
-        dict(base, grid="peers", run=f"dt-s{s}", label="d3rlpy-dt", seed=s,
-             eval_seed=10000 + 1000 * (s + 1) * 10**6, score=sc)
+        dict(
+            base,
+            grid="peers",
+            run=f"dt-s{s}",
+            label="d3rlpy-dt",
+            seed=s,
+            eval_seed=10000 + 1000 * (s + 1) * 10**6,
+            score=sc,
+        )
         for s, sc in ((0, 22.5), (1, 9.4))
     ]
     peers_final = str(tmp_path / "peers-final.csv")
@@ -337,6 +508,7 @@ def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_
     seed's start states; seed 2's start states cost 30 points, seed 2's checkpoint 20, and on its own
     states it arrives in 0.6 of 10 episodes: 6."""
     import report
+
     root = str(tmp_path)
     names = [f"maze2d-large-qdc-s{k}" for k in range(3)]
     for n in names + ["maze2d-large-dc-s0", "maze2d-large-qdc-s0-50k"]:
@@ -347,27 +519,46 @@ def test_cross_evaluates_each_checkpoint_once_from_every_seeds_start_states(tmp_
         name = os.path.basename(os.path.dirname(checkpoint))
         calls.append((name, episodes, seed))
         k, start = int(name[-1]), (seed - 10_000) // 1_000
-        return dict(step=20000, score=99.0 - 30 * (start == 2) - 20 * (k == 2), score_se=1.0, return_mean=400.0,
-                    length_mean=800.0, success_rate=0.6 if k == start == 2 else 1.0, steps_to_goal=300.0,
-                    origin="rebuilt")
+        return dict(
+            step=20000,
+            score=99.0 - 30 * (start == 2) - 20 * (k == 2),
+            score_se=1.0,
+            return_mean=400.0,
+            length_mean=800.0,
+            success_rate=0.6 if k == start == 2 else 1.0,
+            steps_to_goal=300.0,
+            origin="rebuilt",
+        )
 
     monkeypatch.setattr(ex, "eval_only", fake_eval)
-    entries = ex.select(ex.GRIDS["M"], only="large-qdc-s") + ex.select(ex.GRIDS["M"], only="large-dc-s0")
+    entries = ex.select(ex.GRIDS["M"], only="large-qdc-s") + ex.select(
+        ex.GRIDS["M"], only="large-dc-s0"
+    )
     ex.cross(root, "M", entries)
     ex.cross(root, "M", entries)
-    assert sorted(c for c in calls if "qdc" in c[0]) == [(n, 10, 10_000 + 1_000 * s) for n in names for s in range(3)]
-    assert [c for c in calls if "dc-s0" in c[0] and "qdc" not in c[0]] == [("maze2d-large-dc-s0", 10, 10_000)]
+    assert sorted(c for c in calls if "qdc" in c[0]) == [
+        (n, 10, 10_000 + 1_000 * s) for n in names for s in range(3)
+    ]
+    assert [c for c in calls if "dc-s0" in c[0] and "qdc" not in c[0]] == [
+        ("maze2d-large-dc-s0", 10, 10_000)
+    ]
     monkeypatch.setattr(report.ex, "RESULTS", ex.RESULTS)
     table = report.cross("M", "maze2d-large", "qdc").splitlines()
-    assert table[0] == "| checkpoint | seed 0's start states | seed 1's start states | seed 2's start states |"
-    assert table[2:] == ["| qdc s0 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
-                         "| qdc s1 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
-                         "| qdc s2 | 79.0 (10 of 10 arrive) | 79.0 (10 of 10 arrive) | 49.0 (6 of 10 arrive) |"]
+    assert (
+        table[0]
+        == "| checkpoint | seed 0's start states | seed 1's start states | seed 2's start states |"
+    )
+    assert table[2:] == [
+        "| qdc s0 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
+        "| qdc s1 | 99.0 (10 of 10 arrive) | 99.0 (10 of 10 arrive) | 69.0 (10 of 10 arrive) |",
+        "| qdc s2 | 79.0 (10 of 10 arrive) | 79.0 (10 of 10 arrive) | 49.0 (6 of 10 arrive) |",
+    ]
     assert "no bc rows" in report.cross("M", "maze2d-large", "bc")
 
 
-def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_finals_start_states(tmp_path, monkeypatch,
-                                                                                                  capsys):
+def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_finals_start_states(
+    tmp_path, monkeypatch, capsys
+):
     """`alone M`: of five finished runs on maze2d-medium at seed 1, only qdc's and qdc-eta1's actors
     were trained with the Q term (bc and dc have no critic; the 50k extension is the same run again).
     Each acts by bc's rule: one target, 300 (Maze2D's first), no candidates, no critic at inference,
@@ -376,8 +567,14 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     from its own start states, bc's run included. The tables set each beside the run's own score and
     bc's, on the same start states."""
     import report
+
     root = str(tmp_path)
-    names = ["maze2d-medium-qdc-s1", "maze2d-medium-qdc-eta1-s1", "maze2d-medium-bc-s1", "maze2d-medium-dc-s1"]
+    names = [
+        "maze2d-medium-qdc-s1",
+        "maze2d-medium-qdc-eta1-s1",
+        "maze2d-medium-bc-s1",
+        "maze2d-medium-dc-s1",
+    ]
     for n in names + ["maze2d-medium-qdc-s0-50k"]:
         fake_run(root, n, {20000: 1.0}, steps=50_000 if n.endswith("50k") else 20_000, grid="M")
     calls = []
@@ -385,13 +582,23 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     def fake_eval(checkpoint, episodes, seed, inference=()):
         name = os.path.basename(os.path.dirname(checkpoint))
         calls.append((name, episodes, seed, tuple(inference)))
-        critic = "--critic-rtg" in inference      # the critic's own R̂ lifts the score 19 points
-        return dict(step=20000, score=80.0 + (seed > 100_000) + 19 * critic, score_se=1.0, return_mean=324.0,
-                    length_mean=600.0, success_rate=0.9, steps_to_goal=200.0, origin="rebuilt",
-                    chosen={"300": 1 - 0.4 * critic, "critic": 0.4 * critic})  # stays 324 / (0.9 · 400): 90 %
+        critic = "--critic-rtg" in inference  # the critic's own R̂ lifts the score 19 points
+        return dict(
+            step=20000,
+            score=80.0 + (seed > 100_000) + 19 * critic,
+            score_se=1.0,
+            return_mean=324.0,
+            length_mean=600.0,
+            success_rate=0.9,
+            steps_to_goal=200.0,
+            origin="rebuilt",
+            chosen={"300": 1 - 0.4 * critic, "critic": 0.4 * critic},
+        )  # stays 324 / (0.9 · 400): 90 %
 
     monkeypatch.setattr(ex, "eval_only", fake_eval)
-    entries = [r for r in ex.GRIDS["M"] if r["name"] in names or r["name"] == "maze2d-medium-qdc-s0-50k"]
+    entries = [
+        r for r in ex.GRIDS["M"] if r["name"] in names or r["name"] == "maze2d-medium-qdc-s0-50k"
+    ]
     assert len(entries) == 5
     ex.alone(root, "M", entries, 30)
     qdcs = ex.select(entries, only="qdc")
@@ -399,51 +606,120 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     ex.alone(root, "M", qdcs, 30, rules=["--n-candidates 7 --critic-rtg"])
     rule = ("--n-candidates", "1", "--no-critic-rtg", "--targets", "300")
     assert ex.bc_rule("maze2d-large") == " ".join(rule)
-    assert sorted(calls) == sorted([(n, e, s, rule) for n in names[:2] for e, s in ((10, 11_000), (30, 2_000_000))]
-                                   + [(n, 10, 11_000, ("--n-candidates", "7", "--critic-rtg")) for n in names[:2]])
-    calls.clear()                          # another target for bc's actor: a rule for every run selected
+    assert sorted(calls) == sorted(
+        [(n, e, s, rule) for n in names[:2] for e, s in ((10, 11_000), (30, 2_000_000))]
+        + [(n, 10, 11_000, ("--n-candidates", "7", "--critic-rtg")) for n in names[:2]]
+    )
+    calls.clear()  # another target for bc's actor: a rule for every run selected
     ex.alone(root, "M", ex.select(entries, only="bc-s"), 30, rules=["--targets 20"])
     assert calls == [("maze2d-medium-bc-s1", 10, 11_000, ("--targets", "20"))]
     with pytest.raises(ValueError, match="no target returns"):
-        ex.bc_rule("cartpole-replay")      # a family outside qdc.ENV_SETTINGS
-    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "success_rate", "steps", "return",
-              "length", "steps_to_goal", "batch_size", "origin"]
-    ex.write_rows(os.path.join(ex.RESULTS, "M.csv"), fields, [         # qdc's 20k: 380 / (1.0 · 400) stays 95 %
-        dict(grid="M", run=f"maze2d-medium-{m}-s1", label=m, method=m, env="maze2d-medium", seed=1, step=st,
-             score=sc, success_rate=sr, steps=20000, **{"return": ret}, length=600, steps_to_goal=t, batch_size=64,
-             origin="rebuilt")
-        for m, st, sc, sr, ret, t in (("qdc", 18000, 50.0, 0.5, 100, 300), ("qdc", 20000, 95.0, 1.0, 380, 200),
-                                      ("bc", 20000, 12.0, 0.7, 56, 400))])   # bc: 56 / (0.7 · 200) = 40 %
-    ex.write_rows(os.path.join(ex.RESULTS, "M-final.csv"), ex.FINAL_FIELDS, [
-        dict(grid="M", run=f"maze2d-medium-{m}-s1", label=m, method=m, env="maze2d-medium", seed=1, step=20000,
-             episodes=30, eval_seed=2_000_000, score=sc, success_rate=sr) for m, sc, sr in (("qdc", 90.0, 1.0), ("bc", 10.0, 0.5))])
+        ex.bc_rule("cartpole-replay")  # a family outside qdc.ENV_SETTINGS
+    fields = [
+        "grid",
+        "run",
+        "label",
+        "method",
+        "env",
+        "seed",
+        "step",
+        "score",
+        "success_rate",
+        "steps",
+        "return",
+        "length",
+        "steps_to_goal",
+        "batch_size",
+        "origin",
+    ]
+    ex.write_rows(
+        os.path.join(ex.RESULTS, "M.csv"),
+        fields,
+        [  # qdc's 20k: 380 / (1.0 · 400) stays 95 %
+            dict(
+                grid="M",
+                run=f"maze2d-medium-{m}-s1",
+                label=m,
+                method=m,
+                env="maze2d-medium",
+                seed=1,
+                step=st,
+                score=sc,
+                success_rate=sr,
+                steps=20000,
+                **{"return": ret},
+                length=600,
+                steps_to_goal=t,
+                batch_size=64,
+                origin="rebuilt",
+            )
+            for m, st, sc, sr, ret, t in (
+                ("qdc", 18000, 50.0, 0.5, 100, 300),
+                ("qdc", 20000, 95.0, 1.0, 380, 200),
+                ("bc", 20000, 12.0, 0.7, 56, 400),
+            )
+        ],
+    )  # bc: 56 / (0.7 · 200) = 40 %
+    ex.write_rows(
+        os.path.join(ex.RESULTS, "M-final.csv"),
+        ex.FINAL_FIELDS,
+        [
+            dict(
+                grid="M",
+                run=f"maze2d-medium-{m}-s1",
+                label=m,
+                method=m,
+                env="maze2d-medium",
+                seed=1,
+                step=20000,
+                episodes=30,
+                eval_seed=2_000_000,
+                score=sc,
+                success_rate=sr,
+            )
+            for m, sc, sr in (("qdc", 90.0, 1.0), ("bc", 10.0, 0.5))
+        ],
+    )
     monkeypatch.setattr(report.ex, "RESULTS", ex.RESULTS)
     table = report.alone("M", "maze2d-medium").splitlines()
-    assert table[0].startswith("| run | own rule, its last evaluation | bc's rule | bc | own rule, `final`'s episodes |")
+    assert table[0].startswith(
+        "| run | own rule, its last evaluation | bc's rule | bc | own rule, `final`'s episodes |"
+    )
     assert table[2:] == [
         "| qdc s1 | 95.0 (10 of 10 arrive, stay 95 %) | 80.0 (9 of 10 arrive, stay 90 %) | 12.0 (7 of 10 arrive, "
         "stay 40 %) | 90.0 (30 of 30 arrive) | 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |",
         "| qdc-eta1 s1 |  | 80.0 (9 of 10 arrive, stay 90 %) | 12.0 (7 of 10 arrive, stay 40 %) |  "
-        "| 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |"]          # no rows of its own in M.csv or M-final.csv; bc's are the seed's
+        "| 81.0 (27 of 30 arrive, stay 90 %) | 10.0 (15 of 30 arrive) |",
+    ]  # no rows of its own in M.csv or M-final.csv; bc's are the seed's
     assert "no rows on maze2d-large" in report.alone("M", "maze2d-large")
-    table = report.rules("M", "maze2d-medium", "qdc").splitlines()    # the 30 fresh episodes are not here
+    table = report.rules(
+        "M", "maze2d-medium", "qdc"
+    ).splitlines()  # the 30 fresh episodes are not here
     assert table[0] == "| rule | seed 1 | critic's R̂ acted on |"
-    assert table[2:] == ["| its own (the run's last evaluation) | 95.0 (10 of 10 arrive, stay 95 %) | |",
-                         "| `--n-candidates 1 --no-critic-rtg --targets 300` | 80.0 (9 of 10 arrive, stay 90 %) | none |",
-                         "| `--n-candidates 7 --critic-rtg` | 99.0 (9 of 10 arrive, stay 90 %) | 40 % of steps |"]
+    assert table[2:] == [
+        "| its own (the run's last evaluation) | 95.0 (10 of 10 arrive, stay 95 %) | |",
+        "| `--n-candidates 1 --no-critic-rtg --targets 300` | 80.0 (9 of 10 arrive, stay 90 %) | none |",
+        "| `--n-candidates 7 --critic-rtg` | 99.0 (9 of 10 arrive, stay 90 %) | 40 % of steps |",
+    ]
     assert report.rules("M", "maze2d-medium", "bc").splitlines()[2:] == [
         "| its own (the run's last evaluation) | 12.0 (7 of 10 arrive, stay 40 %) | |",
-        "| `--targets 20` | 80.0 (9 of 10 arrive, stay 90 %) | none |"]
+        "| `--targets 20` | 80.0 (9 of 10 arrive, stay 90 %) | none |",
+    ]
     assert "no dc rows" in report.rules("M", "maze2d-medium", "dc")
-    capsys.readouterr()                    # the verdict row: qdc's actor by bc's rule (its own start states) vs bc
+    capsys.readouterr()  # the verdict row: qdc's actor by bc's rule (its own start states) vs bc
     ex.verdicts()
     line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
-    assert line.endswith("maze2d-medium (rebuilt data), 20k steps of batch 64: qdc by bc's rule 80.0 (1 seed), "
-                         "bc 12.0 (1 seed) | +68.0 |  "
-                         "| too few seeds for the test (one seed): no verdict |")
-    ex.verdicts(final_evals=True)          # and on final's start states: 81.0 against bc's 10.0
+    assert line.endswith(
+        "maze2d-medium (rebuilt data), 20k steps of batch 64: qdc by bc's rule 80.0 (1 seed), "
+        "bc 12.0 (1 seed) | +68.0 |  "
+        "| too few seeds for the test (one seed): no verdict |"
+    )
+    ex.verdicts(final_evals=True)  # and on final's start states: 81.0 against bc's 10.0
     line = next(x for x in capsys.readouterr().out.splitlines() if "maze2d-medium; no number" in x)
-    assert "30 episodes each on seeds no other seed shares: qdc by bc's rule 81.0 (1 seed), bc 10.0 (1 seed) | +71.0 |" in line
+    assert (
+        "30 episodes each on seeds no other seed shares: qdc by bc's rule 81.0 (1 seed), bc 10.0 (1 seed) | +71.0 |"
+        in line
+    )
 
 
 def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkeypatch):
@@ -457,21 +733,41 @@ def test_final_keeps_rows_another_final_process_wrote_meanwhile(tmp_path, monkey
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
     fake_run(root, "maze2d-umaze-qt-s1", {20000: 1.0}, steps=20_000)
     other = dict.fromkeys(ex.FINAL_FIELDS, "")
-    other.update(grid="A", run="maze2d-umaze-qdc-s2", label="qdc", method="qdc", env="maze2d-umaze", seed=2,
-                 step=20000, episodes=50, score=54.0)
+    other.update(
+        grid="A",
+        run="maze2d-umaze-qdc-s2",
+        label="qdc",
+        method="qdc",
+        env="maze2d-umaze",
+        seed=2,
+        step=20000,
+        episodes=50,
+        score=54.0,
+    )
 
     def fake_eval(checkpoint, episodes, seed):
         before = list(csv.DictReader(open(path))) if os.path.isfile(path) else []
-        ex.write_rows(path, ex.FINAL_FIELDS, before + [other])           # the other process adds its row
-        return dict(step=20000, score=44.9, score_se=2.2, return_mean=102.9, length_mean=300.0,
-                    success_rate=0.96, steps_to_goal=87.3, origin="rebuilt")
+        ex.write_rows(path, ex.FINAL_FIELDS, before + [other])  # the other process adds its row
+        return dict(
+            step=20000,
+            score=44.9,
+            score_se=2.2,
+            return_mean=102.9,
+            length_mean=300.0,
+            success_rate=0.96,
+            steps_to_goal=87.3,
+            origin="rebuilt",
+        )
 
     monkeypatch.setattr(ex, "eval_only", fake_eval)
     ex.final(root, "A", [grid["maze2d-umaze-qt-s1"]], 50)
     with open(path) as f:
         rows = {o["run"]: o["score"] for o in csv.DictReader(f)}
     assert rows == {"maze2d-umaze-qdc-s2": "54.0", "maze2d-umaze-qt-s1": "44.9"}
-    assert sorted(os.listdir(tmp_path / "results")) == ["A-final.csv", "A-final.csv.lock"]   # no temporary left
+    assert sorted(os.listdir(tmp_path / "results")) == [
+        "A-final.csv",
+        "A-final.csv.lock",
+    ]  # no temporary left
 
 
 def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
@@ -480,56 +776,105 @@ def test_report_rewrites_only_its_blocks_from_the_csv(tmp_path):
     marker line and `<!-- end generated -->` changes, a marker quoted inside a sentence is left alone,
     and a second rewrite changes nothing. A dataset table keeps the row of a file no longer on disk."""
     import report
+
     os.makedirs(tmp_path / "results")
-    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "batch_size", "origin"]
-    rows = [dict(grid="A", run=f"maze2d-umaze-{m}-s{s}", label=m, method=m, env="maze2d-umaze", seed=s, step=2000,
-                 score=v, batch_size=64, origin="rebuilt") for m, s, v in (("qdc", 0, 10.0), ("qdc", 1, 20.0),
-                                                                          ("dc", 0, 30.0))]
+    fields = [
+        "grid",
+        "run",
+        "label",
+        "method",
+        "env",
+        "seed",
+        "step",
+        "score",
+        "batch_size",
+        "origin",
+    ]
+    rows = [
+        dict(
+            grid="A",
+            run=f"maze2d-umaze-{m}-s{s}",
+            label=m,
+            method=m,
+            env="maze2d-umaze",
+            seed=s,
+            step=2000,
+            score=v,
+            batch_size=64,
+            origin="rebuilt",
+        )
+        for m, s, v in (("qdc", 0, 10.0), ("qdc", 1, 20.0), ("dc", 0, 30.0))
+    ]
     ex.write_rows(str(tmp_path / "results" / "A.csv"), fields, rows)
-    doc = ("Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\nstale\n"
-           "<!-- end generated -->\nmiddle\n<!-- generated: curve A by=seed -->\n<!-- end generated -->\nend\n")
+    doc = (
+        "Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\nstale\n"
+        "<!-- end generated -->\nmiddle\n<!-- generated: curve A by=seed -->\n<!-- end generated -->\nend\n"
+    )
     new = report.rewrite(doc)
-    assert new.startswith("Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\n")
-    assert "stale" not in new and "\nmiddle\n" in new and new.endswith("<!-- end generated -->\nend\n")
+    assert new.startswith(
+        "Intro, quoting `<!-- generated: NAME -->` in a sentence.\n<!-- generated: scores A -->\n"
+    )
+    assert (
+        "stale" not in new and "\nmiddle\n" in new and new.endswith("<!-- end generated -->\nend\n")
+    )
     assert "| qdc | maze2d-umaze (rebuilt) | 2000 | 64 | 10.0 (s0), 20.0 (s1) | 15.0 ± 5.0 |" in new
     assert '| bc ("dc") | maze2d-umaze (rebuilt) | 2000 | 64 | 30.0 (s0) | 30.0 |' in new
     assert "| qdc s1 | 20.0 |" in new
     assert report.rewrite(new) == new
     old = "| maze2d-umaze | 1,000,000 | 12,494 | 6.4 ± 13.4 | 12.96 / 213.30 | 23.85 / 161.86 | rebuilt, 2026-12-17 |"
     table = report.data_table("maze2d", [], old=old)
-    assert old in table.splitlines() and "| maze2d-large | not built when this table was made | | | | | |" in table.splitlines()
+    assert (
+        old in table.splitlines()
+        and "| maze2d-large | not built when this table was made | | | | | |" in table.splitlines()
+    )
 
 
 def test_paths_draws_the_seed_it_is_given_into_a_file_of_that_seeds_name(monkeypatch, tmp_path):
     """`paths M --seed 2` draws seed 2's checkpoints, beside (not over) seed 0's pictures."""
     got = []
-    monkeypatch.setattr(ex, "paths", lambda root, grid, entries, seed=0: got.append((grid, seed, len(entries))))
+    monkeypatch.setattr(
+        ex, "paths", lambda root, grid, entries, seed=0: got.append((grid, seed, len(entries)))
+    )
     ex.main(["paths", "M", "--seed", "2", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
     ex.main(["paths", "M", "--only", "maze2d-large-qdc-s2", "--root", str(tmp_path)])
     assert got == [("M", 2, 1), ("M", 0, 1)]
-    assert ex.paths_file("M", "maze2d-large", 0) == os.path.join(ex.RESULTS, "M-paths-maze2d-large.jsonl")
-    assert ex.paths_file("M", "maze2d-large", 2) == os.path.join(ex.RESULTS, "M-paths-maze2d-large-s2.jsonl")
+    assert ex.paths_file("M", "maze2d-large", 0) == os.path.join(
+        ex.RESULTS, "M-paths-maze2d-large.jsonl"
+    )
+    assert ex.paths_file("M", "maze2d-large", 2) == os.path.join(
+        ex.RESULTS, "M-paths-maze2d-large-s2.jsonl"
+    )
 
 
 def test_trend_is_the_least_squares_slope_of_the_second_half():
     """Evaluations at 10k, 12k, 14k scoring 0, 2, 4 rise 1 point per 1000 steps; the one at 2k
     (100) is before half of 20k and left out. A level second half has slope 0."""
-    assert ex.trend([(2000, 100.0), (10_000, 0.0), (12_000, 2.0), (14_000, 4.0)], 20_000) == pytest.approx(1.0)
-    assert ex.trend([(10_000, 5.0), (15_000, 9.0), (20_000, 5.0)], 20_000) == pytest.approx(0.0, abs=1e-12)
+    assert ex.trend(
+        [(2000, 100.0), (10_000, 0.0), (12_000, 2.0), (14_000, 4.0)], 20_000
+    ) == pytest.approx(1.0)
+    assert ex.trend([(10_000, 5.0), (15_000, 9.0), (20_000, 5.0)], 20_000) == pytest.approx(
+        0.0, abs=1e-12
+    )
     assert ex.trend([(18_000, 3.0), (20_000, 2.0)], 20_000) == pytest.approx(-0.5)
-    assert ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000) != ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000)  # nan
+    assert ex.trend([(2000, 1.0), (20_000, 2.0)], 20_000) != ex.trend(
+        [(2000, 1.0), (20_000, 2.0)], 20_000
+    )  # nan
 
 
 def test_a_line_rises_when_its_fitted_rise_beats_the_noise_of_one_point():
     """Seeds at 10k/20k scoring (0, 10) and (4, 8): the mean (2, 9) rises 7 across the half. With
     every evaluation's s.e. 9.8 a point of the mean has √(2·9.8²)/2 = 6.93 of noise: it rises;
     with 10, 7.07: it does not. An evaluation before 10k (2k) or one only seed 0 has (18k) is left out."""
+
     def line(se):
-        return [{2000: (90.0, 0.0), 10_000: (0.0, se), 18_000: (50.0, se), 20_000: (10.0, se)},
-                {2000: (0.0, 0.0), 10_000: (4.0, se), 20_000: (8.0, se)}]
+        return [
+            {2000: (90.0, 0.0), 10_000: (0.0, se), 18_000: (50.0, se), 20_000: (10.0, se)},
+            {2000: (0.0, 0.0), 10_000: (4.0, se), 20_000: (8.0, se)},
+        ]
+
     assert ex.rises(line(0.0), 20_000) and ex.rises(line(9.8), 20_000)
     assert not ex.rises(line(10.0), 20_000)
-    assert not ex.rises([{20_000: (5.0, 0.0)}], 20_000)          # one point: no line
+    assert not ex.rises([{20_000: (5.0, 0.0)}], 20_000)  # one point: no line
 
 
 def dc_line():
@@ -555,9 +900,13 @@ def test_an_extension_waits_for_its_line_then_runs_only_if_the_line_still_rises(
     Without seed 0's checkpoint there is nothing to continue: not run either."""
     root = str(tmp_path)
     line, ext = dc_line()
-    assert ext["name"] == "maze2d-medium-dc-s0-50k" and ext["label"] == "dc-50k" and ext["steps"] == 50_000
+    assert (
+        ext["name"] == "maze2d-medium-dc-s0-50k"
+        and ext["label"] == "dc-50k"
+        and ext["steps"] == 50_000
+    )
     write_run(root, line[0], {10_000: 0.0, 20_000: 10.0}, steps=20_000)
-    write_run(root, line[1], {10_000: 4.0})                       # seed 1 still running
+    write_run(root, line[1], {10_000: 4.0})  # seed 1 still running
     assert ex.state(root, "A", ext) == ("wait", 0)
     write_run(root, line[1], {10_000: 4.0, 20_000: 8.0}, steps=20_000)
     assert ex.state(root, "A", ext) == ("new", 0)
@@ -565,22 +914,40 @@ def test_an_extension_waits_for_its_line_then_runs_only_if_the_line_still_rises(
     d = os.path.join(root, "A", ext["name"])
     assert cmd[-4:] == ["--resume", d, "--steps", "50000"]
     assert open(os.path.join(d, "checkpoint.pt")).read() == f"weights of {line[0]['name']}"
-    assert sorted(os.listdir(d)) == ["checkpoint.pt", "log.csv"]        # no summary.json: not done
+    assert sorted(os.listdir(d)) == ["checkpoint.pt", "log.csv"]  # no summary.json: not done
     assert ex.state(root, "A", ext) == ("partial", 20_000)
-    with open(os.path.join(d, "log.csv"), "a", newline="") as f:        # the extension's first evaluation
-        csv.DictWriter(f, FIELDS).writerow(dict(step=22_000, critic=1, bc=1, eval_score=12.0, eval_return=24.0,
-                                                eval_success=0.5, steps_per_s=2.0))
+    with open(os.path.join(d, "log.csv"), "a", newline="") as f:  # the extension's first evaluation
+        csv.DictWriter(f, FIELDS).writerow(
+            dict(
+                step=22_000,
+                critic=1,
+                bc=1,
+                eval_score=12.0,
+                eval_return=24.0,
+                eval_success=0.5,
+                steps_per_s=2.0,
+            )
+        )
     ex.collect(root, "A", line + [ext])
     with open(tmp_path / "results" / "A.csv") as f:
         rows = [(o["label"], o["seed"], o["step"], o["score"]) for o in csv.DictReader(f)]
-    assert rows == [("dc", "0", "10000", "0.0"), ("dc", "0", "20000", "10.0"), ("dc", "1", "10000", "4.0"),
-                    ("dc", "1", "20000", "8.0"), ("dc-50k", "0", "22000", "12.0")]
+    assert rows == [
+        ("dc", "0", "10000", "0.0"),
+        ("dc", "0", "20000", "10.0"),
+        ("dc", "1", "10000", "4.0"),
+        ("dc", "1", "20000", "8.0"),
+        ("dc-50k", "0", "22000", "12.0"),
+    ]
     # core-hours: seed 0's 20k and seed 1's 20k at 4 steps/s, the extension's 2k at 2 steps/s only
-    assert ex.core_hours(root, "A", line + [ext])[0] * 3600 == pytest.approx(2 * 20_000 / 4 + 2000 / 2)
+    assert ex.core_hours(root, "A", line + [ext])[0] * 3600 == pytest.approx(
+        2 * 20_000 / 4 + 2000 / 2
+    )
     shutil.rmtree(d)
     write_run(root, line[1], {10_000: 20.0, 20_000: 0.0}, steps=20_000)
     assert ex.state(root, "A", ext) == ("flat", 0)
-    write_run(root, line[1], {10_000: 10.0, 20_000: 0.0}, steps=20_000)       # mean (5, 5): level is not rising
+    write_run(
+        root, line[1], {10_000: 10.0, 20_000: 0.0}, steps=20_000
+    )  # mean (5, 5): level is not rising
     assert ex.state(root, "A", ext) == ("flat", 0)
     write_run(root, line[1], {10_000: 4.0, 20_000: 8.0}, steps=20_000)
     os.remove(os.path.join(root, "A", line[0]["name"], "checkpoint.pt"))
@@ -593,7 +960,9 @@ def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path
     steps at 7/12 s, bc 19800 + 20000 at 0.1 s: 27138.3 s, 3.77 h on two processes. With no run
     measured the time is unknown."""
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
-    qdc0, qdc1, bc0, bc1 = (grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "qdc-s1", "dc-s0", "dc-s1"))
+    qdc0, qdc1, bc0, bc1 = (
+        grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "qdc-s1", "dc-s0", "dc-s1")
+    )
     ex.status(str(tmp_path), "A", [qdc1], jobs=2)
     assert "20000 steps left, time unknown" in capsys.readouterr().out
     for r, log in ((qdc0, "100,4.0,,\n300,2.0,7.5,50\n"), (bc1, "200,10.0,,\n")):
@@ -601,9 +970,14 @@ def test_the_eta_prices_each_run_at_its_methods_measured_cost_of_a_step(tmp_path
         d.mkdir(parents=True)
         (d / "log.csv").write_text("step,steps_per_s,eval_score,eval_seconds\n" + log)
     cost = ex.seconds_per_step(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1])
-    assert cost[("maze2d-umaze", "qdc")] == pytest.approx(7 / 12) and cost[("maze2d-umaze", "bc")] == pytest.approx(0.1)
+    assert cost[("maze2d-umaze", "qdc")] == pytest.approx(7 / 12) and cost[
+        ("maze2d-umaze", "bc")
+    ] == pytest.approx(0.1)
     ex.status(str(tmp_path), "A", [qdc0, qdc1, bc0, bc1], jobs=2)
-    assert f"{19700 + 20000 + 19800 + 20000} steps left, about 3.8 h of 2 process(es)" in capsys.readouterr().out
+    assert (
+        f"{19700 + 20000 + 19800 + 20000} steps left, about 3.8 h of 2 process(es)"
+        in capsys.readouterr().out
+    )
 
 
 def test_status_counts_a_run_as_running_while_its_task_touches_its_output(tmp_path, capsys):
@@ -611,7 +985,9 @@ def test_status_counts_a_run_as_running_while_its_task_touches_its_output(tmp_pa
     runs; one whose .out last moved 3 minutes ago (its task is gone) waits, as does one with none.
     A finished run with a fresh .out is done."""
     grid = {r["name"]: r for r in ex.GRIDS["A"]}
-    live, gone, new, done = (grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "dc-s0", "qt-s0", "qdc-s1"))
+    live, gone, new, done = (
+        grid[f"maze2d-umaze-{n}"] for n in ("qdc-s0", "dc-s0", "qt-s0", "qdc-s1")
+    )
     for r in (live, gone):
         fake_run(str(tmp_path), r["name"], {2000: 1.0})
     fake_run(str(tmp_path), done["name"], {20000: 1.0}, steps=20_000)
@@ -620,7 +996,12 @@ def test_status_counts_a_run_as_running_while_its_task_touches_its_output(tmp_pa
         out = tmp_path / "A" / (r["name"] + ".out")
         out.write_text("step 2000\n")
         os.utime(out, (now - age, now - age))
-    assert [ex.running(str(tmp_path), "A", r) for r in (live, gone, new, done)] == [True, False, False, True]
+    assert [ex.running(str(tmp_path), "A", r) for r in (live, gone, new, done)] == [
+        True,
+        False,
+        False,
+        True,
+    ]
     ex.status(str(tmp_path), "A", [live, gone, new, done], jobs=2)
     out = capsys.readouterr().out
     assert "grid A: 1 done, 1 running, 2 waiting;" in out
@@ -643,7 +1024,10 @@ def test_skip_leaves_out_grid_ms_extensions_and_line_c():
     kept = ex.select(ex.GRIDS["M"], skip="-50k,-eta1,-qt")
     assert len(kept) == 18 and {r["label"] for r in kept} == {"qdc", "dc", "bc"}
     assert [r["name"] for r in ex.select(ex.GRIDS["M"], only="large-dc", skip="-50k")] == [
-        "maze2d-large-dc-s0", "maze2d-large-dc-s1", "maze2d-large-dc-s2"]
+        "maze2d-large-dc-s0",
+        "maze2d-large-dc-s1",
+        "maze2d-large-dc-s2",
+    ]
     assert len(ex.select(ex.GRIDS["M"])) == 40
 
 
@@ -654,19 +1038,56 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
     the episodes that never arrive). qt's episodes never arrive: no arrival or stay, reach 0 %.
     bc's run has not finished (step 12k of 20k): no row."""
     import report
+
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
-    fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "return", "success_rate", "length",
-              "steps_to_goal", "steps", "origin"]
-    rows = [dict(grid="M", run=f"maze2d-medium-{m}-s0", label=m, method=m, env="maze2d-medium", seed=0, step=step,
-                 score=0.0, success_rate=reach, length=600.0, steps_to_goal=t, steps=20000, origin="rebuilt",
-                 **{"return": ret}) for m, step, ret, reach, t in (("qdc", 18000, 1.0, 0.1, 500.0),
-                                                                    ("qdc", 20000, 407.0, 1.0, 168.0),
-                                                                    ("dc", 20000, 57.2, 0.6, 329.2),
-                                                                    ("bc", 12000, 30.0, 0.5, 300.0),
-                                                                    ("qt", 20000, 0.0, 0.0, ""))]
+    fields = [
+        "grid",
+        "run",
+        "label",
+        "method",
+        "env",
+        "seed",
+        "step",
+        "score",
+        "return",
+        "success_rate",
+        "length",
+        "steps_to_goal",
+        "steps",
+        "origin",
+    ]
+    rows = [
+        dict(
+            grid="M",
+            run=f"maze2d-medium-{m}-s0",
+            label=m,
+            method=m,
+            env="maze2d-medium",
+            seed=0,
+            step=step,
+            score=0.0,
+            success_rate=reach,
+            length=600.0,
+            steps_to_goal=t,
+            steps=20000,
+            origin="rebuilt",
+            **{"return": ret},
+        )
+        for m, step, ret, reach, t in (
+            ("qdc", 18000, 1.0, 0.1, 500.0),
+            ("qdc", 20000, 407.0, 1.0, 168.0),
+            ("dc", 20000, 57.2, 0.6, 329.2),
+            ("bc", 12000, 30.0, 0.5, 300.0),
+            ("qt", 20000, 0.0, 0.0, ""),
+        )
+    ]
     ex.write_rows(str(tmp_path / "M.csv"), fields, rows)
     table = report.goal("M", "maze2d-medium").splitlines()
-    assert table[2:] == ["| qdc | 168.0 | 94 % | 100 % |", "| qt | – | – | 0 % |", "| dc | 329.2 | 35 % | 60 % |"]
+    assert table[2:] == [
+        "| qdc | 168.0 | 94 % | 100 % |",
+        "| qt | – | – | 0 % |",
+        "| dc | 329.2 | 35 % | 60 % |",
+    ]
     assert "no finished maze2d-large" in report.goal("M", "maze2d-large")
 
 
@@ -674,36 +1095,76 @@ def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypa
     """`curve M by=seed skip=-50k`: the rows of dc-50k, and its 22k column, are left out;
     `only=-50k` shows them alone."""
     import report
+
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score"]
-    rows = [dict(grid="M", run=run, label=label, method="dc", env="maze2d-medium", seed=0, step=step, score=v)
-            for run, label, step, v in (("maze2d-medium-dc-s0", "dc", 20000, 12.0),
-                                        ("maze2d-medium-dc-s0-50k", "dc-50k", 22000, 15.0))]
+    rows = [
+        dict(
+            grid="M",
+            run=run,
+            label=label,
+            method="dc",
+            env="maze2d-medium",
+            seed=0,
+            step=step,
+            score=v,
+        )
+        for run, label, step, v in (
+            ("maze2d-medium-dc-s0", "dc", 20000, 12.0),
+            ("maze2d-medium-dc-s0-50k", "dc-50k", 22000, 15.0),
+        )
+    ]
     ex.write_rows(str(tmp_path / "M.csv"), fields, rows)
     assert report.render("curve M by=seed skip=-50k").splitlines() == [
-        "| run, seed | 20k |", "|---|---|", "| dc s0 | 12.0 |"]
+        "| run, seed | 20k |",
+        "|---|---|",
+        "| dc s0 | 12.0 |",
+    ]
     assert "| dc-50k s0 |  | 15.0 |" in report.render("curve M by=seed")
-    assert report.render("curve M by=seed only=-50k").splitlines() == ["| run, seed | 22k |", "|---|---|",
-                                                                     "| dc-50k s0 | 15.0 |"]
-    assert report.render("curve M by=seed only=-eta1") == "results/M.csv has no rows of labels holding -eta1 yet."
+    assert report.render("curve M by=seed only=-50k").splitlines() == [
+        "| run, seed | 22k |",
+        "|---|---|",
+        "| dc-50k s0 | 15.0 |",
+    ]
+    assert (
+        report.render("curve M by=seed only=-eta1")
+        == "results/M.csv has no rows of labels holding -eta1 yet."
+    )
 
 
-def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduction_settings(tmp_path, monkeypatch):
+def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduction_settings(
+    tmp_path, monkeypatch
+):
     """`peers`: dt's two seeds at 20k give 10 and 20, mean 15 ± 5; dt-repro's one seed at 8k (its 4k row
     is passed over), 80; td3bc has no -repro rows on any data (–); on maze2d-medium, dt-repro alone."""
     import report
+
     monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
     fields = ["grid", "run", "label", "method", "env", "seed", "step", "score", "origin"]
-    rows = [dict(grid="peers", run=f"{env}-{label}-s{seed}", label=label, method=label, env=env, seed=seed, step=step,
-                 score=v, origin="rebuilt")
-            for env, label, seed, step, v in (
-                ("hopper-medium-replay", "d3rlpy-dt", 0, 20000, 10.0), ("hopper-medium-replay", "d3rlpy-dt", 1, 20000, 20.0),
-                ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 4000, 60.0),
-                ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 8000, 80.0),
-                ("hopper-medium-replay", "d3rlpy-td3bc", 0, 20000, 11.0),
-                ("maze2d-medium", "d3rlpy-dt-repro", 0, 2000, 5.0))]
+    rows = [
+        dict(
+            grid="peers",
+            run=f"{env}-{label}-s{seed}",
+            label=label,
+            method=label,
+            env=env,
+            seed=seed,
+            step=step,
+            score=v,
+            origin="rebuilt",
+        )
+        for env, label, seed, step, v in (
+            ("hopper-medium-replay", "d3rlpy-dt", 0, 20000, 10.0),
+            ("hopper-medium-replay", "d3rlpy-dt", 1, 20000, 20.0),
+            ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 4000, 60.0),
+            ("hopper-medium-replay", "d3rlpy-dt-repro", 0, 8000, 80.0),
+            ("hopper-medium-replay", "d3rlpy-td3bc", 0, 20000, 11.0),
+            ("maze2d-medium", "d3rlpy-dt-repro", 0, 2000, 5.0),
+        )
+    ]
     ex.write_rows(str(tmp_path / "peers.csv"), fields, rows)
     assert report.render("peers").splitlines()[2:] == [
         "| d3rlpy-dt | hopper-medium-replay (rebuilt) | 10.0 (s0), 20.0 (s1) at 20k; 15.0 ± 5.0 | 80.0 (s0) at 8k |",
         "| d3rlpy-td3bc | hopper-medium-replay (rebuilt) | 11.0 (s0) at 20k | – |",
-        "| d3rlpy-dt | maze2d-medium (rebuilt) | not run yet | 5.0 (s0) at 2k |"]
+        "| d3rlpy-dt | maze2d-medium (rebuilt) | not run yet | 5.0 (s0) at 2k |",
+    ]

@@ -1,4 +1,5 @@
 """Fast checks of scripts/peers.py that need neither its venv nor the network nor a dataset."""
+
 import csv
 import os
 import sys
@@ -10,8 +11,18 @@ import peers  # noqa: E402
 
 
 def row(run, step, score, **kw):
-    return dict(grid="peers", run=run, label="d3rlpy-td3bc", env="maze2d-medium", seed=0, step=step,
-                score=score, steps=20000, episodes=10, **kw)
+    return dict(
+        grid="peers",
+        run=run,
+        label="d3rlpy-td3bc",
+        env="maze2d-medium",
+        seed=0,
+        step=step,
+        score=score,
+        steps=20000,
+        episodes=10,
+        **kw,
+    )
 
 
 def dt_run_without_venv(tmp_path, monkeypatch):
@@ -19,13 +30,17 @@ def dt_run_without_venv(tmp_path, monkeypatch):
     "reached the venv", so a test sees how far a command gets without installing anything.
     Returns (run name, source, log folder)."""
     import types
+
     log = str(tmp_path / "log")
     os.makedirs(log)
-    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt")
+    src = types.SimpleNamespace(
+        name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt"
+    )
     monkeypatch.setattr(peers, "resolve_source", lambda env: src)
 
     def no_venv(venv):
         raise RuntimeError("reached the venv")
+
     monkeypatch.setattr(peers, "ensure_venv", no_venv)
     return "maze2d-medium-d3rlpy-dt-s1", src, log
 
@@ -40,8 +55,12 @@ def test_eval_steps_and_seeds():
 def test_merge_replaces_same_run_and_step_and_keeps_the_rest():
     old = [row("a", 2000, 1.0), row("a", 4000, 2.0), row("b", 2000, 3.0)]
     out = peers.merge_rows(old, [row("a", 4000, 9.0), row("a", 6000, 4.0)])
-    assert [(r["run"], int(r["step"]), r["score"]) for r in out] == \
-        [("a", 2000, 1.0), ("a", 4000, 9.0), ("a", 6000, 4.0), ("b", 2000, 3.0)]
+    assert [(r["run"], int(r["step"]), r["score"]) for r in out] == [
+        ("a", 2000, 1.0),
+        ("a", 4000, 9.0),
+        ("a", 6000, 4.0),
+        ("b", 2000, 3.0),
+    ]
 
 
 def test_add_rows_is_atomic_and_done_steps(tmp_path):
@@ -53,15 +72,22 @@ def test_add_rows_is_atomic_and_done_steps(tmp_path):
     assert list(rows[0]) == peers.FIELDS
     assert [(r["step"], r["score"]) for r in rows] == [("2000", "1.5"), ("4000", "2.0")]
     assert peers.done_steps(path, "a", 20000, 10) == {2000, 4000}
-    assert peers.done_steps(path, "a", 300, 10) == set()      # another length of run: not the same rows
+    assert peers.done_steps(path, "a", 300, 10) == set()  # another length of run: not the same rows
     assert peers.done_steps(path, "a", 20000, 2) == set()
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
 
 
-@pytest.mark.parametrize("args, what", [
-    (("sac", 0, 100, 50, 10, None), "--algo"), (("dt", -1, 100, 50, 10, None), "--seed"),
-    (("dt", 0, 0, 50, 10, None), "--steps"), (("dt", 0, 100, 0, 10, None), "--eval-every"),
-    (("dt", 0, 100, 50, 0, None), "--episodes"), (("dt", 0, 100, 50, 10, "high"), "--dt-target")])
+@pytest.mark.parametrize(
+    "args, what",
+    [
+        (("sac", 0, 100, 50, 10, None), "--algo"),
+        (("dt", -1, 100, 50, 10, None), "--seed"),
+        (("dt", 0, 0, 50, 10, None), "--steps"),
+        (("dt", 0, 100, 0, 10, None), "--eval-every"),
+        (("dt", 0, 100, 50, 0, None), "--episodes"),
+        (("dt", 0, 100, 50, 10, "high"), "--dt-target"),
+    ],
+)
 def test_bad_arguments_are_refused(args, what):
     with pytest.raises(ValueError, match=what):
         peers.check_args(*args)
@@ -76,24 +102,47 @@ def test_dt_targets():
 
 def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        peers.main(["run", "--env", "maze2d-medium", "--algo", "td3bc", "--steps", "-5",
-                    "--csv", str(tmp_path / "x.csv"), "--venv", str(tmp_path / "venv")])
+        peers.main(
+            [
+                "run",
+                "--env",
+                "maze2d-medium",
+                "--algo",
+                "td3bc",
+                "--steps",
+                "-5",
+                "--csv",
+                str(tmp_path / "x.csv"),
+                "--venv",
+                str(tmp_path / "venv"),
+            ]
+        )
     assert "--steps" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "venv") and not os.path.exists(tmp_path / "x.csv")
 
 
 def test_plan_is_the_issues_set_then_the_same_as_d3rlpys_reproduction_scripts_train_them():
     assert len(peers.PLAN) == 22
-    assert [(e, a, s) for e, a, s, *_ in peers.PLAN[20:]] == [("hopper-medium-replay", "bc", 0),
-                                                              ("hopper-medium-replay", "bc", 1)]
+    assert [(e, a, s) for e, a, s, *_ in peers.PLAN[20:]] == [
+        ("hopper-medium-replay", "bc", 0),
+        ("hopper-medium-replay", "bc", 1),
+    ]
     assert peers.PLAN[0][0] == "maze2d-medium"
-    issue = {("maze2d-medium", "dt"), ("maze2d-medium", "td3bc"), ("hopper-medium-replay", "dt"),
-             ("hopper-medium-replay", "td3bc"), ("hopper-medium-replay", "iql")}
+    issue = {
+        ("maze2d-medium", "dt"),
+        ("maze2d-medium", "td3bc"),
+        ("hopper-medium-replay", "dt"),
+        ("hopper-medium-replay", "td3bc"),
+        ("hopper-medium-replay", "iql"),
+    }
     assert {(e, a) for e, a, *_ in peers.PLAN[:10]} == issue
     assert sorted((e, a, s) for e, a, s, *_ in peers.PLAN[10:20]) == sorted(
-        (e, a + "-repro", s) for e, a in issue for s in (0, 1) if (e, a) != ("maze2d-medium", "iql"))
+        (e, a + "-repro", s) for e, a in issue for s in (0, 1) if (e, a) != ("maze2d-medium", "iql")
+    )
     assert {(e, every) for e, _, _, steps, every in peers.PLAN if steps == 20000} == {
-        ("maze2d-medium", 2000), ("hopper-medium-replay", 4000)}
+        ("maze2d-medium", 2000),
+        ("hopper-medium-replay", 4000),
+    }
     assert all(steps == 20000 for _, _, _, steps, _ in peers.PLAN)
 
 
@@ -101,73 +150,201 @@ def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
     """reproductions/offline/decision_transformer.py, lines 29-51 at d3rlpy v2.8.1, transcribed by hand."""
     ch = peers.CHANGES["dt-repro"]
     opt = ch["optim_factory"]
-    assert (opt["type"], opt["params"]["weight_decay"], opt["params"]["clip_grad_norm"]) == ("adam_w", 1e-4, 0.25)
-    assert opt["params"]["lr_scheduler_factory"] == {"type": "warmup", "params": {"warmup_steps": 10000}}
-    assert ch["encoder_factory"] == {"type": "vector", "params": {"hidden_units": [128], "exclude_last_activation": True}}
+    assert (opt["type"], opt["params"]["weight_decay"], opt["params"]["clip_grad_norm"]) == (
+        "adam_w",
+        1e-4,
+        0.25,
+    )
+    assert opt["params"]["lr_scheduler_factory"] == {
+        "type": "warmup",
+        "params": {"warmup_steps": 10000},
+    }
+    assert ch["encoder_factory"] == {
+        "type": "vector",
+        "params": {"hidden_units": [128], "exclude_last_activation": True},
+    }
     assert ch["observation_scaler"]["type"] == "standard"
     assert ch["reward_scaler"] == {"type": "multiply", "params": {"multiplier": 0.001}}
-    assert [ch[k] for k in ("batch_size", "learning_rate", "context_size", "num_heads", "num_layers", "max_timestep",
-                            "position_encoding_type")] == [64, 1e-4, 20, 1, 3, 1000, "simple"]
-    assert set(peers.CHANGES) == {"dt-repro", "td3bc-repro", "iql-repro"}   # the rest: d3rlpy's defaults
+    assert [
+        ch[k]
+        for k in (
+            "batch_size",
+            "learning_rate",
+            "context_size",
+            "num_heads",
+            "num_layers",
+            "max_timestep",
+            "position_encoding_type",
+        )
+    ] == [64, 1e-4, 20, 1, 3, 1000, "simple"]
+    assert set(peers.CHANGES) == {
+        "dt-repro",
+        "td3bc-repro",
+        "iql-repro",
+    }  # the rest: d3rlpy's defaults
     assert not peers.is_dt("td3bc-repro") and peers.ALGOS["iql-repro"] == "IQLConfig"
     assert peers.is_dt("dt") and peers.is_dt("dt-repro") and not peers.is_dt("td3bc")
-    assert peers.run_name("hopper-medium-replay", "dt-repro", 1) == "hopper-medium-replay-d3rlpy-dt-repro-s1"
-    assert peers.dt_target_for("hopper-medium-replay", None)[0] == 3600.0   # the script's hopper target too
+    assert (
+        peers.run_name("hopper-medium-replay", "dt-repro", 1)
+        == "hopper-medium-replay-d3rlpy-dt-repro-s1"
+    )
+    assert (
+        peers.dt_target_for("hopper-medium-replay", None)[0] == 3600.0
+    )  # the script's hopper target too
     import types
-    src = types.SimpleNamespace(name="hopper-medium-replay", describe=lambda: "rebuilt", origin="rebuilt")
+
+    src = types.SimpleNamespace(
+        name="hopper-medium-replay", describe=lambda: "rebuilt", origin="rebuilt"
+    )
     res = dict(score=1.0, score_se=0.5, return_mean=40.0, length=100.0)
-    hello = dict(d3rlpy="2.8.1", torch="2.13.0", n_episodes=3, rows_in_episodes=30, n_rows=30, best_return=50.0)
-    row = lambda algo, cfg: peers.make_row(src, algo, 0, 4000, 20000, 10, res, dict(hello, config=cfg), 3600.0,
-                                           "QT's table target", 1.0, 1.0)
-    repro, dt = row("dt-repro", {"batch_size": 64, "context_size": 20} | ch), row("dt", {"batch_size": 64,
-                                                                                       "context_size": 20})
-    assert (repro["label"], repro["K"], repro["target_return"], repro["mixer"]) == ("d3rlpy-dt-repro", 20, 3600.0,
-                                                                                    "attention")
-    assert "reproductions/offline/decision_transformer.py" in repro["notes"] and "times 0.001" in repro["notes"]
-    assert "DecisionTransformerConfig() defaults" in dt["notes"] and "no reward scaler" in dt["notes"]
+    hello = dict(
+        d3rlpy="2.8.1",
+        torch="2.13.0",
+        n_episodes=3,
+        rows_in_episodes=30,
+        n_rows=30,
+        best_return=50.0,
+    )
+
+    def row(algo, cfg):
+        return peers.make_row(
+            src,
+            algo,
+            0,
+            4000,
+            20000,
+            10,
+            res,
+            dict(hello, config=cfg),
+            3600.0,
+            "QT's table target",
+            1.0,
+            1.0,
+        )
+
+    repro, dt = (
+        row("dt-repro", {"batch_size": 64, "context_size": 20} | ch),
+        row("dt", {"batch_size": 64, "context_size": 20}),
+    )
+    assert (repro["label"], repro["K"], repro["target_return"], repro["mixer"]) == (
+        "d3rlpy-dt-repro",
+        20,
+        3600.0,
+        "attention",
+    )
+    assert (
+        "reproductions/offline/decision_transformer.py" in repro["notes"]
+        and "times 0.001" in repro["notes"]
+    )
+    assert (
+        "DecisionTransformerConfig() defaults" in dt["notes"] and "no reward scaler" in dt["notes"]
+    )
 
 
 def test_td3bc_and_iql_repro_are_d3rlpys_reproduction_scripts_settings():
     """td3_plus_bc.py lines 20-30 and iql.py lines 20-38 at d3rlpy v2.8.1, transcribed by hand."""
     t, i = peers.CHANGES["td3bc-repro"], peers.CHANGES["iql-repro"]
-    assert t == {"actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4, "batch_size": 256,
-                 "target_smoothing_sigma": 0.2, "target_smoothing_clip": 0.5, "alpha": 2.5, "update_actor_interval": 2,
-                 "observation_scaler": {"type": "standard", "params": {}}}
+    assert t == {
+        "actor_learning_rate": 3e-4,
+        "critic_learning_rate": 3e-4,
+        "batch_size": 256,
+        "target_smoothing_sigma": 0.2,
+        "target_smoothing_clip": 0.5,
+        "alpha": 2.5,
+        "update_actor_interval": 2,
+        "observation_scaler": {"type": "standard", "params": {}},
+    }
     assert i["reward_scaler"] == {"type": "return", "params": {"multiplier": 1000.0}}
-    assert i["actor_optim_factory"]["params"]["lr_scheduler_factory"] == {"type": "cosine_annealing",
-                                                                          "params": {"T_max": 500000}}
-    assert [i[k] for k in ("actor_learning_rate", "critic_learning_rate", "batch_size", "weight_temp", "max_weight",
-                           "expectile")] == [3e-4, 3e-4, 256, 3.0, 100.0, 0.7]
-    assert "td3_plus_bc.py" in peers.settings("td3bc-repro") and "iql.py" in peers.settings("iql-repro")
-    assert peers.settings("iql") == "IQLConfig() defaults" and peers.settings("bc") == "BCConfig() defaults"
+    assert i["actor_optim_factory"]["params"]["lr_scheduler_factory"] == {
+        "type": "cosine_annealing",
+        "params": {"T_max": 500000},
+    }
+    assert [
+        i[k]
+        for k in (
+            "actor_learning_rate",
+            "critic_learning_rate",
+            "batch_size",
+            "weight_temp",
+            "max_weight",
+            "expectile",
+        )
+    ] == [3e-4, 3e-4, 256, 3.0, 100.0, 0.7]
+    assert "td3_plus_bc.py" in peers.settings("td3bc-repro") and "iql.py" in peers.settings(
+        "iql-repro"
+    )
+    assert (
+        peers.settings("iql") == "IQLConfig() defaults"
+        and peers.settings("bc") == "BCConfig() defaults"
+    )
 
 
-@pytest.mark.skipif(not os.path.exists(os.path.join(peers.VENV, "bin", "python")),
-                    reason="needs the d3rlpy venv, which peers.py makes on first use")
+@pytest.mark.skipif(
+    not os.path.exists(os.path.join(peers.VENV, "bin", "python")),
+    reason="needs the d3rlpy venv, which peers.py makes on first use",
+)
 def test_the_worker_builds_d3rlpys_reproduction_config_from_changes():
     """What the worker does with CHANGES (deserialize over the defaults) gives the script's objects."""
     import json
     import subprocess
-    code = ("import json, sys, d3rlpy; cls = d3rlpy.algos.DecisionTransformerConfig; "
-            "c = cls.deserialize(json.dumps(json.loads(cls().serialize()) | json.loads(sys.argv[1]))); "
-            "o, e = c.optim_factory, c.encoder_factory; print(json.dumps([type(o).__name__, o.weight_decay, "
-            "o.clip_grad_norm, type(o.lr_scheduler_factory).__name__, o.lr_scheduler_factory.warmup_steps, "
-            "type(e).__name__, e.hidden_units, e.exclude_last_activation, type(c.observation_scaler).__name__, "
-            "type(c.reward_scaler).__name__, c.reward_scaler.multiplier, c.position_encoding_type.value]))")
-    out = subprocess.run([os.path.join(peers.VENV, "bin", "python"), "-c", code, json.dumps(peers.CHANGES["dt-repro"])],
-                         capture_output=True, text=True, check=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+    code = (
+        "import json, sys, d3rlpy; cls = d3rlpy.algos.DecisionTransformerConfig; "
+        "c = cls.deserialize(json.dumps(json.loads(cls().serialize()) | json.loads(sys.argv[1]))); "
+        "o, e = c.optim_factory, c.encoder_factory; print(json.dumps([type(o).__name__, o.weight_decay, "
+        "o.clip_grad_norm, type(o.lr_scheduler_factory).__name__, o.lr_scheduler_factory.warmup_steps, "
+        "type(e).__name__, e.hidden_units, e.exclude_last_activation, type(c.observation_scaler).__name__, "
+        "type(c.reward_scaler).__name__, c.reward_scaler.multiplier, c.position_encoding_type.value]))"
+    )
+    out = subprocess.run(
+        [
+            os.path.join(peers.VENV, "bin", "python"),
+            "-c",
+            code,
+            json.dumps(peers.CHANGES["dt-repro"]),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert json.loads(out.stdout.splitlines()[-1]) == [
-        "AdamWFactory", 1e-4, 0.25, "WarmupSchedulerFactory", 10000, "VectorEncoderFactory", [128], True,
-        "StandardObservationScaler", "MultiplyRewardScaler", 0.001, "simple"]
-    code = ("import json, sys, d3rlpy; ch = json.loads(sys.argv[1]); made = lambda cls, a: cls.deserialize("
-            "json.dumps(json.loads(cls().serialize()) | ch[a])); t = made(d3rlpy.algos.TD3PlusBCConfig, 'td3bc-repro'); "
-            "i = made(d3rlpy.algos.IQLConfig, 'iql-repro'); s = i.actor_optim_factory.lr_scheduler_factory; "
-            "print(json.dumps([type(t.observation_scaler).__name__, t.alpha, type(i.reward_scaler).__name__, "
-            "i.reward_scaler.multiplier, type(s).__name__, s.T_max, i.critic_optim_factory.lr_scheduler_factory]))")
-    out = subprocess.run([os.path.join(peers.VENV, "bin", "python"), "-c", code, json.dumps(peers.CHANGES)],
-                         capture_output=True, text=True, check=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        "AdamWFactory",
+        1e-4,
+        0.25,
+        "WarmupSchedulerFactory",
+        10000,
+        "VectorEncoderFactory",
+        [128],
+        True,
+        "StandardObservationScaler",
+        "MultiplyRewardScaler",
+        0.001,
+        "simple",
+    ]
+    code = (
+        "import json, sys, d3rlpy; ch = json.loads(sys.argv[1]); made = lambda cls, a: cls.deserialize("
+        "json.dumps(json.loads(cls().serialize()) | ch[a])); t = made(d3rlpy.algos.TD3PlusBCConfig, 'td3bc-repro'); "
+        "i = made(d3rlpy.algos.IQLConfig, 'iql-repro'); s = i.actor_optim_factory.lr_scheduler_factory; "
+        "print(json.dumps([type(t.observation_scaler).__name__, t.alpha, type(i.reward_scaler).__name__, "
+        "i.reward_scaler.multiplier, type(s).__name__, s.T_max, i.critic_optim_factory.lr_scheduler_factory]))"
+    )
+    out = subprocess.run(
+        [os.path.join(peers.VENV, "bin", "python"), "-c", code, json.dumps(peers.CHANGES)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert json.loads(out.stdout.splitlines()[-1]) == [
-        "StandardObservationScaler", 2.5, "ReturnBasedRewardScaler", 1000.0, "CosineAnnealingLRFactory", 500000, None]
+        "StandardObservationScaler",
+        2.5,
+        "ReturnBasedRewardScaler",
+        1000.0,
+        "CosineAnnealingLRFactory",
+        500000,
+        None,
+    ]
 
 
 def test_a_run_continues_from_its_checkpoint_only_if_no_missing_evaluation_comes_before_it():
@@ -190,7 +367,10 @@ def test_rows_lost_with_a_checkout_laid_anew_come_back_from_the_side_file(tmp_pa
     peers.add_rows(csv_path, [row(s0, 2000, 1.7)])
     peers.add_rows(side, [row(s0, 2000, 9.9), row(s0, 4000, 2.7), row(s1, 2000, -1.0)])
     assert peers.restore_rows(csv_path, side, s0) == [4000]
-    assert [(r["run"], r["step"], r["score"]) for r in peers.read_rows(csv_path)] == [(s0, "2000", "1.7"), (s0, "4000", "2.7")]
+    assert [(r["run"], r["step"], r["score"]) for r in peers.read_rows(csv_path)] == [
+        (s0, "2000", "1.7"),
+        (s0, "4000", "2.7"),
+    ]
     assert peers.done_steps(csv_path, s0, 20000, 10) == {2000, 4000}
     assert peers.restore_rows(csv_path, side, s0) == []
     assert peers.restore_rows(str(tmp_path / "none.csv"), str(tmp_path / "no-side.csv"), s0) == []
@@ -199,7 +379,10 @@ def test_rows_lost_with_a_checkout_laid_anew_come_back_from_the_side_file(tmp_pa
 def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     """The step of a checkpoint written for this run; 0 for another run's, a torn file, or none."""
     import torch
-    key = dict(run="maze2d-medium-d3rlpy-dt-s0", data="/d/m.hdf5", library=peers.LIBRARY, steps=20000)
+
+    key = dict(
+        run="maze2d-medium-d3rlpy-dt-s0", data="/d/m.hdf5", library=peers.LIBRARY, steps=20000
+    )
     path = str(tmp_path / "run.ckpt.pt")
     assert peers.checkpoint_step(path, key) == 0
     torch.save(dict(step=6000, key=key, modules=b""), path)
@@ -216,12 +399,15 @@ def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsy
     why it waits; another run's lock does not hold it up. (run_one holds the lock on the run's
     checkpoint path while it trains.)"""
     import threading
+
     s0 = str(tmp_path / "maze2d-medium-d3rlpy-dt-s0.ckpt.pt")
     order = []
     first_in, release = threading.Event(), threading.Event()
 
     def first():
-        with peers.locked(s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"):
+        with peers.locked(
+            s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"
+        ):
             order.append("first in")
             first_in.set()
             release.wait(5)
@@ -230,11 +416,13 @@ def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsy
     t = threading.Thread(target=first)
     t.start()
     first_in.wait(5)
-    with peers.locked(str(tmp_path / "maze2d-medium-d3rlpy-dt-s1.ckpt.pt")):   # another run: no wait
+    with peers.locked(str(tmp_path / "maze2d-medium-d3rlpy-dt-s1.ckpt.pt")):  # another run: no wait
         order.append("other run")
 
     def again():
-        with peers.locked(s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"):
+        with peers.locked(
+            s0, waiting="peers: maze2d-medium-d3rlpy-dt-s0 is running in another process"
+        ):
             order.append("second in")
 
     second = threading.Thread(target=again)
@@ -255,27 +443,52 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
     count (another episode count or step is a new row). A finished run with its checkpoint at 20k
     gets as far as the venv."""
     import torch
+
     csv_path, final_csv = str(tmp_path / "peers.csv"), str(tmp_path / "peers-final.csv")
     name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
-    call = lambda **kw: peers.final_one("maze2d-medium", "dt", 1, 20000, kw.get("episodes", 50), csv_path, final_csv,
-                                        str(tmp_path / "venv"), log)
-    peers.add_rows(csv_path, [dict(row(name, 18000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)])
-    with pytest.raises(ValueError, match="no evaluation of maze2d-medium-d3rlpy-dt-s1 at its last step 20000"):
+
+    def call(**kw):
+        return peers.final_one(
+            "maze2d-medium",
+            "dt",
+            1,
+            20000,
+            kw.get("episodes", 50),
+            csv_path,
+            final_csv,
+            str(tmp_path / "venv"),
+            log,
+        )
+
+    peers.add_rows(
+        csv_path, [dict(row(name, 18000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)]
+    )
+    with pytest.raises(
+        ValueError, match="no evaluation of maze2d-medium-d3rlpy-dt-s1 at its last step 20000"
+    ):
         call()
-    peers.add_rows(csv_path, [dict(row(name, 20000, 5.0), seed=1, label="d3rlpy-dt", target_return=300.0)])
+    peers.add_rows(
+        csv_path, [dict(row(name, 20000, 5.0), seed=1, label="d3rlpy-dt", target_return=300.0)]
+    )
     with pytest.raises(ValueError, match="is missing or of another run"):
         call()
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
     key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
     torch.save(dict(step=18000, key=key, modules=b""), ckpt)
-    with pytest.raises(ValueError, match="is at step 18000, not at maze2d-medium-d3rlpy-dt-s1's last step 20000"):
+    with pytest.raises(
+        ValueError, match="is at step 18000, not at maze2d-medium-d3rlpy-dt-s1's last step 20000"
+    ):
         call()
     torch.save(dict(step=20000, key=key, modules=b""), ckpt)
     with pytest.raises(RuntimeError, match="reached the venv"):
         call()
-    peers.add_rows(final_csv, [dict(grid="peers", run=name, step=20000, episodes=50, eval_seed=2_000_000, score=9.0)],
-                   peers.FINAL_FIELDS, peers.final_key)
-    call()                                                  # already there: nothing to do
+    peers.add_rows(
+        final_csv,
+        [dict(grid="peers", run=name, step=20000, episodes=50, eval_seed=2_000_000, score=9.0)],
+        peers.FINAL_FIELDS,
+        peers.final_key,
+    )
+    call()  # already there: nothing to do
     assert "50 final episodes are in" in capsys.readouterr().out
     with pytest.raises(RuntimeError, match="reached the venv"):
         call(episodes=100)
@@ -336,8 +549,14 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
 
     def fake_eval(checkpoint, episodes, seed):
         passed[os.path.basename(os.path.dirname(checkpoint))] = seed
-        return dict(step=20000, score=1.0, score_se=0.0, return_mean=1.0, length_mean=600.0,
-                    origin="rebuilt")
+        return dict(
+            step=20000,
+            score=1.0,
+            score_se=0.0,
+            return_mean=1.0,
+            length_mean=600.0,
+            origin="rebuilt",
+        )
 
     monkeypatch.setattr(experiments, "eval_only", fake_eval)
     names = ("maze2d-medium-qdc-s0", "maze2d-medium-qdc-s2")
@@ -346,13 +565,14 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
         os.makedirs(tmp_path / r["name"])
         open(tmp_path / r["name"] / "checkpoint.pt", "w").close()
     experiments.final(str(tmp_path), "M", entries, 50)
-    first = [passed[n] for n in names]          # episode 0's seed; --eval-only adds i
+    first = [passed[n] for n in names]  # episode 0's seed; --eval-only adds i
     grid_reset = {(0, 3): first[0] + 3, (2, 0): first[1] + 0, (2, 49): first[1] + 49}
     assert grid_reset == {(0, 3): 1000003, (2, 0): 3000000, (2, 49): 3000049}
 
     # peers.py's final, at seeds 0 and 2 of d3rlpy's DT: no worker, its episodes' env seeds kept
-    src = types.SimpleNamespace(name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5",
-                                origin="rebuilt")
+    src = types.SimpleNamespace(
+        name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt"
+    )
     monkeypatch.setattr(peers, "resolve_source", lambda env: src)
     monkeypatch.setattr(peers, "ensure_venv", lambda venv: "python")
     resets = {}
@@ -374,8 +594,14 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
         peers.add_rows(csv_path, [last])
         key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
         torch.save(dict(step=20000, key=key), os.path.join(log, f"{name}.ckpt.pt"))
-    old = dict(grid="peers", run=peers.run_name("maze2d-medium", "dt", 2), step=20000, episodes=50,
-               eval_seed=3_000_010_000, score=9.0)      # seed 2's row by the earlier rule
+    old = dict(
+        grid="peers",
+        run=peers.run_name("maze2d-medium", "dt", 2),
+        step=20000,
+        episodes=50,
+        eval_seed=3_000_010_000,
+        score=9.0,
+    )  # seed 2's row by the earlier rule
     peers.add_rows(final_csv, [old], peers.FINAL_FIELDS, peers.final_key)
     for s in (0, 2):
         venv = str(tmp_path / "venv")
@@ -385,9 +611,9 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
     assert len(resets[0]) == 50 and resets[0] == list(range(1_000_000, 1_000_050))
     rows = {int(r["seed"]): r for r in peers.read_rows(final_csv)}
     assert (rows[0]["eval_seed"], rows[2]["eval_seed"]) == ("1000000", "3000000")
-    assert rows[2]["score"] == "5.0"                    # the earlier rule's row replaced
+    assert rows[2]["score"] == "5.0"  # the earlier rule's row replaced
     assert rows[2]["notes"].endswith("env seeds 3000000+i")
-    assert peers.FINAL_FIELDS[:len(experiments.FINAL_FIELDS)] == experiments.FINAL_FIELDS
+    assert peers.FINAL_FIELDS[: len(experiments.FINAL_FIELDS)] == experiments.FINAL_FIELDS
 
 
 def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tmp_path):
@@ -397,10 +623,20 @@ def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tm
     the column, and nothing is written; --replace then puts the new run's rows in place of the old."""
     name, other = "maze2d-medium-d3rlpy-dt-s1", "maze2d-medium-d3rlpy-dt-s0"
     csv_path, scratch = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
-    peers.add_rows(csv_path, [row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
-                              row(other, 2000, 1.7, notes="n")])
-    peers.add_rows(scratch, [row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
-                             row(name, 4000, 4.9, notes="n")])
+    peers.add_rows(
+        csv_path,
+        [
+            row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
+            row(other, 2000, 1.7, notes="n"),
+        ],
+    )
+    peers.add_rows(
+        scratch,
+        [
+            row(name, 2000, -1.028363705935811, **{"return": 1.7}, notes="n"),
+            row(name, 4000, 4.9, notes="n"),
+        ],
+    )
     assert peers.repeat_rows(scratch, csv_path) == [4000]
     rows = {(r["run"], r["step"]): r for r in peers.read_rows(csv_path)}
     assert sorted(rows) == [(other, "2000"), (name, "2000"), (name, "4000")]
@@ -408,7 +644,7 @@ def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tm
     assert rows[(name, "4000")]["notes"].startswith("n; trained again from step 0")
     assert "steps 2000 repeated" in rows[(name, "4000")]["notes"]
     assert rows[(name, "2000")]["notes"] == "n" and rows[(other, "2000")]["notes"] == "n"
-    assert peers.repeat_rows(scratch, csv_path) == []            # again: all agree, nothing to add
+    assert peers.repeat_rows(scratch, csv_path) == []  # again: all agree, nothing to add
 
     peers.add_rows(scratch, [row(name, 2000, -1.028363705935811, **{"return": 1.8}, notes="m")])
     before = open(csv_path).read()
@@ -417,7 +653,10 @@ def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tm
     assert open(csv_path).read() == before
     assert peers.repeat_rows(scratch, csv_path, replace=True) == [2000, 4000]
     rows = {(r["run"], r["step"]): r for r in peers.read_rows(csv_path)}
-    assert rows[(name, "2000")]["return"] == "1.8" and "replace the earlier training's" in rows[(name, "2000")]["notes"]
+    assert (
+        rows[(name, "2000")]["return"] == "1.8"
+        and "replace the earlier training's" in rows[(name, "2000")]["notes"]
+    )
     assert rows[(other, "2000")]["notes"] == "n"
 
     peers.add_rows(scratch, [row(other, 6000, 1.0)])
@@ -425,34 +664,58 @@ def test_a_run_trained_again_adds_its_rows_only_where_it_repeats_the_old_ones(tm
         peers.repeat_rows(scratch, csv_path)
 
 
-def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(tmp_path, monkeypatch, capsys):
+def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(
+    tmp_path, monkeypatch, capsys
+):
     """must_train_again: rows in the CSV and the rest to make from step 0 (no checkpoint here, or one
     past a missing evaluation). A checkpoint at 2000 with 4000 missing continues instead; a run with
     every row, or none, trains nothing again. run --again then sends such a run, and only such a run,
     to the scratch CSV (here it gets as far as the venv), and a finished run does nothing."""
     import torch
+
     csv_path, again = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
     name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
     key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
-    again_needed = lambda: peers.must_train_again(csv_path, name, 6000, 2000, 10, ckpt, key)
-    assert not again_needed()                                     # no rows: a first training
+
+    def again_needed():
+        return peers.must_train_again(csv_path, name, 6000, 2000, 10, ckpt, key)
+
+    assert not again_needed()  # no rows: a first training
     peers.add_rows(csv_path, [dict(row(name, 2000, 1.0), steps=6000)])
-    assert again_needed()                                         # rows, no checkpoint
+    assert again_needed()  # rows, no checkpoint
     torch.save(dict(step=2000, key=key), ckpt)
-    assert not again_needed()                                     # continues from 2000
+    assert not again_needed()  # continues from 2000
     torch.save(dict(step=4000, key=key), ckpt)
     peers.add_rows(csv_path, [dict(row(name, 6000, 3.0), steps=6000)])
-    assert again_needed()                                         # 4000 missing, checkpoint past it
+    assert again_needed()  # 4000 missing, checkpoint past it
     torch.save(dict(step=2000, key=dict(key, run="another")), ckpt)
-    assert again_needed()                                         # the checkpoint is another run's
-    call = lambda: peers.run_one("maze2d-medium", "dt", 1, 6000, 2000, 10, csv_path, str(tmp_path / "venv"), log,
-                                 None, again)
+    assert again_needed()  # the checkpoint is another run's
+
+    def call():
+        return peers.run_one(
+            "maze2d-medium",
+            "dt",
+            1,
+            6000,
+            2000,
+            10,
+            csv_path,
+            str(tmp_path / "venv"),
+            log,
+            None,
+            again,
+        )
+
     with pytest.raises(RuntimeError, match="reached the venv"):
         call()
     assert f"every evaluation goes to {again}" in capsys.readouterr().out
     peers.add_rows(csv_path, [dict(row(name, 4000, 2.0), steps=6000)])
     open(again, "w").close()
-    call()                                                        # finished: nothing to do, scratch or not
+    call()  # finished: nothing to do, scratch or not
     out = capsys.readouterr().out
-    assert "nothing to do" in out and "every evaluation goes to" not in out and os.path.getsize(again) == 0
+    assert (
+        "nothing to do" in out
+        and "every evaluation goes to" not in out
+        and os.path.getsize(again) == 0
+    )
