@@ -237,6 +237,28 @@ GRIDS = {
     + [extended(line, 50_000) for line in lines(M_AB)]
     + M_C
     + [extended(line, 50_000) for line in lines(M_C)],
+    # G, the Gym half at this CPU's budget (issue 37): qdc, dc (DC's recipe, with DC's own K and width
+    # where its README gives them: hopper-medium) and bc, 20k steps of batch 64, an evaluation every 2k,
+    # seed-major; walker2d-medium-replay (Table 1's widest QDC-DC gap) and hopper-medium (the design
+    # card's command) first, halfcheetah-medium last.
+    "G": [
+        r
+        for env in ("walker2d-medium-replay", "hopper-medium", "halfcheetah-medium")
+        for seed in (0, 1, 2)
+        for m in ("qdc", "dc", "bc")
+        for r in runs(m, env, (seed,), 20_000, 2_000)
+    ],
+    # K, Fig. 2 at this CPU's budget: qdc at K = 10, 20, 40, 80 and qt at K = 10, 20, 40 on
+    # walker2d-medium-replay, 20k steps, seed 0 first, then seeds 1 and 2; qt at K = 80 (about 22
+    # core-hours a run) last.
+    "K": [
+        r
+        for seed in (0, 1, 2)
+        for m, Ks in (("qdc", (10, 20, 40, 80)), ("qt", (10, 20, 40)))
+        for K in Ks
+        for r in runs(m, "walker2d-medium-replay", (seed,), 20_000, 4_000, tag=f"-K{K}", K=K)
+    ]
+    + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80),
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [
