@@ -51,7 +51,9 @@ def own_results(tmp_path, monkeypatch):
 
 @contextlib.contextmanager
 def within(seconds, why):
-    """Fail with `why` after `seconds` (SIGALRM), so a driver that waits forever fails here."""
+    """Fail with `why` after `seconds` (SIGALRM), so a driver that waits forever fails here. The
+    limits are generous: on 2 cores busy with training runs a tiny run's start alone (Ray's worker,
+    torch, the data) has taken over 50 s."""
 
     def too_long(signum, frame):
         raise TimeoutError(f"after {seconds} s the driver still waits: {why}")
@@ -104,7 +106,7 @@ def training_process(root, name):
 def kill_its_worker(root, d, seen):
     """Once run d has logged its evaluation at step 15 (its checkpoint saved before it), SIGKILL the
     Ray worker whose task trains it; note in `seen` what was killed and whether its run died too."""
-    deadline = time.time() + 50
+    deadline = time.time() + 240
     while time.time() < deadline:
         if os.path.isfile(os.path.join(d, "log.csv")) and any(
             o["step"] == "15" and o["eval_score"] for o in rows(d)
@@ -144,7 +146,7 @@ def test_a_killed_worker_is_retried_and_its_run_resumes_with_an_unstopped_runs_r
     seen = {}
     killer = threading.Thread(target=kill_its_worker, args=(root, a, seen), daemon=True)
     killer.start()
-    with within(120, "for a task whose worker was killed"):
+    with within(360, "for a task whose worker was killed"):
         assert ex.run(root, "T", grid)
     killer.join()
     assert (
@@ -194,7 +196,7 @@ def test_a_stopped_driver_passes_the_signal_on_and_reports_it(tmp_path, monkeypa
 
     before = signal.getsignal(signal.SIGTERM)
     threading.Thread(target=stop_the_driver, daemon=True).start()
-    with within(60, "for a run told to stop"):
+    with within(240, "for a run told to stop"):
         assert ex.run(str(tmp_path), "A", ex.GRIDS["A"][:1]) is False
     assert stopped.read_text() == "SIGINT"
     assert signal.getsignal(signal.SIGTERM) == before
@@ -270,7 +272,7 @@ def test_the_driver_starts_an_extension_once_its_line_finishes_and_skips_a_flat_
         ex, "command", finishing(order, lambda name: rising if name == line[1]["name"] else {})
     )
     monkeypatch.setattr(ex, "collect", lambda *a: None)
-    with within(60, "for an extension whose line it does not run"):
+    with within(240, "for an extension whose line it does not run"):
         assert ex.run(root, "A", [ext] + line)
         assert order.read_text().split() == [line[1]["name"], ext["name"]]
         shutil.rmtree(ex.run_dir(root, "A", ext))
