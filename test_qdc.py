@@ -5,6 +5,7 @@ folders, checkpoints, resume) is checked in test_run.py.
 
 Run: pytest -q test_qdc.py
 """
+
 import copy
 import math
 import os
@@ -16,10 +17,9 @@ import pytest
 import torch
 import torch.nn as nn
 
-import data
 import qdc
 
-if "OMP_NUM_THREADS" not in os.environ:   # OMP_NUM_THREADS=1 when other work shares the cores
+if "OMP_NUM_THREADS" not in os.environ:  # OMP_NUM_THREADS=1 when other work shares the cores
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -32,22 +32,35 @@ def tiny_arrays(rewards, ends, state_dim=2, act_dim=1, timeouts=()):
     obs[:, 0], obs[:, 1] = np.arange(n), 10 * ep
     term, tout = np.zeros(n, bool), np.zeros(n, bool)
     term[list(ends)], tout[list(timeouts)] = True, True
-    return dict(observations=obs, actions=np.arange(n, dtype=np.float32)[:, None] / 10 * np.ones(act_dim, np.float32),
-                rewards=np.asarray(rewards, np.float32), terminals=term, timeouts=tout)
+    return dict(
+        observations=obs,
+        actions=np.arange(n, dtype=np.float32)[:, None] / 10 * np.ones(act_dim, np.float32),
+        rewards=np.asarray(rewards, np.float32),
+        terminals=term,
+        timeouts=tout,
+    )
 
 
-def make_agent(eta=1.0, seed=0, critic_seed=None, method="qdc", dims=(2, 1, 50), config_type=qdc.Config,
-               agent_type=qdc.QDC, **fields):
-    """The one tiny agent of every test suite, on the CPU, its weights drawn after torch.manual_seed(seed).
-    Its config, each layer over the one before: a width-16 actor of 2 blocks of window 3, K 4, dropout
-    off; what resolve() would take from the tables, set here (η = eta, clip 9, QT's period, R̂ scale 10,
-    one target 5); `method`'s preset (qdc.preset: bc's and dc's η 0, dc's clip 0.25, ...); `fields`.
-    dims: (state_dim, act_dim, max_ep_len). critic_seed: the online critics drawn afresh from that seed.
-    config_type, agent_type: a subclass's (scripts/qt_code.py's)."""
+def make_agent(
+    eta=1.0,
+    seed=0,
+    critic_seed=None,
+    method="qdc",
+    dims=(2, 1, 50),
+    config_type=qdc.Config,
+    agent_type=qdc.QDC,
+    **fields,
+):
+    """The one tiny agent of every test suite, on the CPU, its weights drawn from torch seed `seed`.
+    Its config, each layer over the one before: a width-16 actor of 2 blocks of window 3, K 4,
+    dropout off; what resolve() would take from the tables, set here (η = eta, clip 9, QT's
+    period, R̂ scale 10, one target 5); `method`'s preset (qdc.preset: bc's and dc's η 0, dc's
+    clip 0.25, ...); `fields`. dims: (state_dim, act_dim, max_ep_len). critic_seed: the online
+    critics drawn afresh from that seed. config_type, agent_type: a subclass's (qt_code.py's)."""
     tiny = dict(steps=10, dropout=0.0, embed_dim=16, n_layers=2, conv_window=3, K=4)
     table = dict(eta=eta, grad_clip=9.0, lr_period=qdc.T_QT, rtg_scale=10.0, targets=(5.0,))
     cfg = config_type(**(tiny | table | qdc.preset(method, "") | fields))
-    cfg = qdc.resolve(cfg, "tiny", 0.0)          # only the targets change: cut to one without the critic
+    cfg = qdc.resolve(cfg, "tiny", 0.0)  # only the targets change: cut to one without the critic
     torch.manual_seed(seed)
     agent = agent_type(cfg, *dims, torch.device("cpu"))
     if critic_seed is not None:
@@ -93,12 +106,12 @@ def test_eq3_windows_left_padded_with_mask():
         mask = b["mask"][i].tolist()
         seen.add(tuple(mask))
         real = [j for j in range(4) if mask[j]]
-        assert real == list(range(4 - len(real), 4))       # padding only on the left
+        assert real == list(range(4 - len(real), 4))  # padding only on the left
         rtg = b["rtg"][i].tolist()
         assert rtg == ([0, 0, 3, 2] if len(real) == 2 else [0, 0, 0, 2])
         assert b["timesteps"][i].tolist() == ([0, 0, 0, 1] if len(real) == 2 else [0, 0, 0, 1])
         for key in ("actions", "states", "rewards"):
-            assert b[key][i, :4 - len(real)].abs().sum() == 0, key
+            assert b[key][i, : 4 - len(real)].abs().sum() == 0, key
     assert seen == {(0, 0, 1, 1), (0, 0, 0, 1)}
 
 
@@ -108,7 +121,7 @@ def test_eq3_terminal_flag_marks_windows_ending_at_a_terminal():
     or the stream's end does not end the MDP, so those still bootstrap)."""
     ds = qdc.Dataset(tiny_arrays([1, 2, 3, 4, 5, 6], ends=[2], timeouts=[4]))
     b = ds.sample(200, 1, torch.Generator().manual_seed(0))
-    last = (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long()   # row of s_t
+    last = (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long()  # row of s_t
     for row in range(6):
         flags = set(b["terminal"][last == row].tolist())
         assert flags == {row == 2}, row
@@ -119,7 +132,9 @@ def test_eq3_windows_start_only_at_the_rows_given():
     rows (1, 4) and K = 1, every window's state is s_1 or s_4, and both occur in 200 draws."""
     ds = qdc.Dataset(tiny_arrays([1, 2, 3, 4, 5, 6], ends=[2]))
     b = ds.sample(200, 1, torch.Generator().manual_seed(0), rows=torch.tensor([1, 4]))
-    assert set((b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long().tolist()) == {1, 4}
+    assert set(
+        (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long().tolist()
+    ) == {1, 4}
 
 
 def test_eq3_window_stops_at_trajectory_end():
@@ -128,7 +143,8 @@ def test_eq3_window_stops_at_trajectory_end():
     ds = qdc.Dataset(tiny_arrays([0] * 8, ends=[4]))
     b = ds.sample(256, 3, torch.Generator().manual_seed(1))
     for i in range(256):
-        steps = b["states"][i, :, 1] * ds.state_std[1] + ds.state_mean[1]   # 10·episode, un-normalized
+        # 10·episode, un-normalized
+        steps = b["states"][i, :, 1] * ds.state_std[1] + ds.state_mean[1]
         ep = {round(float(x)) for x, m in zip(steps, b["mask"][i]) if m}
         assert len(ep) == 1
         t = [int(x) for x, m in zip(b["timesteps"][i], b["mask"][i]) if m]
@@ -140,7 +156,7 @@ def test_eq3_trajectories_drawn_in_proportion_to_length():
     probability 3/4 (QT's rule: P(traj) ∝ length, start uniform within it)."""
     ds = qdc.Dataset(tiny_arrays([0, 0, 0, 0], ends=[0, 3]))
     b = ds.sample(20000, 1, torch.Generator().manual_seed(2))
-    frac = (b["states"][:, 0, 1] > 0).float().mean().item()       # episode 1 has state[1] = 10
+    frac = (b["states"][:, 0, 1] > 0).float().mean().item()  # episode 1 has state[1] = 10
     assert abs(frac - 0.75) < 0.015
 
 
@@ -157,8 +173,12 @@ def test_eq4_token_order_rtg_state_action():
             lin.weight.zero_(), lin.bias.zero_()
             lin.weight[j, 0] = 1.0
         m.embed_time.weight.zero_()
-    x = m.embed(torch.tensor([[1.0, 2.0]]), torch.tensor([[[3.0], [4.0]]]), torch.tensor([[[5.0], [6.0]]]),
-                torch.tensor([[0, 1]]))
+    x = m.embed(
+        torch.tensor([[1.0, 2.0]]),
+        torch.tensor([[[3.0], [4.0]]]),
+        torch.tensor([[[5.0], [6.0]]]),
+        torch.tensor([[0, 1]]),
+    )
     assert x.shape == (1, 6, 3)
     big = 2 / math.sqrt(2)
     for p in range(6):
@@ -198,7 +218,12 @@ def test_final_layernorm_makes_the_action_ignore_the_stream_scale():
     m, w = small_actor(n_layers=1), random_window()
     with torch.no_grad():
         blk = m.blocks[0]
-        blk.mixer.weight.zero_(), blk.mixer.bias.zero_(), blk.mlp[2].weight.zero_(), blk.mlp[2].bias.zero_()
+        (
+            blk.mixer.weight.zero_(),
+            blk.mixer.bias.zero_(),
+            blk.mlp[2].weight.zero_(),
+            blk.mlp[2].bias.zero_(),
+        )
         base = m(**w)
         m.embed_ln.weight.mul_(10), m.embed_ln.bias.mul_(10)
         assert torch.allclose(m(**w), base, atol=1e-5)
@@ -207,7 +232,12 @@ def test_final_layernorm_makes_the_action_ignore_the_stream_scale():
 def test_eq4_timestep_above_max_ep_len_is_clamped():
     """max_ep_len = 10: timesteps 9, 10 and 500 all use the last embedding row (9); 3 uses row 3."""
     m = small_actor(max_ep_len=10)
-    one = lambda t: m.embed(torch.zeros(1, 1), torch.zeros(1, 1, 3), torch.zeros(1, 1, 2), torch.tensor([[t]]))
+
+    def one(t):
+        return m.embed(
+            torch.zeros(1, 1), torch.zeros(1, 1, 3), torch.zeros(1, 1, 2), torch.tensor([[t]])
+        )
+
     assert torch.equal(one(10), one(9)) and torch.equal(one(500), one(9))
     assert not torch.equal(one(3), one(9))
 
@@ -237,7 +267,7 @@ def test_eq5_state_token_sees_exactly_the_last_six_tokens():
     torch.manual_seed(0)
     mix = qdc.CausalConvMixer(d=4, window=6)
     x = torch.randn(1, 24, 4, requires_grad=True)
-    p = 3 * 5 + 1                                    # s_5
+    p = 3 * 5 + 1  # s_5
     mix(x)[0, p].sum().backward()
     touched = (x.grad[0].abs().sum(-1) > 0).nonzero().flatten().tolist()
     assert touched == list(range(p - 5, p + 1))
@@ -257,7 +287,9 @@ def test_attention_mixer_hand_set_weights():
         att.proj.weight.copy_(torch.eye(2)), att.proj.bias.zero_()
     x = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
     y = att(x, torch.ones(1, 3, 1))
-    assert torch.allclose(y, torch.tensor([[[1.0, 0.0], [0.3302, 0.6698], [0.7517, 0.7517]]]), atol=1e-4)
+    assert torch.allclose(
+        y, torch.tensor([[[1.0, 0.0], [0.3302, 0.6698], [0.7517, 0.7517]]]), atol=1e-4
+    )
     y = att(x, torch.tensor([[[0.0], [1.0], [1.0]]]))
     assert torch.allclose(y[0, 1], torch.tensor([0.0, 1.0]), atol=1e-6)
 
@@ -288,9 +320,16 @@ def test_eq6_ffn_activation_is_gelu_for_conv_and_relu_for_attention():
             for p in blk.mixer.parameters():
                 p.zero_()
             blk.ln2.bias.fill_(-1.0)
-            blk.mlp[0].weight.fill_(1.0), blk.mlp[0].bias.zero_(), blk.mlp[2].weight.fill_(1.0), blk.mlp[2].bias.zero_()
+            (
+                blk.mlp[0].weight.fill_(1.0),
+                blk.mlp[0].bias.zero_(),
+                blk.mlp[2].weight.fill_(1.0),
+                blk.mlp[2].bias.zero_(),
+            )
         x = torch.full((1, 3, 1), 2.0)
-        assert torch.allclose(blk(x, torch.ones(1, 3, 1)) - x, torch.full((1, 3, 1), added), atol=1e-4), mixer
+        assert torch.allclose(
+            blk(x, torch.ones(1, 3, 1)) - x, torch.full((1, 3, 1), added), atol=1e-4
+        ), mixer
 
 
 def test_eq6_each_layernorm_makes_its_branch_scale_invariant():
@@ -306,7 +345,10 @@ def test_eq6_each_layernorm_makes_its_branch_scale_invariant():
                 blk.mlp[2].weight.zero_(), blk.mlp[2].bias.zero_()
             else:
                 blk.mixer.weight.zero_(), blk.mixer.bias.zero_()
-        branch = lambda v: blk(v, mask) - v
+
+        def branch(v):
+            return blk(v, mask) - v
+
         assert branch(x).abs().max() > 0.1
         assert torch.allclose(branch(10 * x), branch(x), atol=1e-4), silence
 
@@ -325,9 +367,13 @@ def make_actor(state_dim, act_dim, max_ep_len, **fields):
 
 def random_window(B=2, K=6, S=3, A=2, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return dict(rtg=torch.randn(B, K, generator=g), states=torch.randn(B, K, S, generator=g),
-                actions=torch.rand(B, K, A, generator=g) * 2 - 1, timesteps=torch.arange(K).repeat(B, 1),
-                mask=torch.ones(B, K))
+    return dict(
+        rtg=torch.randn(B, K, generator=g),
+        states=torch.randn(B, K, S, generator=g),
+        actions=torch.rand(B, K, A, generator=g) * 2 - 1,
+        timesteps=torch.arange(K).repeat(B, 1),
+        mask=torch.ones(B, K),
+    )
 
 
 @pytest.mark.parametrize("mixer", ["conv", "attention"])
@@ -378,7 +424,9 @@ def test_eq8_nstep_targets_gamma_half():
     """K = 4, r = (1, 2, 4, 8), V_t = 16, γ = 1/2. The last step's reward r_3 is not summed:
       Q̂_0 = 1 + ½·2 + ¼·4 + ⅛·16 = 5,   Q̂_1 = 2 + ½·4 + ¼·16 = 8,   Q̂_2 = 4 + ½·16 = 12,  Q̂_3 = V_t = 16.
     Second row r = (0, 0, 3, 1), V_t = 2: Q̂_2 = 3 + ½·2 = 4, Q̂_1 = ½·3 + ¼·2 = 2, Q̂_0 = 1."""
-    out = qdc.nstep_targets(torch.tensor([[1.0, 2, 4, 8], [0, 0, 3, 1]]), torch.tensor([16.0, 2.0]), 0.5)
+    out = qdc.nstep_targets(
+        torch.tensor([[1.0, 2, 4, 8], [0, 0, 3, 1]]), torch.tensor([16.0, 2.0]), 0.5
+    )
     assert out.tolist() == [[5, 8, 12, 16], [1, 2, 4, 2]]
 
 
@@ -395,9 +443,15 @@ def window_batch(rewards, terminal, S=2, A=1):
     r = torch.tensor(rewards)
     B, K = r.shape
     g = torch.Generator().manual_seed(0)
-    return dict(states=torch.randn(B, K, S, generator=g), actions=torch.rand(B, K, A, generator=g) * 2 - 1,
-                rewards=r, rtg=torch.randn(B, K, generator=g), timesteps=torch.arange(K).repeat(B, 1),
-                mask=torch.ones(B, K), terminal=torch.tensor(terminal))
+    return dict(
+        states=torch.randn(B, K, S, generator=g),
+        actions=torch.rand(B, K, A, generator=g) * 2 - 1,
+        rewards=r,
+        rtg=torch.randn(B, K, generator=g),
+        timesteps=torch.arange(K).repeat(B, 1),
+        mask=torch.ones(B, K),
+        terminal=torch.tensor(terminal),
+    )
 
 
 def test_eq8_bootstrap_is_the_min_of_the_target_critics_or_r_at_a_terminal():
@@ -421,7 +475,9 @@ def test_eq8_bootstrap_is_the_target_critics_at_s_t_and_the_target_policys_actio
     b["mask"][0, :5] = 0
     agent = make_agent(1.0, gamma=1.0)
     with torch.no_grad():
-        a_hat = agent.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])[:, -1]
+        a_hat = agent.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])[
+            :, -1
+        ]
         want = agent.critic_target(b["states"][:, -1], a_hat).min(0).values
     assert torch.allclose(agent.critic_targets(b), want[:, None].expand(3, 8), atol=1e-5)
 
@@ -442,9 +498,15 @@ def test_critic_learns_that_a_terminal_ends_the_episode():
     Bootstrapping through the terminal would never train Q(s_29) at all. After 150 critic
     steps (lr 3e-3) both are within 0.1 of their true values."""
     n = 30
-    ds = qdc.Dataset(dict(observations=np.eye(n, dtype=np.float32), actions=np.zeros((n, 1), np.float32),
-                          rewards=np.ones(n, np.float32), terminals=np.arange(n) == n - 1,
-                          timeouts=np.zeros(n, bool)))
+    ds = qdc.Dataset(
+        dict(
+            observations=np.eye(n, dtype=np.float32),
+            actions=np.zeros((n, 1), np.float32),
+            rewards=np.ones(n, np.float32),
+            terminals=np.arange(n) == n - 1,
+            timeouts=np.zeros(n, bool),
+        )
+    )
     agent = make_agent(1.0, dims=(n, 1, 50), n_layers=1, conv_window=2, critic_lr=3e-3)
     g = torch.Generator().manual_seed(0)
     for _ in range(150):
@@ -487,7 +549,7 @@ def test_polyak_and_ema_arithmetic():
     assert math.isclose(t.weight.item(), 0.005, rel_tol=1e-6)
     with torch.no_grad():
         t.weight.fill_(2.0), o.weight.fill_(4.0)
-    qdc.polyak_update(t, o, 1 - 0.995)        # update_targets' EMA of π_θ': τ = 1 - decay
+    qdc.polyak_update(t, o, 1 - 0.995)  # update_targets' EMA of π_θ': τ = 1 - decay
     assert math.isclose(t.weight.item(), 2.01, rel_tol=1e-6)
 
 
@@ -546,7 +608,11 @@ def test_gradient_norm_clipping_applies_to_actor_and_critic():
         agent.train_step(ds.sample(8, 4, torch.Generator().manual_seed(0)))
         for k in ("actor", "critic"):
             move = (params(getattr(agent, k)) - before[k]).abs().max().item()
-            assert (move < 1e-6) if small else math.isclose(move, 1e-3, rel_tol=1e-2), (clip, k, move)
+            assert (move < 1e-6) if small else math.isclose(move, 1e-3, rel_tol=1e-2), (
+                clip,
+                k,
+                move,
+            )
 
 
 def test_methods_are_presets_that_explicit_options_override():
@@ -556,7 +622,13 @@ def test_methods_are_presets_that_explicit_options_override():
     assert qdc.method_config("qt").mixer == "attention" and qdc.method_config("qdc").mixer == "conv"
     bc = qdc.method_config("bc")
     assert (bc.eta, bc.critic, bc.n_candidates, bc.critic_rtg) == (0.0, False, 1, False)
-    assert (bc.lr, bc.lr_schedule, bc.grad_clip, bc.init, bc.eval_actor) == (3e-4, "cosine", None, "torch", "target")
+    assert (bc.lr, bc.lr_schedule, bc.grad_clip, bc.init, bc.eval_actor) == (
+        3e-4,
+        "cosine",
+        None,
+        "torch",
+        "target",
+    )
     assert qdc.method_config("dc-select").eta == 0.0 and qdc.method_config("dc-select").critic
     assert qdc.method_config("qt", n_heads=2).n_heads == 2
     with pytest.raises(ValueError, match="--no-critic leaves nothing"):
@@ -571,13 +643,25 @@ def test_methods_are_presets_that_explicit_options_override():
 # DC's recipe as beanie00/Decision-ConvFormer (commit 3db9b9e) writes it, in its folder gym/:
 # (field, value, file:line). walkthrough.md and qdc.py's comments cite the same lines.
 DC_RECIPE = (
-    ("lr", 1e-4, "readme-gym.md:30, the dc command's --learning_rate 0.0001 (experiment.py:222's 1e-3 "
-     "is the argparse default)"),
-    ("weight_decay", 1e-4, "experiment.py:223 --weight_decay 1e-4, handed to AdamW at utils.py:96-100"),
+    (
+        "lr",
+        1e-4,
+        "readme-gym.md:30, the dc command's --learning_rate 0.0001 (experiment.py:222's 1e-3 "
+        "is the argparse default)",
+    ),
+    (
+        "weight_decay",
+        1e-4,
+        "experiment.py:223 --weight_decay 1e-4, handed to AdamW at utils.py:96-100",
+    ),
     ("lr_schedule", "warmup", "utils.py:101-104, LambdaLR with min((steps+1)/warmup_steps, 1)"),
     ("warmup_steps", 10_000, "experiment.py:224 --warmup_steps 10000"),
     ("grad_clip", 0.25, "training/dc_trainer.py:23, clip_grad_norm_(..., .25)"),
-    ("init", "dc", "models/decision_convformer.py:49-52 (nn.Conv1d mixers), 123-133 (_init_weights)"),
+    (
+        "init",
+        "dc",
+        "models/decision_convformer.py:49-52 (nn.Conv1d mixers), 123-133 (_init_weights)",
+    ),
     ("eval_actor", "online", "training/trainer.py:43-46, self.model.eval() before the eval fns"),
     ("batch_size", 64, "experiment.py:215 --batch_size 64"),
     ("mixer", "conv", "experiment.py:216 --model_type dc"),
@@ -602,7 +686,9 @@ def test_dc_is_trained_with_dc_repositorys_recipe():
     dc = qdc.method_config("dc", env="maze2d-medium")
     s = qdc.resolve(dc, "maze2d-medium", 0.0)
     for field, value, where in DC_RECIPE:
-        assert getattr(s, field) == value, f"{field}: {getattr(s, field)!r}, DC's {value!r} ({where})"
+        assert getattr(s, field) == value, (
+            f"{field}: {getattr(s, field)!r}, DC's {value!r} ({where})"
+        )
     assert s.K == DC_K
     assert (s.n_candidates, s.critic_rtg, s.targets) == (1, False, (300.0,))
     hop = qdc.method_config("dc", env="hopper-medium")
@@ -632,16 +718,25 @@ def test_dc_init_is_gpt2_in_the_blocks_and_conv1d_default_in_the_mixer():
     """init dc: the blocks' linear weights are N(0, 0.02) (std ≈ 0.02 over 8192 draws) with zero biases,
     the mixer's weights and biases U(±1/√L) (nn.Conv1d's default for a depthwise filter of L taps);
     the embeddings and head keep PyTorch's init, the same as init torch's from the same seed."""
+
     def actor(init):
         torch.manual_seed(0)
         return make_actor(3, 2, 50, embed_dim=32, n_layers=2, conv_window=4, init=init)
+
     dc, plain = actor("dc"), actor("torch")
     lin = dc.blocks[0].mlp[0]
     assert abs(lin.weight.std().item() - 0.02) < 0.001 and torch.count_nonzero(lin.bias) == 0
     mix = dc.blocks[1].mixer
-    assert mix.weight.abs().max() <= 0.5 and mix.bias.abs().max() <= 0.5 and torch.count_nonzero(mix.bias) > 0
-    assert abs(mix.weight.std().item() - 0.5 / math.sqrt(3)) < 0.02      # U(±b) has std b/√3, b = 1/√4
-    assert torch.count_nonzero(plain.blocks[1].mixer.bias) == 0 and plain.blocks[0].mlp[0].weight.std() > 0.05
+    assert (
+        mix.weight.abs().max() <= 0.5
+        and mix.bias.abs().max() <= 0.5
+        and torch.count_nonzero(mix.bias) > 0
+    )
+    assert abs(mix.weight.std().item() - 0.5 / math.sqrt(3)) < 0.02  # U(±b) has std b/√3, b = 1/√4
+    assert (
+        torch.count_nonzero(plain.blocks[1].mixer.bias) == 0
+        and plain.blocks[0].mlp[0].weight.std() > 0.05
+    )
     assert torch.equal(dc.embed_state.weight, plain.embed_state.weight)
 
 
@@ -680,15 +775,22 @@ def test_target_policy_is_a_copy_then_an_ema():
     ds = qdc.Dataset(tiny_arrays(list(range(12)), ends=[5, 11]))
     agent = make_agent(1.0, ema_start=3, ema_every=2)
     g = torch.Generator().manual_seed(0)
-    same = lambda: all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(),
-                                                          agent.actor_target.parameters()))
+
+    def same():
+        return all(
+            torch.equal(p, q)
+            for p, q in zip(agent.actor.parameters(), agent.actor_target.parameters())
+        )
+
     agent.train_step(ds.sample(8, 4, g)), agent.train_step(ds.sample(8, 4, g))
-    assert same()                                         # steps 1, 2 < ema_start: copies
+    assert same()  # steps 1, 2 < ema_start: copies
     before = [p.clone() for p in agent.actor_target.parameters()]
-    agent.train_step(ds.sample(8, 4, g))                  # step 3: odd, no EMA update
+    agent.train_step(ds.sample(8, 4, g))  # step 3: odd, no EMA update
     assert all(torch.equal(p, q) for p, q in zip(before, agent.actor_target.parameters()))
-    agent.train_step(ds.sample(8, 4, g))                  # step 4: EMA
-    assert not same() and not all(torch.equal(p, q) for p, q in zip(before, agent.actor_target.parameters()))
+    agent.train_step(ds.sample(8, 4, g))  # step 4: EMA
+    assert not same() and not all(
+        torch.equal(p, q) for p, q in zip(before, agent.actor_target.parameters())
+    )
 
 
 def params(module):
@@ -762,7 +864,9 @@ def test_actor_update_changes_only_the_actor():
     the critic through Q(s, π(τ)))."""
     b = window_batch([[1.0, 2, 4, 8]], [False])
     agent = make_agent(1.0)
-    before = {k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor_target", "actor")}
+    before = {
+        k: params(getattr(agent, k)) for k in ("critic", "critic_target", "actor_target", "actor")
+    }
     with torch.no_grad():
         q = agent.critic(b["states"], b["actions"])
     agent.actor_update(b, q)
@@ -781,8 +885,12 @@ def test_training_lr_follows_qts_cosine_period():
         agent.train_step(ds.sample(8, 4, g))
         if n in (4, 8, 12):
             want = 0.5 * (1 + math.cos(math.pi * min(n, 8) / 8))
-            assert math.isclose(agent.actor_opt.param_groups[0]["lr"], 1e-3 * want, abs_tol=1e-12), n
-            assert math.isclose(agent.critic_opt.param_groups[0]["lr"], 2e-3 * want, abs_tol=1e-12), n
+            assert math.isclose(
+                agent.actor_opt.param_groups[0]["lr"], 1e-3 * want, abs_tol=1e-12
+            ), n
+            assert math.isclose(
+                agent.critic_opt.param_groups[0]["lr"], 2e-3 * want, abs_tol=1e-12
+            ), n
 
 
 def test_the_target_policy_is_built_without_dropout_even_where_no_critic_uses_it():
@@ -794,7 +902,10 @@ def test_the_target_policy_is_built_without_dropout_even_where_no_critic_uses_it
     g = torch.Generator().manual_seed(0)
     agent.train_step(ds.sample(8, 4, g)), agent.train_step(ds.sample(8, 4, g))
     b = ds.sample(8, 4, g)
-    act = lambda m: m(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+
+    def act(m):
+        return m(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])
+
     with torch.no_grad():
         assert torch.equal(act(agent.actor_target), act(agent.actor_target))
         assert agent.actor.training and not torch.equal(act(agent.actor), act(agent.actor))
@@ -804,12 +915,15 @@ def test_build_divides_training_rtg_by_the_scale(tmp_path):
     """Rewards (1, 2, 3), one episode: R̂ = (6, 5, 3); with --rtg-scale 4 the actor is trained on
     (1.5, 1.25, 0.75)."""
     import types
+
     p = tmp_path / "d.hdf5"
     with h5py.File(p, "w") as f:
         for k, v in tiny_arrays([1.0, 2.0, 3.0], ends=[2]).items():
             f[k] = v
     cfg = qdc.Config(rtg_scale=4.0, embed_dim=16, n_layers=1)
-    ds, cfg = qdc.load_dataset(cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu"))
+    ds, cfg = qdc.load_dataset(
+        cfg, types.SimpleNamespace(path=str(p), name="d"), torch.device("cpu")
+    )
     assert cfg.rtg_scale == 4.0 and ds.rtg.tolist() == [1.5, 1.25, 0.75]
 
 
@@ -818,11 +932,15 @@ def test_build_divides_training_rtg_by_the_scale(tmp_path):
 # --------------------------------------------------------------------------
 class RtgActor(nn.Module):
     """Stub actor whose action is tanh(current R̂): each candidate proposes a different action."""
+
     state_dim, act_dim, context_needed = 1, 1, 1
 
     def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
-        return torch.tanh(rtg[:, -1:] if last_only else rtg)[..., None][:, -1] if last_only \
+        return (
+            torch.tanh(rtg[:, -1:] if last_only else rtg)[..., None][:, -1]
+            if last_only
             else torch.tanh(rtg)[..., None]
+        )
 
 
 class KnownCritic(nn.Module):
@@ -835,12 +953,20 @@ class KnownCritic(nn.Module):
 def test_inference_picks_the_candidate_with_highest_min_q():
     """Candidates R̂ = (0.2, 0.55, 1.5) → actions tanh(·) = (0.197, 0.501, 0.905) →
     min(Q1, Q2) = (0.197, 0.499, 0.095): the second wins (Q1 alone would pick the third)."""
-    ctx = dict(states=torch.zeros(1, 1, 1), actions=torch.zeros(1, 1, 1),
-               timesteps=torch.zeros(1, 1, dtype=torch.long), mask=torch.ones(1, 1))
-    act, best, q = qdc.select_actions(RtgActor(), KnownCritic(), ctx, torch.tensor([[[0.2], [0.55], [1.5]]]))
+    ctx = dict(
+        states=torch.zeros(1, 1, 1),
+        actions=torch.zeros(1, 1, 1),
+        timesteps=torch.zeros(1, 1, dtype=torch.long),
+        mask=torch.ones(1, 1),
+    )
+    act, best, q = qdc.select_actions(
+        RtgActor(), KnownCritic(), ctx, torch.tensor([[[0.2], [0.55], [1.5]]])
+    )
     assert best.tolist() == [1]
     assert math.isclose(act.item(), math.tanh(0.55), rel_tol=1e-6)
-    assert torch.allclose(q, torch.tensor([[math.tanh(0.2), 1 - math.tanh(0.55), 1 - math.tanh(1.5)]]))
+    assert torch.allclose(
+        q, torch.tensor([[math.tanh(0.2), 1 - math.tanh(0.55), 1 - math.tanh(1.5)]])
+    )
 
 
 def test_candidate_rtgs_targets_noise_and_critic_row():
@@ -856,12 +982,14 @@ def test_candidate_rtgs_targets_noise_and_critic_row():
     assert c[0, 4].tolist() == [5, 7]
 
 
-@pytest.mark.parametrize("n_layers, window, K", [(2, 3, 8), (3, 6, 20), (1, 2, 3), (4, 6, 10), (1, 6, 8), (2, 2, 5)])
+@pytest.mark.parametrize(
+    "n_layers, window, K", [(2, 3, 8), (3, 6, 20), (1, 2, 3), (4, 6, 10), (1, 6, 8), (2, 2, 5)]
+)
 def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
     """last_only=True returns the full forward's action at the last state, padding included."""
     m = small_actor(n_layers=n_layers, window=window)
     w = random_window(B=3, K=K, seed=K)
-    w["mask"][0, :K - 1] = 0                              # one window with a single real step
+    w["mask"][0, : K - 1] = 0  # one window with a single real step
     full = m(**w)[:, -1]
     assert torch.allclose(m(**w, last_only=True), full, atol=1e-5)
 
@@ -872,7 +1000,9 @@ def uncropped(actor, K):
     return actor
 
 
-@pytest.mark.parametrize("n_layers, window, steps", [(2, 3, 2), (1, 6, 3), (2, 2, 2), (4, 3, 4), (1, 2, 1)])
+@pytest.mark.parametrize(
+    "n_layers, window, steps", [(2, 3, 2), (1, 6, 3), (2, 2, 2), (4, 3, 4), (1, 2, 1)]
+)
 def test_receptive_field_crop_gives_the_full_window_action(n_layers, window, steps):
     """N blocks of window L see N·(L-1)+1 tokens; the 3k-1 tokens up to s_t must cover them, so
     k = ⌈(N·(L-1)+2)/3⌉ steps: N=2, L=3 → 5 tokens, 2 steps; N=1, L=6 → 6 tokens, 3 steps (a
@@ -909,7 +1039,9 @@ def test_context_never_exceeds_the_training_window_and_attention_sees_it_all():
 
 class SeedRewardEnv:
     """Two-step episodes whose every reward equals the seed of their reset."""
+
     import gymnasium as _gym
+
     observation_space = _gym.spaces.Box(-1, 1, (1,))
     action_space = _gym.spaces.Box(-1, 1, (1,))
 
@@ -927,7 +1059,9 @@ class SeedRewardEnv:
 
 class CountingEnv:
     """obs_t = (3 + t,), reward r_t = 2t + 1 (1, 3, 5, ...), episodes of 3 steps."""
+
     import gymnasium as _gym
+
     observation_space = _gym.spaces.Box(-10, 10, (1,))
     action_space = _gym.spaces.Box(-1, 1, (1,))
 
@@ -937,7 +1071,13 @@ class CountingEnv:
 
     def step(self, action):
         r, self.t = 2 * self.t + 1, self.t + 1
-        return np.array([3.0 + self.t], np.float32), float(r), False, self.t == 3, {"success": self.t >= 2}
+        return (
+            np.array([3.0 + self.t], np.float32),
+            float(r),
+            False,
+            self.t == 3,
+            {"success": self.t >= 2},
+        )
 
     def close(self):
         pass
@@ -945,6 +1085,7 @@ class CountingEnv:
 
 class RecordingActor(nn.Module):
     """Stub π_θ' that records what it is fed and proposes action 0.25."""
+
     state_dim, act_dim, context_needed = 1, 1, 2
 
     def __init__(self):
@@ -960,15 +1101,26 @@ def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout
     """--eval-actor target (default) feeds π_θ' only; online feeds the trained actor, switched to
     eval mode for the episode (QT code) and back to training mode afterwards."""
     import types
+
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     for who in ("target", "online"):
-        agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=False, eval_actor=who, rtg_scale=5.0,
-                           targets=(10.0,))
+        agent = make_agent(
+            **ONE_D,
+            n_candidates=3,
+            critic_rtg=False,
+            eval_actor=who,
+            rtg_scale=5.0,
+            targets=(10.0,),
+        )
         agent.actor, agent.actor_target = RecordingActor(), RecordingActor()
         modes = []
         agent.actor.register_forward_hook(lambda m, i, o: modes.append(m.training))
         qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
-        used, unused = (agent.actor, agent.actor_target) if who == "online" else (agent.actor_target, agent.actor)
+        used, unused = (
+            (agent.actor, agent.actor_target)
+            if who == "online"
+            else (agent.actor_target, agent.actor)
+        )
         assert len(used.seen) == 3 and not unused.seen
         assert agent.actor.training and modes == ([False] * 3 if who == "online" else [])
     with pytest.raises(ValueError, match="--eval-actor 'ema'"):
@@ -981,18 +1133,26 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
     state is (obs - 1)/2 = (3-1)/2 = 1, then 1.5, then 2; the timestep 0, 1, 2. The actor sees the
     last context_needed = 2 steps, so step 2 shows the history (1.8, 1.2) and (1.5, 2)."""
     import types
+
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=False, rtg_scale=5.0, targets=(10.0,))
     agent.actor_target = RecordingActor()
     out = qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
     assert out["return_mean"] == 1 + 3 + 5
     # the env reports success from its 2nd step on; every pick (ties: the first row) is target 10's
-    assert (out["success_rate"], out["steps_to_goal"], out["chosen"]) == (1.0, 2.0, {"10": 1.0, "critic": 0.0})
+    assert (out["success_rate"], out["steps_to_goal"], out["chosen"]) == (
+        1.0,
+        2.0,
+        {"10": 1.0, "critic": 0.0},
+    )
     seen = agent.actor_target.seen
-    assert [round(r[0, -1].item(), 5) for r, *_ in seen] == [2.0, 1.8, 1.2]     # row 0 = the target
+    assert [round(r[0, -1].item(), 5) for r, *_ in seen] == [2.0, 1.8, 1.2]  # row 0 = the target
     assert [st[0, -1, 0].item() for _, st, *_ in seen] == [1.0, 1.5, 2.0]
     assert [t[0, -1].item() for _, _, t, _ in seen] == [0, 1, 2]
-    assert seen[2][0][0].tolist() == pytest.approx([1.8, 1.2]) and seen[2][1][0, :, 0].tolist() == [1.5, 2.0]
+    assert seen[2][0][0].tolist() == pytest.approx([1.8, 1.2]) and seen[2][1][0, :, 0].tolist() == [
+        1.5,
+        2.0,
+    ]
     # the action taken (0.25) is in the history; the slot of the action still to choose is 0
     assert seen[2][3][0, :, 0].tolist() == [0.25, 0.0]
 
@@ -1001,6 +1161,7 @@ def test_critic_candidate_is_q_minus_the_reward_just_received():
     """Q1' ≡ 7, Q2' ≡ 9: the critic's row (the last candidate) gets the current R̂
     (min Q'(s_{t-1}, a_{t-1}) - r_{t-1}) / scale = (7 - 1)/5 = 1.2 at step 1 and (7 - 3)/5 = 0.8 at step 2."""
     import types
+
     source = types.SimpleNamespace(make_env=CountingEnv, ref_min=None, ref_max=None)
     agent = make_agent(**ONE_D, n_candidates=3, critic_rtg=True, rtg_scale=5.0, targets=(10.0,))
     agent.actor_target = RecordingActor()
@@ -1021,10 +1182,13 @@ def inference_history():
     """Two envs, k = 2 steps, two base targets. States (1, 3) and (2, 4), the current step last;
     env 0's previous action 0.5; the base targets' R̂ (2, 1) at the previous step, (1.8, 0.8) now."""
     rtg = torch.tensor([[2.0, 1.0], [1.8, 0.8]])
-    return dict(states=torch.tensor([[[1.0], [3.0]], [[2.0], [4.0]]]),
-                actions=torch.tensor([[[0.5], [0.0]], [[0.0], [0.0]]]),
-                timesteps=torch.tensor([[0, 1], [0, 1]]), mask=torch.ones(2, 2),
-                rtg=torch.stack([rtg, rtg]))
+    return dict(
+        states=torch.tensor([[[1.0], [3.0]], [[2.0], [4.0]]]),
+        actions=torch.tensor([[[0.5], [0.0]], [[0.0], [0.0]]]),
+        timesteps=torch.tensor([[0, 1], [0, 1]]),
+        mask=torch.ones(2, 2),
+        rtg=torch.stack([rtg, rtg]),
+    )
 
 
 def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go():
@@ -1062,16 +1226,29 @@ def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go
     actor.seen.clear()
     gen = torch.Generator().manual_seed(0)
     out = qdc.inference_step(
-        agent, actor, inference_history(), torch.tensor([0.7, 0.9]), 0, torch.tensor([0]), step_envs, gen
+        agent,
+        actor,
+        inference_history(),
+        torch.tensor([0.7, 0.9]),
+        0,
+        torch.tensor([0]),
+        step_envs,
+        gen,
     )
     last = actor.seen[0][0][3].tolist()
-    assert not out[3] and last[0] == 1 and last[1] != pytest.approx(0.7) and 0 < abs(last[1] - 0.8) < 0.5
+    assert (
+        not out[3]
+        and last[0] == 1
+        and last[1] != pytest.approx(0.7)
+        and 0 < abs(last[1] - 0.8) < 0.5
+    )
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():
     """Episodes seeded 0 and 1 return 0 and 2. With REF_MIN -2 and REF_MAX 4 the normalized
     scores 100·(R + 2)/(4 + 2) are 33.33 and 66.67: mean 50, standard error std/√n = 23.57/√2 = 16.67."""
     import types
+
     source = types.SimpleNamespace(make_env=SeedRewardEnv, ref_min=-2.0, ref_max=4.0)
     agent = make_agent(**ONE_D, n_candidates=4, rtg_scale=1.0, targets=(1.0,))
     out = qdc.evaluate(agent, source, (np.zeros(1), np.ones(1)), episodes=2, seed=0)
@@ -1085,8 +1262,19 @@ def test_evaluation_normalized_score_mean_and_standard_error():
 
 
 def tiny_config(tmp_path, path, **kw):
-    args = dict(dataset=path, steps=30, batch_size=8, K=5, embed_dim=32, n_layers=1, eval_every=0,
-                eval_episodes=1, log_every=10, n_candidates=8, out_dir=str(tmp_path))
+    args = dict(
+        dataset=path,
+        steps=30,
+        batch_size=8,
+        K=5,
+        embed_dim=32,
+        n_layers=1,
+        eval_every=0,
+        eval_episodes=1,
+        log_every=10,
+        n_candidates=8,
+        out_dir=str(tmp_path),
+    )
     return qdc.Config(**(args | kw))
 
 
@@ -1104,10 +1292,12 @@ def test_smoke_run_trains_evaluates_and_writes(tmp_path, tiny_maze, mixer):
     rows = (run / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and all(math.isfinite(float(r.split(",")[2])) for r in rows[1:])
     last = dict(zip(rows[0].split(","), rows[-1].split(",")))
-    assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])   # the final evaluation, logged
-    assert float(last["eval_seconds"]) > 0  # how long that evaluation took
-    assert float(last["eval_length"]) == out["final"]["length_mean"] > 0   # the episodes' mean length
-    shares = dict(kv.split(":") for kv in last["eval_chosen"].split())   # where the chosen candidates came from
+    # the final evaluation, logged: its score, how long it took, the episodes' mean length and
+    # where the chosen candidates came from
+    assert float(last["eval_score"]) == pytest.approx(out["final"]["score"])
+    assert float(last["eval_seconds"]) > 0
+    assert float(last["eval_length"]) == out["final"]["length_mean"] > 0
+    shares = dict(kv.split(":") for kv in last["eval_chosen"].split())
     assert set(shares) == {f"{g:g}" for g in out["config"]["targets"]} | {"critic"}
     assert sum(map(float, shares.values())) == pytest.approx(1, abs=0.01)
 
@@ -1132,7 +1322,6 @@ def test_walkthrough_cites_only_names_that_exist():
     assert not missing, f"walkthrough.md cites {missing}, which no test file defines"
 
 
-
 def test_resolve_keeps_given_options_and_fills_the_rest_from_the_tables():
     """maze2d-umaze in QT's tables: η 5, clip 20, K 20, period 100k, scale 10, targets (300, 200, 150, 100,
     50, 20). Given --targets 7,3 and --K 4 are kept (the targets as floats); without the critic only the
@@ -1142,16 +1331,31 @@ def test_resolve_keeps_given_options_and_fills_the_rest_from_the_tables():
     assert (r.eta, r.grad_clip, r.K, r.lr_period, r.rtg_scale) == (5.0, 20, 20, 100_000, 10.0)
     assert r.targets == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
     given = qdc.resolve(qdc.Config(targets=(7, 3), K=4), "maze2d-umaze", 0.0)
-    assert given.targets == (7.0, 3.0) and all(type(t) is float for t in given.targets) and given.K == 4
-    assert qdc.resolve(qdc.method_config("bc", targets=(7.0, 3.0)), "maze2d-umaze", 0.0).targets == (7.0,)
+    assert (
+        given.targets == (7.0, 3.0)
+        and all(type(t) is float for t in given.targets)
+        and given.K == 4
+    )
+    assert qdc.resolve(
+        qdc.method_config("bc", targets=(7.0, 3.0)), "maze2d-umaze", 0.0
+    ).targets == (7.0,)
     f = qdc.resolve(qdc.Config(), "my-file", 250.0)
-    assert (f.eta, f.grad_clip, f.K, f.lr_period, f.rtg_scale, f.targets) == (1.0, 9, 20, qdc.T_QT, 250.0, (250.0,))
+    assert (f.eta, f.grad_clip, f.K, f.lr_period, f.rtg_scale, f.targets) == (
+        1.0,
+        9,
+        20,
+        qdc.T_QT,
+        250.0,
+        (250.0,),
+    )
 
 
 class HalfSuccessEnv:
     """Three-step episodes, reward 1 per step; from an even seed the env reports success from its
     2nd step on, from an odd seed never."""
+
     import gymnasium as _gym
+
     observation_space = _gym.spaces.Box(-1, 1, (1,))
     action_space = _gym.spaces.Box(-1, 1, (1,))
 
@@ -1161,7 +1365,13 @@ class HalfSuccessEnv:
 
     def step(self, action):
         self.t += 1
-        return np.zeros(1, np.float32), 1.0, False, self.t == 3, {"success": self.wins and self.t >= 2}
+        return (
+            np.zeros(1, np.float32),
+            1.0,
+            False,
+            self.t == 3,
+            {"success": self.wins and self.t >= 2},
+        )
 
     def close(self):
         pass
@@ -1182,15 +1392,22 @@ def test_rollout_records_success_only_where_the_env_reports_it_and_score_summari
     out = qdc.rollout(agent, SeedRewardEnv, stats, episodes=2, seed=0)
     assert out["reached"] is None and out["returns"].tolist() == [0.0, 2.0]
     import types
-    out = dict(returns=np.array([1.0, 3.0, 5.0, 7.0]), lengths=np.array([3, 3, 3, 3]), reached=np.array([2, -1, 4, -1]),
-               chosen=np.array([6.0, 2.0, 4.0]))
+
+    out = dict(
+        returns=np.array([1.0, 3.0, 5.0, 7.0]),
+        lengths=np.array([3, 3, 3, 3]),
+        reached=np.array([2, -1, 4, -1]),
+        chosen=np.array([6.0, 2.0, 4.0]),
+    )
     res = qdc.score(out, types.SimpleNamespace(ref_min=1.0, ref_max=9.0), (10.0, 5.0))
     assert (res["return_mean"], res["length_mean"], res["episodes"]) == (4.0, 3.0, 4)
     assert res["return_se"] == pytest.approx(1.2910, abs=1e-4)
     assert (res["success_rate"], res["steps_to_goal"]) == (0.5, 3.0)
     assert res["chosen"] == pytest.approx({"10": 0.5, "5": 1 / 6, "critic": 1 / 3})
     assert res["score"] == 37.5 and res["score_se"] == pytest.approx(16.137, abs=1e-3)
-    res = qdc.score(dict(out, reached=None), types.SimpleNamespace(ref_min=None, ref_max=None), (10.0, 5.0))
+    res = qdc.score(
+        dict(out, reached=None), types.SimpleNamespace(ref_min=None, ref_max=None), (10.0, 5.0)
+    )
     assert not {"success_rate", "steps_to_goal", "score", "score_se"} & set(res)
 
 
@@ -1220,6 +1437,7 @@ def test_bf16_candidate_scores_and_targets_are_fp32():
     propose tanh(R̂) = (0.197, 0.501); Q(s, a) = 300 + a: in bf16 both round to 300 and tie, in
     fp32 the second wins (300.501). The Eq. (8) target of a bf16 agent keeps V_t = min(300.3, 301)
     = 300.3 exactly (bf16 would give 300)."""
+
     class LinearCritic(nn.Module):
         def __init__(self):
             super().__init__()
@@ -1230,12 +1448,18 @@ def test_bf16_candidate_scores_and_targets_are_fp32():
         def forward(self, s, a):
             return self.lin(a).movedim(-1, 0)
 
-    ctx = dict(states=torch.zeros(1, 1, 1), actions=torch.zeros(1, 1, 1),
-               timesteps=torch.zeros(1, 1, dtype=torch.long), mask=torch.ones(1, 1))
+    ctx = dict(
+        states=torch.zeros(1, 1, 1),
+        actions=torch.zeros(1, 1, 1),
+        timesteps=torch.zeros(1, 1, dtype=torch.long),
+        mask=torch.ones(1, 1),
+    )
     with torch.autocast("cpu", dtype=torch.bfloat16):
         a = torch.tanh(torch.tensor([[0.2], [0.55]]))
-        assert LinearCritic()(None, a)[0].tolist() == [300.0, 300.0]          # bf16 ties them
-        _, best, q = qdc.select_actions(RtgActor(), LinearCritic(), ctx, torch.tensor([[[0.2], [0.55]]]))
+        assert LinearCritic()(None, a)[0].tolist() == [300.0, 300.0]  # bf16 ties them
+        _, best, q = qdc.select_actions(
+            RtgActor(), LinearCritic(), ctx, torch.tensor([[[0.2], [0.55]]])
+        )
     assert best.tolist() == [1] and q.dtype == torch.float32
     agent = make_agent(1.0, bf16=True, gamma=0.5)
     constant_critic(agent.critic_target, 300.3, 301.0)

@@ -1,5 +1,6 @@
 """scripts/durable.py: the grid's runs lose at most --checkpoint-minutes of training to a kill, and a run
 killed during an evaluation resumes with that evaluation's row, as if it had never stopped."""
+
 import csv
 import os
 import sys
@@ -12,12 +13,25 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
 import durable  # noqa: E402
+
 import qdc  # noqa: E402
 
 
 def args(tiny_maze, tmp_path, name, **kw):
-    base = dict(dataset=tiny_maze, steps=20, batch_size=8, K=5, embed_dim=32, n_layers=1, eval_every=10,
-                eval_episodes=1, log_every=5, n_candidates=8, out_dir=str(tmp_path), run_name=name)
+    base = dict(
+        dataset=tiny_maze,
+        steps=20,
+        batch_size=8,
+        K=5,
+        embed_dim=32,
+        n_layers=1,
+        eval_every=10,
+        eval_episodes=1,
+        log_every=5,
+        n_candidates=8,
+        out_dir=str(tmp_path),
+        run_name=name,
+    )
     return [f"--{k.replace('_', '-')}={v}" for k, v in (base | kw).items()]
 
 
@@ -35,11 +49,15 @@ def dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, name):
 
 
 def rows(path):
-    return [{k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")}
-            for r in csv.DictReader(open(os.path.join(path, "log.csv")))]
+    return [
+        {k: v for k, v in r.items() if k not in ("steps_per_s", "eval_seconds")}
+        for r in csv.DictReader(open(os.path.join(path, "log.csv")))
+    ]
 
 
-def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_path, tiny_maze, monkeypatch):
+def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(
+    tmp_path, tiny_maze, monkeypatch
+):
     """20 steps, a row every 5, evaluations at 10 and 20. Run b dies during the evaluation at 10 (after
     the checkpoint saved before it); run c dies after writing step 10's row but before the checkpoint
     after it. Each resumes at step 10 without training again: it evaluates, writes that row once, and
@@ -59,18 +77,24 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(tmp_pa
     monkeypatch.setattr(qdc.Run, "checkpoint", real_ckpt)
     assert [r["step"] for r in rows(tmp_path / "c")] == ["5", "10"]
     steps = []
-    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (steps.append(self.step_count), real_step(self, b))[1])
+    monkeypatch.setattr(
+        qdc.QDC,
+        "train_step",
+        lambda self, b: (steps.append(self.step_count), real_step(self, b))[1],
+    )
     busy = {}
     for name in "bc":
         busy[name] = torch.load(tmp_path / name / "checkpoint.pt", weights_only=True)["pending"]
-        assert busy[name]["n_sum"] == 5 and busy[name]["seconds"] > 0    # steps 6-10 and their training time
+        # steps 6-10 and their training time
+        assert busy[name]["n_sum"] == 5 and busy[name]["seconds"] > 0
         durable.cli(["--resume", str(tmp_path / name)])
-    assert steps == list(range(10, 20)) * 2                    # steps 11-20, twice: nothing trained again
+    assert steps == list(range(10, 20)) * 2  # steps 11-20, twice: nothing trained again
     a, b, c = (rows(tmp_path / r) for r in "abc")
     assert [r["step"] for r in a] == ["5", "10", "15", "20"] and a[1]["eval_score"] != ""
     assert a == b == c
-    restored = list(csv.DictReader(open(tmp_path / "b" / "log.csv")))[1]      # the row b made on resuming
-    assert float(restored["steps_per_s"]) == pytest.approx(5 / busy["b"]["seconds"], rel=0.5)  # timed before it died
+    # the row b made on resuming, timed before it died
+    restored = list(csv.DictReader(open(tmp_path / "b" / "log.csv")))[1]
+    assert float(restored["steps_per_s"]) == pytest.approx(5 / busy["b"]["seconds"], rel=0.5)
 
 
 def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_maze, monkeypatch):
@@ -81,13 +105,34 @@ def test_checkpoints_are_also_saved_on_a_timer_at_logged_steps(tmp_path, tiny_ma
     average fewer steps), and 9. Timer off (0): only the last."""
     saved, clock = [], [0.0]
     real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
-    monkeypatch.setattr(qdc.Run, "checkpoint", lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)))
-    monkeypatch.setattr(qdc.QDC, "train_step", lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1])
+    monkeypatch.setattr(
+        qdc.Run,
+        "checkpoint",
+        lambda self, step, **k: (saved.append(step), real_ckpt(self, step, **k)),
+    )
+    monkeypatch.setattr(
+        qdc.QDC,
+        "train_step",
+        lambda self, b: (clock.__setitem__(0, clock[0] + 60), real_step(self, b))[1],
+    )
     monkeypatch.setattr(durable, "time", types.SimpleNamespace(time=lambda: clock[0]))
-    for minutes, every, expected in ((3.0, 1, [0, 3, 6, 9]), (3.0, 2, [0, 4, 8, 9]), (0.0, 1, [0, 9])):
+    for minutes, every, expected in (
+        (3.0, 1, [0, 3, 6, 9]),
+        (3.0, 2, [0, 4, 8, 9]),
+        (0.0, 1, [0, 9]),
+    ):
         saved.clear()
-        durable.cli(args(tiny_maze, tmp_path, f"t{minutes:g}-{every}", steps=9, log_every=every, eval_episodes=0)
-                     + ["--checkpoint-minutes", str(minutes)])
+        durable.cli(
+            args(
+                tiny_maze,
+                tmp_path,
+                f"t{minutes:g}-{every}",
+                steps=9,
+                log_every=every,
+                eval_episodes=0,
+            )
+            + ["--checkpoint-minutes", str(minutes)]
+        )
         assert sorted(set(saved)) == expected, (minutes, every)
     with pytest.raises(ValueError, match="--checkpoint-minutes -1.0: must be 0 or more"):
         durable.cli(["--checkpoint-minutes", "-1"])
@@ -102,10 +147,24 @@ def test_a_checkpoint_of_the_previous_format_resumes_with_the_same_losses(tmp_pa
     path = tmp_path / "old" / "checkpoint.pt"
     ckpt = torch.load(path, weights_only=True)
     c = ckpt["config"]
-    ckpt["settings"] = dict(eta=c["eta"], grad_clip=c["grad_clip"], K=c["K"], lr_period=c["lr_period"],
-                            rtg_scale=c["rtg_scale"], targets=list(c["targets"]))
-    ckpt["config"] = c | dict(eta=-1.0, grad_clip=-1.0, K=0, lr_period=0, rtg_scale=0.0, targets="", qt_code="",
-                              checkpoint_minutes=10.0)
+    ckpt["settings"] = dict(
+        eta=c["eta"],
+        grad_clip=c["grad_clip"],
+        K=c["K"],
+        lr_period=c["lr_period"],
+        rtg_scale=c["rtg_scale"],
+        targets=list(c["targets"]),
+    )
+    ckpt["config"] = c | dict(
+        eta=-1.0,
+        grad_clip=-1.0,
+        K=0,
+        lr_period=0,
+        rtg_scale=0.0,
+        targets="",
+        qt_code="",
+        checkpoint_minutes=10.0,
+    )
     ckpt["format"] = "qdc-checkpoint-2"
     torch.save(ckpt, path)
     assert durable.load_checkpoint(str(path))["config"]["K"] == c["K"]  # upgraded as it is read
@@ -124,11 +183,22 @@ def test_a_pending_row_once_written_is_not_made_again(tmp_path, tiny_maze, monke
         durable.cli(["--resume", str(tmp_path / "b")])
     monkeypatch.setattr(qdc, "train", real_train)
     assert not torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True).get("pending")
-    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1]["eval_score"] != ""
+    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1][
+        "eval_score"
+    ] != ""
     evaluated, real_run_eval = [], qdc.Run.evaluate
-    monkeypatch.setattr(qdc.Run, "evaluate", lambda self, step: (evaluated.append(step), real_run_eval(self, step))[1])
+    monkeypatch.setattr(
+        qdc.Run,
+        "evaluate",
+        lambda self, step: (evaluated.append(step), real_run_eval(self, step))[1],
+    )
     durable.cli(["--resume", str(tmp_path / "b")])
-    assert evaluated == [20] and [r["step"] for r in rows(tmp_path / "b")] == ["5", "10", "15", "20"]
+    assert evaluated == [20] and [r["step"] for r in rows(tmp_path / "b")] == [
+        "5",
+        "10",
+        "15",
+        "20",
+    ]
 
 
 def test_upgrade_folds_the_old_settings_into_the_config():
@@ -137,18 +207,39 @@ def test_upgrade_folds_the_old_settings_into_the_config():
     checkpoint_minutes and an empty qt_code, and renames "dc" written before DC's own recipe (no
     lr_schedule in its config: today's bc) to bc; one with lr_schedule stays dc. A checkpoint trained
     with --qt-code is refused; one of today's format is returned as it is."""
-    settings = dict(eta=5.0, grad_clip=20, K=20, lr_period=100_000, rtg_scale=10.0, targets=[300.0, 20.0])
-    config = dict(method="dc", eta=-1.0, grad_clip=-1.0, K=0, lr_period=0, rtg_scale=0.0, targets="", qt_code="",
-                  checkpoint_minutes=10.0, lr=3e-4)
+    settings = dict(
+        eta=5.0, grad_clip=20, K=20, lr_period=100_000, rtg_scale=10.0, targets=[300.0, 20.0]
+    )
+    config = dict(
+        method="dc",
+        eta=-1.0,
+        grad_clip=-1.0,
+        K=0,
+        lr_period=0,
+        rtg_scale=0.0,
+        targets="",
+        qt_code="",
+        checkpoint_minutes=10.0,
+        lr=3e-4,
+    )
     old = dict(format="qdc-checkpoint-2", step=7, settings=settings, config=config)
     new = durable.upgrade(old)
     c = new["config"]
     assert new["format"] == qdc.CKPT_FORMAT and new["step"] == 7 and old["config"]["method"] == "dc"
-    assert (c["eta"], c["grad_clip"], c["K"], c["lr_period"], c["rtg_scale"], c["targets"]) == \
-        (5.0, 20, 20, 100_000, 10.0, (300.0, 20.0))
+    assert (c["eta"], c["grad_clip"], c["K"], c["lr_period"], c["rtg_scale"], c["targets"]) == (
+        5.0,
+        20,
+        20,
+        100_000,
+        10.0,
+        (300.0, 20.0),
+    )
     assert c["method"] == "bc" and "qt_code" not in c and "checkpoint_minutes" not in c
     assert durable.config_from(c).targets == (300.0, 20.0)
-    assert durable.upgrade(dict(old, config=config | {"lr_schedule": "warmup"}))["config"]["method"] == "dc"
+    assert (
+        durable.upgrade(dict(old, config=config | {"lr_schedule": "warmup"}))["config"]["method"]
+        == "dc"
+    )
     with pytest.raises(ValueError, match="trained with --qt-code"):
         durable.upgrade(dict(old, config=config | {"qt_code": "init"}))
     today = dict(format=qdc.CKPT_FORMAT, config=dict(method="dc"))
@@ -167,7 +258,16 @@ def test_heldout_trajectories_never_enter_training():
     arrays = tiny_arrays([0.0] * 30, ends=list(range(2, 30, 3)))
     ds = qdc.Dataset(arrays)
     held_rows = durable.hold_out(ds, 0.2)
-    episode = lambda b: set((b["states"][:, -1, 1] * ds.state_std[1] + ds.state_mean[1]).div(10).round().long().tolist())
+
+    def episode(b):
+        return set(
+            (b["states"][:, -1, 1] * ds.state_std[1] + ds.state_mean[1])
+            .div(10)
+            .round()
+            .long()
+            .tolist()
+        )
+
     train = episode(ds.sample(2000, 1, torch.Generator().manual_seed(0)))
     held = episode(ds.sample(300, 1, torch.Generator().manual_seed(0), rows=held_rows))
     assert len(train) == 8 and len(held) == 2 and train | held == set(range(10))
@@ -193,10 +293,24 @@ def test_holdout_runs_log_the_heldout_td_error_and_check_the_fraction(tmp_path, 
     windows for every training seed; --holdout 0.7 is refused."""
     durable.cli(args(tiny_maze, tmp_path, "h", holdout=0.1))
     assert all(float(r["td_heldout"]) > 0 for r in rows(tmp_path / "h"))
-    cfg = lambda seed: durable.DurableConfig(dataset=tiny_maze, K=5, embed_dim=32, n_layers=1, eval_episodes=0,
-                                             holdout=0.2, seed=seed, out_dir=str(tmp_path), run_name=f"w{seed}")
+
+    def cfg(seed):
+        return durable.DurableConfig(
+            dataset=tiny_maze,
+            K=5,
+            embed_dim=32,
+            n_layers=1,
+            eval_episodes=0,
+            holdout=0.2,
+            seed=seed,
+            out_dir=str(tmp_path),
+            run_name=f"w{seed}",
+        )
+
     r0, r1 = (durable.DurableRun(cfg(seed)) for seed in (0, 1))
-    assert r0.held["mask"].shape == (512, 5) and all(torch.equal(r0.held[k], r1.held[k]) for k in r0.held)
+    assert r0.held["mask"].shape == (512, 5) and all(
+        torch.equal(r0.held[k], r1.held[k]) for k in r0.held
+    )
     with pytest.raises(ValueError, match=r"--holdout 0.7: must lie in \[0, 0.5\]"):
         durable.cli(args(tiny_maze, tmp_path, "h2", holdout=0.7))
 
@@ -213,6 +327,7 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     logged loss of B and C equals A's. Resuming with another config is refused; the options the table
     filled in (η, K, ...) need not be given again."""
     import signal
+
     durable.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
     real_step = qdc.QDC.train_step
 
@@ -226,23 +341,39 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     stopped = durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
     monkeypatch.setattr(qdc.QDC, "train_step", real_step)
     assert stopped["interrupted"] and stopped["step"] == 20
-    with open(tmp_path / "b" / "log.csv", "a") as f:      # a row logged after the checkpoint (then kill -9)
+    with open(
+        tmp_path / "b" / "log.csv", "a"
+    ) as f:  # a row logged after the checkpoint (then kill -9)
         f.write("25,9,9,9,9,9,9,9,,,,\n")
     with pytest.raises(ValueError, match="another config"):
-        durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3), resume=str(tmp_path / "b"))
+        durable.main(
+            tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, lr=1e-3),
+            resume=str(tmp_path / "b"),
+        )
     with pytest.raises(ValueError, match=r"mixer='conv' \(given 'attention'\)"):
-        durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
-                 resume=str(tmp_path / "b"))
-    durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b"))
+        durable.main(
+            tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0, mixer="attention"),
+            resume=str(tmp_path / "b"),
+        )
+    durable.main(
+        tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0), resume=str(tmp_path / "b")
+    )
     # Run C: a finished 20-step run, extended to 30 by --resume with a larger --steps
     durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=20))
     with pytest.raises(ValueError, match="cannot shorten"):
-        durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10), resume=str(tmp_path / "c"))
-    durable.main(tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c"))
+        durable.main(
+            tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0, steps=10),
+            resume=str(tmp_path / "c"),
+        )
+    durable.main(
+        tiny_config(tmp_path, tiny_maze, run_name="c", eval_episodes=0), resume=str(tmp_path / "c")
+    )
     a, b, c = ((tmp_path / r / "log.csv").read_text().splitlines() for r in "abc")
-    losses = lambda rows: [r.split(",")[:6] for r in rows]       # step, critic, bc, q, alpha, q_mean
-    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
 
+    def losses(rows):
+        return [r.split(",")[:6] for r in rows]  # step, critic, bc, q, alpha, q_mean
+
+    assert len(a) == 4 and losses(a) == losses(b) == losses(c)
 
 
 def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
@@ -251,7 +382,10 @@ def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypat
     uninterrupted run's in every loss and score (durable.py's td_heldout column aside, empty without
     --holdout), and the last progress line shows the final score."""
     import csv
-    conf = lambda name: tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
+
+    def conf(name):
+        return tiny_config(tmp_path, tiny_maze, run_name=name, steps=20, eval_every=10, log_every=5)
+
     qdc.main(conf("a"))
     real, calls = qdc.evaluate, []
 
@@ -272,7 +406,10 @@ def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypat
     assert f"eval@20 {out['final']['score']:.1f}" in last
     a, r = (list(csv.DictReader(open(tmp_path / n / "log.csv"))) for n in "ar")
     skip = ("steps_per_s", "eval_seconds", "td_heldout")
-    same = lambda rows: [{k: v for k, v in x.items() if k not in skip} for x in rows]
+
+    def same(rows):
+        return [{k: v for k, v in x.items() if k not in skip} for x in rows]
+
     assert [x["step"] for x in r] == ["5", "10", "15", "20"] and same(a) == same(r)
 
 
@@ -281,11 +418,38 @@ def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze
     import signal
     import subprocess
     import sys
-    args = [sys.executable, os.path.join(HERE, "durable.py"), "--dataset", tiny_maze, "--steps", "100000",
-            "--batch-size", "8", "--K", "5", "--embed-dim", "32", "--n-layers", "1", "--eval-episodes", "0",
-            "--log-every", "1", "--out-dir", str(tmp_path), "--run-name", "r"]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+    args = [
+        sys.executable,
+        os.path.join(HERE, "durable.py"),
+        "--dataset",
+        tiny_maze,
+        "--steps",
+        "100000",
+        "--batch-size",
+        "8",
+        "--K",
+        "5",
+        "--embed-dim",
+        "32",
+        "--n-layers",
+        "1",
+        "--eval-episodes",
+        "0",
+        "--log-every",
+        "1",
+        "--out-dir",
+        str(tmp_path),
+        "--run-name",
+        "r",
+    ]
+    p = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     for line in p.stdout:
         if line.startswith("step"):
             p.send_signal(signal.SIGINT)
@@ -295,11 +459,14 @@ def test_an_interrupted_run_exits_130_and_says_how_to_resume(tmp_path, tiny_maze
     assert torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=True)["step"] >= 1
 
 
-def test_a_stop_asked_during_an_evaluation_step_keeps_that_evaluation(tmp_path, tiny_maze, monkeypatch):
+def test_a_stop_asked_during_an_evaluation_step_keeps_that_evaluation(
+    tmp_path, tiny_maze, monkeypatch
+):
     """SIGINT arrives during step 10, which the loop follows with its row, evaluation and checkpoint:
     those are made as scheduled and the run stops before step 11, at step 10. Resumed, it logs what
     uninterrupted run a logs, step 10's evaluation included."""
     import signal
+
     durable.cli(args(tiny_maze, tmp_path, "a"))
     real_step = qdc.QDC.train_step
 
@@ -313,7 +480,9 @@ def test_a_stop_asked_during_an_evaluation_step_keeps_that_evaluation(tmp_path, 
     stopped = durable.cli(args(tiny_maze, tmp_path, "b"))
     monkeypatch.setattr(qdc.QDC, "train_step", real_step)
     assert stopped["interrupted"] and stopped["step"] == 10
-    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1]["eval_score"] != ""
+    assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1][
+        "eval_score"
+    ] != ""
     durable.cli(["--resume", str(tmp_path / "b")])
     assert rows(tmp_path / "b") == rows(tmp_path / "a")
 
@@ -322,6 +491,7 @@ def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
     """The first SIGINT asks the loop to stop after its step; a second raises KeyboardInterrupt there and
     then. Outside the block, the handlers that were there before are back."""
     import signal
+
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
         with durable.stop_requests([]) as stop:
@@ -331,7 +501,6 @@ def test_a_second_signal_aborts_at_once_and_the_handlers_come_back():
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
-
 def test_checkpoint_from_another_program_is_refused(tmp_path):
     p = tmp_path / "x.pt"
     torch.save({"weights": torch.zeros(1)}, p)
@@ -339,16 +508,20 @@ def test_checkpoint_from_another_program_is_refused(tmp_path):
         durable.load_checkpoint(str(p))
 
 
-
-
-def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, tiny_maze, monkeypatch):
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(
+    tmp_path, tiny_maze, monkeypatch
+):
     """A run dies at step 3, long before its first evaluation (like a kill -9 in its first seconds): its
     folder holds the checkpoint made at step 0 and the rows so far. --resume starts it again from step 0
     in that folder, with the saved config, and its log equals an uninterrupted run's; a new run of that
     name is refused."""
     import csv
-    conf = lambda name, **kw: tiny_config(tmp_path, tiny_maze, run_name=name, steps=10, log_every=1, eval_episodes=0,
-                                          **kw)
+
+    def conf(name, **kw):
+        return tiny_config(
+            tmp_path, tiny_maze, run_name=name, steps=10, log_every=1, eval_episodes=0, **kw
+        )
+
     durable.main(conf("a"))
     real_step = qdc.QDC.train_step
 
@@ -367,15 +540,20 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_step_0(tmp_path, 
     saved = durable.load_checkpoint(str(tmp_path / "b"))
     assert saved["step"] == 0 and (saved["config"]["K"], saved["config"]["eta"]) == (5, 3.0)
     assert tuple(saved["config"]["targets"]) == (300.0, 200.0, 150.0, 100.0, 50.0, 20.0)
-    durable.cli(["--resume", str(tmp_path / "b")])                         # nothing else given: the saved config
+    durable.cli(["--resume", str(tmp_path / "b")])  # nothing else given: the saved config
     a, b = (list(csv.DictReader(open(tmp_path / r / "log.csv"))) for r in "ab")
-    same = lambda rows: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+
+    def same(rows):
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+
     assert len(a) == 10 and same(a) == same(b)
     with pytest.raises(FileNotFoundError, match="no checkpoint at"):
         durable.cli(["--resume", str(tmp_path)])
 
 
-def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference_rule(tmp_path, tiny_maze):
+def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference_rule(
+    tmp_path, tiny_maze
+):
     """--eval-only on a checkpoint starts from the run's own evaluation states (10000 + 1000·seed), so it
     replays the final evaluation's return; it may change the inference rule (one target, no critic row:
     every pick is that target), and nothing else."""
@@ -383,13 +561,17 @@ def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference
     ckpt = str(tmp_path / "r" / "checkpoint.pt")
     again = durable.evaluate_checkpoint(ckpt, episodes=1)
     assert again["return_mean"] == out["final"]["return_mean"] > 0
-    dc_rule = durable.evaluate_checkpoint(ckpt, episodes=1, n_candidates=1, critic_rtg=False, targets=(77.0,))
+    dc_rule = durable.evaluate_checkpoint(
+        ckpt, episodes=1, n_candidates=1, critic_rtg=False, targets=(77.0,)
+    )
     assert dc_rule["chosen"] == {"77": 1.0, "critic": 0.0}
     with pytest.raises(ValueError, match="can change only"):
         durable.evaluate_checkpoint(ckpt, episodes=1, lr=1.0)
 
 
-def test_two_runs_with_default_names_in_the_same_second_get_two_folders(tmp_path, tiny_maze, monkeypatch):
+def test_two_runs_with_default_names_in_the_same_second_get_two_folders(
+    tmp_path, tiny_maze, monkeypatch
+):
     """durable.py claims a default-named folder with os.makedirs, which fails on one that exists:
     the second run started in the same second gets NAME-2, and neither overwrites the other."""
     monkeypatch.setattr(durable.time, "strftime", lambda *a: "-20260101-000000")

@@ -1,5 +1,6 @@
 """scripts/qt_code.py: each of QT's code's departures from the paper's equations does what it says,
 and none of them is on in qdc.py (the paper)."""
+
 import functools
 import math
 import os
@@ -12,8 +13,9 @@ import torch.nn as nn
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 sys.path.insert(0, HERE)
-import qdc  # noqa: E402
 import qt_code  # noqa: E402
+
+import qdc  # noqa: E402
 import test_qdc  # noqa: E402
 from test_qdc import constant_critic, params, tiny_arrays, window_batch  # noqa: E402
 
@@ -25,7 +27,11 @@ make_agent = functools.partial(
 
 def test_qt_code_names_parse_and_unknown_ones_are_refused():
     assert qt_code.names("") == set()
-    assert qt_code.names("all") == set(qt_code.QT_CODE) == {"q-norm", "state-loss", "init", "adam-l2", "target-policy"}
+    assert (
+        qt_code.names("all")
+        == set(qt_code.QT_CODE)
+        == {"q-norm", "state-loss", "init", "adam-l2", "target-policy"}
+    )
     assert qt_code.names(" init, adam-l2 ") == {"init", "adam-l2"}
     qt_code.QTCodeConfig(qt_code="all")
     with pytest.raises(ValueError, match="--qt-code 'init,adam'.*unknown adam; use all or"):
@@ -40,7 +46,7 @@ def test_qt_q_norm_takes_one_head_over_the_other_heads_mean_abs_q_at_pi():
     b = window_batch([[1.0, 2, 4, 8]], [False])
     agent = make_agent(3.0, qt_code="q-norm")
     constant_critic(agent.critic, 2.0, -4.0)
-    q = torch.full((2, 1, 4), 2.0)          # the data's Q: unused by this form
+    q = torch.full((2, 1, 4), 2.0)  # the data's Q: unused by this form
     seen = set()
     torch.manual_seed(0)
     for _ in range(40):
@@ -62,10 +68,13 @@ def test_qt_state_loss_predicts_the_next_state_from_the_action_token():
     cfg = qdc.Config(embed_dim=16, n_layers=2, conv_window=3, dropout=0.0, K=4)
     net = qt_code.QTActor(cfg, 2, 1, 50, state_head=True)
     b = window_batch([[1.0, 2, 4, 8]], [False])
-    args = lambda st, ac: (b["rtg"], st, ac, b["timesteps"], b["mask"])
+
+    def args(st, ac):
+        return (b["rtg"], st, ac, b["timesteps"], b["mask"])
+
     a, s_next = net(*args(b["states"], b["actions"]), next_states=True)
     assert a.shape == (1, 4, 1) and s_next.shape == (1, 4, 2)
-    assert torch.equal(a, net(*args(b["states"], b["actions"])))       # the actions are unchanged by it
+    assert torch.equal(a, net(*args(b["states"], b["actions"])))  # the actions are unchanged by it
     st, ac = b["states"].clone(), b["actions"].clone()
     st[:, 2] += 1.0
     assert torch.equal(net(*args(st, ac), next_states=True)[1][:, :2], s_next[:, :2])
@@ -91,7 +100,7 @@ def test_qt_init_is_gpt2s_inside_the_blocks_only():
     for name in ("embed_state", "embed_time", "head"):
         assert torch.equal(getattr(plain, name).weight, getattr(gpt2, name).weight), name
     lin = [m for m in gpt2.blocks.modules() if isinstance(m, nn.Linear)]
-    assert len(lin) == 2 * 4                       # qkv, proj, two FFN layers per block
+    assert len(lin) == 2 * 4  # qkv, proj, two FFN layers per block
     w = torch.cat([m.weight.flatten() for m in lin])
     assert abs(w.std().item() - 0.02) < 0.001 and abs(w.mean().item()) < 0.001
     assert all(not m.bias.any() for m in lin)
@@ -128,7 +137,6 @@ def test_qt_target_policy_keeps_its_initial_weights_and_dropout():
         assert not agent.actor_target.training
 
 
-
 @pytest.mark.parametrize("code", ["", "adam-l2"])
 def test_qt_adam_l2s_optimizer_follows_the_cosine_schedule(code):
     """adam-l2 replaces the actor's optimizer; the LR schedule must step the new one: with lr 1e-3 and
@@ -146,5 +154,7 @@ def test_qt_adam_l2_keeps_the_schedule_the_config_asks_for():
     """adam-l2 swaps the optimizer, not the schedule: with DC's warmup over 4 steps and lr 1e-4, the
     first step trains at 1e-4 · 1/4 (the cosine would give 1e-4)."""
     agent = make_agent(1.0, qt_code="adam-l2", lr=1e-4, lr_schedule="warmup", warmup_steps=4)
-    assert isinstance(agent.actor_opt, torch.optim.Adam) and not isinstance(agent.actor_opt, torch.optim.AdamW)
+    assert isinstance(agent.actor_opt, torch.optim.Adam) and not isinstance(
+        agent.actor_opt, torch.optim.AdamW
+    )
     assert agent.actor_opt.param_groups[0]["lr"] == pytest.approx(0.25e-4, rel=1e-12)
