@@ -13,6 +13,7 @@ behaviour-policy trainers' weights and curves. This module imports no torch.
 from __future__ import annotations
 
 import errno
+import io
 import os
 import re
 
@@ -158,25 +159,21 @@ def write_d4rl(path: str, arrays: dict, attrs: dict | None = None) -> str:
         if len(arrays[k]) != n:
             raise ValueError(f"write_d4rl: '{k}' has {len(arrays[k])} rows, observations has {n}")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    remove_stale_tmp(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with h5py.File(tmp, "w") as f:
-            for k, v in arrays.items():
-                v = np.asarray(v)
-                if k in ("terminals", "timeouts"):
-                    v = v.astype(bool)
-                elif v.dtype == np.float64:
-                    v = v.astype(np.float32)
-                f.create_dataset(k, data=v)
-            for k, v in (attrs or {}).items():
-                f.attrs[k] = v
-        os.replace(tmp, path)
-    except (OSError, RuntimeError) as e:  # h5py: a RuntimeError for a failed write
-        raise named(e, path) from None
-    finally:
-        remove_quietly(tmp)
-    return path
+    # the file is built in memory and written by write_atomic: a full disk then fails one plain
+    # write (h5py failing mid-file leaves objects it cannot release, and the interpreter crashes
+    # at exit), and the old file, if any, stays as it was
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as f:
+        for k, v in arrays.items():
+            v = np.asarray(v)
+            if k in ("terminals", "timeouts"):
+                v = v.astype(bool)
+            elif v.dtype == np.float64:
+                v = v.astype(np.float32)
+            f.create_dataset(k, data=v)
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+    return write_atomic(path, buffer.getvalue())
 
 
 def import_robotics():
