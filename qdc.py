@@ -296,11 +296,11 @@ class Dataset:
         # window starts (durable.py: --holdout)
         self.train_rows = torch.arange(n, device=device)
 
-    def sample(self, batch_size: int, K: int, generator: torch.Generator, rows=None) -> dict:
-        """Eq. (3): B windows of K steps from rows drawn uniformly from `rows` (default: the
-        training rows); every tensor is [B, K, ...]; mask 1 = real step."""
+    def sample(self, batch_size: int, K: int, generator: torch.Generator) -> dict:
+        """Eq. (3): B windows of K steps from rows drawn uniformly from the training rows; every
+        tensor is [B, K, ...]; mask 1 = real step."""
         dev = self.states.device
-        rows = self.train_rows if rows is None else rows
+        rows = self.train_rows
         draw = torch.randint(0, len(rows), (batch_size,), device=dev, generator=generator)
         i = rows[draw]
         last = torch.minimum(i + K, self.end_of[i]) - 1  # [B] index of step t

@@ -128,10 +128,12 @@ def test_eq3_terminal_flag_marks_windows_ending_at_a_terminal():
 
 
 def test_eq3_windows_start_only_at_the_rows_given():
-    """sample(rows=...) draws window starts from those rows alone (default: every training row). With
-    rows (1, 4) and K = 1, every window's state is s_1 or s_4, and both occur in 200 draws."""
+    """sample draws window starts from the training rows alone (train_rows; all rows unless
+    durable.py's --holdout keeps some out). With train_rows (1, 4) and K = 1, every window's state
+    is s_1 or s_4, and both occur in 200 draws."""
     ds = qdc.Dataset(tiny_arrays([1, 2, 3, 4, 5, 6], ends=[2]))
-    b = ds.sample(200, 1, torch.Generator().manual_seed(0), rows=torch.tensor([1, 4]))
+    ds.train_rows = torch.tensor([1, 4])
+    b = ds.sample(200, 1, torch.Generator().manual_seed(0))
     assert set(
         (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long().tolist()
     ) == {1, 4}

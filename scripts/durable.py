@@ -30,6 +30,7 @@ read too, so runs started by an older copy resume or evaluate here.
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import dataclasses
 import io
@@ -153,7 +154,10 @@ class DurableRun(qdc.Run):
             rows = hold_out(self.ds, self.cfg.holdout)
             if len(rows) and self.cfg.critic:
                 gen = torch.Generator(device=self.ds.states.device).manual_seed(0)
-                self.held = self.ds.sample(512, self.cfg.K, gen, rows=rows)
+                # the same data, its windows starting in the held-out trajectories only
+                held_out = copy.copy(self.ds)
+                held_out.train_rows = rows
+                self.held = held_out.sample(512, self.cfg.K, gen)
 
     def step(self):
         """qdc.Run.step, unless a signal asked to stop: then the steps since the last row get a

@@ -153,9 +153,11 @@ MUTANTS = [
     ),
     M(
         "heldout_windows_from_training_rows",
-        "rows = self.train_rows if rows is None else rows",
-        "rows = self.train_rows",
+        "                held_out.train_rows = rows\n",
+        "",
         "the held-out windows are drawn from the training trajectories",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
     ),
     M(
         "heldout_windows_not_fixed",

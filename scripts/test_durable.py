@@ -1,6 +1,7 @@
 """scripts/durable.py: the grid's runs lose at most --checkpoint-minutes of training to a kill, and a run
 killed during an evaluation resumes with that evaluation's row, as if it had never stopped."""
 
+import copy
 import csv
 import os
 import sys
@@ -269,7 +270,9 @@ def test_heldout_trajectories_never_enter_training():
         )
 
     train = episode(ds.sample(2000, 1, torch.Generator().manual_seed(0)))
-    held = episode(ds.sample(300, 1, torch.Generator().manual_seed(0), rows=held_rows))
+    held_out = copy.copy(ds)
+    held_out.train_rows = held_rows
+    held = episode(held_out.sample(300, 1, torch.Generator().manual_seed(0)))
     assert len(train) == 8 and len(held) == 2 and train | held == set(range(10))
     assert torch.equal(held_rows, durable.hold_out(qdc.Dataset(arrays), 0.2))
     assert len(durable.hold_out(qdc.Dataset(arrays), 0.05)) == 0
@@ -579,3 +582,25 @@ def test_two_runs_with_default_names_in_the_same_second_get_two_folders(
     two = durable.main(tiny_config(tmp_path, tiny_maze, steps=2, eval_episodes=0))["run_dir"]
     assert os.path.basename(one) == "maze2d-umaze-dense-rebuilt.hdf5-qdc-s0-20260101-000000"
     assert os.path.basename(two) == os.path.basename(one) + "-2"
+
+
+def test_heldout_windows_come_from_the_heldout_trajectories_only(tmp_path, tiny_maze):
+    """DurableRun's 512 fixed windows for td_heldout end at a state of a held-out trajectory,
+    never of a training one: each window's last state is one of the held-out rows' states (the
+    tiny maze's states are real numbers, so no training row repeats one by chance)."""
+    cfg = durable.DurableConfig(
+        dataset=tiny_maze,
+        K=5,
+        embed_dim=32,
+        n_layers=1,
+        eval_episodes=0,
+        holdout=0.2,
+        out_dir=str(tmp_path),
+    )
+    run = durable.DurableRun(cfg)
+    held = torch.ones(run.ds.n, dtype=torch.bool)
+    held[run.ds.train_rows] = False
+    held_states = run.ds.states[held]
+    last = run.held["states"][:, -1]
+    assert 0 < held.sum() < run.ds.n
+    assert (last[:, None, :] == held_states[None]).all(-1).any(1).all()
