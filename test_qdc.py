@@ -6,6 +6,7 @@ folders, checkpoints, resume) is checked in test_run.py.
 Run: pytest -q test_qdc.py
 """
 
+import ast
 import copy
 import math
 import os
@@ -1312,6 +1313,12 @@ def test_walkthrough_cites_only_names_that_exist():
     assert names, "walkthrough.md cites no qdc.py names"
     missing = sorted(n for n in names if not hasattr(qdc, n))
     assert not missing, f"walkthrough.md cites {missing}, which qdc.py does not define"
+    # names in the scripts and data/ (scripts/durable.py::DurableRun): top-level defs of that file
+    for path, name in re.findall(r"((?:scripts|data)/\w+\.py)::([A-Za-z_]\w*)", text):
+        with open(os.path.join(HERE, path)) as f:
+            body = ast.parse(f.read()).body
+        defined = {n.name for n in body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        assert name in defined, f"walkthrough.md cites {path}::{name}, which {path} does not define"
     cited = set(re.findall(r"\btest_\w+\b(?!\.py)", text))
     assert cited, "walkthrough.md cites no tests"
     tests = set()
