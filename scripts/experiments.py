@@ -641,11 +641,16 @@ def start_ray(ray, address, cpus):
     """Join the Ray cluster at `address` (else $RAY_ADDRESS), or start a local Ray with `cpus` CPUs.
     The local Ray's processes start with SIGINT ignored, so a Ctrl-C (or `timeout`'s signal to its
     process group) reaches the driver alone, which stops the runs in order; its workers inherit
-    that, and train_one gives its worker Python's handler back, through which ray.cancel works."""
+    that, and train_one gives its worker Python's handler back, through which ray.cancel works.
+    Its workers run at the driver's priority: Ray starts them at nice 15 unless RAY_worker_niceness
+    says otherwise, and a run at nice 15 gets about 3 % of a core beside any ordinary process (a
+    tiny run trained 20 times slower beside two training processes). A cluster's nodes take it
+    from the environment of their `ray start`."""
     address = address or os.environ.get("RAY_ADDRESS", "")
     if address:
         ray.init(address=address)
         return
+    os.environ.setdefault("RAY_worker_niceness", str(os.getpriority(os.PRIO_PROCESS, 0)))
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         ray.init(address="local", num_cpus=cpus, include_dashboard=False)

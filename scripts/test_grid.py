@@ -31,8 +31,11 @@ def local_ray():
         "RAY_kill_child_processes_on_worker_exit",
         "RAY_kill_child_processes_on_worker_exit_with_raylet_subreaper",
     )
-    before = {k: os.environ.get(k) for k in own}
+    before = {k: os.environ.get(k) for k in own + ("RAY_worker_niceness",)}
     os.environ.update({k: "false" for k in own})
+    os.environ["RAY_worker_niceness"] = (
+        "0"  # as start_ray: workers beside busy cores get their share
+    )
     ray.init(address="local", num_cpus=2, num_gpus=0, include_dashboard=False)
     yield ray
     ray.shutdown()
@@ -297,3 +300,19 @@ def test_gpu_runs_need_a_share_of_a_gpu_that_the_cluster_has(tmp_path, local_ray
         ValueError, match=r"--gpus-per-run 2: a run takes a share of one GPU, in \[0, 1\]"
     ):
         ex.run(str(tmp_path), "A-gpu", entries, gpus_per_run=2)
+
+
+def test_a_local_ray_runs_its_workers_at_the_drivers_priority(monkeypatch):
+    """Ray starts its workers at nice 15 unless RAY_worker_niceness says otherwise; start_ray sets
+    it to the driver's own niceness before it starts a local Ray (a cluster is left as it is)."""
+    monkeypatch.delenv("RAY_worker_niceness", raising=False)
+    seen = []
+
+    class FakeRay:
+        def init(self, **kw):
+            seen.append((kw.get("address"), os.environ.get("RAY_worker_niceness")))
+
+    ex.start_ray(FakeRay(), "ray://head:10001", 2)
+    assert seen == [("ray://head:10001", None)]
+    ex.start_ray(FakeRay(), "", 2)
+    assert seen[1] == ("local", str(os.getpriority(os.PRIO_PROCESS, 0)))
