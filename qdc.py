@@ -1042,10 +1042,11 @@ class Run:
         shown = " ".join(
             f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic", *extra) if k in losses
         )
-        # the time left at this run's pace so far, evaluations included
-        left = (now - self.t_start) / max(step - self.start, 1) * (self.cfg.steps - step)
         line = f"step {step:>7}/{self.cfg.steps} | {shown} | {sps:6.1f} steps/s"
-        line += f" | {duration(left)} left"
+        if step > self.start:
+            # the time left at this run's pace since it started or resumed, evaluations included
+            left = (now - self.t_start) / (step - self.start) * (self.cfg.steps - step)
+            line += f" | {duration(left)} left"
         print(line + last_score(self.last_eval), flush=True)
         row = {c: "" if (ev or {}).get(k) is None else ev[k] for c, k in EVAL_COLUMNS.items()}
         row["eval_chosen"] = " ".join(f"{k}:{v:.3f}" for k, v in (row["eval_chosen"] or {}).items())

@@ -237,6 +237,12 @@ def test_the_progress_line_gives_the_time_left_at_the_runs_own_pace(
     assert line == "step      20/50 | bc 0.2 |    0.1 steps/s | 5m00s left", line
     row = (tmp_path / "r" / "log.csv").read_text().splitlines()[-1].split(",")
     assert (row[0], row[2], row[7]) == ("20", "0.2", "0.1")
+    # a row at the step it resumed from (durable.py's pending row) has no pace yet: no time left
+    run.sums = {"bc": torch.tensor(2.0)}
+    run.n_sum = 10
+    clock[0] = 1150.0
+    run.write_row(10, None)
+    assert capsys.readouterr().out.strip() == "step      10/50 | bc 0.2 |    0.2 steps/s"
 
 
 def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze):

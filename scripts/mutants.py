@@ -1268,9 +1268,16 @@ MUTANTS = [
     ),
     M(
         "time_left_ignores_resume_start",
-        "max(step - self.start, 1)",
-        "max(step, 1)",
+        "/ (step - self.start) *",
+        "/ step *",
         "a resumed run's time left counts the steps before its start as made at its pace",
+        tests="test_run.py",
+    ),
+    M(
+        "time_left_at_the_resume_step",
+        "if step > self.start:",
+        "if step >= self.start:",
+        "the row at the step a run resumed from divides by its zero steps made since",
         tests="test_run.py",
     ),
     M(
