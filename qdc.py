@@ -47,7 +47,7 @@ import data
 CKPT_FORMAT = "qdc-checkpoint-3"
 
 
-# ── Configuration: one dataclass; its help strings are the --help ─────────────────────────────
+# ── Configuration: one dataclass; its help strings are the --help
 def option(default, help: str, type=None):
     """A Config field whose `help` becomes its flag's --help; None means "from the tables below"."""
     return dataclasses.field(default=default, metadata={"help": help, "type": type})
@@ -102,7 +102,7 @@ class Config:
     n_candidates: int = option(50, "candidate R̂ rows scored per env step (QT: 50)")
     rtg_noise: float = option(0.1, "std of the noise on noisy candidates' R̂ (scaled; QT: 0.1)")
     critic_rtg: bool = option(True, "add one candidate whose current R̂ the critic estimates")
-    eval_actor: str = option("target", "evaluation acts with: target (π_θ') or online (eval mode)")
+    eval_actor: str = option("target", "acting actor: target (π_θ') or online (eval mode)")
     critic: bool = option(True, "train the twin critics (off: BC on one target return)")
     eval_every: int = option(5000, "evaluate every this many steps (0 = only at the end)")
     eval_episodes: int = option(10, "episodes per evaluation, run in lockstep (at most 1000)")
@@ -168,7 +168,7 @@ def preset(method: str, env: str) -> dict:
     return fields | {"method": method}
 
 
-# ── Per-dataset settings, read by name ─────────────────────────────────────────────────────────
+# ── Per-dataset settings, read by name
 # QT's cosine period unless its run.sh says otherwise
 T_QT = 500_000
 
@@ -252,14 +252,14 @@ def resolve(cfg: Config, name: str, max_return: float) -> Config:
     return dataclasses.replace(cfg, **(filled | given), targets=targets)
 
 
-# ── §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows ───────────────────────────────
+# ── §2.1 Eq. (1), §3.2 Eq. (3): returns-to-go and K-step windows
 def to_tensor(x, device, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)
 
 
 class Dataset:
     """Trajectories split at terminals | timeouts, stored flat on the device. A window starts at a
-    row drawn uniformly (QT's rule) and covers start … min(start+K, end)-1, left-padded to K steps:
+    row drawn uniformly (QT's rule) and covers start ... min(start+K, end)-1, left-padded to K:
     its last real step t is always position K-1. `terminal`: s_t is a terminal row (the episode
     ended there, not by a timeout)."""
 
@@ -325,7 +325,7 @@ class Dataset:
 INPUTS = ("rtg", "states", "actions", "timesteps", "mask")
 
 
-# ── §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away) ────────────
+# ── §3.2 Eq. (4)-(6): the Decision ConvFormer (and QT's transformer, one flag away)
 class CausalConvMixer(nn.Module):
     """Eq. (5) token mixer: a causal depthwise convolution of window L over the interleaved
     sequence, with a separate filter (and bias) for R̂, s and a tokens. At position p, of token
@@ -380,7 +380,7 @@ class CausalSelfAttention(nn.Module):
 
 
 class Block(nn.Module):
-    """Eq. (6): Z = Mix(LN(τ)) + τ, then Z + FFN(LN(Z)); FFN = Linear(d,4d) → act → Linear(4d,d).
+    """Eq. (6): Z = Mix(LN(τ)) + τ, then Z + FFN(LN(Z)); FFN = Linear(d,4d), act, Linear(4d,d).
     Mix is the conv mixer with GELU in the FFN (DC), or attention with ReLU (QT's GPT-2 blocks)."""
 
     def __init__(self, d: int, window: int, dropout: float, mixer: str = "conv", n_heads: int = 4):
@@ -474,7 +474,7 @@ class ConvFormer(nn.Module):
         return a[:, -1] if last_only else a
 
 
-# ── §3.1 Eq. (2): the behaviour-cloning loss L_DC ──────────────────────────────────────────────
+# ── §3.1 Eq. (2): the behaviour-cloning loss L_DC
 def masked_mean(x, mask) -> torch.Tensor:
     """Mean of x where mask = 1 (mask broadcasts on the left)."""
     return (x * mask).sum() / mask.sum().clamp(min=1)
@@ -487,7 +487,7 @@ def bc_loss(pred, target, mask) -> torch.Tensor:
     return masked_mean(((pred - target) ** 2).mean(-1), mask)
 
 
-# ── §3.3 Eq. (7)-(8): twin critics, their targets, n-step targets and the critic loss ──────────
+# ── §3.3 Eq. (7)-(8): twin critics, their targets, n-step targets and the critic loss
 def q_mlp(in_dim: int, hidden: int) -> nn.Sequential:
     """QT's critic: in → h → h → h → 1, Mish between."""
     layers = [nn.Linear(in_dim, hidden), nn.Mish()]
@@ -540,7 +540,7 @@ def critic_loss(q, q_hat, mask, terminal) -> torch.Tensor:
     return masked_mean((q - q_hat[None]) ** 2, m)
 
 
-# ── §3.3 Eq. (9)-(10): the α-normalized combined actor loss, and one training step ─────────────
+# ── §3.3 Eq. (9)-(10): the α-normalized combined actor loss, and one training step
 def q_alpha(eta: float, q, mask) -> torch.Tensor:
     """Eq. (10): α = η / E|Q_φ(s, a)| over the entries where mask = 1; no gradient through α
     (TD3+BC's)."""
@@ -612,7 +612,7 @@ class QDC:
         opt.step()
 
     def critic_update(self, b: dict):
-        """Eq. (7): fit Q_φ1, Q_φ2 at the data's (s_m, a_m) to Q̂_m. Returns (loss, Q [2, B, K])."""
+        """Eq. (7): fit Q_φ1, Q_φ2 at the data's (s_m, a_m) to Q̂_m; returns loss, Q [2,B,K]."""
         q_hat = self.critic_targets(b)
         with self.autocast:
             q = self.critic(b["states"], b["actions"]).float()  # [2, B, K]
@@ -677,7 +677,7 @@ class QDC:
                 getattr(self, k).load_state_dict(sd[k])
 
 
-# ── §3.3 (end): inference with candidate returns-to-go ─────────────────────────────────────────
+# ── §3.3 (end): inference with candidate returns-to-go
 def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, gen) -> torch.Tensor:
     """[E, C, k] candidate R̂ histories from the base targets' [E, T, k]: rows 0..T-1 the targets,
     then noisy copies cycling through them, whose current R̂ gets N(0, noise_std²); with
@@ -723,7 +723,7 @@ def inference_step(agent: QDC, actor, hist: dict, q_est, t: int, live, step_envs
       2. the critic's choice: the candidate whose action has the highest min(Q1', Q2');
       3. the action, written into a_t's slot, and the envs `live` (indices) step on it:
          step_envs(actions [n_live, a]) → rewards r [E] (0 for the others);
-      4. the new R̂: each base target's R̂ drops by r / scale (Eq. 1 run forwards), and the critic's
+      4. the new R̂: each base target's drops by r / scale (Eq. 1 run forwards), and the critic's
          estimate of the return to come, (min Q'(s_t, a_t) - r_t) / scale.
     Returns (new base R̂ [E, T], new q_est [E] or None, chosen row [E_live], whether a critic row
     was offered)."""
@@ -871,7 +871,7 @@ def evaluate(agent: QDC, source, stats, episodes: int, seed: int) -> dict:
     return score(out, source, agent.cfg.targets)
 
 
-# ── §4: the run: option checks, data, training loop, evaluations, checkpoints ──────────────────
+# ── §4: the run: option checks, data, training loop, evaluations, checkpoints
 CHOICES = {
     "method": tuple(METHODS),
     "mixer": ("conv", "attention"),

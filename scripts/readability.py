@@ -4,7 +4,7 @@
     python scripts/readability.py FILE [FILE ...]  # any files, one table
     python scripts/readability.py --check          # exit 1 when qdc.py breaks its budget
 
-Counted per file: lines; lines over 100 characters; syntax-tree nodes per code line (non-blank,
+Counted per file: lines; lines over 100 bytes of UTF-8; syntax-tree nodes per code line (non-blank,
 not only a comment); characters per non-blank line; assignments to three or more names at once;
 walrus operators; assigned lambdas; comments at the end of a line and on a line of their own.
 For qdc.py also the lines of each section, a section running from one `# ── ` header comment to
@@ -72,7 +72,8 @@ def measure(path: str) -> dict:
     return {
         "file": os.path.relpath(path, REPO),
         "lines": len(lines),
-        "over_100": sum(len(s) > 100 for s in lines),
+        # in UTF-8 bytes: a multi-byte symbol (R̂, ─) counts as a byte-counting tool sees it
+        "over_100": sum(len(s.encode()) > 100 for s in lines),
         "nodes_per_line": round(nodes / max(len(code), 1), 1),
         "chars_per_line": round(sum(len(s) for s in non_blank) / max(len(non_blank), 1)),
         "assign_3plus": multi,
