@@ -66,9 +66,7 @@ class Config:
     eval_env: str = option("", "with --dataset: gymnasium id of the eval env, or 'none'")
     download: bool = option(False, "fetch D4RL's file when it is not on disk (needs network)")
     steps: int = option(100_000, "gradient steps (QT: about 100k)")
-    seed: int = option(
-        0, "training seed; evaluation episode i starts from env seed 10000+1000·seed+i"
-    )
+    seed: int = option(0, "training seed; evaluation episode i resets to 10000+1000·seed+i")
     batch_size: int = option(64, "windows per step (DC: 64; QT: 256)")
     K: int | None = option(None, "context length in timesteps (default: DATASET_SETTINGS)", int)
     embed_dim: int = option(128, "hidden size d (DC: 128; QT: 256)")
@@ -82,23 +80,17 @@ class Config:
     critic_lr: float = option(3e-4, "critic learning rate (QT: 3e-4)")
     weight_decay: float = option(1e-4, "actor AdamW weight decay (DC, QT: 1e-4)")
     lr_schedule: str = option("cosine", "cosine (QT's) or warmup (DC's: linear, then constant)")
-    lr_period: int | None = option(
-        None, "cosine period T in steps (default: DATASET_SETTINGS)", int
-    )
+    lr_period: int | None = option(None, "cosine period T (default: DATASET_SETTINGS)", int)
     warmup_steps: int = option(10_000, "steps of the linear warmup (DC: 10k)")
     eta: float | None = option(None, "η of Eq. (10) (default: DATASET_SETTINGS); 0 = BC", float)
-    grad_clip: float | None = option(
-        None, "gradient-norm clip, 0 off (default: DATASET_SETTINGS)", float
-    )
+    grad_clip: float | None = option(None, "gradient-norm clip, 0 off (DATASET_SETTINGS)", float)
     gamma: float = option(0.99, "discount γ of Eq. (8)")
     tau: float = option(0.005, "Polyak rate of the target critics")
     ema_decay: float = option(0.995, "EMA decay of the target policy π_θ'")
     ema_every: int = option(5, "update π_θ' every this many steps (QT: 5)")
     ema_start: int = option(1000, "before this step π_θ' is a plain copy of the actor")
     rtg_scale: float | None = option(None, "R̂ divisor (default: ENV_SETTINGS)", float)
-    targets: tuple | None = option(
-        None, "target returns, comma-separated (default: ENV_SETTINGS)", float_tuple
-    )
+    targets: tuple | None = option(None, "target returns, as 300,200 (ENV_SETTINGS)", float_tuple)
     n_candidates: int = option(50, "candidate R̂ rows scored per env step (QT: 50)")
     rtg_noise: float = option(0.1, "std of the noise on noisy candidates' R̂ (scaled; QT: 0.1)")
     critic_rtg: bool = option(True, "add one candidate whose current R̂ the critic estimates")
