@@ -515,6 +515,42 @@ def _read_attrs(path: str) -> dict:
     return out
 
 
+# The arrays a build id covers: those load_d4rl reads, the data a run trains on.
+BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)
+
+
+def build_id(path: str) -> str:
+    """A short id of the data in a D4RL-layout file: the first 12 hex digits of the SHA-256 of
+    each array of BUILD_KEYS that the file holds, its name, dtype and shape before its bytes. The
+    same arrays give the same id whatever file, path or attrs hold them; one value changed gives
+    another. Read anew on every open (hopper-medium's 1M transitions: about 0.07 s, arrays that
+    load_d4rl reads next), so no stored id can outlive an edit of the data."""
+    import hashlib
+
+    import h5py
+    import numpy as np
+
+    digest = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        for k in BUILD_KEYS:
+            if k not in f:
+                continue
+            a = f[k]
+            digest.update(f"{k} {a.dtype.str} {a.shape}\n".encode())
+            row_bytes = a.dtype.itemsize * math.prod(a.shape[1:])
+            rows = max(1, (1 << 24) // max(1, row_bytes))  # blocks of about 16 MB
+            for start in range(0, len(a), rows):
+                digest.update(np.ascontiguousarray(a[start : start + rows]).data)
+    return digest.hexdigest()[:12]
+
+
+def build_in(description: str) -> str:
+    """The build id that a Source.describe() line names; "" for a line that names none (one
+    written before builds were recorded, or one of a checkpoint from then)."""
+    found = re.search(r", build ([0-9a-f]{12})$", description or "")
+    return found.group(1) if found else ""
+
+
 def _refs_from_attrs(attrs: dict):
     lo, hi = attrs.get("ref_min_score"), attrs.get("ref_max_score")
     if lo is None or hi is None:
@@ -539,6 +575,7 @@ class Source:
     env_id: str | None  # eval env id (None: no eval env)
     n_transitions: int | None = None
     obs_keys: tuple | None = None  # origin "file": which Dict-observation keys to concatenate
+    build: str = ""  # build_id of the file's data; "" in checkpoints from before it was recorded
 
     def make_env(self):
         """The eval env (gymnasium.Env) that matches the data's conventions, or None."""
@@ -575,7 +612,7 @@ class Source:
             ref = f"ref [{self.ref_min:g}, {self.ref_max:g}] ({self.ref_note})"
         return (
             f"dataset {self.name}: origin {self.origin}, {self.path}, {n}, family {self.family}, "
-            f"eval env {self.env_id or 'none'}, {ref}"
+            f"eval env {self.env_id or 'none'}, {ref}, build {self.build or 'not recorded'}"
         )
 
 
@@ -617,6 +654,7 @@ def _source_from_d4rl(i: DatasetInfo, path: str) -> Source:
         _d4rl_note(i),
         i.env_id,
         n,
+        build=build_id(path),
     )
 
 
@@ -709,6 +747,7 @@ def _source_from_minari(i: DatasetInfo, dataset_dir: str, data_dir: str, progres
         note,
         attrs.get("env_id") or i.env_id,
         n,
+        build=build_id(cache),
     )
 
 
@@ -744,6 +783,7 @@ def _source_from_rebuilt(i: DatasetInfo, path: str, progress: bool) -> Source:
         note,
         attrs.get("env_id") or i.env_id,
         n,
+        build=build_id(path),
     )
 
 
@@ -816,7 +856,19 @@ def from_path(path: str, env_id: str | None = None) -> Source:
     family = str(attrs.get("family") or "unknown")
     keys = attrs.get("obs_keys")
     obs_keys = tuple(k for k in str(keys).split(",") if k) if keys else None
-    return Source(name, os.path.abspath(path), "file", family, lo, hi, note, env_id, n, obs_keys)
+    return Source(
+        name,
+        os.path.abspath(path),
+        "file",
+        family,
+        lo,
+        hi,
+        note,
+        env_id,
+        n,
+        obs_keys,
+        build=build_id(path),
+    )
 
 
 __all__ = [
@@ -830,6 +882,8 @@ __all__ = [
     "from_path",
     "validate_h5",
     "load_d4rl",
+    "build_id",
+    "build_in",
     "minari_root",
     "d4rl_download_dir",
     "DATA_DIR",

@@ -6,6 +6,7 @@ write tiny files, so these tests need neither the recipes nor the network.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import http.server
 import inspect
@@ -883,3 +884,62 @@ def test_rebuilt_file_storing_d4rl_constants_is_labelled_as_such(env_dirs, fake_
     src = data.resolve("walker2d-expert", data_dir=str(env_dirs), progress=False)
     assert src.ref_note == "D4RL constants; approximate on Walker2d-v5"
     assert src.make_env() == ("env", "locomotion", "walker2d-expert", {})
+
+
+# ---------------------------------------------------------------------------
+# build ids
+# ---------------------------------------------------------------------------
+def test_a_build_is_its_arrays_in_any_file_and_one_value_changes_it(env_dirs, fake_recipes):
+    """The same arrays give the same build id whether a recipe wrote them with its attrs or a file
+    of an older writer holds them with none and an extra key; a rebuilt file, a D4RL file and a
+    --dataset file of them resolve to it. One float nudged to its next value, a row past the first
+    16 MB block of observations, two rows swapped, or the same bytes cut into arrays of other
+    widths give another."""
+    d = str(env_dirs)
+    arrays = tiny_arrays(n=(1 << 20) + 3, obs_dim=4)  # 16 MB of observations and 3 rows more
+    ours = write_d4rl(os.path.join(d, "mine.hdf5"), arrays, {"source": "rebuilt", "seed": 0})
+    old = os.path.join(d, "hopper-medium-rebuilt.hdf5")
+    with h5py.File(old, "w") as f:  # no attrs at all, and a key the build leaves out
+        for k, v in arrays.items():
+            f[k] = v
+        f["infos/qpos"] = np.ones((len(arrays["rewards"]), 2), np.float32)
+    build = data.build_id(ours)
+    assert len(build) == 12 and set(build) <= set("0123456789abcdef")
+    assert data.build_id(old) == build
+    shutil.copy(old, os.path.join(d, "hopper_medium-v2.hdf5"))
+    rebuilt = data.resolve(old, progress=False)
+    official = data.resolve("hopper-medium", data_dir=d, progress=False)
+    plain = data.from_path(ours)
+    assert (rebuilt.origin, official.origin, plain.origin) == ("rebuilt", "d4rl", "file")
+    assert rebuilt.build == official.build == plain.build == build
+    changed = []
+    for k, row, col in (("rewards", 3, None), ("observations", -1, 2)):
+        other = {key: v.copy() for key, v in arrays.items()}
+        at = (row,) if col is None else (row, col)
+        other[k][at] = np.nextafter(other[k][at], np.float32(np.inf))
+        changed.append(data.build_id(write_d4rl(os.path.join(d, f"{k}.hdf5"), other)))
+    swapped = {key: v.copy() for key, v in arrays.items()}
+    swapped["actions"][[0, 1]] = swapped["actions"][[1, 0]]
+    changed.append(data.build_id(write_d4rl(os.path.join(d, "swapped.hdf5"), swapped)))
+    assert len({build, *changed}) == 4
+    # the same bytes cut into other arrays: observations a column wider, actions one narrower
+    small = tiny_arrays(n=6, obs_dim=4, act_dim=2)
+    stream = np.concatenate([small["observations"].ravel(), small["actions"].ravel()])
+    moved = dict(small, observations=stream[:30].reshape(6, 5), actions=stream[30:].reshape(6, 1))
+    ids = [
+        data.build_id(write_d4rl(os.path.join(d, f"{i}.hdf5"), a))
+        for i, a in enumerate((small, moved))
+    ]
+    assert ids[0] != ids[1]
+
+
+def test_every_description_names_its_build(env_dirs, fake_recipes):
+    """describe() ends with the build, which build_in reads back; a Source of a checkpoint written
+    before builds were recorded (no build key) loads, and its line says so and gives build_in ""."""
+    src = data.resolve("maze2d-umaze", data_dir=str(env_dirs), progress=False)
+    line = src.describe()
+    assert line.endswith(f", build {src.build}") and data.build_in(line) == src.build
+    before = {k: v for k, v in dataclasses.asdict(src).items() if k != "build"}
+    old = data.Source(**before)
+    assert old.build == "" and old.describe().endswith(", build not recorded")
+    assert data.build_in(old.describe()) == "" and data.build_in("maze2d-umaze") == ""
