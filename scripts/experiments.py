@@ -817,6 +817,7 @@ def collect(root, grid, entries):
         "steps",
         "data",
         "origin",
+        "build",
     ]
     out = []
     for r in entries:
@@ -880,6 +881,7 @@ def collect(root, grid, entries):
                     steps=r["steps"],
                     data=summary.get("source", ""),
                     origin=summary.get("origin", ""),
+                    build=recorded_build(summary),
                 )
             )
     path = os.path.join(RESULTS, f"{grid}.csv")
@@ -939,7 +941,23 @@ FINAL_FIELDS = [
     "success_rate",
     "steps_to_goal",
     "origin",
+    "build",
 ]
+
+
+def recorded_build(summary: dict) -> str:
+    """The build of the data a run trained on, as its summary.json's source line names it
+    (data.build_in); "" for a run from before builds were recorded, never one guessed."""
+    return repo_module("data").build_in(summary.get("source", ""))
+
+
+def run_build(root, grid, r) -> str:
+    """recorded_build of run `r`'s summary.json ("" while it has none)."""
+    path = os.path.join(run_dir(root, grid, r), "summary.json")
+    if not os.path.isfile(path):
+        return ""
+    with open(path) as f:
+        return recorded_build(json.load(f))
 
 
 def eval_only(checkpoint, episodes, seed, inference=()) -> dict:
@@ -1012,7 +1030,8 @@ def final(root, grid, entries, episodes):
             continue  # unfinished, evaluated already, or finished on a machine that is gone
         seed = final_reset_seed(r["seed"])  # episode 0's; --eval-only adds i for episode i
         ev = eval_only(ckpt, episodes, seed)
-        add_row(path, FINAL_FIELDS, eval_row(grid, r, ev, episodes, seed), key)
+        row = eval_row(grid, r, ev, episodes, seed, build=run_build(root, grid, r))
+        add_row(path, FINAL_FIELDS, row, key)
         print(
             f"{r['name']}: {episodes} episodes from seed {seed}: score {ev.get('score', float('nan')):.1f}",
             flush=True,
@@ -1047,6 +1066,7 @@ def cross(root, grid, entries):
         ckpt = os.path.join(run_dir(root, grid, r), "checkpoint.pt")
         if state(root, grid, r)[0] != "done" or not os.path.isfile(ckpt):
             continue
+        build = run_build(root, grid, r)
         for s in sorted(
             {o["seed"] for o in entries if (o["env"], o["label"]) == (r["env"], r["label"])}
         ):
@@ -1056,7 +1076,9 @@ def cross(root, grid, entries):
             add_row(
                 path,
                 CROSS_FIELDS,
-                eval_row(grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s),
+                eval_row(
+                    grid, r, ev, r["eval_episodes"], qdc.eval_seed(s), start_seed=s, build=build
+                ),
                 key,
             )
             print(
@@ -1112,6 +1134,7 @@ def alone(root, grid, entries, episodes, rules=()):
         plan = [(bc, r["eval_episodes"], own), (bc, episodes, fresh)] * q_term + [
             (x, r["eval_episodes"], own) for x in rules
         ]
+        build = run_build(root, grid, r)
         for rule, n, seed in plan:
             if (r["name"], seed, n, rule) in have:
                 continue
@@ -1119,7 +1142,16 @@ def alone(root, grid, entries, episodes, rules=()):
             add_row(
                 path,
                 RULE_FIELDS,
-                eval_row(grid, r, ev, n, seed, rule=rule, critic_share=ev["chosen"]["critic"]),
+                eval_row(
+                    grid,
+                    r,
+                    ev,
+                    n,
+                    seed,
+                    rule=rule,
+                    critic_share=ev["chosen"]["critic"],
+                    build=build,
+                ),
                 key,
             )
             have.add((r["name"], seed, n, rule))
@@ -1420,6 +1452,11 @@ def verdicts(final_evals=False):
             seeds = {int(o["seed"]) for o in elsewhere if o["env"] == env and o["label"] == m}
             if seeds:
                 apart[m] = sorted(seeds)
+        builds = {o.get("build") or "" for o in rows if o["env"] == env and o["label"] in (a, b)}
+        if len(builds) > 1:  # no verdict sets rows of two builds of the data side by side
+            named = ", ".join(sorted(x or "not recorded" for x in builds))
+            print(f"| {paper} | {env}: {a} and {b} ran on builds {named} | | | not measured |")
+            continue
         (sa, step_a), (sb, step_b) = scores_at(rows, env, a), scores_at(rows, env, b)
         if not sa or not sb:
             missing = a if not sa else b

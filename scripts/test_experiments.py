@@ -131,6 +131,7 @@ def test_a_running_runs_rows_name_its_data_as_a_finished_runs_do(tmp_path):
         env_id="PointMaze_UMaze-v3",
         n_transitions=1_000_000,
         obs_keys=None,
+        build="0123456789ab",
     )
     torch.save(
         dict(
@@ -145,9 +146,10 @@ def test_a_running_runs_rows_name_its_data_as_a_finished_runs_do(tmp_path):
         (row,) = list(csv.DictReader(f))
     assert row["data"] == (
         "dataset maze2d-umaze: origin rebuilt, /d/m.hdf5, 1,000,000 transitions, family maze2d, "
-        "eval env PointMaze_UMaze-v3, ref [12.96, 213.3] (planner)"
+        "eval env PointMaze_UMaze-v3, ref [12.96, 213.3] (planner), build 0123456789ab"
     )
     assert (row["origin"], row["mixer"], row["eta"]) == ("rebuilt", "attention", "5.0")
+    assert row["build"] == "0123456789ab"
 
 
 def test_committed_results_outlive_the_machine_their_runs_ran_on(tmp_path, monkeypatch):
@@ -719,6 +721,60 @@ def test_alone_evaluates_the_q_term_actors_by_bcs_rule_on_their_own_and_on_final
     assert (
         "30 episodes each on seeds no other seed shares: qdc by bc's rule 81.0 (1 seed), bc 10.0 (1 seed) | +71.0 |"
         in line
+    )
+
+
+def test_rows_carry_their_runs_build_and_no_verdict_spans_two_builds(tmp_path, monkeypatch, capsys):
+    """collect's and final's rows carry the build that the run's summary.json's source line names,
+    and an empty one for a run from before builds were recorded. qdc ran on build a…, dc s0 on b…
+    and dc s1 on one not recorded: the claim qdc > dc gets no verdict, its line naming the builds;
+    once both dc runs name a…, the claim is tested (qdc 40, 50 against dc 10, 12)."""
+    root = str(tmp_path)
+    grid = {r["name"]: r for r in ex.GRIDS["A"]}
+    line = "dataset maze2d-umaze: origin rebuilt, /d/m.hdf5, ref [1, 2] (planner), build "
+    builds = {"qdc-s0": "a" * 12, "qdc-s1": "a" * 12, "dc-s0": "b" * 12, "dc-s1": ""}
+    scores = {"qdc-s0": 40.0, "qdc-s1": 50.0, "dc-s0": 10.0, "dc-s1": 12.0}
+
+    def record(name, build):
+        path = os.path.join(root, "A", f"maze2d-umaze-{name}", "summary.json")
+        summary = json.load(open(path))
+        summary["source"] = line + build if build else line[: -len(", build ")]
+        json.dump(summary, open(path, "w"))
+
+    for name, build in builds.items():
+        fake_run(root, f"maze2d-umaze-{name}", {20000: scores[name]}, steps=20_000)
+        record(name, build)
+    entries = [grid[f"maze2d-umaze-{n}"] for n in builds]
+    ex.collect(root, "A", entries)
+
+    def fake_eval(checkpoint, episodes, seed):
+        name = os.path.basename(os.path.dirname(checkpoint))[len("maze2d-umaze-") :]
+        return dict(step=20000, score=scores[name], return_mean=1.0, length_mean=300.0, origin="")
+
+    monkeypatch.setattr(ex, "eval_only", fake_eval)
+    ex.final(root, "A", entries, 30)
+    for csv_name in ("A.csv", "A-final.csv"):
+        with open(tmp_path / "results" / csv_name) as f:
+            got = {o["run"][len("maze2d-umaze-") :]: o["build"] for o in csv.DictReader(f)}
+        assert got == builds
+    capsys.readouterr()
+    ex.verdicts()
+    assert (
+        capsys.readouterr()
+        .out.splitlines()[4]
+        .endswith(
+            "| maze2d-umaze: qdc and dc ran on builds aaaaaaaaaaaa, bbbbbbbbbbbb, not recorded "
+            "| | | not measured |"
+        )
+    )
+    for name in ("dc-s0", "dc-s1"):
+        record(name, "a" * 12)
+    ex.collect(root, "A", entries)
+    capsys.readouterr()
+    ex.verdicts()
+    assert (
+        "qdc 45.0 ± 5.0 (2 seeds), dc 11.0 ± 1.0 (2 seeds) | +34.0 ± 5.1 |"
+        in (capsys.readouterr().out.splitlines()[4])
     )
 
 
