@@ -258,6 +258,7 @@ FIELDS = [
     "steps",
     "data",
     "origin",
+    "build",
     "episodes",
     "target_return",
     "train_s",
@@ -283,6 +284,7 @@ FINAL_FIELDS = [
     "success_rate",
     "steps_to_goal",
     "origin",
+    "build",
     "target_return",
     "library",
     "notes",
@@ -785,6 +787,7 @@ def make_row(
         "steps": steps,
         "data": source.describe(),
         "origin": source.origin,
+        "build": source.build,
         "episodes": episodes,
         "target_return": target if is_dt(algo) else "",
         "train_s": round(train_s, 1),
@@ -1166,7 +1169,13 @@ def final_one(
             f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})"
         )
     target = float(last[0]["target_return"]) if is_dt(algo) else None
+    build = last[0].get("build", "")  # of the data the checkpoint trained on ("" if not recorded)
     src = resolve_source(env)
+    if build and build != src.build:
+        raise ValueError(
+            f"final: {name} was trained on build {build} of {src.name}, and {src.path} is now "
+            f"build {src.build}: put that build's file back to evaluate its checkpoint"
+        )
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
         key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
@@ -1220,6 +1229,7 @@ def final_one(
                 "success_rate": res.get("success_rate", ""),
                 "steps_to_goal": res.get("steps_to_goal", ""),
                 "origin": src.origin,
+                "build": build,
                 "target_return": target if is_dt(algo) else "",
                 "library": LIBRARY,
                 "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "

@@ -34,7 +34,10 @@ def dt_run_without_venv(tmp_path, monkeypatch):
     log = str(tmp_path / "log")
     os.makedirs(log)
     src = types.SimpleNamespace(
-        name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt"
+        name="maze2d-medium",
+        path="/d/maze2d-medium-rebuilt.hdf5",
+        origin="rebuilt",
+        build="0123456789ab",
     )
     monkeypatch.setattr(peers, "resolve_source", lambda env: src)
 
@@ -194,7 +197,10 @@ def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
     import types
 
     src = types.SimpleNamespace(
-        name="hopper-medium-replay", describe=lambda: "rebuilt", origin="rebuilt"
+        name="hopper-medium-replay",
+        describe=lambda: "rebuilt",
+        origin="rebuilt",
+        build="0123456789ab",
     )
     res = dict(score=1.0, score_se=0.5, return_mean=40.0, length=100.0)
     hello = dict(
@@ -239,6 +245,7 @@ def test_dt_repro_is_dt_with_d3rlpys_reproduction_settings_and_says_so():
     assert (
         "DecisionTransformerConfig() defaults" in dt["notes"] and "no reward scaler" in dt["notes"]
     )
+    assert repro["build"] == dt["build"] == "0123456789ab"  # the build of the data it trained on
 
 
 def test_td3bc_and_iql_repro_are_d3rlpys_reproduction_scripts_settings():
@@ -497,6 +504,44 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
         assert next(csv.reader(f)) == peers.FINAL_FIELDS
 
 
+def test_a_final_row_names_the_build_its_run_trained_on_and_refuses_another(tmp_path, monkeypatch):
+    """`final`'s row carries the build of the run's last evaluation row in peers.csv, "" for a row
+    from before builds were recorded; a run trained on another build than the file's now is
+    refused before anything is built."""
+    import torch
+
+    name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
+    monkeypatch.setattr(peers, "ensure_venv", lambda venv: "python")
+
+    def fake_evaluate(to_w, from_w, source, seeds):
+        return dict(score=5.0, score_se=1.0, return_mean=20.0, length=600.0)
+
+    def fake_drive(name, spec, py, log_path, algo, dt_target, target, why, on_eval, t0):
+        on_eval(dict(step=spec["start"], train_s=0.0), {}, target, None, None)
+
+    monkeypatch.setattr(peers, "evaluate", fake_evaluate)
+    monkeypatch.setattr(peers, "drive", fake_drive)
+    csv_path, final_csv = str(tmp_path / "peers.csv"), str(tmp_path / "peers-final.csv")
+    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+    torch.save(dict(step=20000, key=key), os.path.join(log, f"{name}.ckpt.pt"))
+
+    def final(build, episodes):
+        last = dict(row(name, 20000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)
+        peers.add_rows(csv_path, [dict(last, build=build)])
+        venv = str(tmp_path / "venv")
+        peers.final_one("maze2d-medium", "dt", 1, 20000, episodes, csv_path, final_csv, venv, log)
+        return {int(r["episodes"]): r["build"] for r in peers.read_rows(final_csv)}
+
+    assert final("0123456789ab", 50) == {50: "0123456789ab"}
+    assert final("", 60) == {50: "0123456789ab", 60: ""}
+    with pytest.raises(
+        ValueError,
+        match="was trained on build fedcba987654 of maze2d-medium, and "
+        "/d/maze2d-medium-rebuilt.hdf5 is now build 0123456789ab",
+    ):
+        final("fedcba987654", 70)
+
+
 def test_evaluate_resets_episode_i_from_the_ith_env_seed(monkeypatch):
     """evaluate plays one episode per env seed given, episode i reset from the i-th: here final's
     at training seed 2 (3000000, 3000001, 3000002), each episode one step long, returns 1, 2, 3
@@ -571,7 +616,10 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
 
     # peers.py's final, at seeds 0 and 2 of d3rlpy's DT: no worker, its episodes' env seeds kept
     src = types.SimpleNamespace(
-        name="maze2d-medium", path="/d/maze2d-medium-rebuilt.hdf5", origin="rebuilt"
+        name="maze2d-medium",
+        path="/d/maze2d-medium-rebuilt.hdf5",
+        origin="rebuilt",
+        build="0123456789ab",
     )
     monkeypatch.setattr(peers, "resolve_source", lambda env: src)
     monkeypatch.setattr(peers, "ensure_venv", lambda venv: "python")
