@@ -960,8 +960,10 @@ class Run:
     """One training run: data, agent, folder, the losses summed since the last row, the last
     evaluation. scripts/durable.py and scripts/qt_code.py subclass it."""
 
-    # a subclass may add columns
+    # log.csv's loss columns (a subclass may add some)
     LOSSES = ("critic", "bc", "q", "alpha", "q_mean", "q_pi")
+    # the losses the progress line shows
+    SHOWN = ("bc", "q", "critic")
 
     def __init__(self, cfg: Config):
         check_config(cfg)
@@ -1024,16 +1026,17 @@ class Run:
         self.last_eval = dict(ev, step=step, seconds=round(seconds, 1))
         return self.last_eval
 
-    def write_row(self, step: int, ev: dict | None, **extra):
-        """A progress line and a log.csv row: the mean losses since the last row, `extra`
-        columns, evaluation `ev`."""
-        # the one sync
-        losses = {k: float(v) / self.n_sum for k, v in self.sums.items()} | extra
+    def mean_losses(self) -> dict:
+        """The losses summed since the last row, averaged: the one wait for the device."""
+        return {k: float(v) / self.n_sum for k, v in self.sums.items()}
+
+    def write_row(self, step: int, ev: dict | None):
+        """A progress line and a log.csv row: the mean losses since the last row, evaluation
+        `ev`."""
+        losses = self.mean_losses()
         now = time.time()
         sps = self.n_sum / max(now - self.t_row, 1e-9)
-        shown = " ".join(
-            f"{k} {losses[k]:.4g}" for k in ("bc", "q", "critic", *extra) if k in losses
-        )
+        shown = " ".join(f"{k} {losses[k]:.4g}" for k in self.SHOWN if k in losses)
         line = f"step {step:>7}/{self.cfg.steps} | {shown} | {sps:6.1f} steps/s"
         if step > self.start:
             # the time left at this run's pace since it started or resumed, evaluations included
@@ -1051,9 +1054,9 @@ class Run:
         self.n_sum = 0
         self.t_row = now
 
-    def checkpoint(self, step: int, **extra):
-        """checkpoint.pt, atomically: all that an exact resume needs (scripts/durable.py)."""
-        payload = dict(
+    def checkpoint_contents(self, step: int) -> dict:
+        """All that an exact resume needs (scripts/durable.py resumes)."""
+        return dict(
             format=CKPT_FORMAT,
             config=dataclasses.asdict(self.cfg),
             step=step,
@@ -1065,8 +1068,11 @@ class Run:
             last_eval=self.last_eval or {},
             rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state()),
         )
+
+    def checkpoint(self, step: int):
+        """checkpoint.pt, atomically."""
         buffer = io.BytesIO()
-        torch.save(payload | extra, buffer)
+        torch.save(self.checkpoint_contents(step), buffer)
         data.write_atomic(os.path.join(self.run_dir, "checkpoint.pt"), buffer.getvalue())
 
     def finish(self) -> dict:

@@ -143,6 +143,7 @@ class DurableRun(qdc.Run):
     """qdc.Run with stop requests, timed checkpoints, pending rows and the held-out TD error."""
 
     LOSSES = qdc.Run.LOSSES + ("td_heldout",)
+    SHOWN = qdc.Run.SHOWN + ("td_heldout",)
     minutes = 10.0  # --checkpoint-minutes
 
     def __init__(self, cfg):
@@ -150,6 +151,7 @@ class DurableRun(qdc.Run):
         self.t_ckpt = time.time()
         self.held = None
         self.stop = []  # filled by stop_requests()
+        self.pending = None  # the next checkpoint's pending row
         if getattr(self.cfg, "holdout", 0) > 0:
             rows = hold_out(self.ds, self.cfg.holdout)
             if len(rows) and self.cfg.critic:
@@ -171,8 +173,14 @@ class DurableRun(qdc.Run):
             raise Stopped(step)
         super().step()
 
-    def checkpoint(self, step: int, **extra):
-        super().checkpoint(step, **extra)
+    def checkpoint_contents(self, step: int) -> dict:
+        contents = super().checkpoint_contents(step)
+        if self.pending:
+            contents["pending"] = self.pending
+        return contents
+
+    def checkpoint(self, step: int):
+        super().checkpoint(step)
         self.t_ckpt = time.time()
 
     def evaluate(self, step: int, pending: bool = True) -> dict:
@@ -180,13 +188,21 @@ class DurableRun(qdc.Run):
         if pending:
             sums = {k: float(v) for k, v in self.sums.items()}
             seconds = time.time() - self.t_row
-            self.checkpoint(step, pending=dict(sums=sums, n_sum=self.n_sum, seconds=seconds))
+            self.pending = dict(sums=sums, n_sum=self.n_sum, seconds=seconds)
+            try:
+                self.checkpoint(step)
+            finally:
+                self.pending = None
         return super().evaluate(step)
 
-    def write_row(self, step: int, ev: dict | None, **extra):
+    def mean_losses(self) -> dict:
+        losses = super().mean_losses()
         if self.held is not None:
-            extra["td_heldout"] = float(td_error(self.agent, self.held))
-        super().write_row(step, ev, **extra)
+            losses["td_heldout"] = float(td_error(self.agent, self.held))
+        return losses
+
+    def write_row(self, step: int, ev: dict | None):
+        super().write_row(step, ev)
         if self.minutes > 0 and time.time() - self.t_ckpt >= 60 * self.minutes:
             self.checkpoint(step)
 

@@ -67,10 +67,10 @@ def test_a_run_that_dies_during_a_midway_evaluation_resumes_with_that_row(
     real_ckpt, real_step = qdc.Run.checkpoint, qdc.QDC.train_step
     dies_in_its_first_evaluation(monkeypatch, tiny_maze, tmp_path, "b")
 
-    def killed_after_the_row(self, step, **extra):
-        if step == 10 and not extra:
+    def killed_after_the_row(self, step):
+        if step == 10 and not self.pending:
             raise RuntimeError("killed")
-        real_ckpt(self, step, **extra)
+        real_ckpt(self, step)
 
     monkeypatch.setattr(qdc.Run, "checkpoint", killed_after_the_row)
     with pytest.raises(RuntimeError, match="killed"):
