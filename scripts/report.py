@@ -51,9 +51,39 @@ BLOCK = re.compile(
 OLD_DC = ("A", "A-final", "A-b256", "A-b256-final", "B", "B-final", "B-probe", "qt-code")
 
 
-def rows_of(grid):
+def read_csv(grid):
     path = os.path.join(ex.RESULTS, f"{grid}.csv")
     return list(csv.DictReader(open(path))) if os.path.isfile(path) else []
+
+
+# A grid's CSVs (results/<grid>.csv, -final, -cross, -alone) hold rows of the same runs, so rows_of
+# sets their datasets' builds apart alike; APART holds its notes, which render prints under a block.
+SIBLINGS = ("", "-final", "-cross", "-alone")
+APART = {}
+
+
+def rows_of(grid):
+    """results/<grid>.csv's rows. Where the rows of one dataset in its grid's CSVs name two or more
+    builds (a build not recorded counting as one), each such row's env reads ENV@BUILD (ENV@? for
+    none recorded), so no table, curve or figure averages rows of two builds; APART notes it."""
+    rows = read_csv(grid)
+    base = re.sub(r"-(final|cross|alone)$", "", grid)
+    builds = defaultdict(lambda: defaultdict(int))
+    for o in (o for tail in SIBLINGS for o in read_csv(base + tail)):
+        if o.get("env"):
+            builds[o["env"]][o.get("build") or "?"] += 1
+    apart = {o["env"] for o in rows if len(builds.get(o.get("env"), ())) > 1}
+    for o in rows:
+        if o.get("env") in apart:
+            o["env"] = f"{o['env']}@{o.get('build') or '?'}"
+    for env in sorted(apart):
+        counts = ", ".join(f"{n} of {env}@{b}" for b, n in sorted(builds[env].items()))
+        unknown = "; @? records no build" if "?" in builds[env] else ""
+        APART[(base, env)] = (
+            f"The rows of {env} in results/{base}*.csv name {len(builds[env])} builds of its data "
+            f"({counts}{unknown}): each is shown as a dataset of its own, none averaged with another."
+        )
+    return rows
 
 
 def shown(grid, label):
@@ -446,12 +476,18 @@ def calibration_rows(peer_rows=None, anchor_rows=None):
     beside the anchor at the same step on D4RL's file, and the verdict."""
     peer_rows = rows_of("peers") if peer_rows is None else peer_rows
     anchor_rows = rows_of("anchors") if anchor_rows is None else anchor_rows
+    runs = list(dict.fromkeys((o["label"], o["env"]) for o in peer_rows))
+    entries = [  # a dataset whose rows name two builds (rows_of): a row for each
+        (label, env, step)
+        for label, base, step in CALIBRATION
+        for env in [e for m, e in runs if m == label and e.split("@")[0] == base] or [base]
+    ]
     out = []
-    for label, env, step in CALIBRATION:
+    for label, env, step in entries:
         anchor = [
             a
             for a in anchor_rows
-            if (a["label"], a["dataset"], int(a["step"])) == (label, env, step)
+            if (a["label"], a["dataset"], int(a["step"])) == (label, env.split("@")[0], step)
         ]
         here = [
             o
@@ -527,7 +563,16 @@ def calibration():
 
 
 def render(name):
-    """The text of the block called `name`: a kind, then a grid and key=value options."""
+    """The text of the block called `name` (a kind, then a grid and key=value options), and under
+    it the notes of the datasets whose builds rows_of set apart in the rows it read."""
+    APART.clear()
+    text = block(name)
+    notes = [APART[k] for k in sorted(APART)]
+    return "\n\n".join([text.rstrip("\n")] + notes) if notes else text
+
+
+def block(name):
+    """The text of the block called `name`, before render adds its notes."""
     kind, *args = name.split()
     opts = dict(a.split("=", 1) for a in args if "=" in a)
     pos = [a for a in args if "=" not in a]

@@ -88,3 +88,39 @@ def test_one_seed_uses_its_evaluations_error_and_a_v0_anchor_says_so():
         if r["label"] == "d3rlpy-dt-repro" and r["dataset"] == "hopper-medium-replay"
     )
     assert dt["verdict"] == "not measured yet" and dt["seeds"] == 0
+
+
+def test_rows_of_two_builds_are_calibrated_apart(tmp_path, monkeypatch):
+    """peers.csv's DT seeds 0 and 1 ran on build a…, seed 2 on a build not recorded: two rows, never
+    the mean of all three (43.4). Build a…: 60.1 ± 15.3 against 65.2 ± 8.4, -5.1 within 34.9:
+    calibrated. The other: one seed, 10.0 ± 1.0, -55.2 beyond max(15, 2·√(1 + 8.4²)) = 16.9: not
+    calibrated. The block says under it that the builds were set apart."""
+    import csv
+
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    peers = [
+        dict(peer(0, 75.4, 7.0), build="a" * 12),
+        dict(peer(1, 44.8, 7.5), build="a" * 12),
+        dict(peer(2, 10.0, 1.0), build=""),
+    ]
+    for name, rows in (("peers", peers), ("anchors", ANCHORS)):
+        with open(tmp_path / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    got = {
+        r["dataset"]: r
+        for r in report.calibration_rows()
+        if r["label"] == "d3rlpy-dt-repro" and r["dataset"].startswith("hopper-medium-replay")
+    }
+    assert sorted(got) == ["hopper-medium-replay@?", "hopper-medium-replay@aaaaaaaaaaaa"]
+    a, unknown = got["hopper-medium-replay@aaaaaaaaaaaa"], got["hopper-medium-replay@?"]
+    assert (a["seeds"], a["verdict"]) == (2, "calibrated") and math.isclose(a["rebuilt"], 60.1)
+    assert math.isclose(a["rebuilt_se"], 15.3) and math.isclose(a["threshold"], 34.9, abs_tol=0.05)
+    assert (unknown["seeds"], unknown["rebuilt"], unknown["verdict"]) == (1, 10.0, "not calibrated")
+    assert math.isclose(unknown["threshold"], 2 * math.sqrt(1 + 8.4**2))
+    assert report.render("calibration").endswith(
+        "The rows of hopper-medium-replay in results/peers*.csv name 2 builds of its data (1 of "
+        "hopper-medium-replay@?, 2 of hopper-medium-replay@aaaaaaaaaaaa; @? records no build): "
+        "each is shown as a dataset of its own, none averaged with another."
+    )

@@ -1147,6 +1147,58 @@ def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
     assert "no finished maze2d-large" in report.goal("M", "maze2d-large")
 
 
+def test_report_shows_each_build_of_a_dataset_apart(tmp_path, monkeypatch):
+    """qdc seeds 0 and 1 ran on build a… (10, 20 at 2k; 30, 50 at 4k), seed 2 on build b… (90, 95):
+    the scores table and the curve give a…'s mean, 40.0 ± 10.0 at 4k, and b…'s 95.0 apart, never
+    the mean of all three (58.3); bc, on a… alone, keeps its plain name until A-final.csv holds a
+    bc row that records no build, and then reads maze2d-umaze@a… and @? too. A note under each
+    block says so."""
+    import report
+
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    a, b = "a" * 12, "b" * 12
+    fields = ["grid", "run", "label", "env", "seed", "step", "score", "origin", "build"]
+    rows = [
+        dict(label=label, env=env, seed=seed, step=step, score=score, origin="rebuilt", build=x)
+        for label, env, seed, x, scores in (
+            ("qdc", "maze2d-umaze", 0, a, (10.0, 30.0)),
+            ("qdc", "maze2d-umaze", 1, a, (20.0, 50.0)),
+            ("qdc", "maze2d-umaze", 2, b, (90.0, 95.0)),
+            ("bc", "maze2d-medium", 0, a, (1.0, 2.0)),
+        )
+        for step, score in zip((2000, 4000), scores)
+    ]
+    rows = [dict(o, grid="A", run=f"{o['label']}-s{o['seed']}") for o in rows]
+    ex.write_rows(str(tmp_path / "A.csv"), fields, rows)
+    table = report.render("scores A").split("\n")
+    assert table[2:5] == [
+        "| qdc | maze2d-umaze@aaaaaaaaaaaa (rebuilt) | 4000 | ? | 30.0 (s0), 50.0 (s1) | "
+        "40.0 ± 10.0 |",
+        "| qdc | maze2d-umaze@bbbbbbbbbbbb (rebuilt) | 4000 | ? | 95.0 (s2) | 95.0 |",
+        "| bc | maze2d-medium (rebuilt) | 4000 | ? | 2.0 (s0) | 2.0 |",
+    ]
+    assert table[5:] == [
+        "",
+        "The rows of maze2d-umaze in results/A*.csv name 2 builds of its data (4 of "
+        "maze2d-umaze@aaaaaaaaaaaa, 2 of maze2d-umaze@bbbbbbbbbbbb): each is shown as a dataset "
+        "of its own, none averaged with another.",
+    ]
+    curve = report.render("curve A only=qdc").split("\n")
+    assert curve[2:4] == [
+        "| qdc, maze2d-umaze@aaaaaaaaaaaa (2 seeds) | 15.0 | 40.0 |",
+        "| qdc, maze2d-umaze@bbbbbbbbbbbb (1 seed) | 90.0 | 95.0 |",
+    ]
+    final = dict(rows[-1], episodes=50, build="")
+    ex.write_rows(str(tmp_path / "A-final.csv"), fields + ["episodes"], [final])
+    assert [o["env"] for o in report.rows_of("A") if o["label"] == "bc"] == 2 * [
+        "maze2d-medium@aaaaaaaaaaaa"
+    ]
+    assert [o["env"] for o in report.rows_of("A-final")] == ["maze2d-medium@?"]
+    assert "(1 of maze2d-medium@?, 2 of maze2d-medium@aaaaaaaaaaaa; @? records no build)" in (
+        report.render("scores A-final")
+    )
+
+
 def test_a_curve_can_leave_out_the_extensions_and_their_steps(tmp_path, monkeypatch):
     """`curve M by=seed skip=-50k`: the rows of dc-50k, and its 22k column, are left out;
     `only=-50k` shows them alone."""
