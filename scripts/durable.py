@@ -314,6 +314,13 @@ def main(cfg, resume: str = "", ckpt: dict | None = None, run_type=DurableRun) -
                 f"the run in {resume} was trained on {was[0]} ({was[1]} data) but "
                 f"{run.source.name} now resolves to {run.source.origin} data; restore that data"
             )
+        build = ckpt["source"].get("build", "")
+        if build and build != run.source.build:
+            raise ValueError(
+                f"the run in {resume} was trained on build {build} of {was[0]}, but "
+                f"{run.source.path} now holds build {run.source.build}; restore the file it was "
+                "trained on, or start a new run"
+            )
         run_dir = resume if os.path.isdir(resume) else os.path.dirname(os.path.abspath(resume))
         run.reopen(run_dir, ckpt)
     else:

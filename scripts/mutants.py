@@ -908,6 +908,14 @@ MUTANTS = [
         "scripts/test_durable.py",
     ),
     M(
+        "resume_build_unchecked",
+        "        if build and build != run.source.build:\n",
+        "        if False:\n",
+        "a run resumes on another build of its data, and its log joins two datasets' curves",
+        "scripts/durable.py",
+        "scripts/test_durable.py",
+    ),
+    M(
         "pending_kept",
         "            finally:\n                self.pending = None\n",
         "            finally:\n                pass\n",

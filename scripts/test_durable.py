@@ -604,3 +604,25 @@ def test_heldout_windows_come_from_the_heldout_trajectories_only(tmp_path, tiny_
     last = run.held["states"][:, -1]
     assert 0 < held.sum() < run.ds.n
     assert (last[:, None, :] == held_states[None]).all(-1).any(1).all()
+
+
+def test_a_run_does_not_resume_on_another_build_of_its_data(tmp_path, tiny_maze):
+    """Trained 10 steps on a copy of the tiny maze, whose first reward is then changed: the
+    resume is refused before any step, naming both builds; the file restored, it resumes."""
+    import shutil
+
+    import h5py
+
+    path = str(tmp_path / "copy.hdf5")
+    shutil.copy(tiny_maze, path)
+    durable.main(tiny_config(tmp_path, path, run_name="a", eval_episodes=0, steps=10))
+    with h5py.File(path, "r+") as f:
+        first = float(f["rewards"][0])
+        f["rewards"][0] = first + 1.0
+    was = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["source"]["build"]
+    more = tiny_config(tmp_path, path, run_name="a", eval_episodes=0, steps=20)
+    with pytest.raises(ValueError, match=f"build {was} of .* now holds build [0-9a-f]{{12}};"):
+        durable.main(more, resume=str(tmp_path / "a"))
+    with h5py.File(path, "r+") as f:
+        f["rewards"][0] = first
+    assert durable.main(more, resume=str(tmp_path / "a"))["steps"] == 20
