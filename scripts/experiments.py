@@ -1281,6 +1281,34 @@ CLAIMS = (
             else ()
         )
     ]
+    # grid G, Table 1's Gym half at this CPU's budget (its DC column: DC's own code)
+    + [
+        row
+        for env, rel, qdc, dc in (
+            ("walker2d-medium-replay", ">", "99.4", "76.6"),
+            ("hopper-medium", "≈", "92.8", "92.5"),
+            ("halfcheetah-medium", ">", "47.4", "43"),
+        )
+        for row in (
+            (
+                "G",
+                env,
+                "qdc",
+                rel,
+                "dc",
+                f"QDC against DC as DC's repository trains it (Table 1, {env}: QDC {qdc}, DC {dc})",
+            ),
+            (
+                "G",
+                env,
+                "qdc",
+                ">",
+                "bc",
+                f"the Q term itself: QDC above the same actor and recipe without the critic "
+                f"({env}; no number in the paper)",
+            ),
+        )
+    ]
     + [
         (
             "B",
@@ -1330,7 +1358,10 @@ RULE = (
     'and is not shown at this budget otherwise; "a ≈ b" holds when the test finds no difference '
     "(which does not show that there is none). ± is the standard error over seeds; t, its "
     "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
-    "difference beyond twice its standard error as shown; a verdict where the two disagree says so."
+    "difference beyond twice its standard error as shown; a verdict where the two disagree says so. "
+    "The K row (Fig. 2) asks instead whether the score depends on K: a one-way ANOVA of each "
+    "method's scores over its K values, at 5 %. On rebuilt Gym data each row also gives the "
+    "calibration of its dataset (results/calibration.csv)."
 )
 
 
@@ -1418,6 +1449,95 @@ def alone_rows(grid, final_evals=False):
         and o["run"] in of
         and (int(o["eval_seed"]) >= FINAL_SEED) == final_evals
     ]
+
+
+def calibration_note(env):
+    """'; data: <the calibration's verdict> (...)' for a dataset in results/calibration.csv with a
+    measured row of d3rlpy's DT, '' for any other: the gap beside each verdict on rebuilt data."""
+    path = os.path.join(RESULTS, "calibration.csv")
+    if not os.path.isfile(path):
+        return ""
+    for r in csv.DictReader(open(path)):
+        if r["label"] == "d3rlpy-dt-repro" and r["dataset"] == env and r["rebuilt"]:
+            step = int(r["step"]) // 1000
+            return (
+                f"; data: {r['verdict']} (d3rlpy's DT at {step}k: {float(r['rebuilt']):.1f} here, "
+                f"{float(r['anchor']):.1f} on D4RL's file, {float(r['difference']):+.1f})"
+            )
+    return ""
+
+
+# Fig. 2's claim, tested by grid K: (grid, env, method that stays stable, method that varies)
+K_CLAIM = ("K", "walker2d-medium-replay", "qdc", "qt")
+
+
+def k_scores(rows, env, method):
+    """{K: {seed: score}} of `method`'s runs labelled METHOD-K<n> on env, each K at the last step
+    its seeds reached (scores_at), and {K: the runs' planned steps, the step read}."""
+    scores, steps = {}, {}
+    for label in dict.fromkeys(o["label"] for o in rows if o["env"] == env):
+        if label.startswith(f"{method}-K") and label[len(method) + 2 :].isdigit():
+            k = int(label[len(method) + 2 :])
+            scores[k], step = scores_at(rows, env, label)
+            planned = max(int(o["steps"]) for o in rows if o["label"] == label)
+            steps[k] = (planned, step)
+    return dict(sorted(scores.items())), steps
+
+
+def k_verdict(rows):
+    """The verdict table's row for Fig. 2: each method's mean score at each K; the range of those
+    means over the K that both methods ran; one-way ANOVA of the scores on K for each method
+    (scipy.stats.f_oneway), where every K has two or more seeds. "QDC stays stable across K; QT
+    varies more" holds when QDC's scores show no effect of K at 5 % and QT's do (no effect found
+    does not show that there is none)."""
+    grid, env, stable, varies = K_CLAIM
+    claim = (
+        "QDC stays stable across K; QT varies more (Fig. 2, walker2d-medium-replay, K from 10 to "
+        "80: a picture, no numbers)"
+    )
+    by = {m: k_scores(rows, env, m) for m in (stable, varies)}
+    if any(len(by[m][0]) < 2 for m in by):
+        short = [m for m in by if len(by[m][0]) < 2]
+        return (
+            f"| {claim} | grid {grid}: {', '.join(short)} at fewer than two K | | | not measured |"
+        )
+    running = [
+        f"{m} at K {k}" for m in by for k, (planned, step) in by[m][1].items() if step < planned
+    ]
+    means = {m: {k: sum(v.values()) / len(v) for k, v in by[m][0].items()} for m in by}
+    shared = sorted(set(means[stable]) & set(means[varies]))
+    cells = []
+    for m in by:
+        seeds = min(len(v) for v in by[m][0].values())
+        at = ", ".join(f"K {k} {x:.1f}" for k, x in means[m].items())
+        cells.append(f"{m} ({seeds} seed{'s' if seeds > 1 else ''} at each K): {at}")
+    spread = {m: max(means[m][k] for k in shared) - min(means[m][k] for k in shared) for m in by}
+    span = f"K {shared[0]} to {shared[-1]}"
+    diff = f"range of the means over {span}: {stable} {spread[stable]:.1f}, {varies} {spread[varies]:.1f}"
+    measured = f"{env}: " + "; ".join(cells) + calibration_note(env)
+    if running:
+        verdict = f"running ({', '.join(running)}): no verdict before the runs' last step"
+        return f"| {claim} | {measured} | {diff} | | {verdict} |"
+    if any(len(v) < 2 for m in by for v in by[m][0].values()):
+        return f"| {claim} | {measured} | {diff} | | one seed at some K: no test, no verdict |"
+    from scipy import stats
+
+    p = {}
+    tests = []
+    for m in by:
+        r = stats.f_oneway(*[list(v.values()) for v in by[m][0].values()])
+        p[m] = float(r.pvalue)
+        shown = "p < 0.001" if p[m] < 0.001 else f"p = {p[m]:.3f}"
+        tests.append(f"{m}: F = {float(r.statistic):.2f}, {shown}")
+    if p[stable] >= ALPHA and p[varies] < ALPHA:
+        verdict = "holds"
+    elif p[stable] < ALPHA and p[varies] >= ALPHA:
+        verdict = "goes the other way"
+    else:
+        verdict = "not shown at this budget"
+    return (
+        f"| {claim} | {measured} | {diff} | one-way ANOVA over K, {'; '.join(tests)} | {verdict} |"
+    )
 
 
 def verdicts(final_evals=False):
@@ -1515,11 +1635,14 @@ def verdicts(final_evals=False):
         measured = f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))}"
         if left:
             measured += f" ({left})"
+        measured += calibration_note(env)
         diff = f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}"
         print(
             f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "
             f"{welch_cell(test)} | {verdict} |"
         )
+    k_path = os.path.join(RESULTS, f"{K_CLAIM[0]}{'-final' if final_evals else ''}.csv")
+    print(k_verdict(list(csv.DictReader(open(k_path))) if os.path.isfile(k_path) else []))
 
 
 class Recorder:

@@ -1276,3 +1276,80 @@ def test_the_peers_block_sets_each_algorithm_by_its_defaults_beside_its_reproduc
         "| d3rlpy-td3bc | hopper-medium-replay (rebuilt) | 11.0 (s0) at 20k | – |",
         "| d3rlpy-dt | maze2d-medium (rebuilt) | not run yet | 5.0 (s0) at 2k |",
     ]
+
+
+def k_rows(scores, steps=20_000, step=20_000):
+    """Grid K rows: scores {label: {seed: score}}, each at `step` of a `steps`-step run."""
+    return [
+        dict(
+            env="walker2d-medium-replay",
+            label=label,
+            seed=str(seed),
+            step=str(step),
+            score=str(x),
+            steps=str(steps),
+        )
+        for label, by_seed in scores.items()
+        for seed, x in by_seed.items()
+    ]
+
+
+def test_the_k_row_tests_each_methods_dependence_on_k_by_one_way_anova():
+    """qdc scores 50 and 52 at every K: its group means are equal, so F = 0 and p = 1. qt's means
+    are 11, 51 and 91 (seeds 10/12, 50/52, 90/92): between groups 2·(40² + 0 + 40²) = 6400 over
+    2 df, 3200; within, 2 per group over 3 df, 2; F = 1600, p far below 5 %. So the claim holds,
+    with ranges 0.0 and 80.0 over K 10 to 40 (qdc's K 80 is left out of the shared range)."""
+    scores = {
+        "qdc-K10": {0: 50, 1: 52},
+        "qdc-K20": {0: 50, 1: 52},
+        "qdc-K40": {0: 52, 1: 50},
+        "qdc-K80": {0: 30, 1: 32},
+        "qt-K10": {0: 10, 1: 12},
+        "qt-K20": {0: 50, 1: 52},
+        "qt-K40": {0: 90, 1: 92},
+    }
+    row = ex.k_verdict(k_rows(scores))
+    assert "range of the means over K 10 to 40: qdc 0.0, qt 80.0" in row
+    assert "qt: F = 1600.00, p < 0.001" in row
+    assert "qdc (2 seeds at each K): K 10 51.0, K 20 51.0, K 40 51.0, K 80 31.0" in row
+    # qdc's K 80 is in its own ANOVA: means 51, 51, 51, 31 around 46 give 2·(3·25 + 225) = 600
+    # over 3 df, within 8 over 4 df: F = 100, so both depend on K
+    assert "qdc: F = 100.00, p < 0.001" in row
+    assert row.endswith("| not shown at this budget |")
+    scores.pop("qdc-K80")
+    row = ex.k_verdict(k_rows(scores))
+    assert "qdc: F = 0.00, p = 1.000" in row and row.endswith("| holds |")
+    flipped = {
+        k.replace("qdc", "x").replace("qt", "qdc").replace("x", "qt"): v for k, v in scores.items()
+    }
+    assert ex.k_verdict(k_rows(flipped)).endswith("| goes the other way |")
+
+
+def test_the_k_row_gives_no_verdict_on_one_seed_or_before_the_runs_end():
+    one = {"qdc-K10": {0: 50}, "qdc-K20": {0: 60}, "qt-K10": {0: 40}, "qt-K20": {0: 70}}
+    row = ex.k_verdict(k_rows(one))
+    assert "range of the means over K 10 to 20: qdc 10.0, qt 30.0" in row
+    assert row.endswith("| one seed at some K: no test, no verdict |")
+    assert ex.k_verdict(k_rows(one, step=8_000)).endswith(
+        "(qdc at K 10, qdc at K 20, qt at K 10, qt at K 20): no verdict before the runs' last step |"
+    )
+    assert ex.k_verdict(k_rows({"qdc-K10": {0: 50}}))[-16:] == "| not measured |"
+
+
+def test_a_verdict_on_rebuilt_gym_data_states_its_calibration(tmp_path, monkeypatch):
+    """calibration_note reads results/calibration.csv: a measured row of d3rlpy's DT gives its
+    verdict and numbers; an unmeasured one, another peer's, or another dataset gives nothing."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
+    assert ex.calibration_note("hopper-medium") == ""
+    fields = "label,dataset,step,seeds,rebuilt,rebuilt_se,anchor_file,anchor,anchor_se,difference,threshold,verdict,data"
+    (tmp_path / "calibration.csv").write_text(
+        fields
+        + "\nd3rlpy-dt-repro,hopper-medium,20000,1,35.20,1.00,v2,55.90,2.60,-20.70,15.00,not calibrated,x"
+        + "\nd3rlpy-dt-repro,walker2d-medium,20000,0,,,v2,71.10,1.10,,,not measured yet,"
+        + "\nd3rlpy-iql-repro,walker2d-medium-replay,100000,1,20.00,1.00,v0,11.30,1.50,8.70,15.00,calibrated,x\n"
+    )
+    assert ex.calibration_note("hopper-medium") == (
+        "; data: not calibrated (d3rlpy's DT at 20k: 35.2 here, 55.9 on D4RL's file, -20.7)"
+    )
+    assert ex.calibration_note("walker2d-medium") == ""
+    assert ex.calibration_note("walker2d-medium-replay") == ""
