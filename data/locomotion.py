@@ -278,11 +278,12 @@ def update_choice(env: str, step: int, stoch: float, det: float):
         ch.update(expert_step=step, expert_return=stoch, expert_det_return=det)
     ch["last_step"] = step
     write_atomic(path, json.dumps(ch, indent=1))
-    for f in glob.glob(
-        os.path.join(d, "step_*.pt")
-    ):  # keep: all up to medium (for medium-replay), the expert
+    # keep every checkpoint up to medium and up to D4RL's medium-replay size (the stream
+    # medium-replay re-rolls), and the expert
+    kept = max(ch.get("medium_step") or 0, D4RL_SIZES["medium-replay"][env])
+    for f in glob.glob(os.path.join(d, "step_*.pt")):
         s = int(os.path.basename(f)[5:-3])
-        if ch.get("medium_step") is not None and s > ch["medium_step"] and s != ch["expert_step"]:
+        if ch.get("medium_step") is not None and s > kept and s != ch["expert_step"]:
             os.remove(f)
     return ch
 
@@ -301,6 +302,8 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
 
     env = make_env(env_name)
     od, ad = env.observation_space.shape[0], env.action_space.shape[0]
+    # the seed sets the networks' initial weights too
+    torch.manual_seed(seed)
     sac = SAC(od, ad)
     bufp = {k: os.path.join(sdir, f"buf_{k}.npy") for k in ("o", "a", "r", "o2", "d")}
     shapes = {

@@ -233,14 +233,19 @@ def test_twin_critics_are_independent():
 
 
 def test_choice_and_pruning(tmp_path, monkeypatch):
+    """Medium: the first checkpoint in hopper's band (1300-1700), 20; expert: the best, 60. Kept:
+    every checkpoint up to D4RL's medium-replay size (here 30) and the expert."""
     monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path))
+    sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 30}})
+    monkeypatch.setattr(L, "D4RL_SIZES", sizes)
     pdir = tmp_path / "hopper"
     pdir.mkdir()
     for step, ret in ((10, 100), (20, 1500), (30, 2500), (40, 1400), (50, 2000), (60, 3000)):
         (pdir / f"step_{step}.pt").write_bytes(b"x")
         ch = L.update_choice("hopper", step, ret, ret)
     assert ch["medium_step"] == 20 and ch["expert_step"] == 60 and ch["expert_return"] == 3000
-    assert sorted(os.listdir(pdir)) == ["chosen.json", "step_10.pt", "step_20.pt", "step_60.pt"]
+    kept = ["chosen.json", "step_10.pt", "step_20.pt", "step_30.pt", "step_60.pt"]
+    assert sorted(os.listdir(pdir)) == kept
 
 
 def test_make_env_time_limit():
@@ -270,3 +275,20 @@ def test_curves_rows_replace_same_step(tmp_path, monkeypatch):
         and float(rows[0]["stochastic_mean"]) == 7.0
         and len(L.curves("walker2d")) == 1
     )
+
+
+def test_a_fresh_sac_run_starts_from_weights_its_seed_sets(tmp_path, monkeypatch):
+    """Two from-scratch runs at seed 3 store the same actor at the end of the warm-up (before any
+    update, so: the initial weights), whatever the process drew before; seed 4 stores another."""
+    monkeypatch.setattr(L, "WARMUP", 50)
+    monkeypatch.setattr(L, "SAVE_EVERY", 50)
+    monkeypatch.setattr(L, "BUFFER", 100)
+    actors = []
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path / name / "policies"))
+        monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / name / "state"))
+        torch.rand(7)  # the global RNG in another state each time
+        L.train("hopper", steps=50, seed=seed)
+        actors.append(torch.load(tmp_path / name / "policies" / "hopper" / "step_50.pt"))
+    assert all(torch.equal(actors[0][k], actors[1][k]) for k in actors[0])
+    assert not all(torch.equal(actors[0][k], actors[2][k]) for k in actors[0])
