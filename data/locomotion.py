@@ -579,6 +579,41 @@ def _layers(pdir, step):
     return actor_layers(torch.load(os.path.join(pdir, f"step_{step}.pt"), weights_only=True))
 
 
+def stream_end(env: str, medium_step: int, checkpoints: list) -> int:
+    """How far medium-replay's stream runs: to D4RL's medium-replay size where this SAC run kept
+    every checkpoint up to it (D4RL's SAC reached its medium level at about that size; this one
+    reaches the band sooner or later), else to the medium checkpoint."""
+    size = D4RL_SIZES["medium-replay"][env]
+    needed = range(CKPT_EVERY, size, CKPT_EVERY)
+    if medium_step < size and set(needed) <= set(checkpoints):
+        return size
+    return medium_step
+
+
+def recorded_stream(env: str, n: int, state_dir: str) -> dict | None:
+    """The first n transitions SAC's training collected, in D4RL's layout: D4RL's own
+    medium-replay. `train` keeps them in data/train_state/<env>/ (not committed: a run from
+    scratch at the same seed collects them again). An episode ends at a terminal, or where the
+    next row does not start from this row's next observation (a reset after 1000 steps: a
+    timeout); the last row is a timeout unless terminal. None when the buffer is not on this
+    machine, holds fewer than n, or has wrapped around. state_dir: the train_state folder beside
+    the policies folder of the same run."""
+    sdir = os.path.join(state_dir, env)
+    names = dict(o="observations", a="actions", r="rewards", o2="next_observations", d="terminals")
+    paths = {k: os.path.join(sdir, f"buf_{k}.npy") for k in names}
+    state = os.path.join(sdir, "state.pt")
+    if not os.path.exists(state) or not all(os.path.exists(p) for p in paths.values()):
+        return None
+    t = torch.load(state, weights_only=False)["t"]
+    if t < n or t > BUFFER:
+        return None
+    out = {names[k]: np.array(np.load(p, mmap_mode="r")[:n]) for k, p in paths.items()}
+    out["terminals"] = out["terminals"] > 0.5
+    reset = np.any(out["observations"][1:] != out["next_observations"][:-1], axis=1)
+    out["timeouts"] = np.append(reset, True) & ~out["terminals"]
+    return out
+
+
 def build(
     name: str,
     path: str,
@@ -609,14 +644,25 @@ def build(
             ckpts = sorted(
                 int(os.path.basename(f)[5:-3]) for f in glob.glob(os.path.join(pdir, "step_*.pt"))
             )
-            ckpts = [c for c in ckpts if ch.get("warmup", WARMUP) <= c < step]
+            ckpts = [c for c in ckpts if ch.get("warmup", WARMUP) <= c]
             if not ckpts or ckpts[0] != ch.get("warmup", WARMUP):
                 raise RuntimeError(
                     f"{name}: checkpoints before step {step} are missing in {pdir} -- "
                     + TRAIN_HINT.format(env=env)
                 )
+            end = n_transitions or stream_end(env, step, ckpts)
+            # the run's buffer, kept by `train` in the tree that holds its policies
+            state_dir = os.path.join(os.path.dirname(os.path.dirname(pdir)), "train_state")
+            stream = recorded_stream(env, end, state_dir)
+            steps["stream_end"] = end
+            if stream is not None:
+                steps["stream"] = "recorded: the SAC run's own replay buffer"
+                chunks.append(stream)
+                continue
+            steps["stream"] = "re-rolled from the run's checkpoints"
+            ckpts = [c for c in ckpts if c < end]
             schedule = [(0, None)] + [(c, _layers(pdir, c)) for c in ckpts]
-            n, steps["policy_steps"] = n_transitions or step, json.dumps(ckpts)
+            n, steps["policy_steps"] = end, json.dumps(ckpts)
         else:
             schedule, n = [(0, _layers(pdir, step))], n_transitions or 1_000_000
             steps[f"{k}_policy_step"] = step
@@ -630,8 +676,9 @@ def build(
         "medium": "1M sampled-action transitions from the first SAC checkpoint in D4RL's medium band",
         "expert": "1M sampled-action transitions from the best SAC checkpoint",
         "medium-expert": "medium then expert, concatenated",
-        "medium-replay": "SAC training stream re-generated: uniform random warm-up, then each checkpoint "
-        "(sampling) for the env steps it was trained over, up to the medium checkpoint",
+        "medium-replay": "SAC's training stream: uniform random warm-up, then the policy as it "
+        "trained, to D4RL's size where the run's checkpoints reach it, else to the medium "
+        "checkpoint (attrs: stream, stream_end)",
     }[kind]
     attrs = {
         "source": "rebuilt",

@@ -292,3 +292,64 @@ def test_a_fresh_sac_run_starts_from_weights_its_seed_sets(tmp_path, monkeypatch
         actors.append(torch.load(tmp_path / name / "policies" / "hopper" / "step_50.pt"))
     assert all(torch.equal(actors[0][k], actors[1][k]) for k in actors[0])
     assert not all(torch.equal(actors[0][k], actors[2][k]) for k in actors[0])
+
+
+def test_recorded_stream_cuts_episodes_at_terminals_and_resets(tmp_path):
+    """Six rows: an episode ending in a terminal at row 2; one cut by the time limit at row 4
+    (row 5 starts from a reset, not from row 4's next observation); row 5, the last, unfinished.
+    terminals = row 2 only, timeouts = rows 4 and 5. A buffer short of n, or wrapped around
+    (t > BUFFER), gives None, as does a missing one."""
+    sdir = tmp_path / "hopper"
+    sdir.mkdir()
+    o = np.arange(6, dtype=np.float32)[:, None].repeat(2, 1)  # row i observes (i, i)
+    o2 = o + 1  # each row's next observation is the next row's own...
+    o2[4] = 99  # ...but for row 4, after which the env was reset
+    rows = dict(o=o, a=np.zeros((6, 1)), r=np.arange(6.0), o2=o2, d=[0, 0, 1, 0, 0, 0])
+    for k, v in rows.items():
+        np.save(sdir / f"buf_{k}.npy", np.asarray(v, np.float32))
+    torch.save({"t": 6}, sdir / "state.pt")
+    out = L.recorded_stream("hopper", 6, str(tmp_path))
+    assert out["terminals"].tolist() == [False, False, True, False, False, False]
+    assert out["timeouts"].tolist() == [False, False, False, False, True, True]
+    assert out["rewards"].tolist() == [0, 1, 2, 3, 4, 5]
+    assert L.recorded_stream("hopper", 4, str(tmp_path))["timeouts"].tolist() == [0, 0, 0, 1]
+    assert L.recorded_stream("hopper", 7, str(tmp_path)) is None
+    torch.save({"t": L.BUFFER + 1}, sdir / "state.pt")
+    assert L.recorded_stream("hopper", 6, str(tmp_path)) is None
+    assert L.recorded_stream("walker2d", 6, str(tmp_path)) is None
+
+
+def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkeypatch):
+    """A tiny SAC run (50 random warm-up steps, checkpoints every 50, 150 steps) keeps its buffer
+    beside its policies. With D4RL's size set to 120 and the medium checkpoint at 100, the
+    checkpoints cover 50 and 100, so medium-replay is the buffer's first 120 rows, exactly: its
+    episodes are contiguous (each row's next observation starts the next row unless the episode
+    ended). With the buffer gone it is re-rolled from the checkpoints to the same length."""
+    for name, value in (("WARMUP", 50), ("CKPT_EVERY", 50), ("SAVE_EVERY", 50), ("BUFFER", 500)):
+        monkeypatch.setattr(L, name, value)
+    sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 120}})
+    monkeypatch.setattr(L, "D4RL_SIZES", sizes)
+    monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path / "policies"))
+    monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "train_state"))
+    monkeypatch.setattr(L, "CURVES", str(tmp_path / "curves.csv"))
+    monkeypatch.setattr(L, "evaluate", lambda *a, **k: (1500.0, 1.0, 1500.0))  # medium at 50
+    L.train("hopper", steps=150, seed=0)
+    pdir = tmp_path / "policies" / "hopper"
+    choice = json.loads((pdir / "chosen.json").read_text())
+    choice["medium_step"] = 100
+    (pdir / "chosen.json").write_text(json.dumps(choice))
+    path = L.build("hopper-medium-replay", str(tmp_path / "a.hdf5"), progress=False, n_envs=2)
+    with h5py.File(path) as f:
+        got = {k: f[k][()] for k in ("observations", "next_observations", "terminals", "timeouts")}
+        assert f.attrs["stream_end"] == 120 and f.attrs["stream"].startswith("recorded")
+    buf = np.load(tmp_path / "train_state" / "hopper" / "buf_o.npy")[:120]
+    assert np.array_equal(got["observations"], buf)
+    ended = got["terminals"] | got["timeouts"]
+    same = np.all(got["observations"][1:] == got["next_observations"][:-1], axis=1)
+    assert np.array_equal(same, ~ended[:-1]) and ended[-1]
+    for f in (tmp_path / "train_state" / "hopper").glob("buf_*.npy"):
+        f.unlink()
+    path = L.build("hopper-medium-replay", str(tmp_path / "b.hdf5"), progress=False, n_envs=2)
+    with h5py.File(path) as f:
+        assert len(f["rewards"]) == 120 and f.attrs["stream"].startswith("re-rolled")
+        assert json.loads(f.attrs["policy_steps"]) == [50, 100]
