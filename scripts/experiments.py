@@ -236,7 +236,10 @@ GRIDS = {
     "M": M_AB
     + [extended(line, 50_000) for line in lines(M_AB)]
     + M_C
-    + [extended(line, 50_000) for line in lines(M_C)],
+    + [extended(line, 50_000) for line in lines(M_C)]
+    # dc at DC's own budget (100k steps; issue 39): trained from step 0, its rows to 20k must equal
+    # the 20k runs' digit for digit (the schedule does not depend on --steps)
+    + runs("dc", "maze2d-medium", (0, 1, 2), 100_000, 2_000, tag="-100k", holdout=0.0),
     # G, the Gym half at this CPU's budget (issue 37): qdc, dc (DC's recipe, with DC's own K and width
     # where its README gives them: hopper-medium) and bc, 20k steps of batch 64, an evaluation every 2k,
     # seed-major; walker2d-medium-replay (Table 1's widest QDC-DC gap) and hopper-medium (the design
