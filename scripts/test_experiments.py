@@ -1076,15 +1076,20 @@ def test_list_leaves_a_finished_runs_folder_as_it_is(tmp_path):
 
 
 def test_skip_leaves_out_grid_ms_extensions_and_line_c():
-    """--skip=-50k,-eta1,-qt keeps M's lines (a) and (b): qdc, dc and bc on both mazes, 3 seeds each."""
-    kept = ex.select(ex.GRIDS["M"], skip="-50k,-eta1,-qt")
+    """--skip=-50k,-100k,-eta1,-qt keeps M's lines (a) and (b): qdc, dc and bc on both mazes, 3
+    seeds each; -100k alone is dc at DC's budget on maze2d-medium, 3 seeds."""
+    kept = ex.select(ex.GRIDS["M"], skip="-50k,-100k,-eta1,-qt")
     assert len(kept) == 18 and {r["label"] for r in kept} == {"qdc", "dc", "bc"}
+    dc = ex.select(ex.GRIDS["M"], only="-100k")
+    assert [(r["env"], r["label"], r["seed"], r["steps"]) for r in dc] == [
+        ("maze2d-medium", "dc-100k", seed, 100_000) for seed in (0, 1, 2)
+    ]
     assert [r["name"] for r in ex.select(ex.GRIDS["M"], only="large-dc", skip="-50k")] == [
         "maze2d-large-dc-s0",
         "maze2d-large-dc-s1",
         "maze2d-large-dc-s2",
     ]
-    assert len(ex.select(ex.GRIDS["M"])) == 40
+    assert len(ex.select(ex.GRIDS["M"])) == 43
 
 
 def test_goal_splits_a_maze_score_into_arrival_and_stay(tmp_path, monkeypatch):
