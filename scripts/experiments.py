@@ -1164,6 +1164,11 @@ def alone(root, grid, entries, episodes, rules=()):
             )
 
 
+# a claim that sets each method at its own runs' last step (a budget claim: qdc at 20k against dc
+# at 100k), not both at their last common evaluation
+OWN_STEPS = "each at its own last step"
+
+
 # The paper's claims that grids A and B test: (grid, env, method a, relation, method b, the paper's numbers).
 CLAIMS = (
     [
@@ -1236,6 +1241,24 @@ CLAIMS = (
                 f"the Q term itself: QDC above the same actor and recipe without the critic "
                 f"(maze2d-{maze})",
             ),
+        )
+        + (
+            (
+                (
+                    "M",
+                    f"maze2d-{maze}",
+                    "qdc",
+                    ">",
+                    "dc-100k",
+                    f"the same at DC's own budget: QDC at 20k steps above DC as its repository "
+                    f"trains it for 100k (maze2d-{maze})",
+                    OWN_STEPS,
+                ),
+            )
+            if maze == "medium"
+            else ()
+        )
+        + (
             (
                 "M-alone",
                 f"maze2d-{maze}",
@@ -1543,6 +1566,12 @@ def k_verdict(rows):
     )
 
 
+def runs_length(rows, env, label):
+    """The `steps` its runs were planned for (0 when no row gives it)."""
+    planned = [int(o["steps"]) for o in rows if o["env"] == env and o["label"] == label]
+    return max(planned, default=0)
+
+
 def verdicts(final_evals=False):
     """The README's table: for each claim, both methods' scores at their last common evaluation
     (of the seeds that reach it: scores_at), mean ± s.e. over seeds, Welch's test of the difference
@@ -1554,6 +1583,8 @@ def verdicts(final_evals=False):
     print("| claim (paper) | measured here | difference | Welch's test | verdict |")
     print("|---|---|---|---|---|")
     for grid, env, a, rel, b, paper, *other in CLAIMS:  # other: the grid of b's rows, when not a's
+        own = OWN_STEPS in other  # each method at its own last step, not at their last common one
+        other = [g for g in other if g != OWN_STEPS]
 
         def read(g):
             return (
@@ -1594,6 +1625,7 @@ def verdicts(final_evals=False):
             where = other[0] if other and missing == b else f"grid {grid}"
             print(f"| {paper} | {where}: {missing}: {what} | | | not measured |")
             continue
+        reached = {a: step_a, b: step_b}
         step = min(step_a, step_b)
         planned = max(
             (
@@ -1611,7 +1643,12 @@ def verdicts(final_evals=False):
                     for m in (a, b)
                 ),
             )
-        sa, sb = scores_at(rows, env, a, step)[0], scores_at(rows, env, b, step)[0]
+        at = {a: step, b: step}
+        if own:  # each at its own runs' length once both have reached it, else at its furthest
+            ends = {m: runs_length(rows, env, m) for m in (a, b)}
+            at = ends if all(reached[m] >= ends[m] for m in (a, b)) else reached
+            step = planned if at == ends else min(reached.values())
+        sa, sb = scores_at(rows, env, a, at[a])[0], scores_at(rows, env, b, at[b])[0]
         (ma, ea), (mb, eb) = mean_se(list(sa.values())), mean_se(list(sb.values()))
         d, ed = ma - mb, math.sqrt(ea**2 + eb**2)
         test = None
@@ -1631,6 +1668,8 @@ def verdicts(final_evals=False):
             if final_evals
             else f"{step // 1000}k steps of batch {o['batch_size']}"
         )
+        if own:
+            how = f"{a} at {at[a] // 1000}k steps, {b} at {at[b] // 1000}k, batch {o['batch_size']}"
         left = "; ".join(
             f"{m} seed {', '.join(str(s) for s in seeds)} started elsewhere, left out"
             for m, seeds in apart.items()

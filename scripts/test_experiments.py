@@ -1358,3 +1358,45 @@ def test_a_verdict_on_rebuilt_gym_data_states_its_calibration(tmp_path, monkeypa
     )
     assert ex.calibration_note("walker2d-medium") == ""
     assert ex.calibration_note("walker2d-medium-replay") == ""
+
+
+def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypatch, capsys):
+    """qdc's 20k runs score 90, 100, 110 at 20k; dc-100k's score 10, 20, 30 at 20k and 30, 40, 50
+    at 100k. The claim "qdc at 20k > dc at 100k" reads 100 against 40: +60.0 ± √(100/3 + 100/3)
+    = ±8.2, t = 7.35 on df 4 (equal variances and sizes: 2·(3 - 1)). While dc-100k stands at
+    60k, the row gives no verdict and shows both at their furthest (qdc 20k, dc-100k 60k)."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
+    monkeypatch.setattr(ex, "calibration_note", lambda env: "")
+    qdc = [("qdc", s, 20_000, 20_000, x) for s, x in enumerate((90, 100, 110))]
+    dc = [("dc-100k", s, 100_000, 20_000, x) for s, x in enumerate((10, 20, 30))]
+    dc_end = [("dc-100k", s, 100_000, 100_000, x) for s, x in enumerate((30, 40, 50))]
+    dc_mid = [("dc-100k", s, 100_000, 60_000, x) for s, x in enumerate((25, 35, 45))]
+    claim = ("M", "maze2d-medium", "qdc", ">", "dc-100k", "budget", ex.OWN_STEPS)
+    monkeypatch.setattr(ex, "CLAIMS", [claim])
+    fields = ["env", "label", "seed", "step", "score", "steps", "origin", "batch_size"]
+    for rows, verdict in ((qdc + dc + dc_mid, "running"), (qdc + dc + dc_mid + dc_end, "holds")):
+        with open(tmp_path / "M.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fields)
+            w.writeheader()
+            for label, seed, steps, step, score in rows:
+                w.writerow(
+                    dict(
+                        env="maze2d-medium",
+                        label=label,
+                        seed=seed,
+                        step=step,
+                        score=score,
+                        steps=steps,
+                        origin="rebuilt",
+                        batch_size=64,
+                    )
+                )
+        ex.verdicts()
+        (row,) = [x for x in capsys.readouterr().out.splitlines() if x.startswith("| budget")]
+        if verdict == "running":
+            assert "qdc at 20k steps, dc-100k at 60k" in row and "running" in row
+            assert "dc-100k 35.0 ± 5.8 (3 seeds)" in row
+        else:
+            assert "qdc at 20k steps, dc-100k at 100k, batch 64" in row
+            assert "qdc 100.0 ± 5.8 (3 seeds), dc-100k 40.0 ± 5.8 (3 seeds)" in row
+            assert "+60.0 ± 8.2" in row and "t = 7.35, df 4.0" in row and row.endswith("| holds |")
