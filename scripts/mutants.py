@@ -1217,6 +1217,27 @@ MUTANTS = [
         "an env that reports no success (locomotion) gets a success rate of 0 in every row",
     ),
     M(
+        "log_row_sums_not_means",
+        "        return {k: float(v) / self.n_sum for k, v in self.sums.items()}\n",
+        "        return {k: float(v) for k, v in self.sums.items()}\n",
+        "log.csv's losses are sums over the steps since the last row, not their means",
+        tests="test_run.py",
+    ),
+    M(
+        "progress_line_shows_no_losses",
+        "for k in self.SHOWN if k in losses)",
+        "for k in () if k in losses)",
+        "the progress line drops the losses it shows (bc, q, critic)",
+        tests="test_run.py",
+    ),
+    M(
+        "checkpoint_step_zero",
+        "            step=step,\n            agent=self.agent.state_dict(),",
+        "            step=0,\n            agent=self.agent.state_dict(),",
+        "every checkpoint says step 0: a resume starts the run again",
+        tests="scripts/test_durable.py",
+    ),
+    M(
         "step0_checkpoint_not_written",
         "        self.checkpoint(0)\n",
         "        pass\n",
