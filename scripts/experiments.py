@@ -254,12 +254,21 @@ GRIDS = {
     # K, Fig. 2 at this CPU's budget: qdc at K = 10, 20, 40, 80 and qt at K = 10, 20, 40 on
     # walker2d-medium-replay, 20k steps, seed 0 first, then seeds 1 and 2; qt at K = 80 (about 22
     # core-hours a run) last.
+    # qdc at K = 20, walker2d-medium-replay's own K, is grid G's qdc run, lent to K (run_dir): the same
+    # training, since an evaluation changes no training step, read at G's evaluations (every 2k).
     "K": [
         r
         for seed in (0, 1, 2)
         for m, Ks in (("qdc", (10, 20, 40, 80)), ("qt", (10, 20, 40)))
         for K in Ks
-        for r in runs(m, "walker2d-medium-replay", (seed,), 20_000, 4_000, tag=f"-K{K}", K=K)
+        for r in (
+            [
+                dict(g, label="qdc-K20", lent_by="G")
+                for g in runs(m, "walker2d-medium-replay", (seed,), 20_000, 2_000)
+            ]
+            if (m, K) == ("qdc", 20)
+            else runs(m, "walker2d-medium-replay", (seed,), 20_000, 4_000, tag=f"-K{K}", K=K)
+        )
     ]
     + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80),
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
@@ -290,7 +299,8 @@ GRIDS = {
 
 
 def run_dir(root, grid, r):
-    return os.path.join(root, grid, r["name"])
+    """A run's folder: ROOT/GRID/NAME, or the folder of the grid it is lent from (`lent_by`)."""
+    return os.path.join(root, r.get("lent_by", grid), r["name"])
 
 
 # An extension (`extended`) not yet started: waiting for its line to finish, not run because its line
@@ -490,7 +500,7 @@ def seconds_per_step(root, grid, entries):
 def running(root, grid, r) -> bool:
     """Whether a task runs r now: its NAME.out moved in the last 4 heartbeats (a live task touches
     it every HEARTBEAT seconds, and its run prints there)."""
-    out = os.path.join(root, grid, r["name"] + ".out")
+    out = run_dir(root, grid, r) + ".out"
     return os.path.isfile(out) and time.time() - os.path.getmtime(out) < 4 * HEARTBEAT
 
 
@@ -603,7 +613,7 @@ def train_one(root, grid, r):
     # Python's SIGINT handler, which a worker of start_ray's Ray lacks: a cancel raises through it
     signal.signal(signal.SIGINT, signal.default_int_handler)
     cmd = command(root, grid, r)
-    out = os.path.join(root, grid, r["name"] + ".out")
+    out = run_dir(root, grid, r) + ".out"
     os.makedirs(os.path.dirname(out), exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     setup = functools.partial(child_setup, linux_prctl(), os.getpid())
@@ -681,7 +691,12 @@ def run(root, grid, entries, gpus_per_run=0.0, address="", cpus=None, retries=3)
             f"grid {grid}'s runs train on cuda ({cuda[0]}, ...): give --gpus-per-run F, the share "
             "of a GPU each run takes (0.125: eight runs a GPU)"
         )
-    todo = [r for r in entries if state(root, grid, r)[0] not in ("done",) + NOT_RUN]
+    # a run lent by another grid is trained by that grid's driver only
+    todo = [
+        r
+        for r in entries
+        if r.get("lent_by", grid) == grid and state(root, grid, r)[0] not in ("done",) + NOT_RUN
+    ]
     if not todo:
         collect(root, grid, entries)
         return True

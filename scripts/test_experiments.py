@@ -1400,3 +1400,27 @@ def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypa
             assert "qdc at 20k steps, dc-100k at 100k, batch 64" in row
             assert "qdc 100.0 ± 5.8 (3 seeds), dc-100k 40.0 ± 5.8 (3 seeds)" in row
             assert "+60.0 ± 8.2" in row and "t = 7.35, df 4.0" in row and row.endswith("| holds |")
+
+
+def test_grid_k_reads_qdc_at_k20_from_grid_gs_runs_and_never_trains_them(tmp_path, monkeypatch):
+    """K's qdc at K = 20 is G's qdc run on walker2d-medium-replay (the same training: G's K is
+    the table's 20, and evaluations change no training step): lent by G, its folder is G's, `run K`
+    leaves it to G's driver, and `collect K` labels its rows qdc-K20."""
+    monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
+    g = {r["name"]: r for r in ex.GRIDS["G"]}
+    lent = [r for r in ex.GRIDS["K"] if r.get("lent_by")]
+    assert [r["name"] for r in lent] == [f"walker2d-medium-replay-qdc-s{s}" for s in (0, 1, 2)]
+    for r in lent:
+        assert dict(r, label="qdc", lent_by=None) == dict(g[r["name"]], lent_by=None)
+        assert r["label"] == "qdc-K20" and r["lent_by"] == "G"
+    root = str(tmp_path)
+    fake_run(root, lent[0]["name"], {2000: 1.0, 20000: 7.0}, steps=20_000, grid="G")
+    assert ex.run_dir(root, "K", lent[0]) == os.path.join(root, "G", lent[0]["name"])
+    assert ex.state(root, "K", lent[0]) == ("done", 20_000)
+    ex.collect(root, "K", lent[:1])
+    with open(tmp_path / "results" / "K.csv") as f:
+        rows = [(o["label"], o["step"], o["score"]) for o in csv.DictReader(f)]
+    assert rows == [("qdc-K20", "2000", "1.0"), ("qdc-K20", "20000", "7.0")]
+    # not done: still nothing for K's driver to start
+    assert ex.run(root, "K", [dict(lent[1])]) is True
+    assert not os.path.exists(os.path.join(root, "K", lent[1]["name"]))
