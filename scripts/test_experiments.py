@@ -29,6 +29,14 @@ FIELDS = [
 ]
 
 
+def write_csv(path, rows):
+    """A results CSV of `rows` (dicts), its header the first row's keys."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def fake_run(root, name, evals, steps=None, checkpoint=True, grid="A"):
     """A run folder: log.csv with evaluations {step: score}, a checkpoint, a summary if `steps`."""
     d = os.path.join(root, grid, name)
@@ -229,22 +237,14 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
         for seed, score in enumerate(scores)
     ]
     for grid in "AB":
-        with open(tmp_path / f"{grid}.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, ["env", "label", "seed", "step", "score", "origin", "batch_size"])
-            w.writeheader()
-            for g, env, m, seed, step, score in rows:
-                if g == grid:
-                    w.writerow(
-                        dict(
-                            env=env,
-                            label=m,
-                            seed=seed,
-                            step=step,
-                            score=score,
-                            origin="rebuilt",
-                            batch_size=64,
-                        )
-                    )
+        mine = [
+            dict(env=env, label=m, seed=seed, step=step, score=score)
+            for g, env, m, seed, step, score in rows
+            if g == grid
+        ]
+        write_csv(
+            tmp_path / f"{grid}.csv", [dict(o, origin="rebuilt", batch_size=64) for o in mine]
+        )
     ex.verdicts()
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == ex.RULE and lines[0].startswith("Each verdict is Welch's t-test")
@@ -1373,24 +1373,12 @@ def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypa
     dc_mid = [("dc-100k", s, 100_000, 60_000, x) for s, x in enumerate((25, 35, 45))]
     claim = ("M", "maze2d-medium", "qdc", ">", "dc-100k", "budget", ex.OWN_STEPS)
     monkeypatch.setattr(ex, "CLAIMS", [claim])
-    fields = ["env", "label", "seed", "step", "score", "steps", "origin", "batch_size"]
     for rows, verdict in ((qdc + dc + dc_mid, "running"), (qdc + dc + dc_mid + dc_end, "holds")):
-        with open(tmp_path / "M.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fields)
-            w.writeheader()
-            for label, seed, steps, step, score in rows:
-                w.writerow(
-                    dict(
-                        env="maze2d-medium",
-                        label=label,
-                        seed=seed,
-                        step=step,
-                        score=score,
-                        steps=steps,
-                        origin="rebuilt",
-                        batch_size=64,
-                    )
-                )
+        mine = [
+            dict(env="maze2d-medium", label=label, seed=seed, step=step, score=score, steps=steps)
+            for label, seed, steps, step, score in rows
+        ]
+        write_csv(tmp_path / "M.csv", [dict(o, origin="rebuilt", batch_size=64) for o in mine])
         ex.verdicts()
         (row,) = [x for x in capsys.readouterr().out.splitlines() if x.startswith("| budget")]
         if verdict == "running":
