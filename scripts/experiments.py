@@ -800,43 +800,46 @@ def add_row(path, fields, row, key):
         write_rows(path, fields, rows)
 
 
+# results/<grid>.csv's columns (collect); scripts/peers.py's rows start with them
+FIELDS = [
+    "grid",
+    "run",
+    "label",
+    "method",
+    "env",
+    "seed",
+    "step",
+    "score",
+    "score_se",
+    "return",
+    "success_rate",
+    "length",
+    "steps_to_goal",
+    "chosen",
+    "bc",
+    "q_data",
+    "q_pi",
+    "td_heldout",
+    "alpha",
+    "eta",
+    "mixer",
+    "K",
+    "batch_size",
+    "lr_period",
+    "qt_code",
+    "steps",
+    "data",
+    "origin",
+    "build",
+]
+
+
 def collect(root, grid, entries):
     """results/<grid>.csv (every evaluation of every run, with its settings), drawn by report.py.
     A run's rows are replaced only by its own log on disk: the committed rows of runs not among
     `entries`, or whose folders are gone, are kept, and so are those past the reach of a rerun
     that has reproduced the committed scores before them."""
     os.makedirs(RESULTS, exist_ok=True)
-    fields = [
-        "grid",
-        "run",
-        "label",
-        "method",
-        "env",
-        "seed",
-        "step",
-        "score",
-        "score_se",
-        "return",
-        "success_rate",
-        "length",
-        "steps_to_goal",
-        "chosen",
-        "bc",
-        "q_data",
-        "q_pi",
-        "td_heldout",
-        "alpha",
-        "eta",
-        "mixer",
-        "K",
-        "batch_size",
-        "lr_period",
-        "qt_code",
-        "steps",
-        "data",
-        "origin",
-        "build",
-    ]
     out = []
     for r in entries:
         d = run_dir(root, grid, r)
@@ -914,7 +917,7 @@ def collect(root, grid, entries):
         if all(abs(mine[o["step"]] - o["score"]) < 1e-3 for o in rows if o["step"] in mine):
             kept += [o for o in rows if o["step"] > max(mine, default=-1)]
     out += kept
-    write_rows(path, fields, out)
+    write_rows(path, FIELDS, out)
     print(
         f"{path}: {len(out)} evaluations of {len({o['run'] for o in out})} runs"
         + (

@@ -84,6 +84,10 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
+if HERE not in sys.path:
+    sys.path.insert(0, HERE)
+import experiments  # noqa: E402  (its columns and `final`'s start states; stdlib imports only)
+
 CSV_PATH = os.path.join(REPO, "results", "peers.csv")
 REQUIREMENTS = os.path.join(HERE, "peers-requirements.txt")
 VENV = os.path.expanduser("~/.cache/qdc-peers-venv")
@@ -207,10 +211,6 @@ def eval_seed(seed: int, i: int) -> int:
 def final_resets(seed: int, episodes: int) -> list[int]:
     """The env seeds of `final`'s `episodes` episodes at training seed `seed`, one per episode: the
     rule of scripts/experiments.py's `final` (final_reset_seed), imported from it, not copied."""
-    if HERE not in sys.path:
-        sys.path.insert(0, HERE)
-    import experiments
-
     return [experiments.final_reset_seed(seed, i) for i in range(episodes)]
 
 
@@ -229,66 +229,9 @@ PLAN = (
 )
 
 # The grid CSVs' columns (scripts/experiments.py collect()), then this file's own.
-FIELDS = [
-    "grid",
-    "run",
-    "label",
-    "method",
-    "env",
-    "seed",
-    "step",
-    "score",
-    "score_se",
-    "return",
-    "success_rate",
-    "length",
-    "steps_to_goal",
-    "chosen",
-    "bc",
-    "q_data",
-    "q_pi",
-    "td_heldout",
-    "alpha",
-    "eta",
-    "mixer",
-    "K",
-    "batch_size",
-    "lr_period",
-    "qt_code",
-    "steps",
-    "data",
-    "origin",
-    "build",
-    "episodes",
-    "target_return",
-    "train_s",
-    "eval_s",
-    "library",
-    "notes",
-]
+FIELDS = experiments.FIELDS + ["episodes", "target_return", "train_s", "eval_s", "library", "notes"]
 # results/peers-final.csv's: the grids' -final.csv columns (scripts/experiments.py FINAL_FIELDS), then these
-FINAL_FIELDS = [
-    "grid",
-    "run",
-    "label",
-    "method",
-    "env",
-    "seed",
-    "step",
-    "episodes",
-    "eval_seed",
-    "score",
-    "score_se",
-    "return",
-    "length",
-    "success_rate",
-    "steps_to_goal",
-    "origin",
-    "build",
-    "target_return",
-    "library",
-    "notes",
-]
+FINAL_FIELDS = experiments.FINAL_FIELDS + ["target_return", "library", "notes"]
 
 
 # ---------------------------------------------------------------------------------------------
