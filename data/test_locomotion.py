@@ -116,34 +116,22 @@ def test_episodes_cut_at_1000_steps(tmp_path):
 
 def test_determinism(tmp_path):
     pdir, _ = _policies(tmp_path)
-    a = _read(
+
+    def built(name, seed=0):
+        path = str(tmp_path / name)
         L.build(
             "hopper-medium-expert",
-            str(tmp_path / "a.hdf5"),
+            path,
             n_transitions=150,
             policy_dir=pdir,
             progress=False,
+            seed=seed,
         )
-    )[0]
-    b = _read(
-        L.build(
-            "hopper-medium-expert",
-            str(tmp_path / "b.hdf5"),
-            n_transitions=150,
-            policy_dir=pdir,
-            progress=False,
-        )
-    )[0]
-    c = _read(
-        L.build(
-            "hopper-medium-expert",
-            str(tmp_path / "c.hdf5"),
-            n_transitions=150,
-            policy_dir=pdir,
-            progress=False,
-            seed=1,
-        )
-    )[0]
+        return _read(path)[0]
+
+    a = built("a.hdf5")
+    b = built("b.hdf5")
+    c = built("c.hdf5", seed=1)
     assert len(a["rewards"]) == 300  # medium then expert
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
