@@ -1523,8 +1523,7 @@ def k_scores(rows, env, method):
         if label.startswith(f"{method}-K") and label[len(method) + 2 :].isdigit():
             k = int(label[len(method) + 2 :])
             scores[k], step = scores_at(rows, env, label)
-            planned = max(int(o["steps"]) for o in rows if o["label"] == label)
-            steps[k] = (planned, step)
+            steps[k] = (runs_length(rows, env, label), step)
     return dict(sorted(scores.items())), steps
 
 
@@ -1586,7 +1585,9 @@ def k_verdict(rows):
 
 def runs_length(rows, env, label):
     """The `steps` its runs were planned for (0 when no row gives it)."""
-    planned = [int(o["steps"]) for o in rows if o["env"] == env and o["label"] == label]
+    planned = [
+        int(o["steps"]) for o in rows if o["env"] == env and o["label"] == label and o.get("steps")
+    ]
     return max(planned, default=0)
 
 
@@ -1645,14 +1646,8 @@ def verdicts(final_evals=False):
             continue
         reached = {a: step_a, b: step_b}
         step = min(step_a, step_b)
-        planned = max(
-            (
-                int(o["steps"])
-                for o in rows
-                if o["env"] == env and o["label"] in (a, b) and o.get("steps")
-            ),
-            default=0,
-        )  # the runs' own length: no verdict from a grid still running
+        # the runs' own length: no verdict from a grid still running
+        planned = max(runs_length(rows, env, a), runs_length(rows, env, b))
         if step < planned:  # running: the furthest evaluation both have, on any seeds
             step = max(
                 step,
