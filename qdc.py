@@ -331,19 +331,35 @@ class CausalConvMixer(nn.Module):
         self.weight = nn.Parameter(torch.randn(3, d, window) / math.sqrt(window))  # [type, d, L]
         self.bias = nn.Parameter(torch.zeros(3, d))
 
-    def forward(self, x, token_mask=1.0):  # x [B, T, d], T = 3k from an R̂ token; mask [B, T, 1]
+    def forward(self, x, token_mask=1.0, last=None):
+        """x [B, T, d], T = 3k from an R̂ token; token_mask [B, T, 1]. Returns y at every
+        position [B, T, d], or at the `last` positions only."""
         # padding zeroed: real tokens mix as if nothing came before (DC's code masks nothing)
         x = x * token_mask
         T, L = x.shape[1], self.window
-        types = torch.arange(T, device=x.device) % 3  # 0 R̂, 1 s, 2 a
-        w = self.weight[types]  # [T, d, L]
+        start = T - (last or T)
+        types = torch.arange(start, T, device=x.device) % 3  # 0 R̂, 1 s, 2 a
+        w = self.weight[types]  # [T - start, d, L]
         # zeros before the start
         xp = F.pad(x, (0, 0, L - 1, 0))
-        y = self.bias[types] + xp[:, :T] * w[..., 0]
+        y = self.bias[types] + xp[:, start:T] * w[..., 0]
         # L taps, not a loop over samples
         for tap in range(1, L):
-            y = y + xp[:, tap : tap + T] * w[..., tap]
+            y = y + xp[:, start + tap : T + tap] * w[..., tap]
         return y
+
+    def extend(self, h_p, m_p, h_s, m_s):
+        """The output at each candidate's own tokens h_s [G, C, n, d] (mask m_s [G, C, n, 1]) that
+        follow its group's shared prefix h_p [G, Tp, d] (m_p [G, Tp, 1], Tp a multiple of 3).
+        Only the prefix's last L-1 tokens reach them; whole steps of it are taken, so that the
+        window starts at an R̂ token and each filter meets its own token type."""
+        G, C, n, d = h_s.shape
+        Tp = h_p.shape[1]
+        tail = min(3 * math.ceil((self.window - 1) / 3), Tp)
+        x = torch.cat([h_p[:, None, Tp - tail :].expand(G, C, tail, d), h_s], 2)
+        m = torch.cat([m_p[:, None, Tp - tail :].expand(G, C, tail, 1), m_s], 2)
+        y = self(x.reshape(G * C, tail + n, d), m.reshape(G * C, tail + n, 1), last=n)
+        return y.reshape(G, C, n, d)
 
 
 class CausalSelfAttention(nn.Module):
@@ -360,15 +376,36 @@ class CausalSelfAttention(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x, token_mask):  # x [B, T, d]
-        B, T, d = x.shape
-        qkv = self.qkv(x).view(B, T, 3, self.n_heads, d // self.n_heads)
-        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each [B, heads, T, d / heads]
+        T = x.shape[1]
         causal = torch.ones(T, T, dtype=torch.bool, device=x.device).tril()
-        itself = torch.eye(T, dtype=torch.bool, device=x.device)
+        return self.attend(self.qkv(x), token_mask, causal)
+
+    def attend(self, qkv, token_mask, causal):
+        """The last Tq positions of qkv [B, Tk, 3d] attend to the keys that causal [Tq, Tk] and
+        the keys' token_mask [B, Tk, 1] allow; each query also sees itself, so no row is empty."""
+        B, Tk, d = qkv.shape[0], qkv.shape[1], qkv.shape[2] // 3
+        Tq = causal.shape[0]
+        qkv = qkv.view(B, Tk, 3, self.n_heads, d // self.n_heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each [B, heads, Tk, d / heads]
+        itself = torch.eye(Tk, dtype=torch.bool, device=qkv.device)[Tk - Tq :]
         seen = causal & (token_mask[:, None, :, 0].bool() | itself)  # [B, Tq, Tk]
         p = self.p if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, seen[:, None], dropout_p=p)
-        return self.drop(self.proj(y.transpose(1, 2).reshape(B, T, d)))
+        y = F.scaled_dot_product_attention(q[:, :, Tk - Tq :], k, v, seen[:, None], dropout_p=p)
+        return self.drop(self.proj(y.transpose(1, 2).reshape(B, Tq, d)))
+
+    def extend(self, h_p, m_p, h_s, m_s):
+        """The output at each candidate's own tokens h_s [G, C, n, d] (mask m_s [G, C, n, 1]) that
+        follow its group's shared prefix h_p [G, Tp, d] (m_p [G, Tp, 1]). One attention per group:
+        its C·n queries see the prefix and their own candidate's earlier tokens, never another
+        candidate's, so the prefix's keys are computed once."""
+        G, C, n, d = h_s.shape
+        Tp = h_p.shape[1]
+        qkv = torch.cat([self.qkv(h_p), self.qkv(h_s).reshape(G, C * n, 3 * d)], 1)
+        dev = h_s.device
+        own = torch.kron(torch.eye(C, device=dev), torch.ones(n, n, device=dev).tril()).bool()
+        causal = torch.cat([torch.ones(C * n, Tp, dtype=torch.bool, device=dev), own], 1)
+        mask = torch.cat([m_p, m_s.reshape(G, C * n, 1)], 1)
+        return self.attend(qkv, mask, causal).reshape(G, C, n, d)
 
 
 class Block(nn.Module):
@@ -393,6 +430,15 @@ class Block(nn.Module):
         if keep is not None:
             x = x[:, keep]
         return x + self.mlp(self.ln2(x))
+
+    def extend(self, x_p, m_p, x_s, m_s):
+        """The block on a prefix x_p [G, Tp, d] shared by C candidates and on each candidate's own
+        tokens after it, x_s [G, C, n, d]; returns both. The mixer is causal, so nothing flows
+        from x_s back into x_p."""
+        h_p = self.ln1(x_p)
+        x_s = x_s + self.mixer.extend(h_p, m_p, self.ln1(x_s), m_s)
+        x_p = x_p + self.mixer(h_p, m_p)
+        return x_p + self.mlp(self.ln2(x_p)), x_s + self.mlp(self.ln2(x_s))
 
 
 class ConvFormer(nn.Module):
@@ -464,6 +510,30 @@ class ConvFormer(nn.Module):
             x = block(x, token_mask, keep=keep)
         a = torch.tanh(self.head(self.ln_f(x)))  # [B, K, act]
         return a[:, -1] if last_only else a
+
+    def candidate_actions(self, rtg, states, actions, timesteps, mask, rtg_now):
+        """forward(..., last_only=True) of C candidate windows per history: candidate c of
+        history g is that history (rtg [G, k], states [G, k, s], ...) with its current R̂ set to
+        rtg_now[g, c] ([G, C]). All tokens before R̂_t are the history's, so the blocks run on
+        them once per history and on R̂_t, s_t once per candidate. Returns [G, C, act]."""
+        G, C = rtg_now.shape
+        token_mask = mask.repeat_interleave(3, dim=1)[..., None]  # [G, 3k, 1]
+        # steps 0 … t-1, shared
+        x_p = self.drop(self.embed(rtg, states, actions, timesteps))[:, :-3]
+        m_p = token_mask[:, :-3]
+
+        def step_t(x):  # the history's step t, once per candidate: [G·C, 1, ...]
+            return x[:, -1:].repeat_interleave(C, dim=0)
+
+        own = self.embed(
+            rtg_now.reshape(G * C, 1), step_t(states), step_t(actions), step_t(timesteps)
+        )
+        # R̂_t and s_t of each candidate
+        x_s = self.drop(own[:, :2]).reshape(G, C, 2, -1)
+        m_s = token_mask[:, None, -3:-1].expand(G, C, 2, 1)
+        for block in self.blocks:
+            x_p, x_s = block.extend(x_p, m_p, x_s, m_s)
+        return torch.tanh(self.head(self.ln_f(x_s[:, :, 1])))
 
 
 # ── §3.1 Eq. (2): the behaviour-cloning loss L_DC
@@ -686,24 +756,35 @@ def candidate_rtgs(base_hist, q_estimate, noise_std: float, n_candidates: int, g
 
 
 @torch.no_grad()
-def select_actions(actor, critic_target, ctx: dict, cand_rtg):
+def select_actions(actor, critic_target, ctx: dict, cand_rtg, bases: int | None = None):
     """Score every candidate's action with min(Q1', Q2')(s_t, â) and keep the best (QT's code
     samples a row from softmax(Q); the paper takes the highest). ctx: the shared history of E
     envs, states [E, k, s], actions [E, k, a], timesteps [E, k], mask [E, k]; cand_rtg [E, C, k]:
-    each candidate's R̂ history. All E·C rows go through the actor in ONE forward pass, fed only
-    the last context_needed steps. Returns (actions [E, a], chosen candidate [E], Q [E, C])."""
+    each candidate's R̂ history, which before R̂_t is that of candidate c % bases (candidate_rtgs'
+    layout; None: C bases, nothing shared). The actor is fed the last context_needed steps and
+    runs each base's history once, each candidate's R̂_t and s_t once (candidate_actions).
+    Returns (actions [E, a], chosen candidate [E], Q [E, C])."""
     E, C, k = cand_rtg.shape
     k = min(k, actor.context_needed)
-    # each env's history C times: [E·C, k, ...]
-    rows = {n: ctx[n][:, -k:].repeat_interleave(C, dim=0) for n in INPUTS if n != "rtg"}
-    rows["rtg"] = cand_rtg[:, :, -k:].reshape(E * C, k)
-    pred = actor(**rows, last_only=True)
-    s_t = ctx["states"][:, -1].repeat_interleave(C, dim=0)  # [E·C, s]
+    T = bases or C
+    dev = cand_rtg.device
+    # base j's candidates j, j + T, ...: n slots each, the last ones padded with base j itself
+    n = math.ceil(C / T)
+    slot = torch.arange(T, device=dev)[:, None] + T * torch.arange(n, device=dev)  # [T, n]
+    slot = torch.where(slot < C, slot, slot % T)
+    # each env's history once per base: [E·T, k, ...]
+    hist = {key: ctx[key][:, -k:].repeat_interleave(T, dim=0) for key in INPUTS if key != "rtg"}
+    hist["rtg"] = cand_rtg[:, :T, -k:].reshape(E * T, k)
+    now = cand_rtg[:, slot, -1].reshape(E * T, n)
+    pred = actor.candidate_actions(**hist, rtg_now=now).reshape(E, T, n, -1)
+    c = torch.arange(C, device=dev)
+    pred = pred[:, c % T, c // T]  # [E, C, a]
+    s_t = ctx["states"][:, None, -1].expand(E, C, -1)  # [E, C, s]
     # fp32 scores: bf16 would tie close Q's
     with torch.autocast(pred.device.type, enabled=False):
-        q = critic_target(s_t.float(), pred.float()).min(0).values.reshape(E, C)
+        q = critic_target(s_t.float(), pred.float()).min(0).values  # [E, C]
     best = q.argmax(1)
-    return pred.reshape(E, C, -1)[torch.arange(E), best], best, q
+    return pred[torch.arange(E, device=dev), best], best, q
 
 
 @torch.no_grad()
@@ -726,7 +807,7 @@ def inference_step(agent: QDC, actor, hist: dict, q_est, t: int, live, step_envs
     cand = candidate_rtgs(hist["rtg"].transpose(1, 2), q_row, cfg.rtg_noise, cfg.n_candidates, gen)
     ctx = {key: v[live] for key, v in hist.items()}
     with agent.autocast:
-        act, best, _ = select_actions(actor, agent.critic_target, ctx, cand[live])
+        act, best, _ = select_actions(actor, agent.critic_target, ctx, cand[live], bases=T)
     # a_t's slot held 0 until now
     hist["actions"][live, -1] = act.float()
     r = step_envs(act.float().cpu().numpy())

@@ -938,12 +938,8 @@ class RtgActor(nn.Module):
 
     state_dim, act_dim, context_needed = 1, 1, 1
 
-    def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
-        return (
-            torch.tanh(rtg[:, -1:] if last_only else rtg)[..., None][:, -1]
-            if last_only
-            else torch.tanh(rtg)[..., None]
-        )
+    def candidate_actions(self, rtg, states, actions, timesteps, mask, rtg_now):
+        return torch.tanh(rtg_now)[..., None]
 
 
 class KnownCritic(nn.Module):
@@ -995,6 +991,76 @@ def test_last_state_only_forward_equals_the_full_forward(n_layers, window, K):
     w["mask"][0, : K - 1] = 0  # one window with a single real step
     full = m(**w)[:, -1]
     assert torch.allclose(m(**w, last_only=True), full, atol=1e-5)
+
+
+def candidate_windows(w, now):
+    """Each history of window w [G, k] once per candidate, its current R̂ set to now [G, C]:
+    the candidates' whole windows [G·C, k, ...] for the plain forward."""
+    G, C = now.shape
+    rows = {key: v.repeat_interleave(C, dim=0) for key, v in w.items()}
+    rows["rtg"] = rows["rtg"].clone()
+    rows["rtg"][:, -1] = now.reshape(G * C)
+    return rows
+
+
+@pytest.mark.parametrize("mixer", ["conv", "attention"])
+@pytest.mark.parametrize(
+    "n_layers, window, K", [(2, 3, 8), (3, 6, 6), (1, 2, 3), (2, 4, 5), (1, 6, 1), (2, 5, 2)]
+)
+def test_candidate_actions_are_each_candidates_last_state_action(mixer, n_layers, window, K):
+    """candidate_actions runs the tokens before R̂_t once per history and R̂_t, s_t once per
+    candidate; the result must be the plain last-state action of every candidate's own window,
+    for either mixer, windows L whose L-1 is or is not a whole number of steps, a single-step
+    context, and padded histories."""
+    m = small_actor(mixer=mixer, n_layers=n_layers, window=window)
+    w = random_window(B=3, K=K, seed=K + window)
+    w["mask"][0, : K - 1] = 0  # one real step
+    w["mask"][1, : K // 2] = 0
+    now = torch.randn(3, 4, generator=torch.Generator().manual_seed(1))
+    shared = m.candidate_actions(**w, rtg_now=now)
+    plain = m(**candidate_windows(w, now), last_only=True).reshape(3, 4, -1)
+    assert shared.shape == (3, 4, 2)
+    assert torch.allclose(shared, plain, atol=1e-6)
+    # and the candidates do differ: each one's own R̂_t reaches its action
+    assert not torch.allclose(shared[:, 0], shared[:, 1], atol=1e-4)
+
+
+def test_conv_mixer_last_positions_are_the_full_outputs_tail():
+    """The conv mixer at its `last` positions only gives the full output's last positions (the
+    token types counted from the window's start), for every split of 7 tokens."""
+    torch.manual_seed(0)
+    mix = qdc.CausalConvMixer(4, 5)
+    nn.init.normal_(mix.bias)
+    x, m = torch.randn(2, 7, 4), (torch.rand(2, 7, 1) > 0.3).float()
+    full = mix(x, m)
+    for last in range(1, 8):
+        assert torch.equal(mix(x, m, last=last), full[:, 7 - last :])
+
+
+@pytest.mark.parametrize("mixer", ["conv", "attention"])
+@pytest.mark.parametrize("targets, C", [(1, 6), (2, 5), (3, 8), (2, 2)])
+def test_shared_histories_change_no_choice(mixer, targets, C):
+    """select_actions with candidate_rtgs' layout (candidate c continues base c % T) and
+    bases = T gives the same actions, picks and Q's as with nothing shared, including C not a
+    multiple of T (the padded slots are dropped) and C = T (no noisy copies)."""
+    m = small_actor(mixer=mixer, n_layers=2, window=6, K=4)
+    w = random_window(B=2, K=4, seed=9)
+    w["mask"][1, :2] = 0
+    ctx = {key: w[key] for key in ("states", "actions", "timesteps", "mask")}
+    g = torch.Generator().manual_seed(2)
+    base = torch.randn(2, targets, 4, generator=g)
+    cand = qdc.candidate_rtgs(base, torch.tensor([0.3, -0.4]), 0.5, C, g)
+    critic = qdc.TwinQ(3, 2)
+    a0, best0, q0 = qdc.select_actions(m, critic, ctx, cand)
+    a1, best1, q1 = qdc.select_actions(m, critic, ctx, cand, bases=targets)
+    assert q1.shape == (2, C) and torch.allclose(q0, q1, atol=1e-6)
+    assert torch.equal(best0, best1) and torch.allclose(a0, a1, atol=1e-6)
+    # the scores are the critic's at each candidate's plain action
+    plain = m(
+        **candidate_windows(w, cand[:, :, -1]) | {"rtg": cand.reshape(2 * C, 4)}, last_only=True
+    )
+    s_t = w["states"][:, -1].repeat_interleave(C, dim=0)
+    assert torch.allclose(q1, critic(s_t, plain).min(0).values.reshape(2, C), atol=1e-6)
 
 
 def uncropped(actor, K):
@@ -1087,7 +1153,8 @@ class CountingEnv:
 
 
 class RecordingActor(nn.Module):
-    """Stub π_θ' that records what it is fed and proposes action 0.25."""
+    """Stub π_θ' that records what it is fed (the base histories and each base's candidates'
+    current R̂) and in which mode, and proposes action 0.25."""
 
     state_dim, act_dim, context_needed = 1, 1, 2
 
@@ -1095,9 +1162,10 @@ class RecordingActor(nn.Module):
         super().__init__()
         self.seen = []
 
-    def forward(self, rtg, states, actions, timesteps, mask, last_only=False):
-        self.seen.append((rtg.clone(), states.clone(), timesteps.clone(), actions.clone()))
-        return torch.full((rtg.shape[0], 1), 0.25)
+    def candidate_actions(self, rtg, states, actions, timesteps, mask, rtg_now):
+        fed = dict(rtg=rtg, now=rtg_now, states=states, timesteps=timesteps, actions=actions)
+        self.seen.append({key: v.clone() for key, v in fed.items()} | {"training": self.training})
+        return torch.full((*rtg_now.shape, 1), 0.25)
 
 
 def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout():
@@ -1116,8 +1184,6 @@ def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout
             targets=(10.0,),
         )
         agent.actor, agent.actor_target = RecordingActor(), RecordingActor()
-        modes = []
-        agent.actor.register_forward_hook(lambda m, i, o: modes.append(m.training))
         qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
         used, unused = (
             (agent.actor, agent.actor_target)
@@ -1125,7 +1191,7 @@ def test_evaluation_acts_with_the_target_actor_or_the_online_one_without_dropout
             else (agent.actor_target, agent.actor)
         )
         assert len(used.seen) == 3 and not unused.seen
-        assert agent.actor.training and modes == ([False] * 3 if who == "online" else [])
+        assert agent.actor.training and [fed["training"] for fed in used.seen] == [False] * 3
     with pytest.raises(ValueError, match="--eval-actor 'ema'"):
         qdc.check_config(qdc.Config(eval_actor="ema"))
 
@@ -1149,15 +1215,15 @@ def test_evaluation_feeds_scaled_returns_to_go_and_normalized_states():
         {"10": 1.0, "critic": 0.0},
     )
     seen = agent.actor_target.seen
-    assert [round(r[0, -1].item(), 5) for r, *_ in seen] == [2.0, 1.8, 1.2]  # row 0 = the target
-    assert [st[0, -1, 0].item() for _, st, *_ in seen] == [1.0, 1.5, 2.0]
-    assert [t[0, -1].item() for _, _, t, _ in seen] == [0, 1, 2]
-    assert seen[2][0][0].tolist() == pytest.approx([1.8, 1.2]) and seen[2][1][0, :, 0].tolist() == [
-        1.5,
-        2.0,
-    ]
+    # the one base history is the target's; its first candidate is the target itself
+    assert [round(fed["rtg"][0, -1].item(), 5) for fed in seen] == [2.0, 1.8, 1.2]
+    assert [round(fed["now"][0, 0].item(), 5) for fed in seen] == [2.0, 1.8, 1.2]
+    assert [fed["states"][0, -1, 0].item() for fed in seen] == [1.0, 1.5, 2.0]
+    assert [fed["timesteps"][0, -1].item() for fed in seen] == [0, 1, 2]
+    assert seen[2]["rtg"][0].tolist() == pytest.approx([1.8, 1.2])
+    assert seen[2]["states"][0, :, 0].tolist() == [1.5, 2.0]
     # the action taken (0.25) is in the history; the slot of the action still to choose is 0
-    assert seen[2][3][0, :, 0].tolist() == [0.25, 0.0]
+    assert seen[2]["actions"][0, :, 0].tolist() == [0.25, 0.0]
 
 
 def test_critic_candidate_is_q_minus_the_reward_just_received():
@@ -1170,7 +1236,8 @@ def test_critic_candidate_is_q_minus_the_reward_just_received():
     agent.actor_target = RecordingActor()
     constant_critic(agent.critic_target, 7.0, 9.0)
     qdc.evaluate(agent, source, (np.ones(1), 2 * np.ones(1)), episodes=1, seed=0)
-    assert [round(r[-1, -1].item(), 5) for r, *_ in agent.actor_target.seen[1:]] == [1.2, 0.8]
+    # one base, so its candidates are rows 0, 1, 2 and the critic's is the last
+    assert [round(fed["now"][0, -1].item(), 5) for fed in agent.actor_target.seen[1:]] == [1.2, 0.8]
 
 
 class StateCritic(nn.Module):
@@ -1217,11 +1284,17 @@ def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go
     rtg, q_est, best, critic_row = qdc.inference_step(
         agent, actor, hist, torch.tensor([0.7, 0.9]), 1, torch.tensor([0]), step_envs, gen
     )
-    seen_rtg, seen_states, seen_t, seen_actions = actor.seen[0]
-    assert torch.allclose(seen_rtg[[0, 1, 3]], torch.tensor([[2, 1.8], [1, 0.8], [1, 0.7]]))
-    assert seen_rtg.shape == (4, 2) and seen_rtg[2, 0] == 2 and 0 < abs(seen_rtg[2, 1] - 1.8) < 0.5
-    assert seen_states[:, :, 0].tolist() == [[1, 3]] * 4 and seen_t.tolist() == [[0, 1]] * 4
-    assert seen_actions[:, :, 0].tolist() == [[0.5, 0]] * 4
+    fed = actor.seen[0]
+    # each base history once (env 0's two), and its candidates' current R̂: base 0 has
+    # candidates 0 and 2, base 1 has 1 and 3
+    assert torch.allclose(fed["rtg"], torch.tensor([[2, 1.8], [1, 0.8]]))
+    now = fed["now"]
+    assert now.shape == (2, 2) and torch.isclose(now[0, 0], torch.tensor(1.8))
+    assert 0 < abs(now[0, 1] - 1.8) < 0.5
+    assert torch.allclose(now[1], torch.tensor([0.8, 0.7]))
+    assert fed["states"][:, :, 0].tolist() == [[1, 3]] * 2
+    assert fed["timesteps"].tolist() == [[0, 1]] * 2
+    assert fed["actions"][:, :, 0].tolist() == [[0.5, 0]] * 2
     assert taken == [[[0.25]]] and hist["actions"][:, -1, 0].tolist() == [0.25, 0]
     assert torch.allclose(rtg, torch.tensor([[1.2, 0.2], [1.8, 0.8]]))
     assert torch.allclose(q_est, torch.tensor([5.45, 8.0]))
@@ -1238,13 +1311,9 @@ def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go
         step_envs,
         gen,
     )
-    last = actor.seen[0][0][3].tolist()
-    assert (
-        not out[3]
-        and last[0] == 1
-        and last[1] != pytest.approx(0.7)
-        and 0 < abs(last[1] - 0.8) < 0.5
-    )
+    # the last candidate (3) is base 1's second: a noisy copy of target 2, not the critic's row
+    last = actor.seen[0]["now"][1, 1].item()
+    assert not out[3] and last != pytest.approx(0.7) and 0 < abs(last - 0.8) < 0.5
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():

@@ -249,7 +249,55 @@ def devices(cfg: Config, reps: int = 8) -> dict:
         f"{med['all on']:.2f} steps/s; "
         + ", ".join(f"{k}: the device buys {v:.2f}x" for k, v in out.items())
     )
+    for mixer in ("conv", "attention"):
+        out |= candidate_scoring(dataclasses.replace(c, mixer=mixer), S, A, reps)
     return out
+
+
+def candidate_scoring(c: Config, S: int, A: int, reps: int) -> dict:
+    """One env step of inference for 10 envs and 50 candidates (one base target), three ways, in
+    turn in this process: select_actions with each base history shared by its candidates (qdc.py's
+    way), with nothing shared (bases = C), and every candidate's whole window through the plain
+    forward, then the critic. Prints env steps/s and what sharing buys over each."""
+    torch.manual_seed(0)
+    agent = QDC(dataclasses.replace(c, n_candidates=50), S, A, 1000, pick_device(c.device))
+    actor = agent.actor_target
+    E, C, k = 10, 50, actor.context_needed
+    g = torch.Generator().manual_seed(0)
+    ctx = dict(
+        states=torch.randn(E, k, S, generator=g),
+        actions=torch.rand(E, k, A, generator=g) * 2 - 1,
+        timesteps=torch.arange(k).repeat(E, 1),
+        mask=torch.ones(E, k),
+    )
+    cand = qdc.candidate_rtgs(torch.randn(E, 1, k, generator=g), torch.randn(E), 0.1, C, g)
+
+    @torch.no_grad()
+    def plain():
+        rows = {n: ctx[n].repeat_interleave(C, dim=0) for n in ctx}
+        pred = actor(**rows, rtg=cand.reshape(E * C, k), last_only=True)
+        s_t = ctx["states"][:, -1].repeat_interleave(C, dim=0)
+        return agent.critic_target(s_t, pred).min(0).values.reshape(E, C).argmax(1)
+
+    ways = {
+        "shared": lambda: qdc.select_actions(actor, agent.critic_target, ctx, cand, bases=1),
+        "nothing shared": lambda: qdc.select_actions(actor, agent.critic_target, ctx, cand),
+        "plain forward": plain,
+    }
+    times = {w: [] for w in ways}
+    for rep in range(reps + 1):
+        for w, fn in ways.items():
+            t0 = time.perf_counter()
+            fn()
+            if rep:  # rep 0 warms up
+                times[w].append(E / (time.perf_counter() - t0))
+    med = {w: float(np.median(v)) for w, v in times.items()}
+    print(
+        f"candidate scoring, {c.mixer}, K {c.K} (context {k}), 10 envs x 50 candidates: shared "
+        f"{med['shared']:.1f} env steps/s; it buys {med['shared'] / med['nothing shared']:.2f}x "
+        f"over nothing shared, {med['shared'] / med['plain forward']:.2f}x over the plain forward"
+    )
+    return {f"candidate sharing, {c.mixer}": med["shared"] / med["plain forward"]}
 
 
 def suite(steps: int = 40) -> dict:

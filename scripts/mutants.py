@@ -264,14 +264,14 @@ MUTANTS = [
     ),
     M(
         "mixer_types_shifted",
-        "types = torch.arange(T, device=x.device) % 3",
-        "types = (torch.arange(T, device=x.device) + 1) % 3",
+        "types = torch.arange(start, T, device=x.device) % 3",
+        "types = (torch.arange(start, T, device=x.device) + 1) % 3",
         "token types shifted by one: R̂ tokens get the state filter, and so on",
     ),
     M(
         "mixer_no_bias",
-        "y = self.bias[types] + xp[:, :T] * w[..., 0]",
-        "y = xp[:, :T] * w[..., 0]",
+        "y = self.bias[types] + xp[:, start:T] * w[..., 0]",
+        "y = xp[:, start:T] * w[..., 0]",
         "the conv mixer's per-type bias is dropped",
     ),
     M(
@@ -300,8 +300,8 @@ MUTANTS = [
     ),
     M(
         "mixer_bias_detached",
-        "y = self.bias[types] + xp[:, :T]",
-        "y = self.bias[types].detach() + xp[:, :T]",
+        "y = self.bias[types] + xp[:, start:T]",
+        "y = self.bias[types].detach() + xp[:, start:T]",
         "the conv mixer's biases get no gradient (a bug of a hand-written backward, now autograd's)",
     ),
     M(
@@ -324,8 +324,8 @@ MUTANTS = [
     ),
     M(
         "attention_no_scale",
-        "y = F.scaled_dot_product_attention(q, k, v, seen[:, None],",
-        "y = F.scaled_dot_product_attention(q, k, v, seen[:, None], scale=1.0,",
+        "k, v, seen[:, None], dropout_p=p)",
+        "k, v, seen[:, None], dropout_p=p, scale=1.0)",
         "attention scores are not divided by √(d/heads)",
     ),
     M(
@@ -641,14 +641,14 @@ MUTANTS = [
     ),
     M(
         "select_first_candidate",
-        "[torch.arange(E), best]",
-        "[torch.arange(E), 0]",
+        "return pred[torch.arange(E, device=dev), best], best, q",
+        "return pred[torch.arange(E, device=dev), 0], best, q",
         "inference returns candidate 0's action whatever the scores",
     ),
     M(
         "select_scores_oldest_state",
-        's_t = ctx["states"][:, -1].repeat_interleave(C, dim=0)',
-        's_t = ctx["states"][:, -k].repeat_interleave(C, dim=0)',
+        's_t = ctx["states"][:, None, -1].expand(E, C, -1)',
+        's_t = ctx["states"][:, None, -k].expand(E, C, -1)',
         "candidates scored at the oldest state of the context instead of s_t",
     ),
     M(
@@ -656,6 +656,79 @@ MUTANTS = [
         "k = min(k, actor.context_needed)",
         "k = min(k, actor.context_needed - 1)",
         "inference crops the history one step shorter than the receptive field",
+    ),
+    # ---- §3.3 inference: each base history once, R̂_t and s_t per candidate (candidate_actions)
+    M(
+        "shared_conv_tail_short",
+        "tail = min(3 * math.ceil((self.window - 1) / 3), Tp)",
+        "tail = min(self.window - 1, Tp)",
+        "the conv mixer's window over the shared prefix is cut to L-1 tokens: when L-1 is not a "
+        "whole number of steps the window starts on an s or a token, and each filter meets the "
+        "wrong token type",
+    ),
+    M(
+        "shared_conv_tail_one_step",
+        "tail = min(3 * math.ceil((self.window - 1) / 3), Tp)",
+        "tail = min(3, Tp)",
+        "the candidates' tokens see one step of the shared prefix, fewer than the L-1 tokens "
+        "before them that the mixer reads for L > 4",
+    ),
+    M(
+        "shared_conv_last_all",
+        "m.reshape(G * C, tail + n, 1), last=n)",
+        "m.reshape(G * C, tail + n, 1))[:, :n]",
+        "the candidates' conv outputs are read at the window's first positions, not its last",
+    ),
+    M(
+        "conv_last_types_from_zero",
+        "types = torch.arange(start, T, device=x.device) % 3",
+        "types = torch.arange(T - start, device=x.device) % 3",
+        "the conv mixer's `last` outputs count token types from 0, not from their position",
+    ),
+    M(
+        "shared_attention_sees_other_candidates",
+        "own = torch.kron(torch.eye(C, device=dev), torch.ones(n, n, device=dev).tril()).bool()",
+        "own = torch.ones(C * n, C * n, device=dev).tril().bool()",
+        "a candidate's tokens attend to the earlier candidates' tokens of its group, as if they "
+        "were its own history",
+    ),
+    M(
+        "shared_attention_prefix_unmasked",
+        "mask = torch.cat([m_p, m_s.reshape(G, C * n, 1)], 1)",
+        "mask = torch.cat([torch.ones_like(m_p), m_s.reshape(G, C * n, 1)], 1)",
+        "the candidates attend to the shared prefix's padding tokens",
+    ),
+    M(
+        "shared_suffix_mask_from_prefix",
+        "m_s = token_mask[:, None, -3:-1].expand(G, C, 2, 1)",
+        "m_s = token_mask[:, None, :2].expand(G, C, 2, 1)",
+        "the candidates' R̂_t and s_t take the mask of the history's first step (padding on a "
+        "short episode) instead of their own",
+    ),
+    M(
+        "shared_reads_rtg_token",
+        "return torch.tanh(self.head(self.ln_f(x_s[:, :, 1])))",
+        "return torch.tanh(self.head(self.ln_f(x_s[:, :, 0])))",
+        "the candidates' action is read at R̂_t, not at s_t",
+    ),
+    M(
+        "shared_block_no_prefix_update",
+        "        x_p = x_p + self.mixer(h_p, m_p)\n        return x_p + self.mlp",
+        "        return x_p + self.mlp",
+        "the shared prefix skips the block's mixer on its way to the next block",
+    ),
+    M(
+        "shared_candidates_mapped_back_wrong",
+        "pred = pred[:, c % T, c // T]  # [E, C, a]",
+        "pred = pred.reshape(E, T * n, -1)[:, c]  # [E, C, a]",
+        "the candidates' actions are read back base-major, so candidate c gets another's action",
+    ),
+    M(
+        "shared_bases_ignored",
+        "act, best, _ = select_actions(actor, agent.critic_target, ctx, cand[live], bases=T)",
+        "act, best, _ = select_actions(actor, agent.critic_target, ctx, cand[live], bases=1)",
+        "inference treats every candidate as one history's, so with two targets the second "
+        "target's candidates run under the first's R̂ history",
     ),
     M(
         "candidate_noise_whole_history",
