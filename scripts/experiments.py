@@ -238,8 +238,11 @@ GRIDS = {
     + M_C
     + [extended(line, 50_000) for line in lines(M_C)]
     # dc at DC's own budget (100k steps; issue 39): trained from step 0, its rows to 20k must equal
-    # the 20k runs' digit for digit (the schedule does not depend on --steps)
-    + runs("dc", "maze2d-medium", (0, 1, 2), 100_000, 2_000, tag="-100k", holdout=0.0),
+    # the 20k runs' digit for digit (the schedule does not depend on --steps; `repeats`)
+    + [
+        dict(r, repeats=f"maze2d-medium-dc-s{r['seed']}")
+        for r in runs("dc", "maze2d-medium", (0, 1, 2), 100_000, 2_000, tag="-100k", holdout=0.0)
+    ],
     # G, the Gym half at this CPU's budget (issue 37): qdc, dc (DC's recipe, with DC's own K and width
     # where its README gives them: hopper-medium) and bc, 20k steps of batch 64, an evaluation every 2k,
     # seed-major; walker2d-medium-replay (Table 1's widest QDC-DC gap) and hopper-medium (the design
@@ -445,6 +448,20 @@ def command(root, grid, r):
             else [f"--{flag}", str(v)]
         )
     return args
+
+
+def unrepeated(r, rows, grid) -> str:
+    """Why run r, entered as a repeat of another run of the grid (`repeats`: trained again from step
+    0 on a schedule that does not depend on --steps), does not repeat it: the first committed row of
+    that run whose score r's rows (`rows`, as collect makes them) do not give to the last digit;
+    '' when every row both have agrees."""
+    mine = {o["step"]: o["score"] for o in rows}
+    for o in committed(grid).get(r.get("repeats"), []):
+        if o["step"] in mine and mine[o["step"]] != o["score"]:
+            return (
+                f"at step {o['step']} it scores {mine[o['step']]!r}, {r['repeats']} {o['score']!r}"
+            )
+    return ""
 
 
 def inherited(r, step) -> bool:
@@ -904,6 +921,14 @@ def collect(root, grid, entries):
                     origin=summary.get("origin", ""),
                     build=recorded_build(summary),
                 )
+            )
+    for r in entries:
+        why = unrepeated(r, [o for o in out if o["run"] == r["name"]], grid)
+        if why:
+            out = [o for o in out if o["run"] != r["name"]]
+            print(
+                f"{r['name']}: not collected, it does not repeat {r['repeats']} ({why}); "
+                "was it trained by other code or on other data?"
             )
     path = os.path.join(RESULTS, f"{grid}.csv")
     new = defaultdict(dict)

@@ -1633,6 +1633,22 @@ MUTANTS = [
         file="scripts/experiments.py",
         tests="scripts/test_experiments.py",
     ),
+    M(
+        "repeat_not_dropped",
+        '        if why:\n            out = [o for o in out if o["run"] != r["name"]]',
+        "        if why:\n            out = list(out)",
+        "a run that does not repeat the run it was trained again for is collected all the same",
+        file="scripts/experiments.py",
+        tests="scripts/test_experiments.py",
+    ),
+    M(
+        "repeat_within_a_tolerance",
+        'if o["step"] in mine and mine[o["step"]] != o["score"]:',
+        'if o["step"] in mine and abs(mine[o["step"]] - o["score"]) > 1e-3:',
+        "a repeat is judged with collect's 1e-3 tolerance, not to the last digit",
+        file="scripts/experiments.py",
+        tests="scripts/test_experiments.py",
+    ),
 ]
 
 

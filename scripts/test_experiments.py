@@ -1412,3 +1412,35 @@ def test_grid_k_reads_qdc_at_k20_from_grid_gs_runs_and_never_trains_them(tmp_pat
     # not done: still nothing for K's driver to start
     assert ex.run(root, "K", [dict(lent[1])]) is True
     assert not os.path.exists(os.path.join(root, "K", lent[1]["name"]))
+
+
+def test_a_run_trained_again_must_repeat_the_committed_rows_to_collect(tmp_path, capsys):
+    """Grid M's dc-100k runs repeat the 20k dc runs of their seed from step 0. Committed dc s0
+    scores 10.5 and 12.25 at 2k and 4k: a dc-100k s0 log giving both to the last digit, then 13.0 at
+    6k, is collected whole; one giving 12.2500001 at 4k is left out, and the line says where it
+    parts."""
+    root = str(tmp_path)
+    entries = {r["name"]: r for r in ex.GRIDS["M"]}
+    r = entries["maze2d-medium-dc-100k-s0"]
+    assert [entries[f"maze2d-medium-dc-100k-s{s}"]["repeats"] for s in (0, 1, 2)] == [
+        f"maze2d-medium-dc-s{s}" for s in (0, 1, 2)
+    ]
+    os.makedirs(ex.RESULTS)
+    committed = [
+        dict(grid="M", run="maze2d-medium-dc-s0", label="dc", step=step, score=score)
+        for step, score in ((2000, 10.5), (4000, 12.25))
+    ]
+    write_csv(os.path.join(ex.RESULTS, "M.csv"), committed)
+    fake_run(root, r["name"], {2000: 10.5, 4000: 12.25, 6000: 13.0}, grid="M")
+    ex.collect(root, "M", [r])
+    assert [o["step"] for o in ex.committed("M")[r["name"]]] == [2000, 4000, 6000]
+    write_csv(os.path.join(ex.RESULTS, "M.csv"), committed)
+    shutil.rmtree(os.path.join(root, "M", r["name"]))
+    fake_run(root, r["name"], {2000: 10.5, 4000: 12.2500001, 6000: 13.0}, grid="M")
+    ex.collect(root, "M", [r])
+    assert r["name"] not in ex.committed("M")
+    out = capsys.readouterr().out
+    assert (
+        "maze2d-medium-dc-100k-s0: not collected, it does not repeat maze2d-medium-dc-s0 (at step "
+        "4000 it scores 12.2500001, maze2d-medium-dc-s0 12.25)" in out
+    )
