@@ -245,6 +245,56 @@ def test_the_progress_line_gives_the_time_left_at_the_runs_own_pace(
     assert capsys.readouterr().out.strip() == "step      10/50 | bc 0.2 |    0.2 steps/s"
 
 
+def test_requirements_txt_installs_every_library_qdc_and_data_import():
+    """A newcomer's `pip install -r requirements.txt` must bring every third-party module that
+    qdc.py and data/ import, with torch pinned to the CPU build's 2.13.0 (an unpinned torch pulls
+    a CUDA build). Read off the sources' own import statements, so a new import is checked too."""
+    import ast
+    import importlib.metadata
+    import re
+
+    sources = [os.path.join(HERE, "qdc.py")] + [
+        os.path.join(HERE, "data", f)
+        for f in sorted(os.listdir(os.path.join(HERE, "data")))
+        if f.endswith(".py") and not f.startswith("test_")
+    ]
+    modules = set()
+
+    def visit(node):
+        # an import guarded by `except ImportError` is optional; every other one is required
+        if isinstance(node, ast.Try) and any(
+            isinstance(h.type, ast.Name) and h.type.id == "ImportError" for h in node.handlers
+        ):
+            return
+        if isinstance(node, ast.Import):
+            modules.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            modules.add(node.module.split(".")[0])
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    for path in sources:
+        with open(path) as f:
+            visit(ast.parse(f.read()))
+    third_party = sorted(modules - set(sys.stdlib_module_names) - {"data", "qdc"})
+    assert {"torch", "gymnasium", "numpy", "h5py"} <= set(third_party), third_party
+
+    def canonical(name):
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    with open(os.path.join(HERE, "requirements.txt")) as f:
+        lines = [ln.split("#")[0].strip() for ln in f]
+    listed = {canonical(re.split(r"[\[<>=!~ ;]", ln)[0]): ln for ln in lines if ln}
+    distributions = importlib.metadata.packages_distributions()
+    for module in third_party:
+        names = {canonical(d) for d in distributions.get(module, [module])}
+        assert names & set(listed), (
+            f"requirements.txt lists none of {sorted(names)}, which provide `import {module}`"
+        )
+    assert listed.get("torch") == "torch==2.13.0", listed.get("torch")
+    assert "pytest" in listed, "the README's test command needs pytest"
+
+
 def test_qdc_py_runs_from_a_folder_holding_only_it_and_data(tmp_path, tiny_maze):
     """Copied into an empty folder with data/ (its Python files only), qdc.py imports and trains
     and evaluates from its own CLI: it reaches into nothing else of the repository."""
