@@ -28,8 +28,8 @@ Run (from the repository root):
     python scripts/mutants.py --only qt_init_skipped -k qt_   # against a subset of the tests only
 
 Each temporary copy holds COPIED (test_qdc.py, which test_run.py and scripts/test_qt_code.py import
-from, test_run.py, walkthrough.md), data/ and scripts/ from one snapshot (scripts/*.py copied, the
-rest linked), and a conftest.py: the repository's own (the tiny_maze fixture) with a hook appended
+from, test_run.py, walkthrough.md, requirements.txt), data/ and scripts/ from one snapshot
+(scripts/*.py copied, the rest linked), and a conftest.py: the repository's own (the tiny_maze fixture) with a hook appended
 that re-applies OMP_NUM_THREADS after test_qdc.py is imported (the module itself asks torch for up
 to 2 threads). Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it.
 The unmutated copy runs first, as a baseline, once per test file: if one fails, nothing else runs.
@@ -53,7 +53,7 @@ from typing import NamedTuple
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TARGET = "qdc.py"
 # small files the tests read: copied into every work dir
-COPIED = ("test_qdc.py", "test_run.py", "walkthrough.md")
+COPIED = ("test_qdc.py", "test_run.py", "walkthrough.md", "requirements.txt")
 # the repository's fixtures (tiny_maze); CONFTEST is appended to it
 CONFTEST_SRC = "conftest.py"
 # packages/folders: one snapshot, linked from every work dir
