@@ -29,9 +29,10 @@ Run (from the repository root):
 
 Each temporary copy holds COPIED (test_qdc.py, which test_run.py and scripts/test_qt_code.py import
 from, test_run.py, walkthrough.md, requirements.txt), data/ and scripts/ from one snapshot
-(scripts/*.py copied, the rest linked), and a conftest.py: the repository's own (the tiny_maze fixture) with a hook appended
-that re-applies OMP_NUM_THREADS after test_qdc.py is imported (the module itself asks torch for up
-to 2 threads). Each pytest process runs with OMP_NUM_THREADS=1 unless the environment sets it.
+(scripts/*.py copied, the rest linked), and a conftest.py: the repository's own (the tiny_maze
+fixture) with a hook appended that re-applies OMP_NUM_THREADS after test_qdc.py is imported (the
+module itself asks torch for up to 2 threads). Each pytest process runs with OMP_NUM_THREADS=1
+unless the environment sets it.
 The unmutated copy runs first, as a baseline, once per test file: if one fails, nothing else runs.
 """
 
