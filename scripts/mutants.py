@@ -1650,6 +1650,24 @@ MUTANTS = [
         file="scripts/experiments.py",
         tests="scripts/test_experiments.py",
     ),
+    M(
+        "peer_finished_never_trained_again",
+        "retrain = checkpoint_step(ckpt, key) != steps",
+        "retrain = False",
+        "a finished peer run whose last checkpoint went with a machine cannot be trained again for "
+        "final, so its final row stays on an earlier rule's start states",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
+        "peer_finished_trained_again_at_any_checkpoint",
+        "retrain = checkpoint_step(ckpt, key) != steps",
+        "retrain = checkpoint_step(ckpt, key) == 0",
+        "a finished peer run with a checkpoint short of its last step is not trained again, and final "
+        "refuses it",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
 ]
 
 

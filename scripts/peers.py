@@ -57,7 +57,7 @@ in LOG_DIR/rows.csv, and a run first puts back into the CSV the rows of its own 
 (restore_rows): a checkout laid anew, its peers.csv back at the last commit, does not send a run
 whose checkpoint has moved past those evaluations back to step 0. A run whose checkpoint went with
 a machine trains again from step 0; given `run --again SCRATCH.csv`, it then evaluates every step
-into that file, and `repeat` checks that each step both CSVs hold agrees to the last digit and adds
+into that file (so does a finished run whose last checkpoint is gone, to give `final` one), and `repeat` checks that each step both CSVs hold agrees to the last digit and adds
 the new steps (their notes say so), or refuses (`repeat --replace`: the new rows replace all of the
 old run's). The CSV is rewritten
 under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
@@ -788,9 +788,10 @@ def run_one(
 ) -> None:
     """One run: train, evaluate at each step of eval_steps that the CSV lacks, write the rows. With
     `again` (a scratch CSV's path): a run that must train from step 0 over rows the CSV already has
-    (must_train_again), or whose scratch CSV exists from such a training cut short, writes every
-    evaluation to `again` instead and is then set against the CSV by repeat_rows; that training keeps
-    no side file (side_file=False), so its rows reach the CSV through repeat_rows alone."""
+    (must_train_again), or whose scratch CSV exists from such a training cut short, or a finished
+    run whose checkpoint is not at its last step (for `final`), writes every evaluation to `again`
+    instead and is then set against the CSV by repeat_rows; that training keeps no side file
+    (side_file=False), so its rows reach the CSV through repeat_rows alone."""
     check_args(algo, seed, steps, every, episodes, dt_target)
     target, why = dt_target_for(env, dt_target)
     if is_dt(algo) and target is None and dt_target != "best":
@@ -805,11 +806,15 @@ def run_one(
     planned = eval_steps(steps, every)
     if again:
         restore_rows(csv_path, side, name)
-        finished = set(planned) <= done_steps(csv_path, name, steps, episodes)
-        if not finished and (
-            os.path.exists(again)
-            or must_train_again(csv_path, name, steps, every, episodes, ckpt, key)
-        ):
+        if set(planned) <= done_steps(csv_path, name, steps, episodes):
+            # finished, but its last checkpoint went with a machine: trained again only so that
+            # `final` has that checkpoint, and its rows are set against the CSV's all the same
+            retrain = checkpoint_step(ckpt, key) != steps
+        else:
+            retrain = os.path.exists(again) or must_train_again(
+                csv_path, name, steps, every, episodes, ckpt, key
+            )
+        if retrain:
             print(
                 f"peers: {name}: training again from step 0, over rows that {csv_path} holds; every evaluation "
                 f"goes to {again}, then `repeat` sets them against those rows",
@@ -1128,7 +1133,7 @@ def final_one(
                 f"final: {ckpt} "
                 + (f"is at step {saved}" if saved else "is missing or of another run")
                 + f", not at {name}'s last step {steps}: the run finished on another machine, or "
-                f"was trained again; run it again to make its checkpoint"
+                f"was trained again; `run --again SCRATCH.csv` trains it again from step 0 to make it"
             )
         py = ensure_venv(venv)
         log_path = os.path.join(log_dir, f"{name}.log")

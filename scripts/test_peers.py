@@ -717,8 +717,9 @@ def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(
 ):
     """must_train_again: rows in the CSV and the rest to make from step 0 (no checkpoint here, or one
     past a missing evaluation). A checkpoint at 2000 with 4000 missing continues instead; a run with
-    every row, or none, trains nothing again. run --again then sends such a run, and only such a run,
-    to the scratch CSV (here it gets as far as the venv), and a finished run does nothing."""
+    every row, or none, trains nothing again. run --again then sends such a run to the scratch CSV
+    (here it gets as far as the venv), and so a finished run whose checkpoint is not at its last
+    step (final needs that one); a finished run with it does nothing."""
     import torch
 
     csv_path, again = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
@@ -759,8 +760,16 @@ def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(
         call()
     assert f"every evaluation goes to {again}" in capsys.readouterr().out
     peers.add_rows(csv_path, [dict(row(name, 4000, 2.0), steps=6000)])
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call()  # finished, its checkpoint another run's: trained again, for final's checkpoint
+    assert f"every evaluation goes to {again}" in capsys.readouterr().out
+    torch.save(dict(step=4000, key=key), ckpt)
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call()  # finished, its checkpoint short of the last step: the same
+    capsys.readouterr()
+    torch.save(dict(step=6000, key=key), ckpt)
     open(again, "w").close()
-    call()  # finished: nothing to do, scratch or not
+    call()  # finished, with its last checkpoint: nothing to do, scratch or not
     out = capsys.readouterr().out
     assert (
         "nothing to do" in out
