@@ -11,7 +11,8 @@ A block is the text between a line `<!-- generated: NAME -->` and the next `<!--
 NAME says what goes there (BLOCKS below), e.g. `scores A` (grid A's scores at its last step) or
 `curve A seed=0 labels=qdc,dc-select` (scores against steps). Text outside the blocks is never touched.
 The data tables read the hdf5 files themselves; a dataset whose file is not on disk keeps the row
-an earlier build wrote, or says it has not been built.
+an earlier build wrote, or says it has not been built. data/README.md's policies block reads only
+data/policies/*/chosen.json, so the default action (and --check) redraws it too.
 
 The figures (`figures` below): each grid's score against steps (results/<grid>.svg and .png, from
 results/<grid>.csv), its score against context length K where a line has runs at several K
@@ -717,6 +718,14 @@ def policies():
     return "\n".join(out)
 
 
+def policies_doc():
+    """data/README.md with its policies block drawn again from the chosen.json files and every
+    other block as it stands (those are drawn from dataset files, which `data` reads)."""
+    text = open(DATA_DOC).read()
+    bodies = {m.group(2).strip(): m.group(3) for m in BLOCK.finditer(text)}
+    return rewrite(text, lambda name: policies() if name == "policies" else bodies[name])
+
+
 def data_doc(paths):
     text = open(DATA_DOC).read()
 
@@ -1048,6 +1057,8 @@ def main(argv=None):
         todo = {}
         if a.action == "results":
             todo = {p: rewrite(open(p).read()) for p in DOCS if os.path.isfile(p)}
+            if os.path.isfile(DATA_DOC):
+                todo[DATA_DOC] = policies_doc()
             todo[os.path.join(ex.RESULTS, "calibration.csv")] = calibration_csv()
         todo.update(figures())
     stale = [p for p, new in todo.items() if not holds_already(p, new)]

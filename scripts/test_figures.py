@@ -265,3 +265,45 @@ def test_figures_writes_each_figure_and_check_reports_a_stale_one(tmp_path, monk
     write_grid("horizon", K_ROWS)
     assert report.main(["figures"]) == 0
     assert {"horizon.svg", "horizon-K.svg", "horizon-K.png"} <= set(os.listdir(results))
+
+
+def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
+    tmp_path, monkeypatch, capsys
+):
+    """data/README.md's policies block is drawn from data/policies/*/chosen.json alone, so `results`
+    redraws it (and `--check` finds it stale) once a checkpoint is chosen anew; the dataset blocks,
+    drawn from files on disk by `data`, stay as they are."""
+    import json
+
+    pdir = tmp_path / "data" / "policies" / "hopper"
+    pdir.mkdir(parents=True)
+    chosen = dict(
+        env_id="Hopper-v5",
+        medium_step=320_000,
+        medium_return=1618.3,
+        expert_step=380_000,
+        expert_return=3310.49,
+        last_step=400_000,
+    )
+    (pdir / "chosen.json").write_text(json.dumps(chosen))
+    doc = tmp_path / "README.md"
+    doc.write_text(
+        "top\n<!-- generated: policies -->\nold\n<!-- end generated -->\n"
+        "mid\n<!-- generated: datasets locomotion -->\n| kept as it is |\n<!-- end generated -->\n"
+    )
+    monkeypatch.setattr(report, "REPO", str(tmp_path))
+    monkeypatch.setattr(report, "DATA_DOC", str(doc))
+    assert report.policies_doc() == (
+        "top\n<!-- generated: policies -->\n"
+        "| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return "
+        "| trained to |\n|---|---|---|---|\n| Hopper-v5 | 320k, 1618 | 380k, 3310 | 400k |\n"
+        "<!-- end generated -->\n"
+        "mid\n<!-- generated: datasets locomotion -->\n| kept as it is |\n<!-- end generated -->\n"
+    )
+    monkeypatch.setattr(report, "DOCS", [])
+    assert report.main(["results", "--check"]) == 1
+    assert (
+        "README.md is out of date: run python scripts/report.py results" in capsys.readouterr().out
+    )
+    assert report.main(["results"]) == 0
+    assert doc.read_text() == report.policies_doc() and "| Hopper-v5 | 320k" in doc.read_text()
