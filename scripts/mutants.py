@@ -1651,6 +1651,24 @@ MUTANTS = [
         tests="scripts/test_experiments.py",
     ),
     M(
+        "peer_run_writes_over_another_length",
+        "    check_no_other_length(ckpt, key)\n    if again:",
+        "    if again:",
+        "a peer run given other --steps trains into the same checkpoint file and writes over the "
+        "finished run's checkpoint, which that run's final needs",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
+        "peer_other_length_by_data_path",
+        'theirs.get("run") == key["run"] and theirs.get("steps") != key["steps"]',
+        'theirs.get("run") == key["run"] and theirs != key',
+        "a checkpoint of the same run and length, written from another checkout's data path, blocks "
+        "the run instead of being trained over from step 0",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
         "peer_finished_never_trained_again",
         "retrain = checkpoint_step(ckpt, key) != steps",
         "retrain = False",

@@ -47,7 +47,9 @@ steps in 45 to 79 s: a 20k-step DT run takes about 6 h of a core here, across se
 on hopper-medium-replay beside one DT process on the other core (1,866 steps in its first 600 s).
 
 Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
-again; a run that has all its rows is skipped. The worker checkpoints after each evaluation and
+again; a run that has all its rows is skipped. A checkpoint is named by its run alone, so a run given
+other --steps than a checkpoint there was trained for stops before training and asks for a
+--log-dir of its own (the 100k calibration runs beside the grid's 20k ones, say). The worker checkpoints after each evaluation and
 every 10 minutes (LOG_DIR/<run>.ckpt.pt: d3rlpy's modules and optimizers as its own save_model
 writes them, its gradient-step count, and the numpy, random and torch RNG states, so a resumed
 run draws the batches it would have drawn). A run stopped without warning continues from its
@@ -397,6 +399,27 @@ def checkpoint_step(path: str, key: dict) -> int:
         print(f"peers: {path} unreadable ({type(e).__name__}); the run starts again", flush=True)
         return 0
     return int(state["step"]) if state.get("key") == key else 0
+
+
+def check_no_other_length(path: str, key: dict) -> None:
+    """Refuse a run whose checkpoint file holds the same run at another length (--steps): training
+    would write over that run's checkpoint, which its `final` needs. A torn file, or one of another
+    run or data path, is left to checkpoint_step."""
+    if not os.path.exists(path):
+        return
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:
+        return
+    theirs = state.get("key") or {}
+    if theirs.get("run") == key["run"] and theirs.get("steps") != key["steps"]:
+        raise ValueError(
+            f"{path} holds {key['run']} trained for --steps {theirs.get('steps')} (at step "
+            f"{state.get('step')}); this run of --steps {key['steps']} would write over it: give it "
+            f"a --log-dir of its own"
+        )
 
 
 def start_step(saved: int, needed: list[int]) -> int:
@@ -804,6 +827,7 @@ def run_one(
     side = os.path.join(log_dir, "rows.csv")  # every row this machine made, beside the checkpoints
     key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
     planned = eval_steps(steps, every)
+    check_no_other_length(ckpt, key)
     if again:
         restore_rows(csv_path, side, name)
         if set(planned) <= done_steps(csv_path, name, steps, episodes):

@@ -401,6 +401,34 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     assert peers.checkpoint_step(path, key) == 0
 
 
+def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkeypatch):
+    """A 6000-step run's checkpoint in the log folder: the same run asked for 10000 steps stops,
+    naming --log-dir, before anything trains; at 6000 steps, or with another log folder, it goes on
+    (as far as the venv here). The checkpoint is untouched. One of the same length from another
+    checkout's data path is no other run's work: that goes on too."""
+    import torch
+
+    name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
+    ckpt = os.path.join(log, f"{name}.ckpt.pt")
+    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
+    torch.save(dict(step=6000, key=key), ckpt)
+    before = open(ckpt, "rb").read()
+    csv_path = str(tmp_path / "peers.csv")
+
+    def call(steps, log_dir):
+        peers.run_one("maze2d-medium", "dt", 1, steps, 2000, 10, csv_path, "v", log_dir)
+
+    with pytest.raises(ValueError, match=r"--steps 6000 \(at step 6000\).*--log-dir of its own"):
+        call(10000, log)
+    for steps, log_dir in [(6000, log), (10000, str(tmp_path / "other"))]:
+        with pytest.raises(RuntimeError, match="reached the venv"):
+            call(steps, log_dir)
+    assert open(ckpt, "rb").read() == before
+    torch.save(dict(step=6000, key=dict(key, data="/elsewhere/maze2d-medium-rebuilt.hdf5")), ckpt)
+    with pytest.raises(RuntimeError, match="reached the venv"):
+        call(6000, log)  # the same length from another checkout's data path: trained over, as before
+
+
 def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsys):
     """While one holder has the run's lock, a second enters only after the first leaves, and says
     why it waits; another run's lock does not hold it up. (run_one holds the lock on the run's
