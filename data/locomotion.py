@@ -15,9 +15,11 @@ What is done here, and what differs:
   * `train` runs SAC and every CKPT_EVERY env steps evaluates the stochastic and deterministic
     policy (10 episodes each), logs data/behaviour_curves.csv (which `python scripts/report.py
     figures` draws into data/behaviour_curves.svg and .png) and stores the actor (float16) in
-    data/policies/<env>/step_<N>.pt. "medium" is the first checkpoint whose stochastic mean return
+    data/policies/<run>/step_<N>.pt. "medium" is the first checkpoint whose stochastic mean return
     falls in D4RL's band (MEDIUM_BAND); "expert" is the best checkpoint so far. Both are recorded
-    in data/policies/<env>/chosen.json.
+    in data/policies/<run>/chosen.json. A run is named by its env at seed 0 (data/policies/hopper,
+    the one the datasets are built from) and <env>-s<seed> at another seed, so a second run keeps
+    its own checkpoints, curve rows and training state; `build --run` builds from it.
   * The replay buffer itself is not committed (too large). medium-replay is *re-generated*: the
     training stream is replayed by rolling out the committed checkpoints in order, each for the
     env steps it was trained over ([0, warm-up): uniform random actions; [s_i, s_i+1): checkpoint
@@ -231,8 +233,19 @@ def save_actor(actor: Actor, path: str):
     write_atomic(path, buffer.getvalue())
 
 
+def run_name(env: str, seed: int) -> str:
+    """The folder of a SAC run under data/policies and data/train_state: the env at seed 0."""
+    return env if seed == 0 else f"{env}-s{seed}"
+
+
+def row_run(row: dict) -> str:
+    """A curve row's run; rows written before runs were named have only their env."""
+    return row.get("run") or row["env"]
+
+
 def append_curve(row: dict):
-    """Add (or replace) one row of behaviour_curves.csv; the three trainers share the file, hence the lock."""
+    """Add (or replace) one row of behaviour_curves.csv, keyed by run and env steps; the trainers
+    share the file, hence the lock."""
     os.makedirs(STATE_DIR, exist_ok=True)
     with open(os.path.join(STATE_DIR, "curves.lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
@@ -240,9 +253,9 @@ def append_curve(row: dict):
         if os.path.exists(CURVES):
             with open(CURVES) as f:
                 rows = [
-                    r
+                    dict(r, run=row_run(r))
                     for r in csv.DictReader(f)
-                    if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])
+                    if (row_run(r), int(r["env_steps"])) != (row["run"], row["env_steps"])
                 ]
         w = csv.DictWriter(text := io.StringIO(), fieldnames=list(row))
         w.writeheader()
@@ -250,16 +263,18 @@ def append_curve(row: dict):
         write_atomic(CURVES, text.getvalue())
 
 
-def curves(env: str):
+def curves(run: str):
+    """The curve rows of one run (see run_name)."""
     if not os.path.exists(CURVES):
         return []
     with open(CURVES) as f:
-        return [r for r in csv.DictReader(f) if r["env"] == env]
+        return [r for r in csv.DictReader(f) if row_run(r) == run]
 
 
-def update_choice(env: str, step: int, stoch: float, det: float):
-    """Update chosen.json after an evaluation; prune checkpoints no longer needed. Returns the choice."""
-    d = os.path.join(POLICY_DIR, env)
+def update_choice(env: str, step: int, stoch: float, det: float, run: str = ""):
+    """Update the run's chosen.json after an evaluation (run: the env's own by default); prune
+    checkpoints no longer needed. Returns the choice."""
+    d = os.path.join(POLICY_DIR, run or env)
     path = os.path.join(d, "chosen.json")
     ch = (
         json.load(open(path))
@@ -291,7 +306,8 @@ def update_choice(env: str, step: int, stoch: float, det: float):
 # ----------------------------------------------------------------------------- training
 def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
     torch.set_num_threads(1)
-    sdir, pdir = os.path.join(STATE_DIR, env_name), os.path.join(POLICY_DIR, env_name)
+    run = run_name(env_name, seed)
+    sdir, pdir = os.path.join(STATE_DIR, run), os.path.join(POLICY_DIR, run)
     os.makedirs(sdir, exist_ok=True)
     os.makedirs(pdir, exist_ok=True)
     logf = open(os.path.join(sdir, "train.log"), "a")
@@ -388,6 +404,7 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
             append_curve(
                 {
                     "env": env_name,
+                    "run": run,
                     "env_steps": t,
                     "wall_s": round(wall, 1),
                     "stochastic_mean": round(s_mean, 1),
@@ -395,7 +412,7 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
                     "deterministic_mean": round(d_mean, 1),
                 }
             )
-            ch = update_choice(env_name, t, s_mean, d_mean)
+            ch = update_choice(env_name, t, s_mean, d_mean, run)
             tmp = os.path.join(pdir, "resume.pt.tmp")
             torch.save(
                 {
@@ -590,15 +607,15 @@ def stream_end(env: str, medium_step: int, checkpoints: list) -> int:
     return medium_step
 
 
-def recorded_stream(env: str, n: int, state_dir: str) -> dict | None:
+def recorded_stream(run: str, n: int, state_dir: str) -> dict | None:
     """The first n transitions SAC's training collected, in D4RL's layout: D4RL's own
     medium-replay. `train` keeps them in data/train_state/<env>/ (not committed: a run from
     scratch at the same seed collects them again). An episode ends at a terminal, or where the
     next row does not start from this row's next observation (a reset after 1000 steps: a
     timeout); the last row is a timeout unless terminal. None when the buffer is not on this
     machine, holds fewer than n, or has wrapped around. state_dir: the train_state folder beside
-    the policies folder of the same run."""
-    sdir = os.path.join(state_dir, env)
+    the policies folder of the same run; run: its folder name there (see run_name)."""
+    sdir = os.path.join(state_dir, run)
     names = dict(o="observations", a="actions", r="rewards", o2="next_observations", d="terminals")
     paths = {k: os.path.join(sdir, f"buf_{k}.npy") for k in names}
     state = os.path.join(sdir, "state.pt")
@@ -653,7 +670,7 @@ def build(
             end = n_transitions or stream_end(env, step, ckpts)
             # the run's buffer, kept by `train` in the tree that holds its policies
             state_dir = os.path.join(os.path.dirname(os.path.dirname(pdir)), "train_state")
-            stream = recorded_stream(env, end, state_dir)
+            stream = recorded_stream(os.path.basename(pdir), end, state_dir)
             steps["stream_end"] = end
             if stream is not None:
                 steps["stream"] = "recorded: the SAC run's own replay buffer"
@@ -730,15 +747,19 @@ def table(paths):
 
 
 def status():
-    print(f"{'env':12s} {'steps':>8s} {'wall_h':>7s} {'stoch':>14s} {'det':>7s}  checkpoint")
-    for env in ENV_IDS:
-        pdir = os.path.join(POLICY_DIR, env)
+    print(f"{'run':12s} {'steps':>8s} {'wall_h':>7s} {'stoch':>14s} {'det':>7s}  checkpoint")
+    runs = sorted(
+        r for r in os.listdir(POLICY_DIR) if os.path.isdir(os.path.join(POLICY_DIR, r))
+    )
+    for run in runs:
+        band = MEDIUM_BAND[run.split("-s")[0]]
+        pdir = os.path.join(POLICY_DIR, run)
         ch = (
             json.load(open(os.path.join(pdir, "chosen.json")))
             if os.path.exists(os.path.join(pdir, "chosen.json"))
             else {}
         )
-        for r in curves(env):
+        for r in curves(run):
             s = int(r["env_steps"])
             tag = " ".join(
                 x
@@ -747,11 +768,11 @@ def status():
             )
             kept = "kept" if os.path.exists(os.path.join(pdir, f"step_{s}.pt")) else ""
             print(
-                f"{env:12s} {s:8d} {float(r['wall_s']) / 3600:7.2f} {float(r['stochastic_mean']):7.0f} ± "
+                f"{run:12s} {s:8d} {float(r['wall_s']) / 3600:7.2f} {float(r['stochastic_mean']):7.0f} ± "
                 f"{float(r['stochastic_std']):4.0f} {float(r['deterministic_mean']):7.0f}  {kept} {tag}"
             )
         print(
-            f"{env:12s} medium band {MEDIUM_BAND[env]}: medium step {ch.get('medium_step')}, "
+            f"{run:12s} medium band {band}: medium step {ch.get('medium_step')}, "
             f"expert step {ch.get('expert_step')} ({ch.get('expert_return')})\n"
         )
 
@@ -768,6 +789,11 @@ def main(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n", type=int, default=None)
+    p.add_argument(
+        "--run",
+        default="",
+        help="the SAC run to build from: its folder in data/policies (default: the env's own, seed 0)",
+    )
     p = sub.add_parser(
         "table", help="README table of built datasets (default: data/*.hdf5, data/cache/**/*.hdf5)"
     )
@@ -777,7 +803,10 @@ def main(argv=None):
     if a.cmd == "train":
         train(a.env, a.steps, a.seed)
     elif a.cmd == "build":
-        build(a.name, a.out, seed=a.seed, n_transitions=a.n)
+        pdir = os.path.join(POLICY_DIR, a.run) if a.run else None
+        if pdir and not os.path.isdir(pdir):
+            ap.error(f"--run {a.run}: no such run in {POLICY_DIR} (`train --seed S` makes <env>-sS)")
+        build(a.name, a.out, seed=a.seed, n_transitions=a.n, policy_dir=pdir)
     elif a.cmd == "table":
         found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(
             os.path.join(HERE, "cache", "**", "*.hdf5"), recursive=True

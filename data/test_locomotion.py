@@ -241,11 +241,18 @@ def test_make_env_time_limit():
     assert env.spec.id == "Walker2d-v5" and env.spec.max_episode_steps == 1000
 
 
-def test_curves_rows_replace_same_step(tmp_path, monkeypatch):
+def test_curves_rows_replace_same_step_of_the_same_run(tmp_path, monkeypatch):
+    """A row replaces the one of its run at its step; another env's, or another run's of the same
+    env (hopper-s1), stays. A row written before runs were named (no run) is its env's seed 0."""
     monkeypatch.setattr(L, "CURVES", str(tmp_path / "c.csv"))
     monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "state"))
+    (tmp_path / "c.csv").write_text(
+        "env,env_steps,wall_s,stochastic_mean,stochastic_std,deterministic_mean\n"
+        "hopper,10000,1.0,3.0,1.0,3.0\n"
+    )
     row = dict(
         env="hopper",
+        run="hopper",
         env_steps=20000,
         wall_s=1.0,
         stochastic_mean=5.0,
@@ -253,21 +260,25 @@ def test_curves_rows_replace_same_step(tmp_path, monkeypatch):
         deterministic_mean=6.0,
     )
     L.append_curve(row)
-    L.append_curve(row | {"env": "walker2d"})
+    L.append_curve(row | {"env": "walker2d", "run": "walker2d"})
+    L.append_curve(row | {"run": "hopper-s1", "stochastic_mean": 9.0})
     L.append_curve(
         row | {"stochastic_mean": 7.0}
     )  # a resumed run re-evaluating the same step replaces its row
     rows = L.curves("hopper")
-    assert (
-        len(rows) == 1
-        and float(rows[0]["stochastic_mean"]) == 7.0
-        and len(L.curves("walker2d")) == 1
-    )
+    assert [(r["env_steps"], r["stochastic_mean"]) for r in rows] == [
+        ("10000", "3.0"),
+        ("20000", "7.0"),
+    ]
+    assert [r["stochastic_mean"] for r in L.curves("hopper-s1")] == ["9.0"]
+    assert len(L.curves("walker2d")) == 1
+    assert {r["run"] for r in L.curves("hopper")} == {"hopper"}  # the old row named as it is read
 
 
 def test_a_fresh_sac_run_starts_from_weights_its_seed_sets(tmp_path, monkeypatch):
     """Two from-scratch runs at seed 3 store the same actor at the end of the warm-up (before any
-    update, so: the initial weights), whatever the process drew before; seed 4 stores another."""
+    update, so: the initial weights), whatever the process drew before, in the run's own folder
+    hopper-s3; seed 4 stores another, in hopper-s4."""
     monkeypatch.setattr(L, "WARMUP", 50)
     monkeypatch.setattr(L, "SAVE_EVERY", 50)
     monkeypatch.setattr(L, "BUFFER", 100)
@@ -277,7 +288,8 @@ def test_a_fresh_sac_run_starts_from_weights_its_seed_sets(tmp_path, monkeypatch
         monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / name / "state"))
         torch.rand(7)  # the global RNG in another state each time
         L.train("hopper", steps=50, seed=seed)
-        actors.append(torch.load(tmp_path / name / "policies" / "hopper" / "step_50.pt"))
+        run = tmp_path / name / "policies" / f"hopper-s{seed}"
+        actors.append(torch.load(run / "step_50.pt"))
     assert all(torch.equal(actors[0][k], actors[1][k]) for k in actors[0])
     assert not all(torch.equal(actors[0][k], actors[2][k]) for k in actors[0])
 
@@ -341,3 +353,39 @@ def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkey
     with h5py.File(path) as f:
         assert len(f["rewards"]) == 120 and f.attrs["stream"].startswith("re-rolled")
         assert json.loads(f.attrs["policy_steps"]) == [50, 100]
+
+
+def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(
+    tmp_path, monkeypatch, capsys
+):
+    """A tiny SAC run at seed 1 writes its checkpoints, chosen.json and buffer under hopper-s1 and its
+    curve rows as run hopper-s1, leaving seed 0's folder (data/policies/hopper) as it was.
+    `build --run hopper-s1` builds medium-replay from that run's own buffer; a run that does not
+    exist stops with its name and how to make one."""
+    for name, value in (("WARMUP", 50), ("CKPT_EVERY", 50), ("SAVE_EVERY", 50), ("BUFFER", 500)):
+        monkeypatch.setattr(L, name, value)
+    sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 120}})
+    monkeypatch.setattr(L, "D4RL_SIZES", sizes)
+    monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path / "policies"))
+    monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "train_state"))
+    monkeypatch.setattr(L, "CURVES", str(tmp_path / "curves.csv"))
+    monkeypatch.setattr(L, "evaluate", lambda *a, **k: (1500.0, 1.0, 1500.0))  # medium at 50
+    seed0 = tmp_path / "policies" / "hopper"
+    seed0.mkdir(parents=True)
+    (seed0 / "chosen.json").write_text('{"medium_step": 7}')
+    L.train("hopper", steps=150, seed=1)
+    assert (seed0 / "chosen.json").read_text() == '{"medium_step": 7}'
+    assert sorted(os.listdir(seed0)) == ["chosen.json"]
+    run = tmp_path / "policies" / "hopper-s1"
+    assert json.loads((run / "chosen.json").read_text())["medium_step"] == 50
+    assert [r["env_steps"] for r in L.curves("hopper-s1")] == ["50", "100", "150"]
+    assert L.curves("hopper") == []
+    out = str(tmp_path / "a.hdf5")
+    L.main(["build", "--name", "hopper-medium-replay", "--out", out, "--run", "hopper-s1"])
+    buf = np.load(tmp_path / "train_state" / "hopper-s1" / "buf_o.npy")[:120]
+    with h5py.File(out) as f:
+        assert f.attrs["stream"].startswith("recorded")
+        assert np.array_equal(f["observations"][()], buf)
+    with pytest.raises(SystemExit):
+        L.main(["build", "--name", "hopper-medium", "--out", out, "--run", "hopper-s2"])
+    assert "--run hopper-s2: no such run" in capsys.readouterr().err

@@ -1651,6 +1651,31 @@ MUTANTS = [
         tests="scripts/test_experiments.py",
     ),
     M(
+        "sac_second_run_in_seed0s_folder",
+        'return env if seed == 0 else f"{env}-s{seed}"',
+        "return env",
+        "a SAC run at another seed writes its checkpoints and chosen.json over seed 0's, the run the "
+        "datasets are built from",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "sac_curve_rows_keyed_by_env",
+        'if (row_run(r), int(r["env_steps"])) != (row["run"], row["env_steps"])',
+        'if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])',
+        "a second SAC run's curve row replaces seed 0's row at the same step",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "sac_recorded_stream_of_seed0",
+        "stream = recorded_stream(os.path.basename(pdir), end, state_dir)",
+        "stream = recorded_stream(env, end, state_dir)",
+        "medium-replay built from a second run reads seed 0's replay buffer",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "peer_run_writes_over_another_length",
         "    check_no_other_length(ckpt, key)\n    if again:",
         "    if again:",

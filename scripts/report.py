@@ -704,15 +704,27 @@ def data_table(family, paths, old=""):
 
 
 def policies():
-    """The behaviour policies' chosen checkpoints (data/policies/<env>/chosen.json)."""
+    """The behaviour policies' chosen checkpoints (data/policies/<run>/chosen.json), a row per SAC run."""
     out = [
-        "| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
-        "|---|---|---|---|",
+        "| env | SAC run | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
+        "|---|---|---|---|---|",
     ]
-    for p in sorted(glob.glob(os.path.join(REPO, "data", "policies", "*", "chosen.json"))):
+    def run_of(path):
+        run = os.path.basename(os.path.dirname(path))
+        env, _, seed = run.partition("-s")
+        return run, env, int(seed or 0)
+
+    found = glob.glob(os.path.join(REPO, "data", "policies", "*", "chosen.json"))
+    for p in sorted(found, key=lambda path: run_of(path)[1:]):
         c = json.load(open(p))
+        run, _, seed = run_of(p)
+        medium = (
+            f"{c['medium_step'] // 1000}k, {c['medium_return']:.0f}"
+            if c.get("medium_step") is not None
+            else "none in the band yet"
+        )
         out.append(
-            f"| {c['env_id']} | {c['medium_step'] // 1000}k, {c['medium_return']:.0f} | "
+            f"| {c['env_id']} | {run} (seed {seed}) | {medium} | "
             f"{c['expert_step'] // 1000}k, {c['expert_return']:.0f} | {c['last_step'] // 1000}k |"
         )
     return "\n".join(out)
@@ -976,7 +988,8 @@ def maze_figure(paths):
 
 def behaviour_figure():
     """The SAC runs that the locomotion datasets come from: the return of sampled actions against env
-    steps (data/behaviour_curves.csv), a panel per env, with D4RL's medium band shaded."""
+    steps (data/behaviour_curves.csv), a panel per env, a line per run (seed 0's first), with
+    D4RL's medium band shaded."""
     from data import locomotion
 
     plt = pyplot()
@@ -984,13 +997,18 @@ def behaviour_figure():
         every = list(csv.DictReader(f))
     fig, axes = panels(plt, len(locomotion.ENV_IDS), 3.6, 3.4, across=True)
     for ax, (env, env_id) in zip(axes, locomotion.ENV_IDS.items()):
-        rows = sorted((o for o in every if o["env"] == env), key=lambda o: int(o["env_steps"]))
-        steps = [int(o["env_steps"]) for o in rows]
-        returns = [float(o["stochastic_mean"]) for o in rows]
         lo, hi = locomotion.MEDIUM_BAND[env]
         ax.axhspan(lo, hi, color="0.85", linewidth=0, label=f"medium band, {lo}–{hi}")
-        name = f"SAC on {env_id}, sampled actions"
-        ax.plot(steps, returns, color="C0", marker="o", markersize=2.5, label=name)
+        mine = [o for o in every if o["env"] == env]
+        runs = sorted({locomotion.row_run(o) for o in mine}, key=lambda r: (r != env, r))
+        for colour, run in enumerate(runs):
+            rows = sorted(
+                (o for o in mine if locomotion.row_run(o) == run), key=lambda o: int(o["env_steps"])
+            )
+            steps = [int(o["env_steps"]) for o in rows]
+            returns = [float(o["stochastic_mean"]) for o in rows]
+            name = f"SAC run {run}, sampled actions"
+            ax.plot(steps, returns, color=f"C{colour}", marker="o", markersize=2.5, label=name)
         ax.set_title(env_id)
         ax.set_xlabel("env steps")
         ax.set_ylabel("return, mean of 10 episodes")

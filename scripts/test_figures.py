@@ -222,21 +222,28 @@ def test_maze_paths_read_back_as_written_and_drawn_in_pointmazes_frame(tmp_path)
         report.read_paths(str(path))
 
 
-def test_behaviour_curves_one_line_per_env_in_step_order_beside_the_medium_band():
-    """Hopper's rows out of order (20k before 10k) are drawn in step order; each env's panel has its
-    line, named by env, and D4RL's medium band (hopper: 1300 to 1700)."""
+def test_behaviour_curves_one_line_per_run_in_step_order_beside_the_medium_band():
+    """Hopper's rows out of order (20k before 10k) are drawn in step order; each env's panel has a
+    line per SAC run, seed 0's (named by its env) before a second run's (hopper-s1, written before
+    it), and D4RL's medium band (hopper: 1300 to 1700). A row without a run is seed 0's."""
     with open(report.BEHAVIOUR + ".csv", "w") as f:
         f.write(
-            "env,env_steps,wall_s,stochastic_mean,stochastic_std,deterministic_mean\n"
-            "hopper,20000,2,900,1,900\nhopper,10000,1,100,1,100\n"
-            "halfcheetah,10000,1,2000,1,2000\nwalker2d,10000,1,300,1,300\n"
+            "env,run,env_steps,wall_s,stochastic_mean,stochastic_std,deterministic_mean\n"
+            "hopper,hopper-s1,10000,1,50,1,50\n"
+            "hopper,hopper,20000,2,900,1,900\nhopper,,10000,1,100,1,100\n"
+            "halfcheetah,halfcheetah,10000,1,2000,1,2000\nwalker2d,walker2d,10000,1,300,1,300\n"
         )
     fig = report.behaviour_figure()
     assert [ax.get_title() for ax in fig.axes] == ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"]
     hopper = fig.axes[0]
-    (line,) = hopper.get_lines()
+    line, second = hopper.get_lines()
     assert list(line.get_xdata()) == [10000, 20000] and list(line.get_ydata()) == [100.0, 900.0]
-    assert legend_texts(hopper) == ["medium band, 1300–1700", "SAC on Hopper-v5, sampled actions"]
+    assert list(second.get_xdata()) == [10000] and list(second.get_ydata()) == [50.0]
+    assert legend_texts(hopper) == [
+        "medium band, 1300–1700",
+        "SAC run hopper, sampled actions",
+        "SAC run hopper-s1, sampled actions",
+    ]
     band = hopper.patches[0]
     assert (band.get_y(), band.get_y() + band.get_height()) == (1300, 1700)
     assert report.text_overlaps(fig) == []
@@ -270,7 +277,8 @@ def test_figures_writes_each_figure_and_check_reports_a_stale_one(tmp_path, monk
 def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
     tmp_path, monkeypatch, capsys
 ):
-    """data/README.md's policies block is drawn from data/policies/*/chosen.json alone, so `results`
+    """data/README.md's policies block is drawn from data/policies/*/chosen.json alone, a row per
+    SAC run (hopper-s1, a second run with no medium checkpoint yet, says so), so `results`
     redraws it (and `--check` finds it stale) once a checkpoint is chosen anew; the dataset blocks,
     drawn from files on disk by `data`, stay as they are."""
     import json
@@ -286,6 +294,10 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
         last_step=400_000,
     )
     (pdir / "chosen.json").write_text(json.dumps(chosen))
+    second = tmp_path / "data" / "policies" / "hopper-s1"
+    second.mkdir()
+    early = dict(chosen, medium_step=None, expert_step=60_000, expert_return=700.2, last_step=60_000)
+    (second / "chosen.json").write_text(json.dumps(early))
     doc = tmp_path / "README.md"
     doc.write_text(
         "top\n<!-- generated: policies -->\nold\n<!-- end generated -->\n"
@@ -295,8 +307,10 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
     monkeypatch.setattr(report, "DATA_DOC", str(doc))
     assert report.policies_doc() == (
         "top\n<!-- generated: policies -->\n"
-        "| env | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return "
-        "| trained to |\n|---|---|---|---|\n| Hopper-v5 | 320k, 1618 | 380k, 3310 | 400k |\n"
+        "| env | SAC run | medium: checkpoint (env steps), mean return | expert: checkpoint, mean "
+        "return | trained to |\n|---|---|---|---|---|\n"
+        "| Hopper-v5 | hopper (seed 0) | 320k, 1618 | 380k, 3310 | 400k |\n"
+        "| Hopper-v5 | hopper-s1 (seed 1) | none in the band yet | 60k, 700 | 60k |\n"
         "<!-- end generated -->\n"
         "mid\n<!-- generated: datasets locomotion -->\n| kept as it is |\n<!-- end generated -->\n"
     )
@@ -306,4 +320,4 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
         "README.md is out of date: run python scripts/report.py results" in capsys.readouterr().out
     )
     assert report.main(["results"]) == 0
-    assert doc.read_text() == report.policies_doc() and "| Hopper-v5 | 320k" in doc.read_text()
+    assert doc.read_text() == report.policies_doc() and "| hopper (seed 0) | 320k" in doc.read_text()
