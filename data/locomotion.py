@@ -748,9 +748,7 @@ def table(paths):
 
 def status():
     print(f"{'run':12s} {'steps':>8s} {'wall_h':>7s} {'stoch':>14s} {'det':>7s}  checkpoint")
-    runs = sorted(
-        r for r in os.listdir(POLICY_DIR) if os.path.isdir(os.path.join(POLICY_DIR, r))
-    )
+    runs = sorted(r for r in os.listdir(POLICY_DIR) if os.path.isdir(os.path.join(POLICY_DIR, r)))
     for run in runs:
         band = MEDIUM_BAND[run.split("-s")[0]]
         pdir = os.path.join(POLICY_DIR, run)
@@ -805,7 +803,9 @@ def main(argv=None):
     elif a.cmd == "build":
         pdir = os.path.join(POLICY_DIR, a.run) if a.run else None
         if pdir and not os.path.isdir(pdir):
-            ap.error(f"--run {a.run}: no such run in {POLICY_DIR} (`train --seed S` makes <env>-sS)")
+            ap.error(
+                f"--run {a.run}: no such run in {POLICY_DIR} (`train --seed S` makes <env>-sS)"
+            )
         build(a.name, a.out, seed=a.seed, n_transitions=a.n, policy_dir=pdir)
     elif a.cmd == "table":
         found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(

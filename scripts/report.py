@@ -709,6 +709,7 @@ def policies():
         "| env | SAC run | medium: checkpoint (env steps), mean return | expert: checkpoint, mean return | trained to |",
         "|---|---|---|---|---|",
     ]
+
     def run_of(path):
         run = os.path.basename(os.path.dirname(path))
         env, _, seed = run.partition("-s")

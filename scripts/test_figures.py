@@ -296,7 +296,9 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
     (pdir / "chosen.json").write_text(json.dumps(chosen))
     second = tmp_path / "data" / "policies" / "hopper-s1"
     second.mkdir()
-    early = dict(chosen, medium_step=None, expert_step=60_000, expert_return=700.2, last_step=60_000)
+    early = dict(
+        chosen, medium_step=None, expert_step=60_000, expert_return=700.2, last_step=60_000
+    )
     (second / "chosen.json").write_text(json.dumps(early))
     doc = tmp_path / "README.md"
     doc.write_text(
@@ -320,4 +322,6 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
         "README.md is out of date: run python scripts/report.py results" in capsys.readouterr().out
     )
     assert report.main(["results"]) == 0
-    assert doc.read_text() == report.policies_doc() and "| hopper (seed 0) | 320k" in doc.read_text()
+    assert (
+        doc.read_text() == report.policies_doc() and "| hopper (seed 0) | 320k" in doc.read_text()
+    )

@@ -426,7 +426,8 @@ def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkey
     assert open(ckpt, "rb").read() == before
     torch.save(dict(step=6000, key=dict(key, data="/elsewhere/maze2d-medium-rebuilt.hdf5")), ckpt)
     with pytest.raises(RuntimeError, match="reached the venv"):
-        call(6000, log)  # the same length from another checkout's data path: trained over, as before
+        # the same length from another checkout's data path: trained over, as before
+        call(6000, log)
 
 
 def test_a_second_process_given_the_same_run_waits_for_the_first(tmp_path, capsys):
