@@ -1676,6 +1676,32 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "report_counts_a_two_length_evaluation_twice",
+        'rows = one_row_per_evaluation(read_csv(grid), f"results/{grid}.csv")',
+        "rows = read_csv(grid)",
+        "a peer run trained to 20k and to 100k under one name has its 20k evaluation counted twice in "
+        "every mean over seeds",
+        file="scripts/report.py",
+        tests="scripts/test_calibration.py",
+    ),
+    M(
+        "report_two_length_scores_never_compared",
+        'elif seen["score"] != o["score"]:',
+        "elif False:",
+        "two runs of one name whose common evaluations differ (not one training) pass silently, one "
+        "of them dropped",
+        file="scripts/report.py",
+        tests="scripts/test_calibration.py",
+    ),
+    M(
+        "report_drops_rows_of_one_length",
+        'if seen is o or seen["steps"] == o["steps"]:',
+        "if seen is o:",
+        "rows of one run and step at the same length (M-alone's conditions) are dropped as repeats",
+        file="scripts/report.py",
+        tests="scripts/test_calibration.py",
+    ),
+    M(
         "peer_run_writes_over_another_length",
         "    check_no_other_length(ckpt, key)\n    if again:",
         "    if again:",

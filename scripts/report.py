@@ -63,11 +63,36 @@ SIBLINGS = ("", "-final", "-cross", "-alone")
 APART = {}
 
 
+def one_row_per_evaluation(rows, where):
+    """`rows` with each evaluation once. A run trained to two lengths (peers.py's grid run of 20k
+    steps and a 100k calibration run of the same name, say) has two rows at each step both
+    evaluated: its training does not depend on --steps, so they must agree to the last digit, and
+    the first is kept; two that differ stop the report, naming them. Rows of one run and step at
+    the same length (M-alone's conditions) are not the same evaluation and stay."""
+    first, out = {}, []
+    for o in rows:
+        key = (o.get("run"), o.get("step"), o.get("episodes"))
+        if not o.get("steps") or key[0] is None or key[1] is None:
+            out.append(o)
+            continue
+        seen = first.setdefault(key, o)
+        if seen is o or seen["steps"] == o["steps"]:
+            out.append(o)
+        elif seen["score"] != o["score"]:
+            raise SystemExit(
+                f"{where}: {o['run']} at step {o['step']} scores {seen['score']} in its "
+                f"{seen['steps']}-step run and {o['score']} in its {o['steps']}-step run; one "
+                f"training gives both, so one of them is not this run's: give it a run name of its own"
+            )
+    return out
+
+
 def rows_of(grid):
-    """results/<grid>.csv's rows. Where the rows of one dataset in its grid's CSVs name two or more
-    builds (a build not recorded counting as one), each such row's env reads ENV@BUILD (ENV@? for
-    none recorded), so no table, curve or figure averages rows of two builds; APART notes it."""
-    rows = read_csv(grid)
+    """results/<grid>.csv's rows, each evaluation once (one_row_per_evaluation). Where the rows of
+    one dataset in its grid's CSVs name two or more builds (a build not recorded counting as one),
+    each such row's env reads ENV@BUILD (ENV@? for none recorded), so no table, curve or figure
+    averages rows of two builds; APART notes it."""
+    rows = one_row_per_evaluation(read_csv(grid), f"results/{grid}.csv")
     base = re.sub(r"-(final|cross|alone)$", "", grid)
     builds = defaultdict(lambda: defaultdict(int))
     for o in (o for tail in SIBLINGS for o in read_csv(base + tail)):

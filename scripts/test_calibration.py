@@ -124,3 +124,51 @@ def test_rows_of_two_builds_are_calibrated_apart(tmp_path, monkeypatch):
         "hopper-medium-replay@?, 2 of hopper-medium-replay@aaaaaaaaaaaa; @? records no build): "
         "each is shown as a dataset of its own, none averaged with another."
     )
+
+
+def test_a_run_trained_to_two_lengths_counts_each_evaluation_once(tmp_path, monkeypatch):
+    """TD3+BC seed 0 on hopper-medium-replay, a 20k grid run and a 100k calibration run of the same
+    name, both evaluated at 20k with the same score: seed 0's 20k row is read once (the grid
+    run's), so no mean counts it twice; the 100k run's 100k row stays. Two rows of one
+    run and step at one length (M-alone's conditions) both stay. A 20k score that differs between
+    the two lengths stops the report, naming the run and both scores."""
+    import csv
+
+    import pytest
+
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+
+    def td3bc(seed, step, score, steps):
+        run = f"hopper-medium-replay-d3rlpy-td3bc-repro-s{seed}"
+        o = peer(seed, score, 0.1, label="d3rlpy-td3bc-repro", step=step)
+        return dict(o, run=run, steps=str(steps))
+
+    def write(rows):
+        with open(tmp_path / "peers.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+    rows = [
+        td3bc(0, 20000, 11.8, 20000),
+        td3bc(1, 20000, 10.9, 20000),
+        td3bc(0, 20000, 11.8, 100000),
+        td3bc(0, 100000, 30.1, 100000),
+        td3bc(1, 20000, 10.9, 20000),  # a second condition of seed 1's run, as M-alone has
+    ]
+    write(rows[:4])
+    got = report.rows_of("peers")
+    assert [(o["seed"], o["step"], o["steps"]) for o in got] == [
+        ("0", "20000", "20000"),
+        ("1", "20000", "20000"),
+        ("0", "100000", "100000"),
+    ]
+    by, step = report.ex.scores_at(got, "hopper-medium-replay", "d3rlpy-td3bc-repro", 20000)
+    assert by == {0: 11.8, 1: 10.9}
+    write(rows)
+    assert len(report.rows_of("peers")) == 4
+    write(rows[:2] + [td3bc(0, 20000, 12.0, 100000)])
+    with pytest.raises(
+        SystemExit, match="s0 at step 20000 scores 11.8 in its 20000-step run and 12.0"
+    ):
+        report.rows_of("peers")
