@@ -319,12 +319,10 @@ def test_recorded_stream_cuts_episodes_at_terminals_and_resets(tmp_path):
     assert L.recorded_stream("walker2d", 6, str(tmp_path)) is None
 
 
-def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkeypatch):
-    """A tiny SAC run (50 random warm-up steps, checkpoints every 50, 150 steps) keeps its buffer
-    beside its policies. With D4RL's size set to 120 and the medium checkpoint at 100, the
-    checkpoints cover 50 and 100, so medium-replay is the buffer's first 120 rows, exactly: its
-    episodes are contiguous (each row's next observation starts the next row unless the episode
-    ended). With the buffer gone it is re-rolled from the checkpoints to the same length."""
+def tiny_sac(tmp_path, monkeypatch):
+    """A SAC run of 50 random warm-up steps and a checkpoint every 50, in tmp_path's own folders
+    (policies, train_state, curves.csv); D4RL's hopper medium-replay size set to 120; every
+    evaluation returns 1500 (in hopper's medium band, so medium is the first checkpoint, 50)."""
     for name, value in (("WARMUP", 50), ("CKPT_EVERY", 50), ("SAVE_EVERY", 50), ("BUFFER", 500)):
         monkeypatch.setattr(L, name, value)
     sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 120}})
@@ -332,7 +330,16 @@ def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkey
     monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path / "policies"))
     monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "train_state"))
     monkeypatch.setattr(L, "CURVES", str(tmp_path / "curves.csv"))
-    monkeypatch.setattr(L, "evaluate", lambda *a, **k: (1500.0, 1.0, 1500.0))  # medium at 50
+    monkeypatch.setattr(L, "evaluate", lambda *a, **k: (1500.0, 1.0, 1500.0))
+
+
+def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkeypatch):
+    """A tiny SAC run (50 random warm-up steps, checkpoints every 50, 150 steps) keeps its buffer
+    beside its policies. With D4RL's size set to 120 and the medium checkpoint at 100, the
+    checkpoints cover 50 and 100, so medium-replay is the buffer's first 120 rows, exactly: its
+    episodes are contiguous (each row's next observation starts the next row unless the episode
+    ended). With the buffer gone it is re-rolled from the checkpoints to the same length."""
+    tiny_sac(tmp_path, monkeypatch)
     L.train("hopper", steps=150, seed=0)
     pdir = tmp_path / "policies" / "hopper"
     choice = json.loads((pdir / "chosen.json").read_text())
@@ -362,14 +369,7 @@ def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(
     curve rows as run hopper-s1, leaving seed 0's folder (data/policies/hopper) as it was.
     `build --run hopper-s1` builds medium-replay from that run's own buffer; a run that does not
     exist stops with its name and how to make one."""
-    for name, value in (("WARMUP", 50), ("CKPT_EVERY", 50), ("SAVE_EVERY", 50), ("BUFFER", 500)):
-        monkeypatch.setattr(L, name, value)
-    sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 120}})
-    monkeypatch.setattr(L, "D4RL_SIZES", sizes)
-    monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path / "policies"))
-    monkeypatch.setattr(L, "STATE_DIR", str(tmp_path / "train_state"))
-    monkeypatch.setattr(L, "CURVES", str(tmp_path / "curves.csv"))
-    monkeypatch.setattr(L, "evaluate", lambda *a, **k: (1500.0, 1.0, 1500.0))  # medium at 50
+    tiny_sac(tmp_path, monkeypatch)
     seed0 = tmp_path / "policies" / "hopper"
     seed0.mkdir(parents=True)
     (seed0 / "chosen.json").write_text('{"medium_step": 7}')
