@@ -1702,6 +1702,31 @@ MUTANTS = [
         tests="scripts/test_calibration.py",
     ),
     M(
+        "peer_rows_keyed_without_length",
+        'return row["run"], str(row.get("steps", "")), str(row.get("episodes", "")), int(row["step"])',
+        'return row["run"], "", "", int(row["step"])',
+        "a 100k calibration run's 20k row replaces the 20k grid run's row of the same name, and the "
+        "grid run looks unfinished",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
+        "peer_repeat_compares_another_length",
+        'old = {int(r["step"]): r for r in rows if _key(r)[:3] == length}',
+        'old = {int(r["step"]): r for r in rows if r["run"] == run}',
+        "a rerun is set against rows of the same name at another length, a different training",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
+        "peer_replace_drops_another_length",
+        "kept = [r for r in rows if _key(r)[:3] != length]",
+        'kept = [r for r in rows if r["run"] != run]',
+        "--replace drops the rows of the same name at another length along with the run's own",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
         "peer_run_writes_over_another_length",
         "    check_no_other_length(ckpt, key)\n    if again:",
         "    if again:",

@@ -46,25 +46,27 @@ steps in 45 to 79 s: a 20k-step DT run takes about 6 h of a core here, across se
 `run-all --algos td3bc,iql` leaves DT out. dt-repro's narrower model (width 128) trains at 0.32 s a step
 on hopper-medium-replay beside one DT process on the other core (1,866 steps in its first 600 s).
 
-Resuming: a (run, step) row already in the CSV (same total steps and episodes) is not evaluated
-again; a run that has all its rows is skipped. A checkpoint is named by its run alone, so a run given
-other --steps than a checkpoint there was trained for stops before training and asks for a
---log-dir of its own (the 100k calibration runs beside the grid's 20k ones, say). The worker checkpoints after each evaluation and
-every 10 minutes (LOG_DIR/<run>.ckpt.pt: d3rlpy's modules and optimizers as its own save_model
-writes them, its gradient-step count, and the numpy, random and torch RNG states, so a resumed
-run draws the batches it would have drawn). A run stopped without warning continues from its
-checkpoint when every evaluation it lacks comes after it; otherwise it is trained again from its
-start (d3rlpy.seed(seed), one CPU thread), up to its last missing evaluation. Every row is also kept
-in LOG_DIR/rows.csv, and a run first puts back into the CSV the rows of its own that the CSV lacks
-(restore_rows): a checkout laid anew, its peers.csv back at the last commit, does not send a run
-whose checkpoint has moved past those evaluations back to step 0. A run whose checkpoint went with
-a machine trains again from step 0; given `run --again SCRATCH.csv`, it then evaluates every step
-into that file (so does a finished run whose last checkpoint is gone, to give `final` one), and `repeat` checks that each step both CSVs hold agrees to the last digit and adds
-the new steps (their notes say so), or refuses (`repeat --replace`: the new rows replace all of the
-old run's). The CSV is rewritten
-under a lock via a temp file and os.replace, so two peers.py processes, or a rerun, lose no rows; a
-run trains under a lock of its own (on its checkpoint's path), so a second process given the same
-run waits for the first and then finds nothing left to do.
+Resuming: a row is one evaluation of a run at one length and episode count (run, steps, episodes,
+step), so a 20k grid run and a 100k calibration run of one name keep their own rows; one already in
+the CSV is not evaluated again; a run that has all its rows is skipped. A checkpoint is named by its
+run alone, so a run given other --steps than a checkpoint there was trained for stops before
+training and asks for a --log-dir of its own (the 100k calibration runs beside the grid's 20k ones,
+say). The worker checkpoints after each evaluation and every 10 minutes (LOG_DIR/<run>.ckpt.pt:
+d3rlpy's modules and optimizers as its own save_model writes them, its gradient-step count, and the
+numpy, random and torch RNG states, so a resumed run draws the batches it would have drawn). A run
+stopped without warning continues from its checkpoint when every evaluation it lacks comes after it;
+otherwise it is trained again from its start (d3rlpy.seed(seed), one CPU thread), up to its last
+missing evaluation. Every row is also kept in LOG_DIR/rows.csv, and a run first puts back into the
+CSV the rows of its own that the CSV lacks (restore_rows): a checkout laid anew, its peers.csv back
+at the last commit, does not send a run whose checkpoint has moved past those evaluations back to
+step 0. A run whose checkpoint went with a machine trains again from step 0; given `run --again
+SCRATCH.csv`, it then evaluates every step into that file (so does a finished run whose last
+checkpoint is gone, to give `final` one), and `repeat` checks that each step both CSVs hold agrees
+to the last digit and adds the new steps (their notes say so), or refuses (`repeat --replace`: the
+new rows replace all of the old run's). The CSV is rewritten under a lock via a temp file and
+os.replace, so two peers.py processes, or a rerun, lose no rows; a run trains under a lock of its
+own (on its checkpoint's path), so a second process given the same run waits for the first and then
+finds nothing left to do.
 """
 
 from __future__ import annotations
@@ -298,12 +300,14 @@ def read_rows(path: str) -> list[dict]:
 
 
 def _key(row: dict):
-    return row["run"], int(row["step"])
+    """A row's evaluation: its run at one length and episode count (a run name trained to 20k and to
+    100k is two trainings of one recipe), and its step."""
+    return row["run"], str(row.get("steps", "")), str(row.get("episodes", "")), int(row["step"])
 
 
 def merge_rows(old: list[dict], new: list[dict], key=_key) -> list[dict]:
-    """old's rows with new's added; a new row replaces the old one of the same key (run, step).
-    Sorted by env, label, seed, step."""
+    """old's rows with new's added; a new row replaces the old one of the same key (run, length,
+    episodes, step). Sorted by env, label, seed, run, step, length."""
     by = {key(r): r for r in old}
     for r in new:
         by[key(r)] = r
@@ -313,7 +317,8 @@ def merge_rows(old: list[dict], new: list[dict], key=_key) -> list[dict]:
             seed = int(r.get("seed", 0))
         except ValueError:
             seed = 0
-        return r.get("env", ""), r.get("label", ""), seed, r["run"], int(r["step"])
+        length = int(r.get("steps") or 0)
+        return r.get("env", ""), r.get("label", ""), seed, r["run"], int(r["step"]), length
 
     return sorted(by.values(), key=order)
 
@@ -1029,16 +1034,19 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
     with the steps that differ, and nothing is written; replace=True then puts the new run's rows in
     place of all of the old run's, so that every row of a run comes from one training."""
     new = read_rows(scratch)
-    runs = {r["run"] for r in new}
+    runs = {_key(r)[:3] for r in new}
     if len(runs) != 1:
+        names = ", ".join(sorted(f"{n} ({s} steps, {e} episodes)" for n, s, e in runs))
         raise ValueError(
-            f"{scratch}: holds rows of {len(runs)} runs ({', '.join(sorted(runs)) or 'none'}); "
+            f"{scratch}: holds rows of {len(runs)} runs ({names or 'none'}); "
             "give the scratch CSV of one run"
         )
-    run = runs.pop()
+    length = runs.pop()
+    run = length[0]
     with locked(csv_path):
         rows = read_rows(csv_path)
-        old = {int(r["step"]): r for r in rows if r["run"] == run}
+        # the same run at another length is another training: its rows are neither compared nor replaced
+        old = {int(r["step"]): r for r in rows if _key(r)[:3] == length}
         diff, same = [], []
         for r in new:
             o = old.get(int(r["step"]))
@@ -1058,7 +1066,7 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
                 "run's; nothing was written"
             )
         if diff:
-            kept = [r for r in rows if r["run"] != run]
+            kept = [r for r in rows if _key(r)[:3] != length]
             note = "; trained again from step 0: these rows replace the earlier training's, which differed"
             write_rows_atomic(
                 csv_path, merge_rows(kept, [dict(r, notes=r.get("notes", "") + note) for r in new])

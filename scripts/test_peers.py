@@ -401,6 +401,55 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     assert peers.checkpoint_step(path, key) == 0
 
 
+def test_a_run_trained_to_two_lengths_keeps_both_lengths_rows(tmp_path, capsys):
+    """A 20k grid run and a 100k calibration run of one name, both evaluated at 20k: adding the
+    100k run's 20k row keeps the grid run's (so the grid run still counts as finished), and
+    adding a row of the same length and step replaces it. repeat_rows sets a scratch CSV of the
+    100k run against the 100k run's rows only: the grid run's different 20k score is no
+    disagreement, and the grid run's rows are neither replaced nor added to."""
+    csv_path, scratch = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
+    name = "hopper-medium-replay-d3rlpy-td3bc-repro-s0"
+    grid = [row(name, 4000, 20.1), row(name, 20000, 11.8)]
+    peers.add_rows(csv_path, grid)
+    peers.add_rows(csv_path, [dict(row(name, 20000, 11.8), steps=100000)])
+    assert peers.done_steps(csv_path, name, 20000, 10) == {4000, 20000}
+    assert peers.done_steps(csv_path, name, 100000, 10) == {20000}
+    peers.add_rows(csv_path, [dict(row(name, 20000, 11.9), steps=100000)])
+    got = [(r["step"], r["steps"], r["score"]) for r in peers.read_rows(csv_path)]
+    assert got == [
+        ("4000", "20000", "20.1"),
+        ("20000", "20000", "11.8"),
+        ("20000", "100000", "11.9"),
+    ]
+    peers.add_rows(
+        scratch,
+        [dict(row(name, 20000, 11.9), steps=100000), dict(row(name, 30000, 10.9), steps=100000)],
+    )
+    assert peers.repeat_rows(scratch, csv_path) == [30000]
+    got = [(r["step"], r["steps"], r["score"]) for r in peers.read_rows(csv_path)]
+    assert got == [
+        ("4000", "20000", "20.1"),
+        ("20000", "20000", "11.8"),
+        ("20000", "100000", "11.9"),
+        ("30000", "100000", "10.9"),
+    ]
+    grid_again = str(tmp_path / "grid-again.csv")
+    peers.add_rows(grid_again, [row(name, 20000, 11.8)])
+    assert (
+        peers.repeat_rows(grid_again, csv_path) == []
+    )  # set against 11.8, not the 100k run's 11.9
+    peers.add_rows(scratch, [dict(row(name, 20000, 5.0), steps=100000)])
+    with pytest.raises(ValueError, match="differs from .* at step 20000"):
+        peers.repeat_rows(scratch, csv_path)
+    assert peers.repeat_rows(scratch, csv_path, replace=True) == [20000, 30000]
+    got = [(r["step"], r["steps"], r["score"]) for r in peers.read_rows(csv_path)]
+    assert got[:2] == [("4000", "20000", "20.1"), ("20000", "20000", "11.8")]
+    peers.add_rows(scratch, [dict(row(name, 40000, 1.0), steps=50000)])
+    with pytest.raises(ValueError, match=r"holds rows of 2 runs .*\(100000 steps, 10 episodes\)"):
+        peers.repeat_rows(scratch, csv_path)
+    capsys.readouterr()
+
+
 def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkeypatch):
     """A 6000-step run's checkpoint in the log folder: the same run asked for 10000 steps stops,
     naming --log-dir, before anything trains; at 6000 steps, or with another log folder, it goes on
