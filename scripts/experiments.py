@@ -1520,18 +1520,26 @@ def alone_rows(grid, final_evals=False):
     ]
 
 
-def calibration_note(env):
+def calibration_note(env, build=""):
     """'; data: <the calibration's verdict> (...)' for a dataset in results/calibration.csv with a
-    measured row of d3rlpy's DT, '' for any other: the gap beside each verdict on rebuilt data."""
+    measured row of d3rlpy's DT, '' for any other: the gap beside each verdict on rebuilt data.
+    Where the peers' rows of `env` name two builds, the calibration has a row per build
+    (ENV@BUILD, ENV@? for rows that record none), and the verdict's rows take the one of their
+    own build (`build`, '' for none recorded), which the note names."""
     path = os.path.join(RESULTS, "calibration.csv")
     if not os.path.isfile(path):
         return ""
+    split = f"{env}@{build or '?'}"
     for r in csv.DictReader(open(path)):
-        if r["label"] == "d3rlpy-dt-repro" and r["dataset"] == env and r["rebuilt"]:
+        if r["label"] == "d3rlpy-dt-repro" and r["dataset"] in (env, split) and r["rebuilt"]:
             step = int(r["step"]) // 1000
+            where = ""
+            if r["dataset"] == split:
+                where = f" on build {build}" if build else " on rows that record no build"
             return (
-                f"; data: {r['verdict']} (d3rlpy's DT at {step}k: {float(r['rebuilt']):.1f} here, "
-                f"{float(r['anchor']):.1f} on D4RL's file, {float(r['difference']):+.1f})"
+                f"; data: {r['verdict']} (d3rlpy's DT at {step}k{where}: "
+                f"{float(r['rebuilt']):.1f} here, {float(r['anchor']):.1f} on D4RL's file, "
+                f"{float(r['difference']):+.1f})"
             )
     return ""
 
@@ -1715,7 +1723,7 @@ def verdicts(final_evals=False):
         measured = f"{a} {pm(ma, ea, len(sa))}, {b} {pm(mb, eb, len(sb))}"
         if left:
             measured += f" ({left})"
-        measured += calibration_note(env)
+        measured += calibration_note(env, o.get("build", ""))
         diff = f"{d:+.1f}" if math.isnan(ed) else f"{d:+.1f} ± {ed:.1f}"
         print(
             f"| {paper} | {env} ({o['origin']} data), {how}: {measured} | {diff} | "

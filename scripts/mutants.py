@@ -1727,6 +1727,22 @@ MUTANTS = [
         tests="scripts/test_peers.py",
     ),
     M(
+        "calibration_note_ignores_builds",
+        'r["dataset"] in (env, split) and r["rebuilt"]',
+        'r["dataset"] == env and r["rebuilt"]',
+        "a verdict on a dataset whose peers' rows name two builds loses its calibration note",
+        file="scripts/experiments.py",
+        tests="scripts/test_experiments.py",
+    ),
+    M(
+        "calibration_note_takes_the_unrecorded_build",
+        "split = f\"{env}@{build or '?'}\"",
+        'split = f"{env}@?"',
+        "a verdict on rows of a recorded build is given the calibration of the rows that record none",
+        file="scripts/experiments.py",
+        tests="scripts/test_experiments.py",
+    ),
+    M(
         "peer_run_writes_over_another_length",
         "    check_no_other_length(ckpt, key)\n    if again:",
         "    if again:",

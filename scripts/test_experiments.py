@@ -1343,7 +1343,8 @@ def test_the_k_row_gives_no_verdict_on_one_seed_or_before_the_runs_end():
 
 def test_a_verdict_on_rebuilt_gym_data_states_its_calibration(tmp_path, monkeypatch):
     """calibration_note reads results/calibration.csv: a measured row of d3rlpy's DT gives its
-    verdict and numbers; an unmeasured one, another peer's, or another dataset gives nothing."""
+    verdict and numbers; an unmeasured one, another peer's, or another dataset gives nothing. A
+    dataset calibrated per build gives the row of the verdict's own build, and says which."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
     assert ex.calibration_note("hopper-medium") == ""
     fields = "label,dataset,step,seeds,rebuilt,rebuilt_se,anchor_file,anchor,anchor_se,difference,threshold,verdict,data"
@@ -1358,6 +1359,21 @@ def test_a_verdict_on_rebuilt_gym_data_states_its_calibration(tmp_path, monkeypa
     )
     assert ex.calibration_note("walker2d-medium") == ""
     assert ex.calibration_note("walker2d-medium-replay") == ""
+    # peers' rows of hopper-medium-replay on two builds: a row per build, each verdict takes its own
+    with open(tmp_path / "calibration.csv", "a") as f:
+        f.write(
+            "d3rlpy-dt-repro,hopper-medium-replay@?,20000,2,60.10,15.30,v2,65.20,8.40,-5.10,34.90,calibrated,x\n"
+            "d3rlpy-dt-repro,hopper-medium-replay@b59115538100,20000,1,20.00,1.00,v2,65.20,8.40,-45.20,16.90,not calibrated,x\n"
+        )
+    assert ex.calibration_note("hopper-medium-replay") == (
+        "; data: calibrated (d3rlpy's DT at 20k on rows that record no build: 60.1 here, 65.2 on "
+        "D4RL's file, -5.1)"
+    )
+    assert ex.calibration_note("hopper-medium-replay", "b59115538100") == (
+        "; data: not calibrated (d3rlpy's DT at 20k on build b59115538100: 20.0 here, 65.2 on "
+        "D4RL's file, -45.2)"
+    )
+    assert ex.calibration_note("hopper-medium-replay", "0123456789ab") == ""
 
 
 def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypatch, capsys):
@@ -1366,7 +1382,7 @@ def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypa
     = ±8.2, t = 7.35 on df 4 (equal variances and sizes: 2·(3 - 1)). While dc-100k stands at
     60k, the row gives no verdict and shows both at their furthest (qdc 20k, dc-100k 60k)."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path))
-    monkeypatch.setattr(ex, "calibration_note", lambda env: "")
+    monkeypatch.setattr(ex, "calibration_note", lambda env, build="": "")
     qdc = [("qdc", s, 20_000, 20_000, x) for s, x in enumerate((90, 100, 110))]
     dc = [("dc-100k", s, 100_000, 20_000, x) for s, x in enumerate((10, 20, 30))]
     dc_end = [("dc-100k", s, 100_000, 100_000, x) for s, x in enumerate((30, 40, 50))]
