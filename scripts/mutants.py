@@ -1595,8 +1595,8 @@ MUTANTS = [
     ),
     M(
         "peer_resumes_another_runs_checkpoint",
-        'return int(state["step"]) if state.get("key") == key else 0',
-        'return int(state["step"])',
+        'return state["step"] if state.get("key") == key else 0',
+        'return state.get("step", 0)',
         "a peer run continues from a checkpoint of another run or length",
         "scripts/peers.py",
         "scripts/test_peers.py",

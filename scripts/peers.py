@@ -392,37 +392,40 @@ def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
     return out
 
 
-def checkpoint_step(path: str, key: dict) -> int:
-    """The step of the run checkpoint at `path`, if there is one of this run (`key`), else 0."""
+def saved_state(path: str, say: bool = True) -> dict:
+    """The key and step of the run checkpoint at `path` ({} if there is none, or it is unreadable:
+    cut short on a full disk, say, and the run starts again, which `say` prints)."""
     if not os.path.exists(path):
-        return 0
+        return {}
     import torch
 
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # cut short on a full disk, say: start again
-        print(f"peers: {path} unreadable ({type(e).__name__}); the run starts again", flush=True)
-        return 0
-    return int(state["step"]) if state.get("key") == key else 0
+    except Exception as e:
+        if say:
+            print(
+                f"peers: {path} unreadable ({type(e).__name__}); the run starts again", flush=True
+            )
+        return {}
+    return dict(key=state.get("key") or {}, step=int(state["step"]))
+
+
+def checkpoint_step(path: str, key: dict) -> int:
+    """The step of the run checkpoint at `path`, if there is one of this run (`key`), else 0."""
+    state = saved_state(path)
+    return state["step"] if state.get("key") == key else 0
 
 
 def check_no_other_length(path: str, key: dict) -> None:
     """Refuse a run whose checkpoint file holds the same run at another length (--steps): training
     would write over that run's checkpoint, which its `final` needs. A torn file, or one of another
     run or data path, is left to checkpoint_step."""
-    if not os.path.exists(path):
-        return
-    import torch
-
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception:
-        return
-    theirs = state.get("key") or {}
+    state = saved_state(path, say=False)
+    theirs = state.get("key", {})
     if theirs.get("run") == key["run"] and theirs.get("steps") != key["steps"]:
         raise ValueError(
             f"{path} holds {key['run']} trained for --steps {theirs.get('steps')} (at step "
-            f"{state.get('step')}); this run of --steps {key['steps']} would write over it: give it "
+            f"{state['step']}); this run of --steps {key['steps']} would write over it: give it "
             f"a --log-dir of its own"
         )
 
