@@ -238,6 +238,12 @@ def run_name(env: str, seed: int) -> str:
     return env if seed == 0 else f"{env}-s{seed}"
 
 
+def run_parts(run: str) -> tuple[str, int]:
+    """(env, seed) of a run's folder name, run_name's inverse."""
+    env, _, seed = run.partition("-s")
+    return env, int(seed or 0)
+
+
 def row_run(row: dict) -> str:
     """A curve row's run; rows written before runs were named have only their env."""
     return row.get("run") or row["env"]
@@ -750,7 +756,7 @@ def status():
     print(f"{'run':12s} {'steps':>8s} {'wall_h':>7s} {'stoch':>14s} {'det':>7s}  checkpoint")
     runs = sorted(r for r in os.listdir(POLICY_DIR) if os.path.isdir(os.path.join(POLICY_DIR, r)))
     for run in runs:
-        band = MEDIUM_BAND[run.split("-s")[0]]
+        band = MEDIUM_BAND[run_parts(run)[0]]
         pdir = os.path.join(POLICY_DIR, run)
         ch = (
             json.load(open(os.path.join(pdir, "chosen.json")))

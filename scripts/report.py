@@ -735,15 +735,16 @@ def policies():
         "|---|---|---|---|---|",
     ]
 
+    from data import locomotion
+
     def run_of(path):
-        run = os.path.basename(os.path.dirname(path))
-        env, _, seed = run.partition("-s")
-        return run, env, int(seed or 0)
+        return os.path.basename(os.path.dirname(path))
 
     found = glob.glob(os.path.join(REPO, "data", "policies", "*", "chosen.json"))
-    for p in sorted(found, key=lambda path: run_of(path)[1:]):
+    for p in sorted(found, key=lambda path: locomotion.run_parts(run_of(path))):
         c = json.load(open(p))
-        run, _, seed = run_of(p)
+        run = run_of(p)
+        seed = locomotion.run_parts(run)[1]
         medium = (
             f"{c['medium_step'] // 1000}k, {c['medium_return']:.0f}"
             if c.get("medium_step") is not None
