@@ -299,10 +299,33 @@ def read_rows(path: str) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def training(row: dict) -> tuple:
+    """The training a row comes from: its run, the build of the data it trained on ('' where the row
+    records none), its length and its episodes per evaluation. A run name trained to 20k and to
+    100k, or on two builds of its dataset, is two trainings of one recipe."""
+    steps, episodes = str(row.get("steps", "")), str(row.get("episodes", ""))
+    return row["run"], row.get("build") or "", steps, episodes
+
+
 def _key(row: dict):
-    """A row's evaluation: its run at one length and episode count (a run name trained to 20k and to
-    100k is two trainings of one recipe), and its step."""
-    return row["run"], str(row.get("steps", "")), str(row.get("episodes", "")), int(row["step"])
+    """A row's evaluation: its training (run, build, length, episodes) and its step."""
+    return training(row) + (int(row["step"]),)
+
+
+def same_data(row: dict, build: str | None) -> bool:
+    """Whether `row` may count as an evaluation on data of `build` (None: any): its own build, or
+    none recorded. Rows from before builds were recorded count, because a run trained again over
+    them must repeat them to the last digit (repeat_rows); a row of another build never counts."""
+    return build is None or (row.get("build") or "") in ("", build)
+
+
+def same_training(row: dict, length: tuple) -> bool:
+    """Whether `row` belongs to the training `length` (training()'s tuple): the same run, steps
+    and episodes, on the same data by same_data."""
+    run, build, steps, episodes = length
+    its_run, _, its_steps, its_episodes = training(row)
+    same = (its_run, its_steps, its_episodes) == (run, steps, episodes)
+    return same and same_data(row, build)
 
 
 def merge_rows(old: list[dict], new: list[dict], key=_key) -> list[dict]:
@@ -378,18 +401,12 @@ def restore_rows(csv_path: str, side: str, run: str) -> list[int]:
     return sorted(int(r["step"]) for r in lost)
 
 
-def done_steps(path: str, run: str, steps: int, episodes: int) -> set[int]:
-    """Steps of `run` already in the CSV with the same total steps and episodes per evaluation."""
-    out = set()
-    for r in read_rows(path):
-        if (
-            r["run"] == run
-            and str(r.get("steps")) == str(steps)
-            and str(r.get("episodes")) == str(episodes)
-            and r.get("score", "") != ""
-        ):
-            out.add(int(r["step"]))
-    return out
+def done_steps(path: str, run: str, steps: int, episodes: int, build: str | None) -> set[int]:
+    """Steps of `run` already in the CSV with the same total steps and episodes per evaluation, on
+    data of `build` (same_data; None: any build)."""
+    length = (run, build, str(steps), str(episodes))
+    rows = read_rows(path)
+    return {int(r["step"]) for r in rows if same_training(r, length) and r.get("score", "") != ""}
 
 
 def saved_state(path: str, say: bool = True) -> dict:
@@ -793,12 +810,18 @@ def resolve_source(env: str):
     return src
 
 
+def run_key(name: str, src, steps: int) -> dict:
+    """What a checkpoint must hold to be this run's: a checkpoint resumes only the run of this
+    name and length, trained on this file and build of the data by this library."""
+    return dict(run=name, data=src.path, build=src.build, library=LIBRARY, steps=steps)
+
+
 def must_train_again(
     csv_path: str, name: str, steps: int, every: int, episodes: int, ckpt: str, key: dict
 ) -> bool:
     """Whether the run has evaluations in the CSV and yet would train from step 0 to make the rest
     (its checkpoint is missing, of another run, or past a missing evaluation)."""
-    have = done_steps(csv_path, name, steps, episodes)
+    have = done_steps(csv_path, name, steps, episodes, key["build"])
     needed = [s for s in eval_steps(steps, every) if s not in have]
     return bool(have) and bool(needed) and start_step(checkpoint_step(ckpt, key), needed) == 0
 
@@ -833,12 +856,12 @@ def run_one(
     name = run_name(src.name, algo, seed)
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
     side = os.path.join(log_dir, "rows.csv")  # every row this machine made, beside the checkpoints
-    key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+    key = run_key(name, src, steps)
     planned = eval_steps(steps, every)
     check_no_other_length(ckpt, key)
     if again:
         restore_rows(csv_path, side, name)
-        if set(planned) <= done_steps(csv_path, name, steps, episodes):
+        if set(planned) <= done_steps(csv_path, name, steps, episodes, src.build):
             # finished, but its last checkpoint went with a machine: trained again only so that
             # `final` has that checkpoint, and its rows are set against the CSV's all the same
             retrain = checkpoint_step(ckpt, key) != steps
@@ -873,7 +896,7 @@ def run_one(
         back = restore_rows(csv_path, side, name) if side_file else []
         if back:
             print(f"peers: {name}: steps {back} put back into {csv_path} from {side}", flush=True)
-        have = done_steps(csv_path, name, steps, episodes)
+        have = done_steps(csv_path, name, steps, episodes, src.build)
         needed = [s for s in planned if s not in have]
         if not needed:
             print(
@@ -1037,9 +1060,11 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
     with the steps that differ, and nothing is written; replace=True then puts the new run's rows in
     place of all of the old run's, so that every row of a run comes from one training."""
     new = read_rows(scratch)
-    runs = {_key(r)[:3] for r in new}
+    runs = {training(r) for r in new}
     if len(runs) != 1:
-        names = ", ".join(sorted(f"{n} ({s} steps, {e} episodes)" for n, s, e in runs))
+        names = ", ".join(
+            sorted(f"{n} ({s} steps, {e} episodes, build {b or '?'})" for n, b, s, e in runs)
+        )
         raise ValueError(
             f"{scratch}: holds rows of {len(runs)} runs ({names or 'none'}); "
             "give the scratch CSV of one run"
@@ -1048,8 +1073,9 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
     run = length[0]
     with locked(csv_path):
         rows = read_rows(csv_path)
-        # the same run at another length is another training: its rows are neither compared nor replaced
-        old = {int(r["step"]): r for r in rows if _key(r)[:3] == length}
+        # the same run at another length or on another build is another training: its rows are
+        # neither compared nor replaced
+        old = {int(r["step"]): r for r in rows if same_training(r, length)}
         diff, same = [], []
         for r in new:
             o = old.get(int(r["step"]))
@@ -1069,7 +1095,7 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
                 "run's; nothing was written"
             )
         if diff:
-            kept = [r for r in rows if _key(r)[:3] != length]
+            kept = [r for r in rows if not same_training(r, length)]
             note = "; trained again from step 0: these rows replace the earlier training's, which differed"
             write_rows_atomic(
                 csv_path, merge_rows(kept, [dict(r, notes=r.get("notes", "") + note) for r in new])
@@ -1101,7 +1127,8 @@ def repeat_rows(scratch: str, csv_path: str = CSV_PATH, replace: bool = False) -
 
 
 def final_key(row: dict):
-    return row["run"], int(row["step"]), int(row["episodes"])
+    """A final row's evaluation: its run, the build it trained on, its step and its episodes."""
+    return row["run"], row.get("build") or "", int(row["step"]), int(row["episodes"])
 
 
 def final_one(
@@ -1125,7 +1152,16 @@ def final_one(
     check_args(algo, seed, steps, 1, episodes, None)
     name = run_name(canonical_env(env), algo, seed)
     resets = final_resets(seed, episodes)
-    there = [r for r in read_rows(final_csv) if final_key(r) == (name, steps, episodes)]
+    src = resolve_source(env)
+    # the run's final rows on this build, or from before builds were recorded
+    there = [
+        r
+        for r in read_rows(final_csv)
+        if r["run"] == name
+        and int(r["step"]) == steps
+        and int(r["episodes"]) == episodes
+        and same_data(r, src.build)
+    ]
     if any(int(r["eval_seed"]) == resets[0] for r in there):
         print(
             f"peers: {name}: {episodes} final episodes are in {final_csv}; nothing to do",
@@ -1151,17 +1187,18 @@ def final_one(
             f"final: {csv_path} has no evaluation of {name} at its last step {steps}: finish the run "
             f"first (peers.py run --env {env} --algo {algo} --seed {seed} --steps {steps})"
         )
-    target = float(last[0]["target_return"]) if is_dt(algo) else None
-    build = last[0].get("build", "")  # of the data the checkpoint trained on ("" if not recorded)
-    src = resolve_source(env)
-    if build and build != src.build:
+    ours = [r for r in last if same_data(r, src.build)]
+    if not ours:
+        builds = ", ".join(sorted({r["build"] for r in last}))
         raise ValueError(
-            f"final: {name} was trained on build {build} of {src.name}, and {src.path} is now "
+            f"final: {name} was trained on build {builds} of {src.name}, and {src.path} is now "
             f"build {src.build}: put that build's file back to evaluate its checkpoint"
         )
+    target = float(ours[0]["target_return"]) if is_dt(algo) else None
     ckpt = os.path.join(log_dir, f"{name}.ckpt.pt")
     with locked(ckpt, waiting=f"peers: {name} is running in another process; waiting for it"):
-        key = dict(run=name, data=src.path, library=LIBRARY, steps=steps)
+        # the checkpoint trained on this build (its key says so), so its final row names it
+        key = run_key(name, src, steps)
         saved = checkpoint_step(ckpt, key)
         if saved != steps:
             raise ValueError(
@@ -1212,13 +1249,17 @@ def final_one(
                 "success_rate": res.get("success_rate", ""),
                 "steps_to_goal": res.get("steps_to_goal", ""),
                 "origin": src.origin,
-                "build": build,
+                "build": src.build,
                 "target_return": target if is_dt(algo) else "",
                 "library": LIBRARY,
                 "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
                 f"episodes, env seeds {resets[0]}+i",
             }
-            add_rows(final_csv, [row], FINAL_FIELDS, final_key)
+            with locked(final_csv):
+                # in place of the run's rows of an earlier start-state rule (`there`)
+                drop = {final_key(r) for r in there}
+                kept = [r for r in read_rows(final_csv) if final_key(r) not in drop]
+                write_rows_atomic(final_csv, merge_rows(kept, [row], final_key), FINAL_FIELDS)
             return res, time.time() - t
 
         drive(
@@ -1470,7 +1511,8 @@ def main(argv=None) -> int:
                 if algo not in algos:
                     continue
                 name = run_name(env, algo, seed)
-                have = done_steps(args.csv, name, steps, args.episodes)
+                # any build: run_one counts again on the build it finds
+                have = done_steps(args.csv, name, steps, args.episodes, None)
                 todo = [s for s in eval_steps(steps, every) if s not in have]
                 if args.dry_run:
                     print(

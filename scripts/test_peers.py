@@ -74,10 +74,44 @@ def test_add_rows_is_atomic_and_done_steps(tmp_path):
         rows = list(csv.DictReader(f))
     assert list(rows[0]) == peers.FIELDS
     assert [(r["step"], r["score"]) for r in rows] == [("2000", "1.5"), ("4000", "2.0")]
-    assert peers.done_steps(path, "a", 20000, 10) == {2000, 4000}
-    assert peers.done_steps(path, "a", 300, 10) == set()  # another length of run: not the same rows
-    assert peers.done_steps(path, "a", 20000, 2) == set()
+    assert peers.done_steps(path, "a", 20000, 10, None) == {2000, 4000}
+    assert (
+        peers.done_steps(path, "a", 300, 10, None) == set()
+    )  # another length of run: not the same rows
+    assert peers.done_steps(path, "a", 20000, 2, None) == set()
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_rows_of_two_builds_of_a_dataset_are_two_trainings(tmp_path, capsys):
+    """A run trained on build B1 (steps 2000, 4000) and on B2 (2000), and a row from before builds
+    were recorded (6000): B2's 2000 keeps B1's beside it. Done steps count a build's own rows and
+    the unrecorded one, never another build's. `repeat` sets a training on B2 against B2's rows
+    and the unrecorded row only: equal to B2's 2000 and unlike B1's, it adds its 4000; one unlike
+    the unrecorded 6000 is refused."""
+    path, scratch = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
+    b1, b2 = "111111111111", "222222222222"
+    peers.add_rows(path, [row("a", 2000, 1.0, build=b1), row("a", 4000, 2.0, build=b1)])
+    peers.add_rows(path, [row("a", 2000, 7.0, build=b2), row("a", 6000, 3.0)])
+    got = [(r["step"], r["build"], r["score"]) for r in peers.read_rows(path)]
+    assert got == [
+        ("2000", b1, "1.0"),
+        ("2000", b2, "7.0"),
+        ("4000", b1, "2.0"),
+        ("6000", "", "3.0"),
+    ]
+    assert peers.done_steps(path, "a", 20000, 10, b1) == {2000, 4000, 6000}
+    assert peers.done_steps(path, "a", 20000, 10, b2) == {2000, 6000}
+    assert peers.done_steps(path, "a", 20000, 10, "333333333333") == {6000}
+    assert peers.done_steps(path, "a", 20000, 10, None) == {2000, 4000, 6000}
+    peers.add_rows(scratch, [row("a", 2000, 7.0, build=b2), row("a", 4000, 5.0, build=b2)])
+    peers.add_rows(scratch, [row("a", 6000, 3.0, build=b2)])
+    assert peers.repeat_rows(scratch, path) == [4000]
+    got = [(r["step"], r["build"], r["score"]) for r in peers.read_rows(path)]
+    assert ("4000", b2, "5.0") in got and ("4000", b1, "2.0") in got and len(got) == 5
+    peers.add_rows(scratch, [row("a", 6000, 3.5, build=b2)])
+    with pytest.raises(ValueError, match="differs from .* at step 6000"):
+        peers.repeat_rows(scratch, path)
+    capsys.readouterr()
 
 
 @pytest.mark.parametrize(
@@ -378,13 +412,15 @@ def test_rows_lost_with_a_checkout_laid_anew_come_back_from_the_side_file(tmp_pa
         (s0, "2000", "1.7"),
         (s0, "4000", "2.7"),
     ]
-    assert peers.done_steps(csv_path, s0, 20000, 10) == {2000, 4000}
+    assert peers.done_steps(csv_path, s0, 20000, 10, None) == {2000, 4000}
     assert peers.restore_rows(csv_path, side, s0) == []
     assert peers.restore_rows(str(tmp_path / "none.csv"), str(tmp_path / "no-side.csv"), s0) == []
 
 
 def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     """The step of a checkpoint written for this run; 0 for another run's, a torn file, or none."""
+    import types
+
     import torch
 
     key = dict(
@@ -396,6 +432,16 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
     assert peers.checkpoint_step(path, key) == 6000
     assert peers.checkpoint_step(path, dict(key, steps=50000)) == 0
     assert peers.checkpoint_step(path, dict(key, run="maze2d-medium-d3rlpy-dt-s1")) == 0
+    # run_key's checkpoint trained on one build of the data does not resume on another
+    src = types.SimpleNamespace(path="/d/m.hdf5", build="0123456789ab")
+    ours = peers.run_key("maze2d-medium-d3rlpy-dt-s0", src, 20000)
+    torch.save(dict(step=6000, key=ours, modules=b""), path)
+    assert peers.checkpoint_step(path, ours) == 6000
+    rebuilt = types.SimpleNamespace(path="/d/m.hdf5", build="fedcba987654")
+    assert (
+        peers.checkpoint_step(path, peers.run_key("maze2d-medium-d3rlpy-dt-s0", rebuilt, 20000))
+        == 0
+    )
     with open(path, "r+b") as f:
         f.truncate(10)
     assert peers.checkpoint_step(path, key) == 0
@@ -412,8 +458,8 @@ def test_a_run_trained_to_two_lengths_keeps_both_lengths_rows(tmp_path, capsys):
     grid = [row(name, 4000, 20.1), row(name, 20000, 11.8)]
     peers.add_rows(csv_path, grid)
     peers.add_rows(csv_path, [dict(row(name, 20000, 11.8), steps=100000)])
-    assert peers.done_steps(csv_path, name, 20000, 10) == {4000, 20000}
-    assert peers.done_steps(csv_path, name, 100000, 10) == {20000}
+    assert peers.done_steps(csv_path, name, 20000, 10, None) == {4000, 20000}
+    assert peers.done_steps(csv_path, name, 100000, 10, None) == {20000}
     peers.add_rows(csv_path, [dict(row(name, 20000, 11.9), steps=100000)])
     got = [(r["step"], r["steps"], r["score"]) for r in peers.read_rows(csv_path)]
     assert got == [
@@ -445,7 +491,9 @@ def test_a_run_trained_to_two_lengths_keeps_both_lengths_rows(tmp_path, capsys):
     got = [(r["step"], r["steps"], r["score"]) for r in peers.read_rows(csv_path)]
     assert got[:2] == [("4000", "20000", "20.1"), ("20000", "20000", "11.8")]
     peers.add_rows(scratch, [dict(row(name, 40000, 1.0), steps=50000)])
-    with pytest.raises(ValueError, match=r"holds rows of 2 runs .*\(100000 steps, 10 episodes\)"):
+    with pytest.raises(
+        ValueError, match=r"holds rows of 2 runs .*\(100000 steps, 10 episodes, build \?\)"
+    ):
         peers.repeat_rows(scratch, csv_path)
     capsys.readouterr()
 
@@ -459,7 +507,7 @@ def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkey
 
     name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
-    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
+    key = peers.run_key(name, src, 6000)
     torch.save(dict(step=6000, key=key), ckpt)
     before = open(ckpt, "rb").read()
     csv_path = str(tmp_path / "peers.csv")
@@ -558,7 +606,7 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
     with pytest.raises(ValueError, match="is missing or of another run"):
         call()
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
-    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+    key = peers.run_key(name, src, 20000)
     torch.save(dict(step=18000, key=key, modules=b""), ckpt)
     with pytest.raises(
         ValueError, match="is at step 18000, not at maze2d-medium-d3rlpy-dt-s1's last step 20000"
@@ -583,9 +631,10 @@ def test_final_scores_a_finished_run_only_and_once(tmp_path, monkeypatch, capsys
 
 
 def test_a_final_row_names_the_build_its_run_trained_on_and_refuses_another(tmp_path, monkeypatch):
-    """`final`'s row carries the build of the run's last evaluation row in peers.csv, "" for a row
-    from before builds were recorded; a run trained on another build than the file's now is
-    refused before anything is built."""
+    """`final`'s row carries the build its checkpoint trained on (run_key holds it), also over a
+    last evaluation row from before builds were recorded; a final row of another build is kept
+    beside it; a run whose last evaluation is of another build than the file's now is refused
+    before anything is built."""
     import torch
 
     name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
@@ -600,24 +649,29 @@ def test_a_final_row_names_the_build_its_run_trained_on_and_refuses_another(tmp_
     monkeypatch.setattr(peers, "evaluate", fake_evaluate)
     monkeypatch.setattr(peers, "drive", fake_drive)
     csv_path, final_csv = str(tmp_path / "peers.csv"), str(tmp_path / "peers-final.csv")
-    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+    key = peers.run_key(name, src, 20000)
     torch.save(dict(step=20000, key=key), os.path.join(log, f"{name}.ckpt.pt"))
 
-    def final(build, episodes):
+    def final(build, episodes, csv_path=csv_path):
         last = dict(row(name, 20000, 4.0), seed=1, label="d3rlpy-dt", target_return=300.0)
         peers.add_rows(csv_path, [dict(last, build=build)])
         venv = str(tmp_path / "venv")
         peers.final_one("maze2d-medium", "dt", 1, 20000, episodes, csv_path, final_csv, venv, log)
-        return {int(r["episodes"]): r["build"] for r in peers.read_rows(final_csv)}
+        return sorted((int(r["episodes"]), r["build"]) for r in peers.read_rows(final_csv))
 
-    assert final("0123456789ab", 50) == {50: "0123456789ab"}
-    assert final("", 60) == {50: "0123456789ab", 60: ""}
+    other = dict(grid="peers", run=name, step=20000, episodes=50, eval_seed=2000000, score=1.0)
+    peers.add_rows(
+        final_csv, [dict(other, build="fedcba987654")], peers.FINAL_FIELDS, peers.final_key
+    )
+    b, old = "0123456789ab", "fedcba987654"
+    assert final(b, 50) == [(50, b), (50, old)]
+    assert final("", 60, str(tmp_path / "unrecorded.csv")) == [(50, b), (50, old), (60, b)]
     with pytest.raises(
         ValueError,
         match="was trained on build fedcba987654 of maze2d-medium, and "
         "/d/maze2d-medium-rebuilt.hdf5 is now build 0123456789ab",
     ):
-        final("fedcba987654", 70)
+        final(old, 70, str(tmp_path / "another.csv"))
 
 
 def test_evaluate_resets_episode_i_from_the_ith_env_seed(monkeypatch):
@@ -718,7 +772,7 @@ def test_final_resets_episode_i_of_seed_s_from_one_env_seed_in_both_programs(tmp
         name = peers.run_name("maze2d-medium", "dt", s)
         last = dict(row(name, 20000, 4.0), seed=s, label="d3rlpy-dt", target_return=300.0)
         peers.add_rows(csv_path, [last])
-        key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=20000)
+        key = peers.run_key(name, src, 20000)
         torch.save(dict(step=20000, key=key), os.path.join(log, f"{name}.ckpt.pt"))
     old = dict(
         grid="peers",
@@ -803,7 +857,7 @@ def test_a_run_whose_checkpoint_is_gone_trains_again_into_the_scratch_csv_only(
     csv_path, again = str(tmp_path / "peers.csv"), str(tmp_path / "again.csv")
     name, src, log = dt_run_without_venv(tmp_path, monkeypatch)
     ckpt = os.path.join(log, f"{name}.ckpt.pt")
-    key = dict(run=name, data=src.path, library=peers.LIBRARY, steps=6000)
+    key = peers.run_key(name, src, 6000)
 
     def again_needed():
         return peers.must_train_again(csv_path, name, 6000, 2000, 10, ckpt, key)
