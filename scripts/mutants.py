@@ -1783,6 +1783,15 @@ MUTANTS = [
         tests="scripts/test_experiments.py",
     ),
     M(
+        "peer_run_writes_over_another_build",
+        'build = theirs.get("build", key["build"])',
+        'build = key["build"]',
+        "a peer run on a new build of its dataset trains into the old build's checkpoint file and "
+        "writes over the finished run's checkpoint, which that run's final needs",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
         "peer_run_writes_over_another_length",
         "    check_no_other_length(ckpt, key)\n    if again:",
         "    if again:",
@@ -1793,8 +1802,8 @@ MUTANTS = [
     ),
     M(
         "peer_other_length_by_data_path",
-        'theirs.get("run") == key["run"] and theirs.get("steps") != key["steps"]',
-        'theirs.get("run") == key["run"] and theirs != key',
+        'other = (theirs.get("steps"), build) != (key["steps"], key["build"])',
+        "other = theirs != key",
         "a checkpoint of the same run and length, written from another checkout's data path, blocks "
         "the run instead of being trained over from step 0",
         file="scripts/peers.py",

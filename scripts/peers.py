@@ -434,16 +434,19 @@ def checkpoint_step(path: str, key: dict) -> int:
 
 
 def check_no_other_length(path: str, key: dict) -> None:
-    """Refuse a run whose checkpoint file holds the same run at another length (--steps): training
-    would write over that run's checkpoint, which its `final` needs. A torn file, or one of another
-    run or data path, is left to checkpoint_step."""
+    """Refuse a run whose checkpoint file holds the same run at another length (--steps) or on
+    another build of its dataset: training would write over that run's checkpoint, which its
+    `final` needs. A torn file, one of another run or data path, or one that records no build, is
+    left to checkpoint_step."""
     state = saved_state(path, say=False)
     theirs = state.get("key", {})
-    if theirs.get("run") == key["run"] and theirs.get("steps") != key["steps"]:
+    build = theirs.get("build", key["build"])
+    other = (theirs.get("steps"), build) != (key["steps"], key["build"])
+    if theirs.get("run") == key["run"] and other:
         raise ValueError(
-            f"{path} holds {key['run']} trained for --steps {theirs.get('steps')} (at step "
-            f"{state['step']}); this run of --steps {key['steps']} would write over it: give it "
-            f"a --log-dir of its own"
+            f"{path} holds {key['run']} trained for --steps {theirs.get('steps')} on build {build} "
+            f"(at step {state['step']}); this run of --steps {key['steps']} on build "
+            f"{key['build']} would write over it: give it a --log-dir of its own"
         )
 
 

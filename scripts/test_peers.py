@@ -499,9 +499,9 @@ def test_a_run_trained_to_two_lengths_keeps_both_lengths_rows(tmp_path, capsys):
 
 
 def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkeypatch):
-    """A 6000-step run's checkpoint in the log folder: the same run asked for 10000 steps stops,
-    naming --log-dir, before anything trains; at 6000 steps, or with another log folder, it goes on
-    (as far as the venv here). The checkpoint is untouched. One of the same length from another
+    """A 6000-step run's checkpoint in the log folder: the same run asked for 10000 steps, or on
+    another build, stops, naming --log-dir, before anything trains; at 6000 steps, or with another
+    log folder, it goes on (as far as the venv here). The checkpoint is untouched. One of the same length from another
     checkout's data path is no other run's work: that goes on too."""
     import torch
 
@@ -515,8 +515,13 @@ def test_a_run_of_another_length_never_writes_over_a_checkpoint(tmp_path, monkey
     def call(steps, log_dir):
         peers.run_one("maze2d-medium", "dt", 1, steps, 2000, 10, csv_path, "v", log_dir)
 
-    with pytest.raises(ValueError, match=r"--steps 6000 \(at step 6000\).*--log-dir of its own"):
+    with pytest.raises(ValueError, match=r"--steps 6000 on build 0123456789ab \(at step 6000\)"):
         call(10000, log)
+    # the same length on another build of the dataset: refused alike
+    torch.save(dict(step=6000, key=dict(key, build="fedcba987654")), ckpt)
+    with pytest.raises(ValueError, match=r"on build fedcba987654 .*--log-dir of its own"):
+        call(6000, log)
+    torch.save(dict(step=6000, key=key), ckpt)
     for steps, log_dir in [(6000, log), (10000, str(tmp_path / "other"))]:
         with pytest.raises(RuntimeError, match="reached the venv"):
             call(steps, log_dir)
