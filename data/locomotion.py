@@ -18,8 +18,9 @@ What is done here, and what differs:
     data/policies/<run>/step_<N>.pt. "medium" is the first checkpoint whose stochastic mean return
     falls in D4RL's band (MEDIUM_BAND); "expert" is the best checkpoint so far. Both are recorded
     in data/policies/<run>/chosen.json. A run is named by its env at seed 0 (data/policies/hopper,
-    the one the datasets are built from) and <env>-s<seed> at another seed, so a second run keeps
-    its own checkpoints, curve rows and training state; `build --run` builds from it.
+    the one the datasets are built from unless DATASET_RUNS names another) and <env>-s<seed> at
+    another seed, so a second run keeps its own checkpoints, curve rows and training state;
+    `build --run` builds from it.
   * The replay buffer itself is not committed (too large). medium-replay is *re-generated*: the
     training stream is replayed by rolling out the committed checkpoints in order, each for the
     env steps it was trained over ([0, warm-up): uniform random actions; [s_i, s_i+1): checkpoint
@@ -76,6 +77,11 @@ D4RL_SIZES = {
 }
 MAX_STEPS, WARMUP, CKPT_EVERY, SAVE_EVERY, BUFFER = 1000, 10_000, 20_000, 10_000, 1_000_000
 N_ENVS, LOG_STD = 16, (-20.0, 2.0)
+# The SAC run a dataset is built from where it is not its env's seed-0 run (data/policies/<run>).
+# hopper-medium from seed 0's medium checkpoint is split between falls and full-length episodes,
+# and d3rlpy's DT scored it far below D4RL's file; from seed 1's it calibrates (data/README.md,
+# results/calibration.csv). medium-expert takes its medium and its expert from the same run.
+DATASET_RUNS = {"hopper-medium": "hopper-s1", "hopper-medium-expert": "hopper-s1"}
 TRAIN_HINT = (
     "train it with `python data/locomotion.py train --env {env}` (resumable; on one core SAC makes "
     "~50-100 env steps/s and typically reaches the medium band within 100k-500k env steps, "
@@ -649,12 +655,13 @@ def build(
 ) -> str:
     """Build <env>-{medium,medium-replay,expert,medium-expert} in D4RL layout at `path`; returns path.
 
-    policy_dir (default data/policies/<env>) and n_envs (lockstep envs) are for tests and experiments;
-    the arrays depend on seed, n_envs and the checkpoints only."""
+    policy_dir (default data/policies/<run>, the run DATASET_RUNS names, else the env's seed-0 run)
+    and n_envs (lockstep envs) are for tests and experiments; the arrays depend on seed, n_envs and
+    the checkpoints only. The file's `sac_run` attr names the run."""
     env, _, kind = name.partition("-")
     if env not in ENV_IDS or kind not in ("medium", "medium-replay", "expert", "medium-expert"):
         raise ValueError(f"unknown locomotion dataset {name!r}")
-    pdir = policy_dir or os.path.join(POLICY_DIR, env)
+    pdir = policy_dir or os.path.join(POLICY_DIR, DATASET_RUNS.get(name, env))
     t0 = time.time()
     if kind == "medium-expert":
         parts = [("medium", seed), ("expert", seed + 1)]
@@ -709,6 +716,7 @@ def build(
         "seed": seed,
         "env_id": ENV_IDS[env],
         "dataset": name,
+        "sac_run": os.path.basename(pdir),
         "ref_min_score": REF_SCORES[env][0],
         "ref_max_score": REF_SCORES[env][1],
     } | steps
@@ -796,7 +804,8 @@ def main(argv=None):
     p.add_argument(
         "--run",
         default="",
-        help="the SAC run to build from: its folder in data/policies (default: the env's own, seed 0)",
+        help="the SAC run to build from: its folder in data/policies (default: the one "
+        "DATASET_RUNS names for the dataset, else the env's own, seed 0)",
     )
     p = sub.add_parser(
         "table", help="README table of built datasets (default: data/*.hdf5, data/cache/**/*.hdf5)"

@@ -389,3 +389,12 @@ def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(
     with pytest.raises(SystemExit):
         L.main(["build", "--name", "hopper-medium", "--out", out, "--run", "hopper-s2"])
     assert "--run hopper-s2: no such run" in capsys.readouterr().err
+    # without --run, a dataset that DATASET_RUNS gives to hopper-s1 is built from hopper-s1, and
+    # its file names the run; the others from the env's seed-0 run
+    monkeypatch.setattr(L, "DATASET_RUNS", {"hopper-medium-replay": "hopper-s1"})
+    L.main(["build", "--name", "hopper-medium-replay", "--out", out])
+    with h5py.File(out) as f:
+        assert f.attrs["sac_run"] == "hopper-s1"
+        assert np.array_equal(f["observations"][()], buf)
+    with pytest.raises(RuntimeError, match="policies/hopper/step_7.pt does not exist"):
+        L.main(["build", "--name", "hopper-medium", "--out", out])

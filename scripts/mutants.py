@@ -1711,6 +1711,14 @@ MUTANTS = [
         tests="scripts/test_peers.py",
     ),
     M(
+        "dataset_ignores_its_sac_run",
+        "pdir = policy_dir or os.path.join(POLICY_DIR, DATASET_RUNS.get(name, env))",
+        "pdir = policy_dir or os.path.join(POLICY_DIR, env)",
+        "hopper-medium is rebuilt from seed 0's medium policy, the build that does not calibrate",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "peer_rows_keyed_without_build",
         'return row["run"], row.get("build") or "", steps, episodes',
         'return row["run"], "", steps, episodes',
