@@ -1719,6 +1719,14 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "peer_final_keeps_the_earlier_rules_row",
+        "add_rows(final_csv, [row], FINAL_FIELDS, final_key, replaces=earlier)",
+        "add_rows(final_csv, [row], FINAL_FIELDS, final_key)",
+        "a final row from an earlier start-state rule that records no build stays beside the new one",
+        file="scripts/peers.py",
+        tests="scripts/test_peers.py",
+    ),
+    M(
         "peer_rows_keyed_without_build",
         'return row["run"], row.get("build") or "", steps, episodes',
         'return row["run"], "", steps, episodes',

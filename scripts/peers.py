@@ -382,9 +382,13 @@ def locked(path: str, waiting: str = ""):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def add_rows(path: str, new: list[dict], fields: list[str] = FIELDS, key=_key) -> None:
+def add_rows(path: str, new: list[dict], fields: list[str] = FIELDS, key=_key, replaces=()) -> None:
+    """Add `new` to the CSV at `path` under its lock; rows of the same key, and those whose keys
+    `replaces` lists, give way to it."""
     with locked(path):
-        write_rows_atomic(path, merge_rows(read_rows(path), new, key), fields)
+        drop = set(replaces)
+        kept = [r for r in read_rows(path) if key(r) not in drop]
+        write_rows_atomic(path, merge_rows(kept, new, key), fields)
 
 
 def restore_rows(csv_path: str, side: str, run: str) -> list[int]:
@@ -1258,11 +1262,9 @@ def final_one(
                 "notes": f"{settings(algo)}, the run's checkpoint at its last step; {episodes} greedy "
                 f"episodes, env seeds {resets[0]}+i",
             }
-            with locked(final_csv):
-                # in place of the run's rows of an earlier start-state rule (`there`)
-                drop = {final_key(r) for r in there}
-                kept = [r for r in read_rows(final_csv) if final_key(r) not in drop]
-                write_rows_atomic(final_csv, merge_rows(kept, [row], final_key), FINAL_FIELDS)
+            # in place of the run's rows of an earlier start-state rule (`there`)
+            earlier = [final_key(r) for r in there]
+            add_rows(final_csv, [row], FINAL_FIELDS, final_key, replaces=earlier)
             return res, time.time() - t
 
         drive(
