@@ -1694,6 +1694,15 @@ MUTANTS = [
         tests="scripts/test_calibration.py",
     ),
     M(
+        "calibration_lists_builds_unmeasured_at_the_step",
+        "if (m, k) == (label, step) and",
+        "if m == label and",
+        "the calibration table gives a build measured only at another step a 'not measured yet' row "
+        "beside the build that has the step",
+        file="scripts/report.py",
+        tests="scripts/test_calibration.py",
+    ),
+    M(
         "report_drops_rows_of_one_length",
         'if seen is o or seen["steps"] == o["steps"]:',
         "if seen is o:",

@@ -502,11 +502,15 @@ def calibration_rows(peer_rows=None, anchor_rows=None):
     beside the anchor at the same step on D4RL's file, and the verdict."""
     peer_rows = rows_of("peers") if peer_rows is None else peer_rows
     anchor_rows = rows_of("anchors") if anchor_rows is None else anchor_rows
-    runs = list(dict.fromkeys((o["label"], o["env"]) for o in peer_rows))
-    entries = [  # a dataset whose rows name two builds (rows_of): a row for each
+    # a dataset whose rows name two builds (rows_of): a row for each build measured at that step
+    runs = list(dict.fromkeys((o["label"], o["env"], int(o["step"])) for o in peer_rows))
+    entries = [
         (label, env, step)
         for label, base, step in CALIBRATION
-        for env in [e for m, e in runs if m == label and e.split("@")[0] == base] or [base]
+        for env in sorted(
+            e for m, e, k in runs if (m, k) == (label, step) and e.split("@")[0] == base
+        )
+        or [base]
     ]
     out = []
     for label, env, step in entries:

@@ -172,3 +172,31 @@ def test_a_run_trained_to_two_lengths_counts_each_evaluation_once(tmp_path, monk
         SystemExit, match="s0 at step 20000 scores 11.8 in its 20000-step run and 12.0"
     ):
         report.rows_of("peers")
+
+
+def test_a_build_with_no_row_at_the_step_is_not_listed(tmp_path, monkeypatch):
+    """Build a… has TD3+BC at 100k, the unrecorded build only at 20k: the 100k entry is a…'s alone
+    (33.6 against 29.8, +3.8), with no 'not measured yet' row for the other build; a step that no
+    build reached is one row under the plain name (here with no anchor either)."""
+    import csv
+
+    monkeypatch.setattr(report.ex, "RESULTS", str(tmp_path))
+    td3 = dict(label="d3rlpy-td3bc-repro")
+    peers = [
+        dict(peer(0, 33.6, 0.3, "hopper-medium", step=100000), build="a" * 12, **td3),
+        dict(peer(0, 12.0, 1.0, "hopper-medium", step=20000), build="", **td3),
+    ]
+    for name, rows in (("peers", peers), ("anchors", ANCHORS)):
+        with open(tmp_path / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    rows = report.calibration_rows()
+    got = [
+        r for r in rows if r["label"] == "d3rlpy-td3bc-repro" and "hopper-medium" in r["dataset"]
+    ]
+    mine = [r for r in got if r["dataset"].startswith("hopper-medium@")]
+    assert [r["dataset"] for r in mine] == ["hopper-medium@aaaaaaaaaaaa"]
+    assert math.isclose(mine[0]["difference"], 3.8, abs_tol=1e-9)
+    replay = [r for r in got if r["dataset"].startswith("hopper-medium-replay")]
+    assert [(r["dataset"], r["verdict"]) for r in replay] == [("hopper-medium-replay", "no anchor")]
