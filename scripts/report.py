@@ -592,6 +592,53 @@ def calibration():
     return "\n".join(out)
 
 
+def progress(grid):
+    """How far grid GRID's plan has come, from the committed CSVs alone (a new machine has nothing
+    else): per dataset and label, the seeds whose rows reach the run's last step out of the seeds
+    planned, the seeds partway at their furthest step, and the seeds with a `final` row. An
+    extension (label -50k) runs only if its line's mean still rises at the line's last step."""
+    entries = ex.GRIDS[grid]
+    rows = {g: ex.committed(g) for g in {grid} | {r.get("lent_by", grid) for r in entries}}
+    finals = {o["run"] for g in rows for o in read_csv(f"{g}-final")}
+
+    def reached(r):
+        return max((o["step"] for o in rows[r.get("lent_by", grid)].get(r["name"], [])), default=0)
+
+    def line_state(r):
+        line = r["decided_by"]
+        if any(reached(o) < o["steps"] for o in line):
+            return "its line has not finished"
+        curves = [
+            {o["step"]: (o["score"], float(o["score_se"])) for o in rows[grid][x["name"]]}
+            for x in line
+        ]
+        return (
+            "its line rises: to run" if ex.rises(curves, r["extends"]["steps"]) else "flat: not run"
+        )
+
+    out = [
+        "| dataset | at the last step: seeds / planned | partway (furthest step) | `final` rows |",
+        "|---|---|---|---|",
+    ]
+    for env in dict.fromkeys(r["env"] for r in entries):
+        done, partway, final = [], [], []
+        for label in dict.fromkeys(r["label"] for r in entries if r["env"] == env):
+            mine = [r for r in entries if (r["env"], r["label"]) == (env, label)]
+            n = sum(reached(r) >= r["steps"] for r in mine)
+            cell = f"{label} {n}/{len(mine)} to {mine[0]['steps'] // 1000}k"
+            if mine[0].get("extends") and n == 0:
+                cell += f" ({line_state(mine[0])})"
+            done.append(cell)
+            for r in mine:
+                if 0 < reached(r) < r["steps"]:
+                    partway.append(f"{label} s{r['seed']} at {reached(r) // 1000}k")
+            ended = sum(r["name"] in finals for r in mine)
+            if ended:
+                final.append(f"{label} {ended}")
+        out.append(f"| {env} | {', '.join(done)} | {', '.join(partway)} | {', '.join(final)} |")
+    return "\n".join(out)
+
+
 def render(name):
     """The text of the block called `name` (a kind, then a grid and key=value options), and under
     it the notes of the datasets whose builds rows_of set apart in the rows it read."""
@@ -633,6 +680,8 @@ def block(name):
         return alone(pos[0], opts["env"], opts.get("base", "bc"))
     if kind == "qt-official":
         return qt_official()
+    if kind == "progress":
+        return progress(pos[0])
     raise ValueError(f"unknown block {name!r}")
 
 

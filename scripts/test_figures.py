@@ -325,3 +325,38 @@ def test_the_policies_table_follows_chosen_json_and_keeps_the_dataset_tables(
     assert (
         doc.read_text() == report.policies_doc() and "| hopper (seed 0) | 320k" in doc.read_text()
     )
+
+
+def test_progress_counts_each_line_from_the_committed_rows_alone(monkeypatch):
+    """Grid T plans qdc and bc at seeds 0 and 1 to 20k on hopper-medium, each line's seed 0 to 50k
+    if its line still rises, and qdc-K20 lent by grid U. Committed: qdc s0 to 20k, s1 to 6k; bc
+    both seeds to 20k, climbing 5 points a 1k with s.e. 1 (it rises); U's run to 20k; a final row
+    of qdc s0. So qdc is 1/2 with s1 partway at 6k, bc 2/2, bc-50k's line rises, qdc-50k's has
+    not finished, qdc-K20 1/1 from U's CSV; finals: qdc 1."""
+    env = "hopper-medium"
+    qdc = ex.runs("qdc", env, (0, 1), 20_000, 2_000)
+    bc = ex.runs("bc", env, (0, 1), 20_000, 2_000)
+    lent = [dict(g, label="qdc-K20", lent_by="U") for g in ex.runs("qdc", env, (2,), 20_000, 2_000)]
+    plan = qdc + bc + [ex.extended(qdc, 50_000), ex.extended(bc, 50_000)] + lent
+    monkeypatch.setitem(ex.GRIDS, "T", plan)
+
+    def rows(grid, label, seed, last):
+        return [
+            dict(row(grid, env, label, seed, step, step / 200), score_se="1.0")
+            for step in range(2000, last + 1, 2000)
+        ]
+
+    t = rows("T", "qdc", 0, 20_000) + rows("T", "qdc", 1, 6000)
+    t += rows("T", "bc", 0, 20_000) + rows("T", "bc", 1, 20_000)
+    for grid, lines in (("T", t), ("U", rows("U", "qdc", 2, 20_000))):
+        with open(os.path.join(ex.RESULTS, f"{grid}.csv"), "w", newline="") as f:
+            w = csv.DictWriter(f, FIELDS + ["score_se"])
+            w.writeheader()
+            w.writerows(lines)
+    with open(os.path.join(ex.RESULTS, "T-final.csv"), "w", newline="") as f:
+        f.write("run,step,score\nhopper-medium-qdc-s0,20000,50.0\n")
+    assert report.progress("T").splitlines()[2] == (
+        "| hopper-medium | qdc 1/2 to 20k, bc 2/2 to 20k, qdc-50k 0/1 to 50k (its line has not "
+        "finished), bc-50k 0/1 to 50k (its line rises: to run), qdc-K20 1/1 to 20k "
+        "| qdc s1 at 6k | qdc 1 |"
+    )
