@@ -334,23 +334,27 @@ def state(root, grid, r):
     return "new", 0
 
 
+def standard_error_of(v) -> float:
+    """A recorded standard error; one not recorded counts as 0."""
+    return float(v) if v not in ("", None) else 0.0
+
+
+def committed_evals(rows):
+    """{step: (score, s.e.)} of a run's committed rows (committed(grid)[run])."""
+    return {o["step"]: (o["score"], standard_error_of(o.get("score_se"))) for o in rows}
+
+
 def evals(root, grid, r):
     """{step: (score, its standard error over the episodes)} of a run's evaluations: its log here,
     else its committed rows (an error not recorded counts as 0)."""
-
-    def se(v):
-        return float(v) if v not in ("", None) else 0.0
-
     rows = read_log(run_dir(root, grid, r))
     if rows:
         return {
-            int(o["step"]): (float(o["eval_score"]), se(o.get("eval_score_se")))
+            int(o["step"]): (float(o["eval_score"]), standard_error_of(o.get("eval_score_se")))
             for o in rows
             if o.get("eval_score") not in ("", None)
         }
-    return {
-        o["step"]: (o["score"], se(o.get("score_se"))) for o in committed(grid).get(r["name"], [])
-    }
+    return committed_evals(committed(grid).get(r["name"], []))
 
 
 def rises(curves, steps):

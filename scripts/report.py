@@ -608,10 +608,7 @@ def progress(grid):
         line = r["decided_by"]
         if any(reached(o) < o["steps"] for o in line):
             return "its line has not finished"
-        curves = [
-            {o["step"]: (o["score"], float(o["score_se"])) for o in rows[grid][x["name"]]}
-            for x in line
-        ]
+        curves = [ex.committed_evals(rows[grid][x["name"]]) for x in line]
         return (
             "its line rises: to run" if ex.rises(curves, r["extends"]["steps"]) else "flat: not run"
         )
