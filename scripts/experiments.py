@@ -927,6 +927,13 @@ def collect(root, grid, entries):
                 )
             )
     for r in entries:
+        lender = r.get("lent_by")
+        if lender and lender != grid and not any(o["run"] == r["name"] for o in out):
+            # a lent run whose folder is gone from this machine: its rows as its lender committed
+            # them, under this grid's label (collect reads only its own grid's CSV otherwise)
+            rows = committed(lender).get(r["name"], [])
+            out += [dict(o, grid=grid, label=r["label"]) for o in rows]
+    for r in entries:
         why = unrepeated(r, [o for o in out if o["run"] == r["name"]], grid)
         if why:
             out = [o for o in out if o["run"] != r["name"]]

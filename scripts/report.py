@@ -907,6 +907,18 @@ def text_overlaps(fig):
     return out
 
 
+def texts_outside(fig):
+    """The drawn texts of `fig` that reach more than a pixel past its edges (cut off in the file)."""
+    renderer = fig.canvas.get_renderer()
+    edge = fig.bbox
+    out = []
+    for t in drawn_texts(fig):
+        b = t.get_window_extent(renderer)
+        if b.x0 < edge.x0 - 1 or b.y0 < edge.y0 - 1 or b.x1 > edge.x1 + 1 or b.y1 > edge.y1 + 1:
+            out.append(t.get_text())
+    return out
+
+
 def kilo(value, _position=None):
     """A tick label of steps: 5000 -> 5k."""
     return f"{value / 1000:g}k"
@@ -994,14 +1006,21 @@ def k_figure(grid, rows):
             k, mean, se, seeds = zip(*lines[(env, label)])
             ks.update(k)
             name = line_label(grid, label, env, max(seeds))
-            ax.errorbar(k, mean, yerr=se, color=f"C{i % 10}", marker="o", capsize=3, label=name)
+            c = f"C{i % 10}"
+            ax.errorbar(k, mean, yerr=se, color=c, marker="o", capsize=3, label=name)
+            for x, y, n in zip(k, mean, seeds):  # each point's own seeds: K's lines differ in them
+                seed_word = "seed" if n == 1 else "seeds"
+                ax.annotate(f"{n} {seed_word}", (x, y), (6, 4), textcoords="offset points", color=c)
         ax.set_xticks(sorted(ks))
-        ax.set_title(f"{env}: each K's score at the last step that two seeds reached")
+        ax.set_title(env)
         ax.set_xlabel("context length K")
         ax.set_ylabel("normalized score")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-    fig.suptitle(f"grid {grid}: normalized score against context length K, mean ± s.e. over seeds")
+    fig.suptitle(
+        f"grid {grid}: normalized score against context length K, mean ± s.e. over seeds\n"
+        "at the last step that two seeds reached"
+    )
     return fig
 
 

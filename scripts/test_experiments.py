@@ -1430,6 +1430,32 @@ def test_grid_k_reads_qdc_at_k20_from_grid_gs_runs_and_never_trains_them(tmp_pat
     assert not os.path.exists(os.path.join(root, "K", lent[1]["name"]))
 
 
+def test_collect_takes_a_lent_runs_rows_from_its_lenders_csv_when_its_folder_is_gone(tmp_path):
+    """On a new machine G's folders are gone but G.csv is committed: `collect K` takes qdc-K20's
+    rows from G.csv (G's scores, K's grid and label), and K's own run from its folder. A lent run
+    that G never committed has no rows."""
+    root = str(tmp_path)
+    lent = [r for r in ex.GRIDS["K"] if r.get("lent_by")]
+    g_rows = [
+        dict(
+            grid="G", run=lent[0]["name"], label="qdc", env=lent[0]["env"], seed=0, step=s, score=v
+        )
+        for s, v in ((2000, 26.5), (20000, 32.25))
+    ]
+    os.makedirs(ex.RESULTS)
+    write_csv(os.path.join(ex.RESULTS, "G.csv"), g_rows)
+    k10 = next(r for r in ex.GRIDS["K"] if r["name"] == "walker2d-medium-replay-qdc-K10-s0")
+    fake_run(root, k10["name"], {4000: 11.5}, steps=20_000, grid="K")
+    ex.collect(root, "K", [k10, lent[0], lent[1]])
+    with open(os.path.join(ex.RESULTS, "K.csv")) as f:
+        rows = [(o["grid"], o["run"], o["label"], o["step"], o["score"]) for o in csv.DictReader(f)]
+    assert sorted(rows) == [
+        ("K", k10["name"], "qdc-K10", "4000", "11.5"),
+        ("K", lent[0]["name"], "qdc-K20", "2000", "26.5"),
+        ("K", lent[0]["name"], "qdc-K20", "20000", "32.25"),
+    ]
+
+
 def test_a_run_trained_again_must_repeat_the_committed_rows_to_collect(tmp_path, capsys):
     """Grid M's dc-100k runs repeat the 20k dc runs of their seed from step 0. Committed dc s0
     scores 10.5 and 12.25 at 2k and 4k: a dc-100k s0 log giving both to the last digit, then 13.0 at

@@ -108,6 +108,7 @@ def test_each_line_is_named_once_by_method_and_dataset_and_no_text_overlaps():
     drawn = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
     assert drawn == entries
     assert report.text_overlaps(fig) == []
+    assert report.texts_outside(fig) == []
     a = report.curves_figure("A", [row("A", "maze2d-umaze", "dc", 0, 2000, 1.0)])
     assert legend_texts(a.axes[0]) == ['bc ("dc") on maze2d-umaze (1 seed)']
 
@@ -125,6 +126,18 @@ def test_text_overlaps_finds_two_texts_drawn_over_each_other():
         ("score 95.9, 100 % reach the goal", "score 12.2, 60 % reach the goal")
     ]
     assert "−5" not in [t.get_text() for t in report.drawn_texts(fig)]
+    plt.close(fig)
+
+
+def test_texts_outside_finds_a_title_wider_than_its_figure():
+    """A title wider than its figure is cut off at both edges in the file; the check must say so,
+    and pass once it fits."""
+    plt = report.pyplot()
+    fig, ax = plt.subplots(figsize=(3, 2), layout="constrained")
+    ax.set_title("walker2d-medium-replay: each K's score at the last step that two seeds reached")
+    assert report.texts_outside(fig) == [ax.get_title()]
+    ax.set_title("walker2d-medium-replay")
+    assert report.texts_outside(fig) == []
     plt.close(fig)
 
 
@@ -174,7 +187,11 @@ def test_k_picture_draws_each_methods_score_against_k():
         65.0,
     ]
     assert list(ax.get_xticks()) == [10, 20] and ax.get_xlabel() == "context length K"
+    assert ax.get_title() == "walker2d-medium-replay"
+    # each point says how many seeds it has: the lines of one picture differ in them
+    assert [t.get_text() for t in ax.texts] == ["2 seeds", "2 seeds", "1 seed"]
     assert report.text_overlaps(fig) == []
+    assert report.texts_outside(fig) == []
     report.pyplot().close(fig)
 
 
@@ -216,6 +233,7 @@ def test_maze_paths_read_back_as_written_and_drawn_in_pointmazes_frame(tmp_path)
     )
     assert fig.axes[1].get_title().endswith("score 12.2, 60 % reach the goal")
     assert report.text_overlaps(fig) == []
+    assert report.texts_outside(fig) == []
     report.pyplot().close(fig)
     path.write_text('{"label": "qdc"}\n')
     with pytest.raises(SystemExit, match="M-paths-maze2d-medium.jsonl:1: not a path line"):
@@ -247,6 +265,7 @@ def test_behaviour_curves_one_line_per_run_in_step_order_beside_the_medium_band(
     band = hopper.patches[0]
     assert (band.get_y(), band.get_y() + band.get_height()) == (1300, 1700)
     assert report.text_overlaps(fig) == []
+    assert report.texts_outside(fig) == []
     report.pyplot().close(fig)
 
 
