@@ -927,13 +927,6 @@ def collect(root, grid, entries):
                 )
             )
     for r in entries:
-        lender = r.get("lent_by")
-        if lender and lender != grid and not any(o["run"] == r["name"] for o in out):
-            # a lent run whose folder is gone from this machine: its rows as its lender committed
-            # them, under this grid's label (collect reads only its own grid's CSV otherwise)
-            rows = committed(lender).get(r["name"], [])
-            out += [dict(o, grid=grid, label=r["label"]) for o in rows]
-    for r in entries:
         why = unrepeated(r, [o for o in out if o["run"] == r["name"]], grid)
         if why:
             out = [o for o in out if o["run"] != r["name"]]
@@ -946,7 +939,15 @@ def collect(root, grid, entries):
     for o in out:
         new[o["run"]][o["step"]] = o["score"]
     kept = []
-    for run, rows in committed(grid).items():
+    # a lent run's committed rows are its lender's (under this grid's name and label), so a new
+    # machine, which has none of the lender's folders, still collects them
+    owned = committed(grid)
+    for lender in {r["lent_by"] for r in entries if r.get("lent_by", grid) != grid}:
+        theirs = committed(lender)
+        for r in entries:
+            if r.get("lent_by") == lender and r["name"] in theirs:
+                owned[r["name"]] = [dict(o, grid=grid, label=r["label"]) for o in theirs[r["name"]]]
+    for run, rows in owned.items():
         mine = new.get(run, {})
         # A run run again on a new machine that has so far reproduced its committed scores keeps
         # the committed rows it has not reached yet; one that scores differently replaces them all.
