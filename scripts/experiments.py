@@ -273,7 +273,20 @@ GRIDS = {
             else runs(m, "walker2d-medium-replay", (seed,), 20_000, 4_000, tag=f"-K{K}", K=K)
         )
     ]
-    + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80),
+    + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80)
+    # bc (qdc's actor without its critic) at K = 10 beside grid G's bc at K = 20: does qdc's fall
+    # at K = 10 come from the shorter context (bc falls too) or from Eq. (8)'s critic (it does not)?
+    + [
+        r
+        for seed in (0, 1, 2)
+        for r in (
+            [
+                dict(g, label="bc-K20", lent_by="G")
+                for g in runs("bc", "walker2d-medium-replay", (seed,), 20_000, 2_000)
+            ]
+            + runs("bc", "walker2d-medium-replay", (seed,), 20_000, 4_000, tag="-K10", K=10)
+        )
+    ],
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [

@@ -1407,16 +1407,20 @@ def test_a_budget_claim_sets_each_method_at_its_own_last_step(tmp_path, monkeypa
 
 
 def test_grid_k_reads_qdc_at_k20_from_grid_gs_runs_and_never_trains_them(tmp_path, monkeypatch):
-    """K's qdc at K = 20 is G's qdc run on walker2d-medium-replay (the same training: G's K is
-    the table's 20, and evaluations change no training step): lent by G, its folder is G's, `run K`
-    leaves it to G's driver, and `collect K` labels its rows qdc-K20."""
+    """K's qdc and bc at K = 20 are G's runs on walker2d-medium-replay (the same training: G's K
+    is the table's 20, and evaluations change no training step): lent by G, their folders are G's,
+    `run K` leaves them to G's driver, and `collect K` labels their rows qdc-K20 and bc-K20."""
     monkeypatch.setattr(ex, "RESULTS", str(tmp_path / "results"))
     g = {r["name"]: r for r in ex.GRIDS["G"]}
     lent = [r for r in ex.GRIDS["K"] if r.get("lent_by")]
-    assert [r["name"] for r in lent] == [f"walker2d-medium-replay-qdc-s{s}" for s in (0, 1, 2)]
+    names = [f"walker2d-medium-replay-{m}-s{s}" for m in ("qdc", "bc") for s in (0, 1, 2)]
+    assert [r["name"] for r in lent] == names
     for r in lent:
-        assert dict(r, label="qdc", lent_by=None) == dict(g[r["name"]], lent_by=None)
-        assert r["label"] == "qdc-K20" and r["lent_by"] == "G"
+        method = g[r["name"]]["method"]
+        assert dict(r, label=method, lent_by=None) == dict(g[r["name"]], lent_by=None)
+        assert r["label"] == f"{method}-K20" and r["lent_by"] == "G"
+    k10 = {r["name"]: r for r in ex.GRIDS["K"]}["walker2d-medium-replay-bc-K10-s0"]
+    assert (k10["method"], k10["options"], k10["label"]) == ("bc", {"K": 10}, "bc-K10")
     root = str(tmp_path)
     fake_run(root, lent[0]["name"], {2000: 1.0, 20000: 7.0}, steps=20_000, grid="G")
     assert ex.run_dir(root, "K", lent[0]) == os.path.join(root, "G", lent[0]["name"])
