@@ -891,19 +891,31 @@ def drawn_texts(fig):
     return shown_texts
 
 
+def overlap(a, b):
+    """Whether two boxes (in pixels) overlap by more than a pixel each way."""
+    wide = min(a.x1, b.x1) - max(a.x0, b.x0)
+    high = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return wide > 1 and high > 1
+
+
 def text_overlaps(fig):
-    """[(text, text)] of the pairs of drawn texts of `fig` whose boxes overlap by more than a pixel."""
+    """[(text, text)] of the pairs of drawn texts of `fig` whose boxes overlap by more than a pixel,
+    then [(text, "legend")] of each text drawn over a legend's frame that is not its own entry."""
     renderer = fig.canvas.get_renderer()
     texts = drawn_texts(fig)
     boxes = [t.get_window_extent(renderer) for t in texts]
     out = []
     for i in range(len(texts)):
         for j in range(i + 1, len(texts)):
-            a, b = boxes[i], boxes[j]
-            wide = min(a.x1, b.x1) - max(a.x0, b.x0)
-            high = min(a.y1, b.y1) - max(a.y0, b.y0)
-            if wide > 1 and high > 1:
+            if overlap(boxes[i], boxes[j]):
                 out.append((texts[i].get_text(), texts[j].get_text()))
+    legends = [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    for legend in legends:
+        frame = legend.get_window_extent(renderer)
+        own = set(legend.get_texts()) | {legend.get_title()}
+        for t, box in zip(texts, boxes):
+            if t not in own and overlap(box, frame):
+                out.append((t.get_text(), "legend"))
     return out
 
 
@@ -1012,6 +1024,7 @@ def k_figure(grid, rows):
                 seed_word = "seed" if n == 1 else "seeds"
                 ax.annotate(f"{n} {seed_word}", (x, y), (6, 4), textcoords="offset points", color=c)
         ax.set_xticks(sorted(ks))
+        ax.margins(x=0.2)  # room right of the last K for its point's seed count, short of the legend
         ax.set_title(env)
         ax.set_xlabel("context length K")
         ax.set_ylabel("normalized score")

@@ -127,6 +127,14 @@ def test_text_overlaps_finds_two_texts_drawn_over_each_other():
     ]
     assert "−5" not in [t.get_text() for t in report.drawn_texts(fig)]
     plt.close(fig)
+    # a point's note drawn over a legend's frame collides with it; the legend's own entries do not
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.plot([0, 1], [0, 1], label="qdc")
+    ax.legend(loc="upper left")
+    assert report.text_overlaps(fig) == []
+    ax.annotate("3 seeds", (0.05, 0.95), xycoords="axes fraction")
+    assert report.text_overlaps(fig) == [("3 seeds", "legend")]
+    plt.close(fig)
 
 
 def test_texts_outside_finds_a_title_wider_than_its_figure():
