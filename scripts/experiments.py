@@ -259,34 +259,23 @@ GRIDS = {
     # core-hours a run) last.
     # qdc at K = 20, walker2d-medium-replay's own K, is grid G's qdc run, lent to K (run_dir): the same
     # training, since an evaluation changes no training step, read at G's evaluations (every 2k).
+    # bc (qdc's actor without its critic) at K = 10, beside G's bc lent the same way: does qdc's fall
+    # at K = 10 come from the shorter context (bc falls too) or from Eq. (8)'s critic (it does not)?
     "K": [
         r
         for seed in (0, 1, 2)
-        for m, Ks in (("qdc", (10, 20, 40, 80)), ("qt", (10, 20, 40)))
+        for m, Ks in (("qdc", (10, 20, 40, 80)), ("qt", (10, 20, 40)), ("bc", (10, 20)))
         for K in Ks
         for r in (
             [
-                dict(g, label="qdc-K20", lent_by="G")
+                dict(g, label=f"{m}-K20", lent_by="G")
                 for g in runs(m, "walker2d-medium-replay", (seed,), 20_000, 2_000)
             ]
-            if (m, K) == ("qdc", 20)
+            if K == 20 and m != "qt"
             else runs(m, "walker2d-medium-replay", (seed,), 20_000, 4_000, tag=f"-K{K}", K=K)
         )
     ]
-    + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80)
-    # bc (qdc's actor without its critic) at K = 10 beside grid G's bc at K = 20: does qdc's fall
-    # at K = 10 come from the shorter context (bc falls too) or from Eq. (8)'s critic (it does not)?
-    + [
-        r
-        for seed in (0, 1, 2)
-        for r in (
-            [
-                dict(g, label="bc-K20", lent_by="G")
-                for g in runs("bc", "walker2d-medium-replay", (seed,), 20_000, 2_000)
-            ]
-            + runs("bc", "walker2d-medium-replay", (seed,), 20_000, 4_000, tag="-K10", K=10)
-        )
-    ],
+    + runs("qt", "walker2d-medium-replay", (0, 1, 2), 20_000, 4_000, tag="-K80", K=80),
     # The paper's ablations at its budget (about 100k steps; QT stops Maze2D at 51k), 3 seeds:
     # Table 2, stitching: the eight Maze2D datasets, QDC and QT.
     "stitching": [

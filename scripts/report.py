@@ -1024,9 +1024,8 @@ def k_figure(grid, rows):
                 seed_word = "seed" if n == 1 else "seeds"
                 ax.annotate(f"{n} {seed_word}", (x, y), (6, 4), textcoords="offset points", color=c)
         ax.set_xticks(sorted(ks))
-        ax.margins(
-            x=0.2
-        )  # room right of the last K for its point's seed count, short of the legend
+        # room right of the last K for its point's seed count, short of the legend
+        ax.margins(x=0.2)
         ax.set_title(env)
         ax.set_xlabel("context length K")
         ax.set_ylabel("normalized score")

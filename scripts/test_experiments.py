@@ -1414,7 +1414,7 @@ def test_grid_k_reads_qdc_at_k20_from_grid_gs_runs_and_never_trains_them(tmp_pat
     g = {r["name"]: r for r in ex.GRIDS["G"]}
     lent = [r for r in ex.GRIDS["K"] if r.get("lent_by")]
     names = [f"walker2d-medium-replay-{m}-s{s}" for m in ("qdc", "bc") for s in (0, 1, 2)]
-    assert [r["name"] for r in lent] == names
+    assert sorted(r["name"] for r in lent) == sorted(names)
     for r in lent:
         method = g[r["name"]]["method"]
         assert dict(r, label=method, lent_by=None) == dict(g[r["name"]], lent_by=None)
