@@ -16,7 +16,8 @@ What is done here, and what differs:
     policy (10 episodes each), logs data/behaviour_curves.csv (which `python scripts/report.py
     figures` draws into data/behaviour_curves.svg and .png) and stores the actor (float16) in
     data/policies/<run>/step_<N>.pt. "medium" is the first checkpoint whose stochastic mean return
-    falls in D4RL's band (MEDIUM_BAND); "expert" is the best checkpoint so far. Both are recorded
+    falls in D4RL's band (MEDIUM_BAND) on those 10 episodes and again on MEDIUM_CONFIRM_EPISODES
+    more; "expert" is the best checkpoint so far. Both are recorded
     in data/policies/<run>/chosen.json. A run is named by its env at seed 0 (data/policies/hopper,
     the one the datasets are built from unless DATASET_RUNS names another) and <env>-s<seed> at
     another seed, so a second run keeps its own checkpoints, curve rows and training state;
@@ -64,6 +65,11 @@ STATE_DIR = os.path.join(HERE, "train_state")
 CURVES = os.path.join(HERE, "behaviour_curves.csv")
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 MEDIUM_BAND = {"hopper": (1300, 1700), "halfcheetah": (4400, 5200), "walker2d": (2800, 3600)}
+# A checkpoint in the band on 10 episodes is evaluated again on this many before it becomes the
+# medium policy: walker2d's 220k checkpoint averaged 3105 on 10 stochastic episodes, and 2059 over
+# the 1,620 episodes of the walker2d-medium file rolled out from it (results/README.md,
+# "Calibration"). The chosen.json files made before this rule record no medium_confirm_return.
+MEDIUM_CONFIRM_EPISODES = 50
 REF_SCORES = {
     "hopper": (-20.272305, 3234.3),
     "halfcheetah": (-280.178953, 12135.0),
@@ -283,9 +289,13 @@ def curves(run: str):
         return [r for r in csv.DictReader(f) if row_run(r) == run]
 
 
-def update_choice(env: str, step: int, stoch: float, det: float, run: str = ""):
+def update_choice(
+    env: str, step: int, stoch: float, det: float, run: str = "", confirm: float | None = None
+):
     """Update the run's chosen.json after an evaluation (run: the env's own by default); prune
-    checkpoints no longer needed. Returns the choice."""
+    checkpoints no longer needed. Returns the choice. `confirm` is the stochastic mean return on
+    MEDIUM_CONFIRM_EPISODES more episodes, measured only where `stoch` is in the band and no
+    medium is chosen yet (None otherwise): the checkpoint is the medium one when both are."""
     d = os.path.join(POLICY_DIR, run or env)
     path = os.path.join(d, "chosen.json")
     ch = (
@@ -299,8 +309,14 @@ def update_choice(env: str, step: int, stoch: float, det: float, run: str = ""):
         }
     )
     lo, hi = MEDIUM_BAND[env]
-    if ch.get("medium_step") is None and lo <= stoch <= hi:
-        ch.update(medium_step=step, medium_return=stoch, medium_det_return=det)
+    confirmed = confirm is not None and lo <= confirm <= hi
+    if ch.get("medium_step") is None and lo <= stoch <= hi and confirmed:
+        ch.update(
+            medium_step=step,
+            medium_return=stoch,
+            medium_det_return=det,
+            medium_confirm_return=confirm,
+        )
     if ch.get("expert_return") is None or stoch > ch["expert_return"]:
         ch.update(expert_step=step, expert_return=stoch, expert_det_return=det)
     ch["last_step"] = step
@@ -313,6 +329,12 @@ def update_choice(env: str, step: int, stoch: float, det: float, run: str = ""):
         if ch.get("medium_step") is not None and s > kept and s != ch["expert_step"]:
             os.remove(f)
     return ch
+
+
+def medium_chosen(run: str) -> bool:
+    """Whether the run's chosen.json names a medium checkpoint already."""
+    path = os.path.join(POLICY_DIR, run, "chosen.json")
+    return os.path.exists(path) and json.load(open(path)).get("medium_step") is not None
 
 
 # ----------------------------------------------------------------------------- training
@@ -409,9 +431,14 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
             save_actor(sac.actor, os.path.join(pdir, f"step_{t}.pt"))
         if t % CKPT_EVERY == 0:
             te = time.time()
-            s_mean, s_std, d_mean = evaluate(
-                env_name, actor_layers(sac.actor.state_dict()), seed=10_000 + t
-            )
+            layers = actor_layers(sac.actor.state_dict())
+            s_mean, s_std, d_mean = evaluate(env_name, layers, seed=10_000 + t)
+            confirm = None
+            lo, hi = MEDIUM_BAND[env_name]
+            if not medium_chosen(run) and lo <= s_mean <= hi:
+                confirm, _, _ = evaluate(
+                    env_name, layers, episodes=MEDIUM_CONFIRM_EPISODES, seed=1_000_000 + t
+                )
             wall = wall0 + time.time() - t0
             append_curve(
                 {
@@ -424,7 +451,7 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
                     "deterministic_mean": round(d_mean, 1),
                 }
             )
-            ch = update_choice(env_name, t, s_mean, d_mean, run)
+            ch = update_choice(env_name, t, s_mean, d_mean, run, confirm)
             tmp = os.path.join(pdir, "resume.pt.tmp")
             torch.save(
                 {

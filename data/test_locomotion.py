@@ -221,19 +221,35 @@ def test_twin_critics_are_independent():
 
 
 def test_choice_and_pruning(tmp_path, monkeypatch):
-    """Medium: the first checkpoint in hopper's band (1300-1700), 20; expert: the best, 60. Kept:
-    every checkpoint up to D4RL's medium-replay size (here 30) and the expert."""
+    """Medium: the first checkpoint in hopper's band (1300-1700) on its 10 episodes and on the
+    confirming ones: 10 is in the band on 10 but not on the confirming 50 (1200), so 20 is the
+    medium; expert: the best, 60. Kept: every checkpoint up to D4RL's medium-replay size (here
+    30) and the expert."""
     monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path))
     sizes = dict(L.D4RL_SIZES, **{"medium-replay": {"hopper": 30}})
     monkeypatch.setattr(L, "D4RL_SIZES", sizes)
     pdir = tmp_path / "hopper"
     pdir.mkdir()
-    for step, ret in ((10, 100), (20, 1500), (30, 2500), (40, 1400), (50, 2000), (60, 3000)):
+    evals = ((10, 1350, 1200), (20, 1500, 1450), (30, 2500, None), (40, 1400, None))
+    evals += ((50, 2000, None), (60, 3000, None))
+    for step, ret, confirm in evals:
         (pdir / f"step_{step}.pt").write_bytes(b"x")
-        ch = L.update_choice("hopper", step, ret, ret)
-    assert ch["medium_step"] == 20 and ch["expert_step"] == 60 and ch["expert_return"] == 3000
+        ch = L.update_choice("hopper", step, ret, ret, confirm=confirm)
+        assert L.medium_chosen("hopper") == (step >= 20)
+    assert ch["medium_step"] == 20 and ch["medium_confirm_return"] == 1450
+    assert ch["expert_step"] == 60 and ch["expert_return"] == 3000
     kept = ["chosen.json", "step_10.pt", "step_20.pt", "step_30.pt", "step_60.pt"]
     assert sorted(os.listdir(pdir)) == kept
+
+
+def test_medium_needs_its_confirmation(tmp_path, monkeypatch):
+    """In the band on 10 episodes but with no confirming evaluation, or one above the band,
+    a checkpoint is not the medium one."""
+    monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path))
+    (tmp_path / "hopper").mkdir()
+    assert L.update_choice("hopper", 10, 1500, 1500).get("medium_step") is None
+    assert L.update_choice("hopper", 20, 1500, 1500, confirm=1701).get("medium_step") is None
+    assert L.update_choice("hopper", 30, 1500, 1500, confirm=1700)["medium_step"] == 30
 
 
 def test_make_env_time_limit():
@@ -398,3 +414,23 @@ def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(
         assert np.array_equal(f["observations"][()], buf)
     with pytest.raises(RuntimeError, match="policies/hopper/step_7.pt does not exist"):
         L.main(["build", "--name", "hopper-medium", "--out", out])
+
+
+def test_train_confirms_the_medium_checkpoint_on_more_episodes(tmp_path, monkeypatch):
+    """Every 10-episode evaluation of the tiny run (checkpoints at 50, 100, 150) is in hopper's
+    band; the confirming one (MEDIUM_CONFIRM_EPISODES) scores 1200 at 50 and 1500 at 100, so the
+    medium checkpoint is 100, and no confirming evaluation runs once it is chosen."""
+    tiny_sac(tmp_path, monkeypatch)
+    calls = []
+
+    def evaluate(env, layers, episodes=10, seed=0):
+        calls.append(episodes)
+        if episodes == 10:
+            return 1500.0, 1.0, 1500.0
+        return (1200.0 if calls.count(episodes) == 1 else 1500.0), 1.0, 1500.0
+
+    monkeypatch.setattr(L, "evaluate", evaluate)
+    L.train("hopper", steps=150, seed=0)
+    choice = json.loads((tmp_path / "policies" / "hopper" / "chosen.json").read_text())
+    assert choice["medium_step"] == 100 and choice["medium_confirm_return"] == 1500.0
+    assert calls == [10, L.MEDIUM_CONFIRM_EPISODES, 10, L.MEDIUM_CONFIRM_EPISODES, 10]
