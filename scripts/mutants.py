@@ -1660,6 +1660,23 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "sac_medium_without_its_confirmation",
+        "confirmed = confirm is not None and lo <= confirm <= hi",
+        "confirmed = True",
+        "a checkpoint in the band on ten episodes becomes the medium policy although the 50 more "
+        "put it outside (walker2d's 220k: 3105 on ten, 2059 over its file)",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "sac_confirms_after_the_medium_is_chosen",
+        "if not medium_chosen(run) and lo <= s_mean <= hi:",
+        "if lo <= s_mean <= hi:",
+        "every later checkpoint in the band pays for 50 more episodes after the medium is chosen",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "sac_curve_rows_keyed_by_env",
         'if (row_run(r), int(r["env_steps"])) != (row["run"], row["env_steps"])',
         'if (r["env"], int(r["env_steps"])) != (row["env"], row["env_steps"])',
