@@ -289,13 +289,12 @@ def curves(run: str):
         return [r for r in csv.DictReader(f) if row_run(r) == run]
 
 
-def update_choice(
-    env: str, step: int, stoch: float, det: float, run: str = "", confirm: float | None = None
-):
+def update_choice(env: str, step: int, stoch: float, det: float, run: str = "", confirm=None):
     """Update the run's chosen.json after an evaluation (run: the env's own by default); prune
-    checkpoints no longer needed. Returns the choice. `confirm` is the stochastic mean return on
-    MEDIUM_CONFIRM_EPISODES more episodes, measured only where `stoch` is in the band and no
-    medium is chosen yet (None otherwise): the checkpoint is the medium one when both are."""
+    checkpoints no longer needed. Returns the choice. `confirm()` gives the stochastic mean return
+    on MEDIUM_CONFIRM_EPISODES more episodes; it is called only where no medium is chosen yet and
+    `stoch` is in the band, and the checkpoint is the medium one when its value is too (never
+    without a `confirm`)."""
     d = os.path.join(POLICY_DIR, run or env)
     path = os.path.join(d, "chosen.json")
     ch = (
@@ -309,14 +308,15 @@ def update_choice(
         }
     )
     lo, hi = MEDIUM_BAND[env]
-    confirmed = confirm is not None and lo <= confirm <= hi
-    if ch.get("medium_step") is None and lo <= stoch <= hi and confirmed:
-        ch.update(
-            medium_step=step,
-            medium_return=stoch,
-            medium_det_return=det,
-            medium_confirm_return=confirm,
-        )
+    if ch.get("medium_step") is None and lo <= stoch <= hi and confirm is not None:
+        confirmed = confirm()
+        if lo <= confirmed <= hi:
+            ch.update(
+                medium_step=step,
+                medium_return=stoch,
+                medium_det_return=det,
+                medium_confirm_return=confirmed,
+            )
     if ch.get("expert_return") is None or stoch > ch["expert_return"]:
         ch.update(expert_step=step, expert_return=stoch, expert_det_return=det)
     ch["last_step"] = step
@@ -329,12 +329,6 @@ def update_choice(
         if ch.get("medium_step") is not None and s > kept and s != ch["expert_step"]:
             os.remove(f)
     return ch
-
-
-def medium_chosen(run: str) -> bool:
-    """Whether the run's chosen.json names a medium checkpoint already."""
-    path = os.path.join(POLICY_DIR, run, "chosen.json")
-    return os.path.exists(path) and json.load(open(path)).get("medium_step") is not None
 
 
 # ----------------------------------------------------------------------------- training
@@ -433,12 +427,7 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
             te = time.time()
             layers = actor_layers(sac.actor.state_dict())
             s_mean, s_std, d_mean = evaluate(env_name, layers, seed=10_000 + t)
-            confirm = None
-            lo, hi = MEDIUM_BAND[env_name]
-            if not medium_chosen(run) and lo <= s_mean <= hi:
-                confirm, _, _ = evaluate(
-                    env_name, layers, episodes=MEDIUM_CONFIRM_EPISODES, seed=1_000_000 + t
-                )
+
             wall = wall0 + time.time() - t0
             append_curve(
                 {
@@ -451,6 +440,12 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
                     "deterministic_mean": round(d_mean, 1),
                 }
             )
+
+            def confirm():
+                return evaluate(
+                    env_name, layers, episodes=MEDIUM_CONFIRM_EPISODES, seed=1_000_000 + t
+                )[0]
+
             ch = update_choice(env_name, t, s_mean, d_mean, run, confirm)
             tmp = os.path.join(pdir, "resume.pt.tmp")
             torch.save(

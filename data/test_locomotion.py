@@ -234,8 +234,8 @@ def test_choice_and_pruning(tmp_path, monkeypatch):
     evals += ((50, 2000, None), (60, 3000, None))
     for step, ret, confirm in evals:
         (pdir / f"step_{step}.pt").write_bytes(b"x")
-        ch = L.update_choice("hopper", step, ret, ret, confirm=confirm)
-        assert L.medium_chosen("hopper") == (step >= 20)
+        ch = L.update_choice("hopper", step, ret, ret, confirm=lambda c=confirm: c)
+        assert (ch.get("medium_step") is not None) == (step >= 20)
     assert ch["medium_step"] == 20 and ch["medium_confirm_return"] == 1450
     assert ch["expert_step"] == 60 and ch["expert_return"] == 3000
     kept = ["chosen.json", "step_10.pt", "step_20.pt", "step_30.pt", "step_60.pt"]
@@ -248,8 +248,10 @@ def test_medium_needs_its_confirmation(tmp_path, monkeypatch):
     monkeypatch.setattr(L, "POLICY_DIR", str(tmp_path))
     (tmp_path / "hopper").mkdir()
     assert L.update_choice("hopper", 10, 1500, 1500).get("medium_step") is None
-    assert L.update_choice("hopper", 20, 1500, 1500, confirm=1701).get("medium_step") is None
-    assert L.update_choice("hopper", 30, 1500, 1500, confirm=1700)["medium_step"] == 30
+    assert (
+        L.update_choice("hopper", 20, 1500, 1500, confirm=lambda: 1701).get("medium_step") is None
+    )
+    assert L.update_choice("hopper", 30, 1500, 1500, confirm=lambda: 1700)["medium_step"] == 30
 
 
 def test_make_env_time_limit():

@@ -1661,8 +1661,8 @@ MUTANTS = [
     ),
     M(
         "sac_medium_without_its_confirmation",
-        "confirmed = confirm is not None and lo <= confirm <= hi",
-        "confirmed = True",
+        "if lo <= confirmed <= hi:",
+        "if True:",
         "a checkpoint in the band on ten episodes becomes the medium policy although the 50 more "
         "put it outside (walker2d's 220k: 3105 on ten, 2059 over its file)",
         file="data/locomotion.py",
@@ -1670,9 +1670,9 @@ MUTANTS = [
     ),
     M(
         "sac_confirms_after_the_medium_is_chosen",
-        "if not medium_chosen(run) and lo <= s_mean <= hi:",
-        "if lo <= s_mean <= hi:",
-        "every later checkpoint in the band pays for 50 more episodes after the medium is chosen",
+        'if ch.get("medium_step") is None and lo <= stoch <= hi and confirm is not None:',
+        "if confirm is not None:",
+        "every checkpoint pays for 50 more episodes, and a later one in the band replaces the medium",
         file="data/locomotion.py",
         tests="data/test_locomotion.py",
     ),
