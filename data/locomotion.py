@@ -425,9 +425,9 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
             save_actor(sac.actor, os.path.join(pdir, f"step_{t}.pt"))
         if t % CKPT_EVERY == 0:
             te = time.time()
-            layers = actor_layers(sac.actor.state_dict())
-            s_mean, s_std, d_mean = evaluate(env_name, layers, seed=10_000 + t)
-
+            # a float32 copy of this checkpoint's actor; `layers` stays the live views that act
+            snapshot = actor_layers(sac.actor.state_dict())
+            s_mean, s_std, d_mean = evaluate(env_name, snapshot, seed=10_000 + t)
             wall = wall0 + time.time() - t0
             append_curve(
                 {
@@ -443,7 +443,7 @@ def train(env_name: str, steps: int = 1_000_000, seed: int = 0):
 
             def confirm():
                 return evaluate(
-                    env_name, layers, episodes=MEDIUM_CONFIRM_EPISODES, seed=1_000_000 + t
+                    env_name, snapshot, episodes=MEDIUM_CONFIRM_EPISODES, seed=1_000_000 + t
                 )[0]
 
             ch = update_choice(env_name, t, s_mean, d_mean, run, confirm)

@@ -436,3 +436,20 @@ def test_train_confirms_the_medium_checkpoint_on_more_episodes(tmp_path, monkeyp
     choice = json.loads((tmp_path / "policies" / "hopper" / "chosen.json").read_text())
     assert choice["medium_step"] == 100 and choice["medium_confirm_return"] == 1500.0
     assert calls == [10, L.MEDIUM_CONFIRM_EPISODES, 10, L.MEDIUM_CONFIRM_EPISODES, 10]
+
+
+def test_train_acts_with_the_live_actor_between_checkpoints(tmp_path, monkeypatch):
+    """After warm-up every env step samples from the actor as it is now: each SAC update moves
+    the weights `act` sees, also after a checkpoint's evaluation (which reads a copy of them)."""
+    tiny_sac(tmp_path, monkeypatch)
+    seen = []
+    act = L.act
+
+    def recording_act(layers, obs, noise=None):
+        seen.append(layers[0][0].clone())
+        return act(layers, obs, noise)
+
+    monkeypatch.setattr(L, "act", recording_act)
+    L.train("hopper", steps=150, seed=0)
+    assert len(seen) == 100  # env steps 50 to 149, after the 50 random ones
+    assert all(not torch.equal(a, b) for a, b in zip(seen, seen[1:]))

@@ -1660,6 +1660,14 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "sac_acts_with_the_checkpoints_copy",
+        "snapshot = actor_layers(sac.actor.state_dict())",
+        "layers = snapshot = actor_layers(sac.actor.state_dict())",
+        "after each checkpoint SAC samples from a frozen copy of the actor until the next one",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "sac_medium_without_its_confirmation",
         "if lo <= confirmed <= hi:",
         "if True:",
