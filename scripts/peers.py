@@ -431,10 +431,19 @@ def saved_state(path: str, say: bool = True) -> dict:
     return dict(key=state.get("key") or {}, step=int(state["step"]))
 
 
+def same_run(theirs: dict, key: dict) -> bool:
+    """Whether a checkpoint's key `theirs` is this run's `key`: the same name, length, library and
+    data. A file with a build is known by it, wherever it lies (a frozen copy's data/ or main's
+    symlink to it); one without a build, by its path."""
+    if theirs.get("build") and theirs.get("build") == key.get("build"):
+        theirs = dict(theirs, data=key.get("data"))
+    return theirs == key
+
+
 def checkpoint_step(path: str, key: dict) -> int:
     """The step of the run checkpoint at `path`, if there is one of this run (`key`), else 0."""
     state = saved_state(path)
-    return state["step"] if state.get("key") == key else 0
+    return state["step"] if same_run(state.get("key") or {}, key) else 0
 
 
 def check_no_other_length(path: str, key: dict) -> None:
@@ -560,11 +569,10 @@ def worker(spec: dict, fd_in: int, fd_out: int) -> None:
     transformer = is_dt(spec["algo"])
     evals, last, start = set(spec["eval_steps"]), max(spec["eval_steps"]), spec.get("start", 0)
     clock = dict(train=0.0, since=time.time(), saved=time.time())
-    if (
-        start
-    ):  # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
+    if start:
+        # continue from the checkpoint: d3rlpy's modules and optimizers, its step, every RNG state
         state = torch.load(spec["checkpoint"], map_location="cpu", weights_only=False)
-        if state["step"] != start or state["key"] != spec["key"]:
+        if state["step"] != start or not same_run(state["key"], spec["key"]):
             raise RuntimeError(
                 f"worker: {spec['checkpoint']} holds step {state['step']} of {state['key']}, "
                 f"not step {start} of {spec['key']}"

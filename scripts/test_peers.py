@@ -442,6 +442,15 @@ def test_a_checkpoint_counts_only_for_its_own_run(tmp_path):
         peers.checkpoint_step(path, peers.run_key("maze2d-medium-d3rlpy-dt-s0", rebuilt, 20000))
         == 0
     )
+    # the same build read from another folder (a frozen copy's data/, main's symlink) is the
+    # same data; a file without a build is known only by its path
+    elsewhere = types.SimpleNamespace(path="/frozen/data/m.hdf5", build="0123456789ab")
+    moved = peers.run_key("maze2d-medium-d3rlpy-dt-s0", elsewhere, 20000)
+    assert peers.checkpoint_step(path, moved) == 6000
+    assert peers.checkpoint_step(path, dict(moved, steps=50000)) == 0
+    torch.save(dict(step=6000, key=dict(ours, build=None), modules=b""), path)
+    assert peers.checkpoint_step(path, dict(ours, build=None)) == 6000
+    assert peers.checkpoint_step(path, dict(moved, build=None)) == 0
     with open(path, "r+b") as f:
         f.truncate(10)
     assert peers.checkpoint_step(path, key) == 0
