@@ -1379,7 +1379,8 @@ CLAIMS = (
                 "qdc",
                 rel,
                 "dc",
-                f"QDC against DC as DC's repository trains it (Table 1, {env}: QDC {qdc}, DC {dc})",
+                f"QDC {'≈' if rel == '≈' else 'above'} DC as DC's repository trains it "
+                f"(Table 1, {env}: QDC {qdc}, DC {dc})",
             ),
             (
                 "G",
@@ -1438,8 +1439,9 @@ RULE = (
     "Each verdict is Welch's t-test (unequal variances) of the two methods' scores over seeds, "
     'two or more a side, at 5 %, two-sided: a claim "a > b" holds when the difference of the '
     "means is significant and positive, goes the other way when it is significant and negative, "
-    'and is not shown at this budget otherwise; "a ≈ b" holds when the test finds no difference '
-    "(which does not show that there is none). ± is the standard error over seeds; t, its "
+    'and is not shown at this budget otherwise; "a ≈ b" does not hold when the test finds a '
+    "difference, and is only not rejected when it finds none (which does not show that there is "
+    "none: with so few seeds only a large gap can be found). ± is the standard error over seeds; t, its "
     "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
     "difference beyond twice its standard error as shown; a verdict where the two disagree says so. "
     "The K row (Fig. 2) asks instead whether the score depends on K: a one-way ANOVA of each "
@@ -1478,11 +1480,12 @@ def verdict_text(rel, d, ed, na, nb, test):
     p = test[2]
     beyond = abs(d) > 2 * ed
     if rel == "≈":
+        # a test of difference cannot show a tie: finding none leaves the claim standing, no more
         if p < ALPHA:
             return "does not hold at this budget"
         if beyond:
-            return "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
-        return "holds"
+            return "not rejected at this budget (the test finds no difference; beyond 2 s.e.)"
+        return "not rejected at this budget (the test finds no difference)"
     if p < ALPHA:
         return "holds" if d > 0 else "goes the other way"
     if beyond:

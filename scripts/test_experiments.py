@@ -272,7 +272,8 @@ def test_verdicts_compare_last_common_evaluations(tmp_path, monkeypatch, capsys)
     )
     assert (
         "qdc 55.0 ± 5.0 (2 seeds), dc 55.0 ± 3.0 (2 seeds) | +0.0 ± 5.8 "
-        "| t = 0.00, df 1.6, p = 1.000 | holds |" in lines[6]
+        "| t = 0.00, df 1.6, p = 1.000 "
+        "| not rejected at this budget (the test finds no difference) |" in lines[6]
     )
     # grid M still running, both methods planned for 20k: two seeds at 4k, and qdc s0 also at 8k. The row
     # shows the furthest evaluation both methods have (4k: dc has no 8k), and no verdict
@@ -428,7 +429,8 @@ def test_welch_t_and_df_by_hand():
 def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
     """(4, 6) against (0, 2): d = 4 ± √2, 2.83 standard errors, which the earlier rule (beyond 2
     s.e.) called "holds"; Welch's p is 0.106 (test_welch_t_and_df_by_hand): not shown, and the text
-    says so, either way round. An "≈" claim on them holds by the test and not by the earlier rule.
+    says so, either way round. An "≈" claim on them is not rejected by the test, and the text says
+    that the earlier rule would have rejected it; finding no difference never reads "holds".
     (10, 12, 14) against (1, 2, 3): t = 7.75 on df 50/17 = 2.94, beyond the 5 % critical t at df 2
     (4.30), which falls as df grows: the claim holds. One seed a side: no test."""
     test = ex.welch([4.0, 6.0], [0.0, 2.0])
@@ -443,7 +445,13 @@ def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
     )
     assert (
         ex.verdict_text("≈", 4.0, 2**0.5, 2, 2, test)
-        == "holds (not by the earlier rule: beyond 2 s.e.; the test finds no difference)"
+        == "not rejected at this budget (the test finds no difference; beyond 2 s.e.)"
+    )
+    assert (
+        ex.verdict_text(
+            "≈", 1.0, (2 / 3) ** 0.5, 3, 3, ex.welch([11.0, 12.0, 13.0], [10.0, 11.0, 12.0])
+        )
+        == "not rejected at this budget (the test finds no difference)"
     )
     far = ex.welch([10.0, 12.0, 14.0], [1.0, 2.0, 3.0])
     se = (5 / 3) ** 0.5
