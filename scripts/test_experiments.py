@@ -432,7 +432,8 @@ def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
     says so, either way round. An "≈" claim on them is not rejected by the test, and the text says
     that the earlier rule would have rejected it; finding no difference never reads "holds".
     (10, 12, 14) against (1, 2, 3): t = 7.75 on df 50/17 = 2.94, beyond the 5 % critical t at df 2
-    (4.30), which falls as df grows: the claim holds. One seed a side: no test."""
+    (4.30), which falls as df grows: the claim holds, and swapped it goes the other way. One seed a
+    side: no test."""
     test = ex.welch([4.0, 6.0], [0.0, 2.0])
     assert (
         ex.verdict_text(">", 4.0, 2**0.5, 2, 2, test)
@@ -458,6 +459,9 @@ def test_verdict_text_says_where_the_test_and_the_earlier_rule_disagree():
     assert far[0] == pytest.approx(7.745967, abs=1e-6)
     assert far[1] == pytest.approx(50 / 17, abs=1e-9)
     assert ex.verdict_text(">", 10.0, se, 3, 3, far) == "holds"
+    # the same gap the other way round: significant against the claim
+    against = ex.welch([1.0, 2.0, 3.0], [10.0, 12.0, 14.0])
+    assert ex.verdict_text(">", -10.0, se, 3, 3, against) == "goes the other way"
     assert ex.verdict_text("≈", 10.0, se, 3, 3, far) == "does not hold at this budget"
     near = ex.welch([11.0, 12.0, 13.0], [10.0, 11.0, 12.0])  # d = 1 ± √(2/3), within 2 s.e.
     assert ex.verdict_text(">", 1.0, (2 / 3) ** 0.5, 3, 3, near) == "not shown at this budget"
