@@ -1445,7 +1445,8 @@ RULE = (
     "Welch–Satterthwaite degrees of freedom (df) and p are the test's. An earlier rule took a "
     "difference beyond twice its standard error as shown; a verdict where the two disagree says so. "
     "The K row (Fig. 2) asks instead whether the score depends on K: a one-way ANOVA of each "
-    "method's scores over its K values, at 5 %. On rebuilt Gym data each row also gives the "
+    "method's scores over its K values, at 5 %, where QT's dependence is a finding and QDC's "
+    "stability, like a tie, only an effect not found. On rebuilt Gym data each row also gives the "
     "calibration of its dataset (results/calibration.csv)."
 )
 
@@ -1581,8 +1582,9 @@ def k_verdict(rows):
     """The verdict table's row for Fig. 2: each method's mean score at each K; the range of those
     means over the K that both methods ran; one-way ANOVA of the scores on K for each method
     (scipy.stats.f_oneway), where every K has two or more seeds. "QDC stays stable across K; QT
-    varies more" holds when QDC's scores show no effect of K at 5 % and QT's do (no effect found
-    does not show that there is none)."""
+    varies more" holds for QT when its scores show an effect of K at 5 %, and QDC's stability is
+    only not rejected when its scores show none (no effect found does not show that there is
+    none), so the verdict says the two halves apart."""
     grid, env, stable, varies = K_CLAIM
     claim = (
         "QDC stays stable across K; QT varies more (Fig. 2, walker2d-medium-replay, K from 10 to "
@@ -1623,7 +1625,8 @@ def k_verdict(rows):
         shown = "p < 0.001" if p[m] < 0.001 else f"p = {p[m]:.3f}"
         tests.append(f"{m}: F = {float(r.statistic):.2f}, {shown}")
     if p[stable] >= ALPHA and p[varies] < ALPHA:
-        verdict = "holds"
+        # only QT's half is a finding; QDC's stability is an effect not found
+        verdict = f"holds for {varies} (its scores depend on K); for {stable} no effect of K found"
     elif p[stable] < ALPHA and p[varies] >= ALPHA:
         verdict = "goes the other way"
     else:

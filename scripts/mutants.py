@@ -1505,6 +1505,14 @@ MUTANTS = [
         "scripts/test_experiments.py",
     ),
     M(
+        "k_stability_read_as_a_finding",
+        'verdict = f"holds for {varies} (its scores depend on K); for {stable} no effect of K found"',
+        'verdict = "holds"',
+        "Fig. 2's row reads 'holds' where only QT's half is a finding",
+        "scripts/experiments.py",
+        "scripts/test_experiments.py",
+    ),
+    M(
         "verdict_while_running",
         '        if step < planned:\n            verdict = f"running',
         '        if False:\n            verdict = f"running',

@@ -1335,7 +1335,8 @@ def test_the_k_row_tests_each_methods_dependence_on_k_by_one_way_anova():
     assert row.endswith("| not shown at this budget |")
     scores.pop("qdc-K80")
     row = ex.k_verdict(k_rows(scores))
-    assert "qdc: F = 0.00, p = 1.000" in row and row.endswith("| holds |")
+    assert "qdc: F = 0.00, p = 1.000" in row
+    assert row.endswith("| holds for qt (its scores depend on K); for qdc no effect of K found |")
     flipped = {
         k.replace("qdc", "x").replace("qt", "qdc").replace("x", "qt"): v for k, v in scores.items()
     }
