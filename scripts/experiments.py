@@ -1603,9 +1603,11 @@ def k_verdict(rows):
     shared = sorted(set(means[stable]) & set(means[varies]))
     cells = []
     for m in by:
-        seeds = min(len(v) for v in by[m][0].values())
+        fewest = min(len(v) for v in by[m][0].values())
+        most = max(len(v) for v in by[m][0].values())
+        seeds = f"{fewest}" if fewest == most else f"{fewest} to {most}"
         at = ", ".join(f"K {k} {x:.1f}" for k, x in means[m].items())
-        cells.append(f"{m} ({seeds} seed{'s' if seeds > 1 else ''} at each K): {at}")
+        cells.append(f"{m} ({seeds} seed{'s' if most > 1 else ''} at each K): {at}")
     spread = {m: max(means[m][k] for k in shared) - min(means[m][k] for k in shared) for m in by}
     span = f"K {shared[0]} to {shared[-1]}"
     diff = f"range of the means over {span}: {stable} {spread[stable]:.1f}, {varies} {spread[varies]:.1f}"

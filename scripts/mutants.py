@@ -1513,6 +1513,14 @@ MUTANTS = [
         "scripts/test_experiments.py",
     ),
     M(
+        "k_row_hides_uneven_seeds",
+        'seeds = f"{fewest}" if fewest == most else f"{fewest} to {most}"',
+        'seeds = f"{fewest}"',
+        "Fig. 2's row gives the fewest seeds at any K as every K's count",
+        "scripts/experiments.py",
+        "scripts/test_experiments.py",
+    ),
+    M(
         "verdict_while_running",
         '        if step < planned:\n            verdict = f"running',
         '        if False:\n            verdict = f"running',

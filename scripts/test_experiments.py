@@ -1348,6 +1348,10 @@ def test_the_k_row_gives_no_verdict_on_one_seed_or_before_the_runs_end():
     row = ex.k_verdict(k_rows(one))
     assert "range of the means over K 10 to 20: qdc 10.0, qt 30.0" in row
     assert row.endswith("| one seed at some K: no test, no verdict |")
+    assert "qdc (1 seed at each K): K 10 50.0, K 20 60.0" in row
+    # a K with more seeds than another: the cell gives both counts, each mean over its own seeds
+    uneven = dict(one, **{"qdc-K20": {0: 60, 1: 62, 2: 64}})
+    assert "qdc (1 to 3 seeds at each K): K 10 50.0, K 20 62.0" in ex.k_verdict(k_rows(uneven))
     assert ex.k_verdict(k_rows(one, step=8_000)).endswith(
         "(qdc at K 10, qdc at K 20, qt at K 10, qt at K 20): no verdict before the runs' last step |"
     )
