@@ -110,7 +110,11 @@ def test_eq3_windows_left_padded_with_mask():
         assert real == list(range(4 - len(real), 4))  # padding only on the left
         rtg = b["rtg"][i].tolist()
         assert rtg == ([0, 0, 3, 2] if len(real) == 2 else [0, 0, 0, 2])
-        assert b["timesteps"][i].tolist() == ([0, 0, 0, 1] if len(real) == 2 else [0, 0, 0, 1])
+        # r_t and a_t at their own step (actions are t/10), not shifted by one
+        assert b["rewards"][i].tolist() == ([0, 0, 1, 2] if len(real) == 2 else [0, 0, 0, 2])
+        assert b["actions"][i, :, 0].tolist() == pytest.approx([0, 0, 0, 0.1])
+        # both windows end at step 1 (t = 1), the padding's timestep is 0
+        assert b["timesteps"][i].tolist() == [0, 0, 0, 1]
         for key in ("actions", "states", "rewards"):
             assert b[key][i, : 4 - len(real)].abs().sum() == 0, key
     assert seen == {(0, 0, 1, 1), (0, 0, 0, 1)}
@@ -126,6 +130,17 @@ def test_eq3_terminal_flag_marks_windows_ending_at_a_terminal():
     for row in range(6):
         flags = set(b["terminal"][last == row].tolist())
         assert flags == {row == 2}, row
+    # K = 3: windows from rows 0, 1 and 2 all end at row 2 (their step t), so all three carry the
+    # flag, read at t and not at the window's first row
+    b = ds.sample(200, 3, torch.Generator().manual_seed(0))
+    last = (b["states"][:, -1, 0] * ds.state_std[0] + ds.state_mean[0]).round().long()
+    first = b["mask"].argmax(1)
+    start = (b["states"][torch.arange(200), first, 0] * ds.state_std[0] + ds.state_mean[0]).round()
+    assert set(start[last == 2].long().tolist()) == {0, 1, 2}
+    # the steps t that windows end at: 2, and the other episodes' last rows 4 and 5
+    assert set(last.tolist()) == {2, 4, 5}
+    for row in (2, 4, 5):
+        assert set(b["terminal"][last == row].tolist()) == {row == 2}, row
 
 
 def test_eq3_windows_start_only_at_the_rows_given():
@@ -855,11 +870,25 @@ def test_actor_q_term_uses_the_online_q1_and_alpha_over_the_data():
     l_dc, l_q, alpha, _ = agent.actor_update(b, q)
     assert (alpha.item(), l_q.item()) == (1.5, -3.0)
     assert l_dc.item() > 0
-    # α averages over real steps only: mask (0, 1, 1, 1), Q1 at the data = (100, 1, -2, 3) →
-    # mean|Q1| = (1 + 2 + 3)/3 = 2 → α = 1.5 (the padded 100 would make it 3 / 26.5)
+    # α reads Q1 at the data's actions (QT's code: at π's), over real steps only: mask
+    # (0, 1, 1, 1), Q1 at the data = (100, 3, -3, 3) → mean|Q1| = 9/3 = 3 → α = 3/3 = 1.0; at
+    # π's actions (Q1 ≡ 2) it would be 1.5, with the padded 100 3 / 27.25
     b["mask"][0, 0] = 0
-    q = torch.tensor([[[100.0, 1, -2, 3]], [[0.0, 0, 0, 0]]])
-    assert agent.actor_update(b, q)[2].item() == 1.5
+    q = torch.tensor([[[100.0, 3, -3, 3]], [[0.0, 0, 0, 0]]])
+    assert agent.actor_update(b, q)[2].item() == 1.0
+
+
+def test_train_step_reports_alpha_and_q_of_the_critic_before_its_step():
+    """A whole step with online critics Q1 ≡ 2, Q2 ≡ 4 and η = 3: α and the data's mean Q1 are
+    read from the critic before its own update (α = 3 / 2 = 1.5, q_mean = 2.0, exactly), and the
+    actor's Q term after it: Adam's first step has moved Q1 by about its learning rate, so
+    mean Q1(s, π(τ)) is no longer exactly 2 (the critic updates first, then the actor, as QT)."""
+    b = window_batch([[1.0, 2, 4, 8]], [False])
+    agent = make_agent(3.0)
+    constant_critic(agent.critic, 2.0, 4.0)
+    out = agent.train_step(b)
+    assert out["alpha"].item() == 1.5 and out["q_mean"].item() == 2.0
+    assert out["q_pi"].item() != 2.0 and abs(out["q_pi"].item() - 2.0) < 0.05
 
 
 def test_actor_update_changes_only_the_actor():
@@ -979,6 +1008,17 @@ def test_candidate_rtgs_targets_noise_and_critic_row():
     assert c[0, 2, 0] == 5 and c[0, 3, 0] == 2 and c[0, 2, 1] != 3 and c[0, 3, 1] != 1
     assert abs(c[0, 2, 1] - 3) < 0.5 and abs(c[0, 3, 1] - 1) < 0.5
     assert c[0, 4].tolist() == [5, 7]
+    # the noise's standard deviation is noise_std: the same draws scale with it (0.2 gives twice
+    # 0.1's deviation, 0 none), and over 10,000 noisy copies their spread is 0.1 within 5 %
+    # (the estimate's own relative error is about 1/√(2·10⁴) = 0.7 %)
+
+    def deviation(std, n=4):
+        c = qdc.candidate_rtgs(base, None, std, n, torch.Generator().manual_seed(0))
+        return c[0, 2:, 1] - base[0, :, 1].repeat(n // 2 - 1)
+
+    assert torch.allclose(deviation(0.2), 2 * deviation(0.1))
+    assert deviation(0.0).tolist() == [0, 0]
+    assert deviation(0.1, n=10_002).std().item() == pytest.approx(0.1, rel=0.05)
 
 
 @pytest.mark.parametrize(
@@ -1314,6 +1354,36 @@ def test_inference_step_offers_the_candidates_acts_and_updates_the_returns_to_go
     # the last candidate (3) is base 1's second: a noisy copy of target 2, not the critic's row
     last = actor.seen[0]["now"][1, 1].item()
     assert not out[3] and last != pytest.approx(0.7) and 0 < abs(last - 0.8) < 0.5
+
+
+class ActionCritic(nn.Module):
+    """Q1(s, a) = Q2(s, a) = a: the larger action always wins."""
+
+    def forward(self, s, a):
+        return torch.stack([a[..., 0], a[..., 0]])
+
+
+def test_inference_step_scores_the_candidates_with_the_target_critics():
+    """Two candidates, the base targets alone (n_candidates = T = 2: no noisy copy, no critic
+    row), current R̂ (1.8, 0.8) in both envs; the stub actor proposes tanh(R̂) = (0.9468, 0.6640).
+    The target critics (min(a, 1 - a): 0.0532, 0.3360) choose the second; the online ones (Q = a)
+    would choose the first. So both envs act 0.6640, by Q_φ1', Q_φ2' as §3.3 says."""
+    agent = make_agent(**ONE_D, n_candidates=2, rtg_scale=5.0, targets=(10.0, 5.0))
+    agent.critic_target = KnownCritic()
+    agent.critic = ActionCritic()
+    taken = []
+
+    def step_envs(actions):
+        taken.append(actions[:, 0].tolist())
+        return np.zeros(2)
+
+    gen = torch.Generator().manual_seed(0)
+    hist = inference_history()
+    _, _, best, critic_row = qdc.inference_step(
+        agent, RtgActor(), hist, None, 1, torch.tensor([0, 1]), step_envs, gen
+    )
+    assert best.tolist() == [1, 1] and not critic_row
+    assert taken[0] == pytest.approx([math.tanh(0.8)] * 2)
 
 
 def test_evaluation_normalized_score_mean_and_standard_error():

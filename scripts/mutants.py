@@ -541,6 +541,40 @@ MUTANTS = [
         "the training step computes α without the mask: padded positions count in mean|Q|",
     ),
     M(
+        "alpha_from_policy_actions",
+        'alpha = q_alpha(self.cfg.eta, q[0], b["mask"])\n'
+        "            with self.autocast:\n"
+        '                q_pi = self.critic(b["states"], pred, heads=1)[0].float()',
+        "with self.autocast:\n"
+        '                q_pi = self.critic(b["states"], pred, heads=1)[0].float()\n'
+        '            alpha = q_alpha(self.cfg.eta, q_pi, b["mask"])',
+        "α's E|Q| taken at the policy's actions (QT's code) instead of the data's, as this file says",
+    ),
+    M(
+        "select_with_online_critic",
+        "select_actions(actor, agent.critic_target, ctx,",
+        "select_actions(actor, agent.critic, ctx,",
+        "inference scores the candidates with the online critics instead of the target critics",
+    ),
+    M(
+        "candidate_noise_squared",
+        "cand[:, T:, -1] += noise * noise_std",
+        "cand[:, T:, -1] += noise * noise_std**2",
+        "the noisy candidates' R̂ noise has the variance where its standard deviation belongs",
+    ),
+    M(
+        "window_rewards_shifted",
+        "rewards=self.rewards[idx] * m,",
+        "rewards=self.rewards[idx - 1] * m,",
+        "a window's rewards read one row early: r_{t-1} stands where r_t belongs in Eq. (8)",
+    ),
+    M(
+        "critic_update_reports_its_targets",
+        "return loss, q.detach()",
+        "return loss, q_hat.expand_as(q).detach()",
+        "the critic's step hands the actor its targets Q̂ as the data's Q, so α and q_mean read Q̂",
+    ),
+    M(
         "alpha_with_gradient",
         "masked_mean(q.detach().abs()",
         "masked_mean(q.abs()",
