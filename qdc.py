@@ -543,9 +543,10 @@ def masked_mean(x, mask) -> torch.Tensor:
 
 
 def bc_loss(pred, target, mask) -> torch.Tensor:
-    """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions. The paper's 1/K
-    becomes 1 / (real steps) on padded windows; the mean over action dimensions follows DC and
-    QT, whose η values this file uses. (QT's code adds a next-state loss; Eq. (2) has none.)"""
+    """Eq. (2): mean of (a_i - π(τ)_i)² over real steps and action dimensions. Its E_τ[1/K Σ_i]
+    is one mean over every real step of the batch (DT's and QT's code), the paper's own where no
+    window is padded; the mean over action dimensions follows DC and QT, whose η values this
+    file uses. (QT's code adds a next-state loss; Eq. (2) has none.)"""
     return masked_mean(((pred - target) ** 2).mean(-1), mask)
 
 

@@ -435,6 +435,19 @@ def test_eq2_masked_action_mse():
     assert qdc.bc_loss(pred, target, torch.tensor([[0.0, 1.0]])).item() == 5.0
 
 
+def test_eq2_and_eq10_average_over_the_batchs_real_steps_at_once():
+    """Eq. (2)'s E_τ[1/K Σ_i] over padded windows is taken as DT's and QT's code take it: one mean
+    over every real step of the batch, so a window weighs by its real steps. Window A has one
+    real step (error 2² = 4), window B two (errors 1, 1): (4 + 1 + 1)/3 = 2.0, where a mean of the
+    windows' means would give (4 + 1)/2 = 2.5. α's E|Q| the same way: |Q| = (3) and (1, 1), η = 3:
+    α = 3 / (5/3) = 1.8 (per window: 3 / 2 = 1.5)."""
+    mask = torch.tensor([[0.0, 1.0], [1.0, 1.0]])
+    target = torch.tensor([[[9.0], [2.0]], [[1.0], [1.0]]])
+    assert qdc.bc_loss(torch.zeros(2, 2, 1), target, mask).item() == 2.0
+    q = torch.tensor([[100.0, 3.0], [1.0, -1.0]])
+    assert qdc.q_alpha(3.0, q, mask).item() == pytest.approx(1.8)
+
+
 # --------------------------------------------------------------------------
 # §3.3 Eq. (7)-(8): n-step targets, critic loss
 # --------------------------------------------------------------------------
