@@ -501,10 +501,21 @@ def test_eq8_bootstrap_is_the_min_of_the_target_critics_or_r_at_a_terminal():
 def test_eq8_bootstrap_is_the_target_critics_at_s_t_and_the_target_policys_action():
     """Eq. (8)'s bootstrap is min_i Q'_i(s_t, â_t) with â_t = π_θ'(τ_t)_t for the whole window:
     with γ = 1 and zero rewards every target equals it. The cropped π_θ' call must give the
-    same â_t as the full window, and Q' must be read at s_t (not s_{t-1})."""
+    same â_t as the full window, and Q' must be read at s_t (not s_{t-1}).
+    By hand: π_θ''s head zeroed with bias 0.5, so â_t = tanh 0.5 = 0.46212; Q1' = 10·s + a, Q2' =
+    Q1' + 1; s_t = 2, s_{t-1} = 1, the data's a_t = -0.3: every Q̂ = 10·2 + 0.46212 = 20.46212
+    (s_{t-1} would give 10.46, the data's a_t 19.7)."""
     b = window_batch([[0.0] * 8] * 3, [False] * 3)
     b["mask"][0, :5] = 0
     agent = make_agent(1.0, gamma=1.0)
+    by_hand = copy.deepcopy(agent)
+    by_hand.critic_target = StateCritic()
+    with torch.no_grad():
+        by_hand.actor_target.head.weight.zero_()
+        by_hand.actor_target.head.bias.fill_(0.5)
+    hand = {k: v.clone() for k, v in b.items()}
+    hand["states"][:, -1, 0], hand["states"][:, -2, 0], hand["actions"][:, -1, 0] = 2.0, 1.0, -0.3
+    assert torch.allclose(by_hand.critic_targets(hand), torch.full((3, 8), 20.46212), atol=1e-4)
     with torch.no_grad():
         a_hat = agent.actor_target(b["rtg"], b["states"], b["actions"], b["timesteps"], b["mask"])[
             :, -1
@@ -585,20 +596,24 @@ def test_polyak_and_ema_arithmetic():
 
 
 def test_twin_critics_are_two_independent_mlps():
-    """Q1 and Q2 differ (separate weights), and each is QT's 3-hidden-layer Mish MLP:
-    recomputing each layer by layer from its own weights gives the same value; heads=1 is Q1 alone."""
+    """Q1 and Q2 differ (separate weights); heads=1 is Q1 alone. Each is QT's MLP of 3 hidden
+    layers with Mish, mish(x) = x·tanh(ln(1 + eˣ)). By hand, width 1, every weight 1 and bias 0,
+    input (s, a) = (1, 0): mish three times, 1 → 0.86510 → 0.72548 → 0.58595, then the output
+    layer, so Q1 = 0.58595 (ReLU would give 1, one hidden layer fewer 0.72548). Q2's last bias
+    set to 1 gives 1.58595 and leaves Q1 alone."""
     torch.manual_seed(0)
     c = qdc.TwinQ(3, 2, hidden=8)
     s, a = torch.randn(5, 3), torch.randn(5, 2)
     q = c(s, a)
     assert q.shape == (2, 5) and not torch.allclose(q[0], q[1])
-    for head, mlp in enumerate((c.q1, c.q2)):
-        x = torch.cat([s, a], -1)
-        for i, layer in enumerate(mlp[::2]):
-            x = x @ layer.weight.T + layer.bias
-            x = torch.nn.functional.mish(x) if i < 3 else x
-        assert torch.allclose(x.flatten(), q[head], atol=1e-6), head
     assert torch.equal(c(s, a, heads=1), q[:1])
+    tiny = qdc.TwinQ(1, 1, hidden=1)
+    with torch.no_grad():
+        for name, p in tiny.named_parameters():
+            p.fill_(1.0 if name.endswith("weight") else 0.0)
+        tiny.q2[-1].bias.fill_(1.0)
+    q = tiny(torch.tensor([[1.0]]), torch.tensor([[0.0]]))[:, 0]
+    assert q.tolist() == pytest.approx([0.58595, 1.58595], abs=1e-5)
 
 
 # --------------------------------------------------------------------------
@@ -928,8 +943,9 @@ def test_training_lr_follows_qts_cosine_period():
     g = torch.Generator().manual_seed(0)
     for n in range(1, 13):
         agent.train_step(ds.sample(8, 4, g))
-        if n in (4, 8, 12):
-            want = 0.5 * (1 + math.cos(math.pi * min(n, 8) / 8))
+        # ½(1 + cos(π·min(n, 8)/8)) worked out: n = 2 → (1 + 1/√2)/2, 4 → ½, 8 and 12 → 0
+        want = {2: 0.8535533905932737, 4: 0.5, 8: 0.0, 12: 0.0}.get(n)
+        if want is not None:
             assert math.isclose(
                 agent.actor_opt.param_groups[0]["lr"], 1e-3 * want, abs_tol=1e-12
             ), n

@@ -575,6 +575,12 @@ MUTANTS = [
         "the critic's step hands the actor its targets Q̂ as the data's Q, so α and q_mean read Q̂",
     ),
     M(
+        "critic_first_layer_relu",
+        "layers = [nn.Linear(in_dim, hidden), nn.Mish()]",
+        "layers = [nn.Linear(in_dim, hidden), nn.ReLU()]",
+        "the critic's first hidden layer uses ReLU, not QT's Mish",
+    ),
+    M(
         "alpha_with_gradient",
         "masked_mean(q.detach().abs()",
         "masked_mean(q.abs()",
