@@ -647,16 +647,20 @@ def recorded_stream(run: str, n: int, state_dir: str) -> dict | None:
     scratch at the same seed collects them again). An episode ends at a terminal, or where the
     next row does not start from this row's next observation (a reset after 1000 steps: a
     timeout); the last row is a timeout unless terminal. None when the buffer is not on this
-    machine, holds fewer than n, or has wrapped around. state_dir: the train_state folder beside
-    the policies folder of the same run; run: its folder name there (see run_name)."""
+    machine, holds fewer than n, has wrapped around, or does not start at env step 0 (a run
+    resumed from committed weights begins an empty buffer at its step t: its rows are the stream
+    from t, and its rows past `size` are zeros). state_dir: the train_state folder beside the
+    policies folder of the same run; run: its folder name there (see run_name)."""
     sdir = os.path.join(state_dir, run)
     names = dict(o="observations", a="actions", r="rewards", o2="next_observations", d="terminals")
     paths = {k: os.path.join(sdir, f"buf_{k}.npy") for k in names}
     state = os.path.join(sdir, "state.pt")
     if not os.path.exists(state) or not all(os.path.exists(p) for p in paths.values()):
         return None
-    t = torch.load(state, weights_only=False)["t"]
-    if t < n or t > BUFFER:
+    saved = torch.load(state, weights_only=False)
+    t = saved["t"]
+    # every transition since env step 0 is in the buffer only if it holds t of them
+    if t < n or t > BUFFER or saved.get("size") != t:
         return None
     out = {names[k]: np.array(np.load(p, mmap_mode="r")[:n]) for k, p in paths.items()}
     out["terminals"] = out["terminals"] > 0.5

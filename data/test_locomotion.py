@@ -316,7 +316,9 @@ def test_recorded_stream_cuts_episodes_at_terminals_and_resets(tmp_path):
     """Six rows: an episode ending in a terminal at row 2; one cut by the time limit at row 4
     (row 5 starts from a reset, not from row 4's next observation); row 5, the last, unfinished.
     terminals = row 2 only, timeouts = rows 4 and 5. A buffer short of n, or wrapped around
-    (t > BUFFER), gives None, as does a missing one."""
+    (t > BUFFER), gives None, as does a missing one, and one that does not hold every step from
+    0: a run resumed at step 4 from committed weights has t = 6 but size 2 (rows 0-1 from steps 4
+    and 5, the rest zeros)."""
     sdir = tmp_path / "hopper"
     sdir.mkdir()
     o = np.arange(6, dtype=np.float32)[:, None].repeat(2, 1)  # row i observes (i, i)
@@ -325,14 +327,16 @@ def test_recorded_stream_cuts_episodes_at_terminals_and_resets(tmp_path):
     rows = dict(o=o, a=np.zeros((6, 1)), r=np.arange(6.0), o2=o2, d=[0, 0, 1, 0, 0, 0])
     for k, v in rows.items():
         np.save(sdir / f"buf_{k}.npy", np.asarray(v, np.float32))
-    torch.save({"t": 6}, sdir / "state.pt")
+    torch.save({"t": 6, "size": 6}, sdir / "state.pt")
     out = L.recorded_stream("hopper", 6, str(tmp_path))
     assert out["terminals"].tolist() == [False, False, True, False, False, False]
     assert out["timeouts"].tolist() == [False, False, False, False, True, True]
     assert out["rewards"].tolist() == [0, 1, 2, 3, 4, 5]
     assert L.recorded_stream("hopper", 4, str(tmp_path))["timeouts"].tolist() == [0, 0, 0, 1]
     assert L.recorded_stream("hopper", 7, str(tmp_path)) is None
-    torch.save({"t": L.BUFFER + 1}, sdir / "state.pt")
+    torch.save({"t": 6, "size": 2}, sdir / "state.pt")
+    assert L.recorded_stream("hopper", 2, str(tmp_path)) is None
+    torch.save({"t": L.BUFFER + 1, "size": L.BUFFER}, sdir / "state.pt")
     assert L.recorded_stream("hopper", 6, str(tmp_path)) is None
     assert L.recorded_stream("walker2d", 6, str(tmp_path)) is None
 

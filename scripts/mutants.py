@@ -1749,6 +1749,15 @@ MUTANTS = [
         tests="scripts/test_experiments.py",
     ),
     M(
+        "recorded_stream_from_a_resumed_buffer",
+        'if t < n or t > BUFFER or saved.get("size") != t:',
+        "if t < n or t > BUFFER:",
+        "medium-replay is read from a buffer that a run resumed from committed weights began at its "
+        "step t: the stream misses steps 0 to t and ends in zero rows",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "sac_second_run_in_seed0s_folder",
         'return env if seed == 0 else f"{env}-s{seed}"',
         "return env",
