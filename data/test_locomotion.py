@@ -140,6 +140,27 @@ def test_determinism(tmp_path):
     assert not np.array_equal(a["actions"][:150], a["actions"][150:])
 
 
+def test_policy_data_sample_the_actors_actions(tmp_path):
+    """D4RL's medium data act with the SAC policy's sampled actions, not its mean. The actor's
+    log-std set to log ½: each action is tanh(μ + ½·z), so z = 2·(artanh a - μ) must look like a
+    standard normal over the 300 × 3 draws (its spread 1 within 15 %: the estimate's own error is
+    about 1/√1800 = 2.4 %, and the mean action would give 0)."""
+    pdir, layers = _policies(tmp_path, log_std_bias=float(np.log(0.5)))
+    d, _ = _read(
+        L.build(
+            "hopper-medium",
+            str(tmp_path / "m.hdf5"),
+            n_transitions=300,
+            policy_dir=pdir,
+            progress=False,
+            n_envs=1,
+        )
+    )
+    mean = np.arctanh(np.clip(L.act(layers[300], d["observations"]), -1 + 1e-6, 1 - 1e-6))
+    z = 2 * (np.arctanh(np.clip(d["actions"], -1 + 1e-6, 1 - 1e-6)) - mean)
+    assert 0.85 < z.std() < 1.15 and abs(z.mean()) < 0.15
+
+
 def test_medium_replay_follows_checkpoint_schedule(tmp_path):
     pdir, layers = _policies(tmp_path, log_std_bias=-20.0)
     d, attrs = _read(
@@ -382,6 +403,25 @@ def test_medium_replay_is_the_sac_runs_own_buffer_to_d4rls_size(tmp_path, monkey
     with h5py.File(path) as f:
         assert len(f["rewards"]) == 120 and f.attrs["stream"].startswith("re-rolled")
         assert json.loads(f.attrs["policy_steps"]) == [50, 100]
+
+
+def test_sacs_buffer_marks_only_a_fall_as_terminal(tmp_path, monkeypatch):
+    """With the time limit at 10 steps, a tiny SAC run's 150 transitions hold episodes cut at 10
+    (the random hopper seldom falls that soon) and shorter ones that fell. A cut episode's last
+    row has d = 0, so SAC bootstraps there and a recorded medium-replay calls it a timeout; a row
+    with d = 1 ends its episode, and every episode shorter than 10 ends in one (a fall)."""
+    tiny_sac(tmp_path, monkeypatch)
+    monkeypatch.setattr(L, "MAX_STEPS", 10)
+    L.train("hopper", steps=150, seed=0)
+    sdir = tmp_path / "train_state" / "hopper"
+    o, o2, d = (np.load(sdir / f"buf_{k}.npy")[:150] for k in ("o", "o2", "d"))
+    reset = np.append(np.any(o[1:] != o2[:-1], axis=1), True)  # the row after starts anew
+    last = np.flatnonzero(reset)
+    lengths = np.diff(np.append(-1, last))
+    assert set(np.flatnonzero(d > 0.5)) <= set(last)
+    cut = last[lengths == 10]
+    assert len(cut) >= 3 and (d[cut] == 0).mean() > 0.5
+    assert (d[last[lengths < 10][:-1]] == 1).all()
 
 
 def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(

@@ -893,8 +893,8 @@ def test_a_build_is_its_arrays_in_any_file_and_one_value_changes_it(env_dirs, fa
     """The same arrays give the same build id whether a recipe wrote them with its attrs or a file
     of an older writer holds them with none and an extra key; a rebuilt file, a D4RL file and a
     --dataset file of them resolve to it. One float nudged to its next value, a row past the first
-    16 MB block of observations, two rows swapped, or the same bytes cut into arrays of other
-    widths give another."""
+    16 MB block of observations, two rows swapped, one terminal or one timeout flipped, or the
+    same bytes cut into arrays of other widths give another."""
     d = str(env_dirs)
     arrays = tiny_arrays(n=(1 << 20) + 3, obs_dim=4)  # 16 MB of observations and 3 rows more
     ours = write_d4rl(os.path.join(d, "mine.hdf5"), arrays, {"source": "rebuilt", "seed": 0})
@@ -921,7 +921,12 @@ def test_a_build_is_its_arrays_in_any_file_and_one_value_changes_it(env_dirs, fa
     swapped = {key: v.copy() for key, v in arrays.items()}
     swapped["actions"][[0, 1]] = swapped["actions"][[1, 0]]
     changed.append(data.build_id(write_d4rl(os.path.join(d, "swapped.hdf5"), swapped)))
-    assert len({build, *changed}) == 4
+    # where episodes end is part of the data: one terminal or one timeout flipped is another build
+    for k in ("terminals", "timeouts"):
+        other = {key: v.copy() for key, v in arrays.items()}
+        other[k][0] = not other[k][0]
+        changed.append(data.build_id(write_d4rl(os.path.join(d, f"{k}.hdf5"), other)))
+    assert len({build, *changed}) == 6
     # the same bytes cut into other arrays: observations a column wider, actions one narrower
     small = tiny_arrays(n=6, obs_dim=4, act_dim=2)
     stream = np.concatenate([small["observations"].ravel(), small["actions"].ravel()])

@@ -1758,6 +1758,32 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "policy_data_act_with_the_mean",
+        "acts = act(layers, obs, noise)",
+        "acts = act(layers, obs)",
+        "the medium, expert and medium-replay data act with the policy's mean action, not a sample "
+        "(D4RL's are sampled)",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "sac_buffer_truncation_as_terminal",
+        "            term,\n        )",
+        "            term or trunc,\n        )",
+        "SAC's buffer marks a time-limit cut as a terminal: it stops bootstrapping there, and a recorded "
+        "medium-replay turns timeouts into terminals",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "build_id_ignores_timeouts",
+        'BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)',
+        "BUILD_KEYS = REQUIRED_KEYS",
+        "a dataset's build id does not change when only its timeouts do",
+        file="data/__init__.py",
+        tests="data/test_sources.py",
+    ),
+    M(
         "sac_second_run_in_seed0s_folder",
         'return env if seed == 0 else f"{env}-s{seed}"',
         "return env",
