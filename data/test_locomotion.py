@@ -140,6 +140,52 @@ def test_determinism(tmp_path):
     assert not np.array_equal(a["actions"][:150], a["actions"][150:])
 
 
+def test_medium_expert_is_the_medium_set_then_the_expert_checkpoints_own(tmp_path):
+    """medium-expert with medium checkpoint 100 and expert 300 (near-deterministic actors), 150
+    transitions a half: rows 0-149 act by checkpoint 100 and are hopper-medium's own rows at the
+    same seed, the first half's last row ends its episode, and rows 150-299 act by checkpoint 300
+    (the expert half rolls out again at seed + 1, from other start states)."""
+    pdir, layers = _policies(tmp_path, medium=100, expert=300, log_std_bias=-20.0)
+    kw = dict(n_transitions=150, policy_dir=pdir, progress=False, n_envs=1)
+    d, attrs = _read(L.build("hopper-medium-expert", str(tmp_path / "me.hdf5"), **kw))
+    medium, _ = _read(L.build("hopper-medium", str(tmp_path / "m.hdf5"), **kw))
+    o, a = d["observations"], d["actions"]
+    assert len(a) == 300
+    np.testing.assert_allclose(a[:150], L.act(layers[100], o[:150]), atol=1e-4)
+    np.testing.assert_allclose(a[150:], L.act(layers[300], o[150:]), atol=1e-4)
+    assert not np.allclose(a[150:], L.act(layers[100], o[150:]), atol=1e-2)
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        assert np.array_equal(d[k][:150], medium[k]), k
+    assert d["terminals"][149] or d["timeouts"][149]
+    assert (attrs["medium_policy_step"], attrs["expert_policy_step"]) == (100, 300)
+
+
+def test_reference_scores_are_d4rls_in_both_tables():
+    """D4RL's locomotion reference returns (its infos.py: REF_MIN_SCORE, REF_MAX_SCORE), which the
+    rebuilt files carry in their attrs and the registry normalizes with: the two tables agree
+    with each other and with the literals. A return of 1000 on hopper normalizes to
+    100·(1000 + 20.272305)/3254.572305 = 31.349; 1607.0138 is hopper's 50."""
+    import data
+
+    d4rl = {
+        "hopper": (-20.272305, 3234.3),
+        "halfcheetah": (-280.178953, 12135.0),
+        "walker2d": (1.629008, 4592.3),
+    }
+    assert L.REF_SCORES == d4rl
+    for env, (lo, hi) in d4rl.items():
+        for kind in ("medium", "medium-replay", "medium-expert"):
+            ds = data.info(f"{env}-{kind}")
+            assert (ds.ref_min, ds.ref_max) == (lo, hi), (env, kind)
+    hopper = data.info("hopper-medium")
+    assert 100 * (1000 - hopper.ref_min) / (hopper.ref_max - hopper.ref_min) == pytest.approx(
+        31.349, abs=1e-3
+    )
+    assert 100 * (1607.0138 - hopper.ref_min) / (hopper.ref_max - hopper.ref_min) == pytest.approx(
+        50.0, abs=1e-4
+    )
+
+
 def test_policy_data_sample_the_actors_actions(tmp_path):
     """D4RL's medium data act with the SAC policy's sampled actions, not its mean. The actor's
     log-std set to log ½: each action is tanh(μ + ½·z), so z = 2·(artanh a - μ) must look like a

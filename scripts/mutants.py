@@ -1758,6 +1758,23 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "medium_expert_without_its_expert",
+        'parts = [("medium", seed), ("expert", seed + 1)]',
+        'parts = [("medium", seed), ("medium", seed + 1)]',
+        "medium-expert's second half rolls out the medium checkpoint again, not the expert",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "rebuilt_reference_score_typo",
+        '"walker2d": (1.629008, 4592.3),\n}\nD4RL_SIZES',
+        '"walker2d": (1.629008, 4529.3),\n}\nD4RL_SIZES',
+        "a typo in the rebuilt files' reference returns: their scores are normalized with a "
+        "walker2d expert that is not D4RL's",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "policy_data_act_with_the_mean",
         "acts = act(layers, obs, noise)",
         "acts = act(layers, obs)",
