@@ -851,6 +851,9 @@ def from_path(path: str, env_id: str | None = None) -> Source:
     note = attrs.get("ref_note") or (
         "from the file's attributes" if refs else "none in the file: raw returns only"
     )
+    if attrs.get("source") == "rebuilt":
+        # a rebuilt file under another name or folder still says that it is not D4RL's data
+        note += "; the file was rebuilt by data/'s recipes, not D4RL's data"
     stem = os.path.splitext(os.path.basename(path))[0]
     name = str(attrs.get("name") or stem)
     family = str(attrs.get("family") or "unknown")

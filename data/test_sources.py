@@ -447,6 +447,17 @@ def test_from_path(tmp_path):
     bare = data.from_path(write_d4rl(str(tmp_path / "bare.hdf5"), tiny_arrays()))
     assert bare.ref_min is None and bare.normalized(5.0) is None and bare.make_env() is None
     assert data.resolve(p).origin == "file"  # a path given to resolve
+    assert "rebuilt" not in src.describe()
+    # a rebuilt file copied elsewhere and given by path says what it is in every run's data line
+    copy = write_d4rl(
+        str(tmp_path / "copy.hdf5"),
+        tiny_arrays(n=6, obs_dim=4),
+        {"source": "rebuilt", "ref_min_score": -1.0, "ref_max_score": 3.0},
+    )
+    told = data.from_path(copy)
+    assert (
+        told.origin == "file" and "rebuilt by data/'s recipes, not D4RL's data" in told.describe()
+    )
 
 
 # ---------------------------------------------------------------------------

@@ -1793,6 +1793,15 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "rebuilt_file_by_path_unlabelled",
+        'if attrs.get("source") == "rebuilt":',
+        "if False:",
+        "a rebuilt file given by path (--dataset) is described as any file: its scores no longer "
+        "say that the data are not D4RL's",
+        file="data/__init__.py",
+        tests="data/test_sources.py",
+    ),
+    M(
         "build_id_ignores_timeouts",
         'BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)',
         "BUILD_KEYS = REQUIRED_KEYS",
