@@ -271,3 +271,17 @@ def test_unknown_name_lists_valid_names():
             m.make_env(bad)
     with pytest.raises(ValueError, match="maze2d-large-dense"):
         m.build("maze2d-huge", "/nonexistent/x.hdf5", n_steps=10)
+
+
+def test_mazes_have_d4rls_sizes_and_horizons():
+    """D4RL's Maze2D datasets: 1M steps on open and umaze, 2M on medium, 4M on large; episodes
+    (and the eval env's time limit) of 150, 300, 600 and 800 steps (its max_episode_steps: v1,
+    open's v0). The registry's horizon of every maze name, sparse or dense, is its maze's."""
+    import data
+
+    d4rl = {"open": (1_000_000, 150), "umaze": (1_000_000, 300)}
+    d4rl |= {"medium": (2_000_000, 600), "large": (4_000_000, 800)}
+    assert {k: (maze.n_steps, maze.horizon) for k, maze in m.MAZES.items()} == d4rl
+    for k, (_, horizon) in d4rl.items():
+        for name in (f"maze2d-{k}", f"maze2d-{k}-dense"):
+            assert data.info(name).horizon == horizon, name

@@ -1802,6 +1802,22 @@ MUTANTS = [
         tests="data/test_sources.py",
     ),
     M(
+        "maze_medium_horizon",
+        "        600,\n        2_000_000,",
+        "        500,\n        2_000_000,",
+        "maze2d-medium's episodes and eval time limit of 500 steps, not D4RL's 600",
+        file="data/maze2d.py",
+        tests="data/test_maze2d.py",
+    ),
+    M(
+        "maze_large_size",
+        "        4_000_000,",
+        "        2_000_000,",
+        "maze2d-large rebuilt at 2M steps, not D4RL's 4M",
+        file="data/maze2d.py",
+        tests="data/test_maze2d.py",
+    ),
+    M(
         "build_id_ignores_timeouts",
         'BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)',
         "BUILD_KEYS = REQUIRED_KEYS",
