@@ -229,6 +229,35 @@ def test_medium_replay_follows_checkpoint_schedule(tmp_path):
     )  # warm-up: uniform random
 
 
+def test_medium_replay_schedule_counts_the_steps_of_all_envs(tmp_path):
+    """D4RL's schedule over lockstep envs: the policy at each moment is the checkpoint of the
+    steps taken so far by all envs together. Checkpoints 1000, 2000 (warm-up to 1000), medium
+    3000, two envs: env 0 gets two 1000-step blocks, env 1 one. While both run, the count grows by
+    2 a step: rows [0, 500) of each env are uniform random, [500, 1000) checkpoint 1000; then
+    env 0 alone takes [1000, 2000) by checkpoint 2000. Stored env by env: rows 0-1999 are env 0's,
+    2000-2999 env 1's, so each policy acts 1000 times, as in a single stream."""
+    pdir, layers = _policies(
+        tmp_path, steps=(1000, 2000, 3000), medium=3000, expert=3000, log_std_bias=-20.0
+    )
+    d, attrs = _read(
+        L.build(
+            "hopper-medium-replay",
+            str(tmp_path / "r.hdf5"),
+            policy_dir=pdir,
+            progress=False,
+            n_envs=2,
+        )
+    )
+    o, a = d["observations"], d["actions"]
+    assert len(a) == 3000 and json.loads(attrs["policy_steps"]) == [1000, 2000]
+    for lo, hi, step in ((500, 1000, 1000), (1000, 2000, 2000), (2500, 3000, 1000)):
+        np.testing.assert_allclose(a[lo:hi], L.act(layers[step], o[lo:hi]), atol=1e-4)
+    for lo, hi in ((0, 500), (2000, 2500)):  # uniform random warm-up
+        assert not np.allclose(a[lo:hi], L.act(layers[1000], o[lo:hi]), atol=1e-2)
+        # U(-1, 1): mean 0, E|a| = ½ (its 1500 draws' s.e. 0.0075)
+        assert abs(a[lo:hi].mean()) < 0.05 and abs(np.abs(a[lo:hi]).mean() - 0.5) < 0.04
+
+
 def test_missing_checkpoint_error(tmp_path):
     with pytest.raises(RuntimeError, match="python data/locomotion.py train --env walker2d"):
         L.build(

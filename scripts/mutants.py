@@ -1758,6 +1758,15 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "replay_schedule_counts_one_env",
+        "        c += len(live)",
+        "        c += 1",
+        "medium-replay's schedule counts lockstep steps, not the steps of all envs: with 16 envs "
+        "the late checkpoints act far too little",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "medium_expert_without_its_expert",
         'parts = [("medium", seed), ("expert", seed + 1)]',
         'parts = [("medium", seed), ("medium", seed + 1)]',
