@@ -283,6 +283,29 @@ def test_missing_checkpoint_error(tmp_path):
     assert not os.path.exists(tmp_path / "x.hdf5")
 
 
+def test_sac_target_stops_at_a_terminal_and_bootstraps_otherwise():
+    """SAC's target y = r + γ·(1 - d)·(min Q'(s', a') - α·log π(a'|s')). Online critics ≡ 3,
+    targets ≡ 100, r = 3: with d = 1 every y is r = 3 and the critic loss is exactly 0; with d = 0
+    each y is 3 + 0.99·(100 - α·log π), about 102, and the loss (a sum over the two heads) about
+    2·99² = 19602."""
+    import copy
+
+    torch.manual_seed(0)
+    sac = L.SAC(5, 2)
+    with torch.no_grad():
+        sac.q.w[-1].zero_()
+        sac.q.b[-1].fill_(3.0)
+        sac.q_targ.w[-1].zero_()
+        sac.q_targ.b[-1].fill_(100.0)
+    g = torch.Generator().manual_seed(1)
+    o, o2 = torch.randn(8, 5, generator=g), torch.randn(8, 5, generator=g)
+    a, r = torch.rand(8, 2, generator=g) * 2 - 1, torch.full((8,), 3.0)
+    lq, _ = copy.deepcopy(sac).update(o, a, r, o2, torch.ones(8))
+    assert lq.item() == 0.0
+    lq, _ = sac.update(o, a, r, o2, torch.zeros(8))
+    assert 15_000 < lq.item() < 25_000
+
+
 def test_sac_update_changes_weights():
     torch.manual_seed(0)
     sac = L.SAC(5, 2)

@@ -1758,6 +1758,14 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "sac_bootstraps_past_a_terminal",
+        "y = r + self.gamma * (1 - d) * (q2 - alpha * logp2)",
+        "y = r + self.gamma * (q2 - alpha * logp2)",
+        "the behaviour SAC bootstraps past a fall (its target ignores the terminal flag)",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "replay_schedule_counts_one_env",
         "        c += len(live)",
         "        c += 1",
