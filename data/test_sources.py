@@ -12,6 +12,7 @@ import http.server
 import inspect
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -185,6 +186,42 @@ def test_validate_h5_mismatched_lengths(tmp_path):
         data.validate_h5(p)
     assert "key 'terminals' has 9 rows, observations has 10" in str(e.value)
     assert "rebuilt" in str(e.value) and "delete" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("minari", "this is a Minari main_data.hdf5"),
+        ("group", "'actions' is a group, not an array"),
+        ("empty", "observations has no rows"),
+        ("timeouts", "key 'timeouts' has 9 rows, observations has 10"),
+        ("next_observations", "key 'next_observations' has 11 rows, observations has 10"),
+    ],
+)
+def test_validate_h5_names_each_other_problem(tmp_path, case, message):
+    """The other layouts validate_h5 refuses, each with its own message before any reading: a
+    Minari file of episode groups, a required key that is a group, a file of no rows, and the
+    optional per-row keys (timeouts, next_observations) of another length than observations."""
+    p = str(tmp_path / "file.hdf5")
+    arrays = tiny_arrays(n=10)
+    with h5py.File(p, "w") as f:
+        if case == "minari":
+            f.create_group("episode_0")["observations"] = np.zeros((3, 2), np.float32)
+        else:
+            for k, v in arrays.items():
+                if case == "group" and k == "actions":
+                    f.create_group("actions")["0"] = v
+                elif case == "empty":
+                    f[k] = v[:0]
+                elif case == "timeouts" and k == "timeouts":
+                    f[k] = v[:9]
+                else:
+                    f[k] = v
+            if case == "next_observations":
+                f["next_observations"] = np.zeros((11, arrays["observations"].shape[1]), np.float32)
+    with pytest.raises(ValueError, match=re.escape(message)) as e:
+        data.validate_h5(p)
+    assert p in str(e.value)
 
 
 def test_validate_h5_not_hdf5(tmp_path):

@@ -1835,6 +1835,15 @@ MUTANTS = [
         tests="data/test_maze2d.py",
     ),
     M(
+        "validate_skips_optional_row_keys",
+        "for k in REQUIRED_KEYS[1:] + OPTIONAL_ROW_KEYS:",
+        "for k in REQUIRED_KEYS[1:]:",
+        "a file whose timeouts or next_observations have another length passes validation and "
+        "fails later with an unclear reshape error",
+        file="data/__init__.py",
+        tests="data/test_sources.py",
+    ),
+    M(
         "build_id_ignores_timeouts",
         'BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)',
         "BUILD_KEYS = REQUIRED_KEYS",
