@@ -847,6 +847,11 @@ def main(argv=None):
             ap.error(
                 f"--run {a.run}: no such run in {POLICY_DIR} (`train --seed S` makes <env>-sS)"
             )
+        if os.path.exists(a.out):
+            # runs' rows name the build they trained on: a rebuild must not replace it unasked
+            ap.error(
+                f"{a.out} already holds a dataset; give another --out, or delete it to rebuild"
+            )
         build(a.name, a.out, seed=a.seed, n_transitions=a.n, policy_dir=pdir)
     elif a.cmd == "table":
         found = glob.glob(os.path.join(HERE, "*.hdf5")) + glob.glob(

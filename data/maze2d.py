@@ -587,6 +587,9 @@ def main(argv=None) -> None:
         out = args.out or os.path.join(
             os.path.dirname(os.path.abspath(__file__)), f"{args.name}-rebuilt.hdf5"
         )
+        if os.path.exists(out):
+            # runs' rows name the build they trained on: a rebuild must not replace it unasked
+            p.error(f"{out} already holds a dataset; give another --out, or delete it to rebuild")
         build(args.name, out, n_steps=args.steps, seed=args.seed)
     else:
         for name in NAMES if args.name == "all" else (args.name,):

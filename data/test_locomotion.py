@@ -552,12 +552,19 @@ def test_a_second_sac_run_keeps_its_own_folders_and_build_run_builds_from_it(
     # without --run, a dataset that DATASET_RUNS gives to hopper-s1 is built from hopper-s1, and
     # its file names the run; the others from the env's seed-0 run
     monkeypatch.setattr(L, "DATASET_RUNS", {"hopper-medium-replay": "hopper-s1"})
-    L.main(["build", "--name", "hopper-medium-replay", "--out", out])
-    with h5py.File(out) as f:
+    # a file already there is a build that rows may name: the command refuses, and it stays
+    before = open(out, "rb").read()
+    with pytest.raises(SystemExit):
+        L.main(["build", "--name", "hopper-medium-replay", "--out", out])
+    assert "a.hdf5 already holds a dataset; give another --out" in capsys.readouterr().err
+    assert open(out, "rb").read() == before
+    other = str(tmp_path / "b.hdf5")
+    L.main(["build", "--name", "hopper-medium-replay", "--out", other])
+    with h5py.File(other) as f:
         assert f.attrs["sac_run"] == "hopper-s1"
         assert np.array_equal(f["observations"][()], buf)
     with pytest.raises(RuntimeError, match="policies/hopper/step_7.pt does not exist"):
-        L.main(["build", "--name", "hopper-medium", "--out", out])
+        L.main(["build", "--name", "hopper-medium", "--out", str(tmp_path / "c.hdf5")])
 
 
 def test_train_confirms_the_medium_checkpoint_on_more_episodes(tmp_path, monkeypatch):

@@ -285,3 +285,14 @@ def test_mazes_have_d4rls_sizes_and_horizons():
     for k, (_, horizon) in d4rl.items():
         for name in (f"maze2d-{k}", f"maze2d-{k}-dense"):
             assert data.info(name).horizon == horizon, name
+
+
+def test_build_refuses_to_replace_a_dataset(tmp_path, capsys):
+    """`maze2d.py build --out FILE` where FILE exists stops before simulating anything, names the
+    file and the way out, and leaves the file as it was: runs' rows name the build they used."""
+    out = tmp_path / "maze2d-umaze-rebuilt.hdf5"
+    out.write_bytes(b"a build")
+    with pytest.raises(SystemExit):
+        m.main(["build", "--name", "maze2d-umaze", "--out", str(out)])
+    assert "already holds a dataset; give another --out, or delete it" in capsys.readouterr().err
+    assert out.read_bytes() == b"a build"

@@ -1844,6 +1844,22 @@ MUTANTS = [
         tests="data/test_sources.py",
     ),
     M(
+        "locomotion_build_replaces_a_dataset",
+        "        if os.path.exists(a.out):\n",
+        "        if False:\n",
+        "`locomotion.py build --out FILE` writes over a dataset that runs' rows may name",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "maze_build_replaces_a_dataset",
+        "        if os.path.exists(out):\n",
+        "        if False:\n",
+        "`maze2d.py build --out FILE` writes over a dataset that runs' rows may name",
+        file="data/maze2d.py",
+        tests="data/test_maze2d.py",
+    ),
+    M(
         "build_id_ignores_timeouts",
         'BUILD_KEYS = REQUIRED_KEYS + ("timeouts",)',
         "BUILD_KEYS = REQUIRED_KEYS",
