@@ -283,6 +283,50 @@ def test_missing_checkpoint_error(tmp_path):
     assert not os.path.exists(tmp_path / "x.hdf5")
 
 
+def test_checkpoint_evaluation_splits_sampled_and_mean_action_episodes(tmp_path, monkeypatch):
+    """A checkpoint's evaluation (which picks the medium and expert checkpoints) runs 2k envs
+    for one episode each: the last k act with the mean action, the first k sample. So with the
+    episodes' returns 0, 1, ..., 19 in env order, k = 10 gives the sampled mean 4.5, their
+    standard deviation √8.25 = 2.8723 and the mean-action mean 14.5; and in a real rollout of 4
+    envs, 2 of them deterministic, envs 2-3 act exactly tanh(μ) and envs 0-1 do not."""
+    _, layers = _policies(tmp_path, log_std_bias=0.0)
+    out = L.rollout(
+        "hopper",
+        [(0, layers[300])],
+        4 * L.MAX_STEPS,
+        n_envs=4,
+        episodes=1,
+        deterministic_envs=2,
+        record=True,
+    )
+    o, a = out["observations"], out["actions"]
+    ends = np.cumsum(
+        [0]
+        + [
+            len(r)
+            for r in np.split(
+                out["rewards"], np.flatnonzero(out["terminals"] | out["timeouts"]) + 1
+            )
+            if len(r)
+        ]
+    )
+    mean = [
+        np.allclose(a[lo:hi], L.act(layers[300], o[lo:hi]), atol=1e-5)
+        for lo, hi in zip(ends[:-1], ends[1:])
+    ]
+    assert mean == [False, False, True, True]
+    calls = []
+
+    def fake(env, schedule, n, **kw):
+        calls.append(kw)
+        return {"ep_returns": list(range(20))}
+
+    monkeypatch.setattr(L, "rollout", fake)
+    s_mean, s_std, d_mean = L.evaluate("hopper", layers[300], episodes=10, seed=3)
+    assert (s_mean, d_mean) == (4.5, 14.5) and s_std == pytest.approx(8.25**0.5)
+    assert calls[0] | {"seed": 3} == dict(seed=3, n_envs=20, episodes=1, deterministic_envs=10)
+
+
 def test_sac_target_stops_at_a_terminal_and_bootstraps_otherwise():
     """SAC's target y = r + γ·(1 - d)·(min Q'(s', a') - α·log π(a'|s')). Online critics ≡ 3,
     targets ≡ 100, r = 3: with d = 1 every y is r = 3 and the critic loss is exactly 0; with d = 0

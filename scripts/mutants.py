@@ -1758,6 +1758,23 @@ MUTANTS = [
         tests="data/test_locomotion.py",
     ),
     M(
+        "checkpoint_evaluation_halves_swapped",
+        'stoch, det = out["ep_returns"][:episodes], out["ep_returns"][episodes:]',
+        'det, stoch = out["ep_returns"][:episodes], out["ep_returns"][episodes:]',
+        "a checkpoint's evaluation reads the mean-action episodes as the sampled ones: the medium "
+        "band is judged on the wrong policy",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
+        "deterministic_envs_first",
+        "acts[n_envs - deterministic_envs :] = act(",
+        "acts[:deterministic_envs] = act(",
+        "the first envs act with the mean action instead of the last, so evaluation's halves swap",
+        file="data/locomotion.py",
+        tests="data/test_locomotion.py",
+    ),
+    M(
         "sac_bootstraps_past_a_terminal",
         "y = r + self.gamma * (1 - d) * (q2 - alpha * logp2)",
         "y = r + self.gamma * (q2 - alpha * logp2)",
