@@ -136,7 +136,8 @@ def td_error(agent: qdc.QDC, b: dict) -> torch.Tensor:
 
 
 class Stopped(Exception):
-    """Raised by DurableRun.step after a signal, once the row and the checkpoint are saved."""
+    """Raised by DurableRun.step after a signal, once the checkpoint (and the losses since the last
+    row, which it carries) are saved."""
 
 
 class DurableRun(qdc.Run):
@@ -162,14 +163,17 @@ class DurableRun(qdc.Run):
                 self.held = held_out.sample(512, self.cfg.K, gen)
 
     def step(self):
-        """qdc.Run.step, unless a signal asked to stop: then the steps since the last row get a
-        row, a checkpoint is saved at the last step made, and Stopped is raised. The step before
-        has had its scheduled row, evaluation and checkpoint."""
+        """qdc.Run.step, unless a signal asked to stop: then a checkpoint is saved at the last step
+        made, carrying the losses summed since the last row, and Stopped is raised. The resumed
+        run adds its steps to them, so its next row is the one the uninterrupted run writes (no
+        row off the schedule). The step before has had its scheduled row, evaluation and
+        checkpoint."""
         if self.stop:
             step = self.agent.step_count
             if self.n_sum:
-                self.write_row(step, None)
-            self.checkpoint(step)
+                self.checkpoint_pending(step, carry=True)
+            else:
+                self.checkpoint(step)
             raise Stopped(step)
         super().step()
 
@@ -183,16 +187,27 @@ class DurableRun(qdc.Run):
         super().checkpoint(step)
         self.t_ckpt = time.time()
 
+    def start_clock(self):
+        super().start_clock()
+        # the training time of steps carried over a stop counts in the next row's steps/s
+        self.t_row -= getattr(self, "carried_seconds", 0.0)
+        self.carried_seconds = 0.0
+
+    def checkpoint_pending(self, step: int, **kind):
+        """A checkpoint at `step` that carries the losses summed since the last row (its pending
+        row, of `kind`: carry=True for a stop between rows), and only this one."""
+        sums = {k: float(v) for k, v in self.sums.items()}
+        seconds = time.time() - self.t_row
+        self.pending = dict(sums=sums, n_sum=self.n_sum, seconds=seconds, **kind)
+        try:
+            self.checkpoint(step)
+        finally:
+            self.pending = None
+
     def evaluate(self, step: int, pending: bool = True) -> dict:
         """The row's losses are saved first: a run killed during the evaluation resumes with it."""
         if pending:
-            sums = {k: float(v) for k, v in self.sums.items()}
-            seconds = time.time() - self.t_row
-            self.pending = dict(sums=sums, n_sum=self.n_sum, seconds=seconds)
-            try:
-                self.checkpoint(step)
-            finally:
-                self.pending = None
+            self.checkpoint_pending(step)
         return super().evaluate(step)
 
     def mean_losses(self) -> dict:
@@ -233,6 +248,13 @@ class DurableRun(qdc.Run):
         self.write_log(self.start)
         pending = ckpt.get("pending")
         if not pending:
+            return
+        if pending.get("carry"):
+            # a stop between rows: its steps' losses go on into the next scheduled row, and
+            # their training time into that row's steps/s (start_clock)
+            self.sums = pending["sums"]
+            self.n_sum = pending["n_sum"]
+            self.carried_seconds = pending["seconds"]
             return
         self.write_log(self.start - 1)  # a copy of the row written before the kill goes
         self.sums = pending["sums"]

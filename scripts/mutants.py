@@ -581,6 +581,36 @@ MUTANTS = [
         "the critic's first hidden layer uses ReLU, not QT's Mish",
     ),
     M(
+        "checkpoint_without_schedulers",
+        'keys = self.NETS + ("actor_opt", "critic_opt", "actor_sched", "critic_sched")',
+        'keys = self.NETS + ("actor_opt", "critic_opt")',
+        "the checkpoint leaves out the LR schedulers: a resumed run restarts its cosine at step 0",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "resume_step_count_lost",
+        'self.step_count = sd.get("step_count", self.step_count)',
+        "self.step_count = self.step_count",
+        "a resumed agent counts its steps from 0: π_θ''s EMA schedule starts again",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "checkpoint_without_target_policy",
+        'NETS = ("actor", "critic", "actor_target", "critic_target")',
+        'NETS = ("actor", "critic", "critic_target")',
+        "the checkpoint leaves out π_θ': a resumed run's target policy is the initial actor",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "stop_between_rows_not_carried",
+        'if pending.get("carry"):',
+        "if False:",
+        "a run stopped between rows writes an off-schedule row when resumed: its log is not the "
+        "uninterrupted run's",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
         "alpha_with_gradient",
         "masked_mean(q.detach().abs()",
         "masked_mean(q.abs()",
@@ -1015,8 +1045,8 @@ MUTANTS = [
     ),
     M(
         "pending_not_saved",
-        "            self.pending = dict(sums=sums, n_sum=self.n_sum, seconds=seconds)\n",
-        "            self.unused = dict(sums=sums, n_sum=self.n_sum, seconds=seconds)\n",
+        "        self.pending = dict(sums=sums, n_sum=self.n_sum, seconds=seconds, **kind)\n",
+        "        self.unused = dict(sums=sums, n_sum=self.n_sum, seconds=seconds, **kind)\n",
         "the checkpoint before an evaluation forgets its row: a run that dies in that evaluation skips it",
         "scripts/durable.py",
         "scripts/test_durable.py",
@@ -1031,8 +1061,8 @@ MUTANTS = [
     ),
     M(
         "pending_kept",
-        "            finally:\n                self.pending = None\n",
-        "            finally:\n                pass\n",
+        "        finally:\n            self.pending = None\n",
+        "        finally:\n            pass\n",
         "every later checkpoint keeps the pre-evaluation row: a resume from one writes that row again",
         "scripts/durable.py",
         "scripts/test_durable.py",
@@ -1448,8 +1478,8 @@ MUTANTS = [
     ),
     M(
         "stop_checked_after_the_step",
-        "        if self.stop:\n            step = self.agent.step_count\n            if self.n_sum:\n                self.write_row(step, None)\n            self.checkpoint(step)\n            raise Stopped(step)\n        super().step()\n",
-        "        super().step()\n        if self.stop:\n            step = self.agent.step_count\n            if self.n_sum:\n                self.write_row(step, None)\n            self.checkpoint(step)\n            raise Stopped(step)\n",
+        "        if self.stop:\n            step = self.agent.step_count\n            if self.n_sum:\n                self.checkpoint_pending(step, carry=True)\n            else:\n                self.checkpoint(step)\n            raise Stopped(step)\n        super().step()\n",
+        "        super().step()\n        if self.stop:\n            step = self.agent.step_count\n            if self.n_sum:\n                self.checkpoint_pending(step, carry=True)\n            else:\n                self.checkpoint(step)\n            raise Stopped(step)\n",
         "a stop asked during a step is acted on before that step's row, evaluation and "
         "checkpoint: an evaluation step stops without its evaluation",
         file="scripts/durable.py",

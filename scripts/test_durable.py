@@ -379,6 +379,54 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     assert len(a) == 4 and losses(a) == losses(b) == losses(c)
 
 
+def test_a_stop_between_rows_resumes_into_the_uninterrupted_runs_rows(
+    tmp_path, tiny_maze, monkeypatch
+):
+    """A row every 10 steps, 30 steps, QT's cosine period 40 and the target policy's EMA from
+    step 5 every 2 (so the LR schedulers, the step count and π_θ' each change what a resumed run
+    trains). Run B stops on a SIGINT during step 17: its checkpoint is at 17 and carries the
+    losses of steps 11-17, no row is written at 17, and resumed it writes rows 20 and 30 equal
+    to uninterrupted run A's (the row at 20 averaging steps 11-20, as A's does). After the
+    reload the schedulers and step count stand at 17: the actor's LR is lr·½(1 + cos(17π/40)) =
+    0.616723·lr."""
+    import signal
+
+    def config(name):
+        return tiny_config(
+            tmp_path,
+            tiny_maze,
+            run_name=name,
+            eval_episodes=0,
+            lr_period=40,
+            ema_start=5,
+            ema_every=2,
+        )
+
+    durable.main(config("a"))
+    real_step = qdc.QDC.train_step
+
+    def step_then_interrupt(self, batch):
+        out = real_step(self, batch)
+        if self.step_count == 17:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
+    stopped = durable.main(config("b"))
+    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    assert stopped["interrupted"] and stopped["step"] == 17
+    assert [r["step"] for r in rows(tmp_path / "b")] == ["10"]
+    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert ckpt["step"] == 17 and ckpt["pending"]["n_sum"] == 7 and ckpt["pending"]["carry"]
+    run = durable.DurableRun(config("b"))
+    run.reopen(str(tmp_path / "b"), ckpt)
+    lr = run.agent.actor_opt.param_groups[0]["lr"]
+    assert run.agent.step_count == 17 and run.agent.actor_sched.last_epoch == 17
+    assert lr == pytest.approx(3e-4 * 0.616723, rel=1e-6)  # cos(17π/40) = 0.233445
+    durable.main(config("b"), resume=str(tmp_path / "b"))
+    assert rows(tmp_path / "b") == rows(tmp_path / "a")
+
+
 def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
     """qdc.py, 20 steps, evaluations at 10 and 20; the evaluation at 20 fails. The checkpoint of step 10
     is kept, so durable.py's --resume trains steps 11-20 again and evaluates: the log then equals an
