@@ -1137,7 +1137,11 @@ class Run:
         self.t_row = now
 
     def checkpoint_contents(self, step: int) -> dict:
-        """All that an exact resume needs (scripts/durable.py resumes)."""
+        """All that an exact resume needs (scripts/durable.py resumes): on CUDA also the device's
+        generator, which dropout draws from there."""
+        rng = dict(sample=self.gen.get_state(), torch=torch.get_rng_state())
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return dict(
             format=CKPT_FORMAT,
             config=dataclasses.asdict(self.cfg),
@@ -1148,7 +1152,8 @@ class Run:
             max_ep_len=self.agent.actor.max_ep_len,
             source=dataclasses.asdict(self.source),
             last_eval=self.last_eval or {},
-            rng=dict(sample=self.gen.get_state(), torch=torch.get_rng_state()),
+            rng=rng,
+            device=self.device.type,
         )
 
     def checkpoint(self, step: int):

@@ -243,6 +243,8 @@ class DurableRun(qdc.Run):
         self.agent.load_state_dict(ckpt["agent"])
         self.gen.set_state(ckpt["rng"]["sample"])
         torch.set_rng_state(ckpt["rng"]["torch"])
+        if "cuda" in ckpt["rng"]:
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.device)
         self.start = ckpt["step"]
         self.last_eval = ckpt["last_eval"] or None
         self.write_log(self.start)
@@ -330,6 +332,14 @@ def main(cfg, resume: str = "", ckpt: dict | None = None, run_type=DurableRun) -
         cfg = config_from(saved | {k: getattr(cfg, k) for k in RESUMABLE}, type(cfg))
     run = run_type(cfg)
     if resume:
+        # the sampling generator and dropout's draws belong to one device type
+        trained_on = ckpt.get("device", run.device.type)
+        if trained_on != run.device.type:
+            raise ValueError(
+                f"the run in {resume} trained on {trained_on}, and --device {cfg.device} gives "
+                f"{run.device.type}: its random streams cannot continue there; resume it with "
+                f"--device {trained_on}"
+            )
         was = (ckpt["source"]["name"], ckpt["source"]["origin"])
         if was != (run.source.name, run.source.origin):
             raise ValueError(

@@ -602,6 +602,22 @@ MUTANTS = [
         tests="scripts/test_durable.py",
     ),
     M(
+        "checkpoint_without_device",
+        "            device=self.device.type,\n",
+        "",
+        "the checkpoint does not say which device type trained it: a resume on another type fails "
+        "late or goes on inexactly",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "resume_on_another_device_type",
+        "if trained_on != run.device.type:",
+        "if False:",
+        "a run is resumed on another device type: its random streams cannot continue there",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
         "stop_between_rows_not_carried",
         'if pending.get("carry"):',
         "if False:",

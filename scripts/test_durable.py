@@ -427,6 +427,47 @@ def test_a_stop_between_rows_resumes_into_the_uninterrupted_runs_rows(
     assert rows(tmp_path / "b") == rows(tmp_path / "a")
 
 
+def test_a_run_resumes_only_on_the_device_type_it_trained_on(tmp_path, tiny_maze):
+    """The checkpoint records the device type the run trained on (cpu here); a resume that would
+    land on another type stops before training, naming the type and the flag that resumes it
+    (the sampling generator's state and dropout's stream belong to one device type)."""
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="d", eval_episodes=0, steps=10))
+    ckpt = torch.load(tmp_path / "d" / "checkpoint.pt", weights_only=True)
+    assert ckpt["device"] == "cpu" and "cuda" not in ckpt["rng"]
+    ckpt["device"] = "cuda"
+    more = tiny_config(tmp_path, tiny_maze, run_name="d", eval_episodes=0, steps=20)
+    with pytest.raises(ValueError, match="trained on cuda, .* resume it with --device cuda"):
+        durable.main(more, resume=str(tmp_path / "d"), ckpt=ckpt)
+    assert [r["step"] for r in rows(tmp_path / "d")][-1] == "10"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_cuda_run_resumes_its_dropout_stream(tmp_path, tiny_maze, monkeypatch):
+    """On CUDA dropout draws from the device's generator: the checkpoint holds its state, and a
+    run stopped at step 20 and resumed logs what an uninterrupted one does."""
+    import signal
+
+    def config(name):
+        return tiny_config(tmp_path, tiny_maze, run_name=name, eval_episodes=0, device="cuda")
+
+    durable.main(config("a"))
+    real_step = qdc.QDC.train_step
+
+    def step_then_interrupt(self, batch):
+        out = real_step(self, batch)
+        if self.step_count == 20:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
+    durable.main(config("b"))
+    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    assert ckpt["device"] == "cuda" and "cuda" in ckpt["rng"]
+    durable.main(config("b"), resume=str(tmp_path / "b"))
+    assert rows(tmp_path / "b") == rows(tmp_path / "a")
+
+
 def test_a_failing_final_evaluation_loses_nothing(tmp_path, tiny_maze, monkeypatch, capsys):
     """qdc.py, 20 steps, evaluations at 10 and 20; the evaluation at 20 fails. The checkpoint of step 10
     is kept, so durable.py's --resume trains steps 11-20 again and evaluates: the log then equals an
