@@ -311,6 +311,11 @@ def check_resumable(cfg, saved: dict, ckpt: dict, resume: str):
     for k, v in saved.items():
         if k not in RESUMABLE and getattr(cfg, k, v) not in (None, v):
             diff.append(f"{k}={v!r} (given {getattr(cfg, k)!r})")
+    # a field the saved run did not have (--holdout on a run plain qdc.py wrote) can only be off
+    for f in dataclasses.fields(cfg):
+        given = getattr(cfg, f.name)
+        if f.name not in saved and f.name not in RESUMABLE and given != f.default:
+            diff.append(f"{f.name} unset (given {given!r})")
     if diff:
         raise ValueError(
             f"the run in {resume} was trained with another config: {', '.join(sorted(diff))}; "

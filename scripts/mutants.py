@@ -618,6 +618,22 @@ MUTANTS = [
         tests="scripts/test_durable.py",
     ),
     M(
+        "resume_may_change_the_seed",
+        'RESUMABLE |= {"download"}',
+        'RESUMABLE |= {"download", "seed"}',
+        "--resume takes another --seed: the resumed run is no longer the one it continues",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "resume_drops_a_field_the_run_lacked",
+        "if f.name not in saved and f.name not in RESUMABLE and given != f.default:",
+        "if False:",
+        "--holdout given on resuming a run plain qdc.py wrote is silently dropped",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
         "stop_between_rows_not_carried",
         'if pending.get("carry"):',
         "if False:",

@@ -3,6 +3,7 @@ killed during an evaluation resumes with that evaluation's row, as if it had nev
 
 import copy
 import csv
+import dataclasses
 import os
 import sys
 import types
@@ -425,6 +426,49 @@ def test_a_stop_between_rows_resumes_into_the_uninterrupted_runs_rows(
     assert lr == pytest.approx(3e-4 * 0.616723, rel=1e-6)  # cos(17π/40) = 0.233445
     durable.main(config("b"), resume=str(tmp_path / "b"))
     assert rows(tmp_path / "b") == rows(tmp_path / "a")
+
+
+def test_a_resume_refuses_every_changed_field_but_the_schedules_and_places():
+    """Only the length, the evaluation and logging schedule, the device, the output place and
+    --download may change on --resume; any other field given with another value (every one of
+    them, each alone) is refused, naming it, and a field left at None (from the tables) is not."""
+    assert durable.RESUMABLE == {
+        "steps",
+        "eval_every",
+        "eval_episodes",
+        "log_every",
+        "device",
+        "out_dir",
+        "run_name",
+        "download",
+    }
+    base = durable.DurableConfig(
+        K=20, eta=1.0, grad_clip=9.0, lr_period=100, rtg_scale=10.0, targets=(300.0,)
+    )
+    saved = dataclasses.asdict(base)
+    for f in dataclasses.fields(durable.DurableConfig):
+        v = getattr(base, f.name)
+        if isinstance(v, bool):
+            other = not v
+        elif isinstance(v, (int, float)):
+            other = (v / 2 if v else 0.25) if isinstance(v, float) else v + 1
+        elif isinstance(v, tuple):
+            other = (1.0,)
+        else:
+            other = f"{v}-x"
+        given = dataclasses.replace(base, **{f.name: other})
+        if f.name in durable.RESUMABLE:
+            durable.check_resumable(given, saved, {"step": 0}, "RUN")
+            continue
+        with pytest.raises(ValueError, match=f"another config: {f.name}="):
+            durable.check_resumable(given, saved, {"step": 0}, "RUN")
+    # a field the table filled in need not be given again
+    durable.check_resumable(dataclasses.replace(base, eta=None), saved, {"step": 0}, "RUN")
+    # a run plain qdc.py wrote has no holdout: asking for one now is refused, not dropped
+    plain = {k: v for k, v in saved.items() if k != "holdout"}
+    durable.check_resumable(base, plain, {"step": 0}, "RUN")
+    with pytest.raises(ValueError, match=r"another config: holdout unset \(given 0.25\)"):
+        durable.check_resumable(dataclasses.replace(base, holdout=0.25), plain, {"step": 0}, "RUN")
 
 
 def test_a_run_resumes_only_on_the_device_type_it_trained_on(tmp_path, tiny_maze):
