@@ -443,6 +443,11 @@ def cli(argv=None, config_type=DurableConfig, agent_type=qdc.QDC, run_type=Durab
     if minutes < 0:
         raise ValueError(f"--checkpoint-minutes {minutes}: must be 0 or more")
     run_type.minutes = minutes
+    if path and resume:
+        raise ValueError(
+            f"--eval-only {path} and --resume {resume}: give one (--eval-only evaluates a "
+            "checkpoint and trains nothing)"
+        )
     if path:
         episodes = given.pop("eval_episodes", 10)
         seed = given.pop("seed", None)

@@ -634,6 +634,22 @@ MUTANTS = [
         tests="scripts/test_durable.py",
     ),
     M(
+        "eval_only_seed_ignored",
+        'seed = given.pop("seed", None)',
+        'seed = given.pop("seed", None) and None',
+        "--eval-only --seed S evaluates from the run's own start states, not S's",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
+        "eval_only_beside_resume",
+        "if path and resume:",
+        "if False:",
+        "--eval-only with --resume silently evaluates and ignores the resume",
+        file="scripts/durable.py",
+        tests="scripts/test_durable.py",
+    ),
+    M(
         "stop_between_rows_not_carried",
         'if pending.get("carry"):',
         "if False:",

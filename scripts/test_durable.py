@@ -705,6 +705,26 @@ def test_eval_only_replays_the_runs_evaluation_and_may_change_only_the_inference
         durable.evaluate_checkpoint(ckpt, episodes=1, lr=1.0)
 
 
+def test_eval_only_from_the_command_line(tmp_path, tiny_maze, capsys):
+    """`durable.py --eval-only CKPT` with --eval-episodes, --seed and an inference rule: one JSON
+    line naming the checkpoint, its start seed (5) and the rule, the picks all the one target
+    given; a training flag, or --resume beside it, is refused before anything runs."""
+    import json
+
+    durable.main(tiny_config(tmp_path, tiny_maze, run_name="r", steps=4, log_every=2))
+    ckpt = str(tmp_path / "r" / "checkpoint.pt")
+    capsys.readouterr()
+    rule = ["--n-candidates", "1", "--no-critic-rtg", "--targets", "77"]
+    out = durable.cli(["--eval-only", ckpt, "--eval-episodes", "1", "--seed", "5", *rule])
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["checkpoint"] == ckpt and line["seed"] == 5 and line["episodes"] == 1
+    assert line["inference"]["n_candidates"] == 1 and out["chosen"] == {"77": 1.0, "critic": 0.0}
+    with pytest.raises(ValueError, match="can change only"):
+        durable.cli(["--eval-only", ckpt, "--eval-episodes", "1", "--lr", "0.1"])
+    with pytest.raises(ValueError, match="give one"):
+        durable.cli(["--eval-only", ckpt, "--resume", str(tmp_path / "r")])
+
+
 def test_two_runs_with_default_names_in_the_same_second_get_two_folders(
     tmp_path, tiny_maze, monkeypatch
 ):
