@@ -67,6 +67,13 @@ def _read(path):
         }, dict(f.attrs)
 
 
+def _built(tmp_path, name, pdir, **kw):
+    """_read of dataset `name` built quietly from the policies in pdir into tmp_path."""
+    return _read(
+        L.build(name, str(tmp_path / f"{name}.hdf5"), policy_dir=pdir, progress=False, **kw)
+    )
+
+
 def test_layout_shapes_dtypes(tmp_path):
     pdir, _ = _policies(tmp_path)
     out = L.build(
@@ -146,9 +153,8 @@ def test_medium_expert_is_the_medium_set_then_the_expert_checkpoints_own(tmp_pat
     same seed, the first half's last row ends its episode, and rows 150-299 act by checkpoint 300
     (the expert half rolls out again at seed + 1, from other start states)."""
     pdir, layers = _policies(tmp_path, medium=100, expert=300, log_std_bias=-20.0)
-    kw = dict(n_transitions=150, policy_dir=pdir, progress=False, n_envs=1)
-    d, attrs = _read(L.build("hopper-medium-expert", str(tmp_path / "me.hdf5"), **kw))
-    medium, _ = _read(L.build("hopper-medium", str(tmp_path / "m.hdf5"), **kw))
+    d, attrs = _built(tmp_path, "hopper-medium-expert", pdir, n_transitions=150, n_envs=1)
+    medium, _ = _built(tmp_path, "hopper-medium", pdir, n_transitions=150, n_envs=1)
     o, a = d["observations"], d["actions"]
     assert len(a) == 300
     np.testing.assert_allclose(a[:150], L.act(layers[100], o[:150]), atol=1e-4)
@@ -192,16 +198,7 @@ def test_policy_data_sample_the_actors_actions(tmp_path):
     standard normal over the 300 × 3 draws (its spread 1 within 15 %: the estimate's own error is
     about 1/√1800 = 2.4 %, and the mean action would give 0)."""
     pdir, layers = _policies(tmp_path, log_std_bias=float(np.log(0.5)))
-    d, _ = _read(
-        L.build(
-            "hopper-medium",
-            str(tmp_path / "m.hdf5"),
-            n_transitions=300,
-            policy_dir=pdir,
-            progress=False,
-            n_envs=1,
-        )
-    )
+    d, _ = _built(tmp_path, "hopper-medium", pdir, n_transitions=300, n_envs=1)
     mean = np.arctanh(np.clip(L.act(layers[300], d["observations"]), -1 + 1e-6, 1 - 1e-6))
     z = 2 * (np.arctanh(np.clip(d["actions"], -1 + 1e-6, 1 - 1e-6)) - mean)
     assert 0.85 < z.std() < 1.15 and abs(z.mean()) < 0.15
@@ -209,15 +206,7 @@ def test_policy_data_sample_the_actors_actions(tmp_path):
 
 def test_medium_replay_follows_checkpoint_schedule(tmp_path):
     pdir, layers = _policies(tmp_path, log_std_bias=-20.0)
-    d, attrs = _read(
-        L.build(
-            "hopper-medium-replay",
-            str(tmp_path / "r.hdf5"),
-            policy_dir=pdir,
-            progress=False,
-            n_envs=1,
-        )
-    )
+    d, attrs = _built(tmp_path, "hopper-medium-replay", pdir, n_envs=1)
     assert len(d["rewards"]) == 300  # stream length = medium checkpoint step
     assert json.loads(attrs["policy_steps"]) == [100, 200]
     o, a = d["observations"], d["actions"]
@@ -239,15 +228,7 @@ def test_medium_replay_schedule_counts_the_steps_of_all_envs(tmp_path):
     pdir, layers = _policies(
         tmp_path, steps=(1000, 2000, 3000), medium=3000, expert=3000, log_std_bias=-20.0
     )
-    d, attrs = _read(
-        L.build(
-            "hopper-medium-replay",
-            str(tmp_path / "r.hdf5"),
-            policy_dir=pdir,
-            progress=False,
-            n_envs=2,
-        )
-    )
+    d, attrs = _built(tmp_path, "hopper-medium-replay", pdir, n_envs=2)
     o, a = d["observations"], d["actions"]
     assert len(a) == 3000 and json.loads(attrs["policy_steps"]) == [1000, 2000]
     for lo, hi, step in ((500, 1000, 1000), (1000, 2000, 2000), (2500, 3000, 1000)):

@@ -323,6 +323,26 @@ def test_holdout_runs_log_the_heldout_td_error_and_check_the_fraction(tmp_path, 
 from test_qdc import tiny_config  # noqa: E402
 
 
+def interrupted(monkeypatch, at: int, train):
+    """train() with a SIGINT sent during training step `at` (the step finishes; the run stops as a
+    signal would stop it); what train returns."""
+    import signal
+
+    real_step = qdc.QDC.train_step
+
+    def step_then_interrupt(self, batch):
+        out = real_step(self, batch)
+        if self.step_count == at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
+    try:
+        return train()
+    finally:
+        monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+
+
 def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maze, monkeypatch):
     """Run A: 30 steps straight. Run B: the same config, stopped by a SIGINT during step 20
     (the step finishes, a checkpoint is saved), then resumed to 30 (a stray log row written after
@@ -330,20 +350,13 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(tmp_path, tiny_maz
     then extended to 30 (the LR schedule does not depend on --steps). Same seed, CPU: every
     logged loss of B and C equals A's. Resuming with another config is refused; the options the table
     filled in (η, K, ...) need not be given again."""
-    import signal
 
     durable.main(tiny_config(tmp_path, tiny_maze, run_name="a", eval_episodes=0))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 20:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    stopped = durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    stopped = interrupted(
+        monkeypatch,
+        20,
+        lambda: durable.main(tiny_config(tmp_path, tiny_maze, run_name="b", eval_episodes=0)),
+    )
     assert stopped["interrupted"] and stopped["step"] == 20
     with open(
         tmp_path / "b" / "log.csv", "a"
@@ -390,7 +403,6 @@ def test_a_stop_between_rows_resumes_into_the_uninterrupted_runs_rows(
     to uninterrupted run A's (the row at 20 averaging steps 11-20, as A's does). After the
     reload the schedulers and step count stand at 17: the actor's LR is lr·½(1 + cos(17π/40)) =
     0.616723·lr."""
-    import signal
 
     def config(name):
         return tiny_config(
@@ -404,17 +416,7 @@ def test_a_stop_between_rows_resumes_into_the_uninterrupted_runs_rows(
         )
 
     durable.main(config("a"))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 17:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    stopped = durable.main(config("b"))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    stopped = interrupted(monkeypatch, 17, lambda: durable.main(config("b")))
     assert stopped["interrupted"] and stopped["step"] == 17
     assert [r["step"] for r in rows(tmp_path / "b")] == ["10"]
     ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
@@ -489,23 +491,12 @@ def test_a_run_resumes_only_on_the_device_type_it_trained_on(tmp_path, tiny_maze
 def test_a_cuda_run_resumes_its_dropout_stream(tmp_path, tiny_maze, monkeypatch):
     """On CUDA dropout draws from the device's generator: the checkpoint holds its state, and a
     run stopped at step 20 and resumed logs what an uninterrupted one does."""
-    import signal
 
     def config(name):
         return tiny_config(tmp_path, tiny_maze, run_name=name, eval_episodes=0, device="cuda")
 
     durable.main(config("a"))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 20:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    durable.main(config("b"))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    interrupted(monkeypatch, 20, lambda: durable.main(config("b")))
     ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
     assert ckpt["device"] == "cuda" and "cuda" in ckpt["rng"]
     durable.main(config("b"), resume=str(tmp_path / "b"))
@@ -601,20 +592,9 @@ def test_a_stop_asked_during_an_evaluation_step_keeps_that_evaluation(
     """SIGINT arrives during step 10, which the loop follows with its row, evaluation and checkpoint:
     those are made as scheduled and the run stops before step 11, at step 10. Resumed, it logs what
     uninterrupted run a logs, step 10's evaluation included."""
-    import signal
 
     durable.cli(args(tiny_maze, tmp_path, "a"))
-    real_step = qdc.QDC.train_step
-
-    def step_then_interrupt(self, batch):
-        out = real_step(self, batch)
-        if self.step_count == 10:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(qdc.QDC, "train_step", step_then_interrupt)
-    stopped = durable.cli(args(tiny_maze, tmp_path, "b"))
-    monkeypatch.setattr(qdc.QDC, "train_step", real_step)
+    stopped = interrupted(monkeypatch, 10, lambda: durable.cli(args(tiny_maze, tmp_path, "b")))
     assert stopped["interrupted"] and stopped["step"] == 10
     assert [r["step"] for r in rows(tmp_path / "b")] == ["5", "10"] and rows(tmp_path / "b")[1][
         "eval_score"
